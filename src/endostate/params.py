@@ -1,0 +1,302 @@
+"""Model files: load and validate.
+
+A model file (TOML) holds every parameter of DESIGN sections 3-5, each as an
+inline table ``{ value = ..., unit = "...", source = "..." }``. The loader
+checks every key against :data:`SCHEMA`: a missing key, an unknown key, a wrong
+type, a unit other than the expected one, or a value out of range (a negative
+length, ``n_links < 2``) raises :class:`~endostate.errors.EndostateInputError`
+with one line naming the file and the key.
+
+The parameter groups come back as ``NamedTuple`` pytrees of JAX arrays, ready
+for ``jit``/``vmap``/``grad``; only shapes carry static information (the number
+of links is ``stiffness_nmm_per_rad.shape[0]``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from endostate.errors import EndostateInputError
+
+DEFAULT_MODEL_NAME = "pentax_es3801.toml"
+
+
+class EndoscopeParams(NamedTuple):
+    """Bending-section mechanics (DESIGN 3). Lengths mm, forces N.
+
+    stiffness_nmm_per_rad: (N,) joint stiffness K_i.
+    psi: (N, N) redistribution matrix of DESIGN 3.4 (zero diagonal, each
+    column's off-diagonal summing to 1).
+    """
+
+    link_length_mm: Any
+    ring_radius_mm: Any
+    stiffness_nmm_per_rad: Any
+    psi: Any
+    intrinsic_slope_n_per_mm: Any
+    intrinsic_offset_n: Any
+    force_gain: Any
+
+    @property
+    def n_links(self) -> int:
+        return int(self.stiffness_nmm_per_rad.shape[0])
+
+
+class FilterParams(NamedTuple):
+    """Noise levels and tuning of the unscented Kalman filter (DESIGN 4)."""
+
+    lvdt_sd_mm: Any
+    loadcell_sd_n: Any
+    camera_pos_sd_mm: Any
+    camera_angle_sd_deg: Any
+    camera_gate_prob: Any
+    force_walk_n_per_sqrt_s: Any
+    slack_walk_mm_per_sqrt_s: Any
+    initial_slack_sd_mm: Any
+    initial_force_sd_n: Any
+    sigma_alpha: Any
+    sigma_beta: Any
+    sigma_kappa: Any
+
+
+class RemovalParams(NamedTuple):
+    """Material-removal model (DESIGN 5) with the paper's Table 3 defaults.
+
+    chatter_lambda: (H,) lambda_1..lambda_H (lambda_1 = 1).
+    transmission_alpha_w, transmission_beta_deg: (2,) alpha_i (W/deg^i), beta_i.
+    """
+
+    spindle_rpm: Any
+    tool_diameter_mm: Any
+    mu_amplitude: Any
+    mu_phase_rad: Any
+    band_halfwidth_hz: Any
+    chatter_lambda: Any
+    transmission_alpha_w: Any
+    transmission_beta_deg: Any
+    kappa_mg_per_j: Any
+    scale_resolution_g: Any
+
+    @property
+    def n_harmonics(self) -> int:
+        return int(self.chatter_lambda.shape[0])
+
+
+class Model(NamedTuple):
+    """A loaded model file: its parameter groups and where it came from.
+
+    fingerprint: sha256 of the file's bytes (for caches and posterior files).
+    """
+
+    name: str
+    path: Path
+    fingerprint: str
+    endoscope: EndoscopeParams
+    filter: FilterParams
+    removal: RemovalParams
+    max_force_n: float
+
+
+# --- schema -----------------------------------------------------------------
+# key -> (kind, unit, check); kinds: int, float, floats (list of numbers),
+# float_or_floats. checks: "pos" (> 0), "nonneg" (>= 0), "any", "prob" (0, 1),
+# "ge2" (>= 2).
+SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
+    "endoscope": {
+        "n_links": ("int", "1", "ge2"),
+        "link_length_mm": ("float", "mm", "pos"),
+        "ring_radius_mm": ("float", "mm", "pos"),
+        "joint_stiffness_nmm_per_rad": ("float_or_floats", "N*mm/rad", "pos"),
+        "intrinsic_slope_n_per_mm": ("float", "N/mm", "any"),
+        "intrinsic_offset_n": ("float", "N", "any"),
+        "force_gain": ("float", "1", "pos"),
+        "max_force_n": ("float", "N", "pos"),
+    },
+    "filter": {
+        "lvdt_sd_mm": ("float", "mm", "pos"),
+        "loadcell_sd_n": ("float", "N", "pos"),
+        "camera_pos_sd_mm": ("float", "mm", "pos"),
+        "camera_angle_sd_deg": ("float", "deg", "pos"),
+        "camera_gate_prob": ("float", "1", "prob"),
+        "force_walk_n_per_sqrt_s": ("float", "N/s^0.5", "pos"),
+        "slack_walk_mm_per_sqrt_s": ("float", "mm/s^0.5", "pos"),
+        "initial_slack_sd_mm": ("float", "mm", "pos"),
+        "initial_force_sd_n": ("float", "N", "pos"),
+        "sigma_alpha": ("float", "1", "pos"),
+        "sigma_beta": ("float", "1", "nonneg"),
+        "sigma_kappa": ("float", "1", "any"),
+    },
+    "removal": {
+        "spindle_rpm": ("float", "rpm", "pos"),
+        "tool_diameter_mm": ("float", "mm", "pos"),
+        "mu_amplitude": ("float", "1", "pos"),
+        "mu_phase_rad": ("float", "rad", "any"),
+        "n_harmonics": ("int", "1", "pos"),
+        "band_halfwidth_hz": ("float", "Hz", "pos"),
+        "chatter_lambda": ("floats", "1", "nonneg"),
+        "transmission_alpha_w": ("floats", "W/deg^i", "nonneg"),
+        "transmission_beta_deg": ("floats", "deg", "any"),
+        "kappa_mg_per_j": ("float", "mg/J", "pos"),
+        "scale_resolution_g": ("float", "g", "pos"),
+    },
+}
+_SECTIONS_ALLOWED = {"meta"} | set(SCHEMA)
+
+
+def default_model_path() -> Path:
+    """Path of the model file shipped inside the package."""
+    return Path(str(resources.files("endostate") / "models" / DEFAULT_MODEL_NAME))
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _check_value(where: str, key: str, kind: str, check: str, value: Any) -> Any:
+    def fail(what: str) -> None:
+        raise EndostateInputError(where, f"key '{key}': {what}")
+
+    if kind == "int":
+        if not isinstance(value, int) or isinstance(value, bool):
+            fail(f"expected an integer, got {value!r}")
+        values = [value]
+    elif kind == "float":
+        if not _is_number(value):
+            fail(f"expected a number, got {value!r}")
+        values = [float(value)]
+    elif kind in ("floats", "float_or_floats"):
+        if kind == "float_or_floats" and _is_number(value):
+            values = [float(value)]
+        elif isinstance(value, list) and value and all(_is_number(v) for v in value):
+            values = [float(v) for v in value]
+        else:
+            fail(f"expected a {'number or a ' if kind == 'float_or_floats' else ''}"
+                 f"non-empty list of numbers, got {value!r}")
+    else:  # pragma: no cover - schema error
+        raise AssertionError(kind)
+    for v in values:
+        if not np.isfinite(v):
+            fail(f"expected a finite number, got {v!r}")
+        if check == "pos" and not v > 0:
+            fail(f"expected a positive value, got {v!r}")
+        if check == "nonneg" and not v >= 0:
+            fail(f"expected a non-negative value, got {v!r}")
+        if check == "prob" and not 0 < v < 1:
+            fail(f"expected a probability in (0, 1), got {v!r}")
+        if check == "ge2" and not v >= 2:
+            fail(f"expected at least 2, got {v!r}")
+    return value
+
+
+def _read_toml(path: Path) -> tuple[dict, bytes]:
+    try:
+        text = path.read_bytes()
+    except FileNotFoundError:
+        raise EndostateInputError(path, "model file not found") from None
+    except OSError as exc:
+        raise EndostateInputError(path, f"cannot read model file ({exc.strerror})") from None
+    try:
+        return tomllib.loads(text.decode("utf-8")), text
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise EndostateInputError(path, f"not valid TOML ({exc})") from None
+
+
+def load_model(path: str | Path | None = None) -> Model:
+    """Load and validate a model file (default: the shipped PENTAX ES-3801 file).
+
+    Raises EndostateInputError (one line: file, key, what was expected).
+    """
+    path = Path(path) if path is not None else default_model_path()
+    doc, raw = _read_toml(path)
+    where = str(path)
+    for section in doc:
+        if section not in _SECTIONS_ALLOWED:
+            raise EndostateInputError(where, f"unknown section [{section}] "
+                                             f"(expected one of {sorted(_SECTIONS_ALLOWED)})")
+    values: dict[str, dict[str, Any]] = {}
+    for section, spec in SCHEMA.items():
+        table = doc.get(section)
+        if not isinstance(table, dict):
+            raise EndostateInputError(where, f"missing section [{section}]")
+        for key in table:
+            if key not in spec:
+                raise EndostateInputError(where, f"unknown key '{section}.{key}'")
+        values[section] = {}
+        for key, (kind, unit, check) in spec.items():
+            full = f"{section}.{key}"
+            if key not in table:
+                raise EndostateInputError(where, f"missing key '{full}'")
+            entry = table[key]
+            if not isinstance(entry, dict) or "value" not in entry:
+                raise EndostateInputError(
+                    where, f"key '{full}': expected an inline table "
+                           f"{{ value = ..., unit = \"{unit}\", source = \"...\" }}")
+            extra = set(entry) - {"value", "unit", "source"}
+            if extra:
+                raise EndostateInputError(where, f"key '{full}': unknown field(s) {sorted(extra)}")
+            if entry.get("unit") != unit:
+                raise EndostateInputError(
+                    where, f"key '{full}': expected unit \"{unit}\", got {entry.get('unit')!r}")
+            if not isinstance(entry.get("source"), str) or not entry["source"].strip():
+                raise EndostateInputError(where, f"key '{full}': missing its source")
+            values[section][key] = _check_value(where, full, kind, check, entry["value"])
+
+    e, f, r = values["endoscope"], values["filter"], values["removal"]
+    n = e["n_links"]
+    k = e["joint_stiffness_nmm_per_rad"]
+    k = np.full(n, float(k)) if _is_number(k) else np.asarray(k, float)
+    if k.shape != (n,):
+        raise EndostateInputError(
+            where, f"key 'endoscope.joint_stiffness_nmm_per_rad': expected one number or "
+                   f"{n} numbers (n_links), got {k.shape[0]}")
+    lam = np.asarray(r["chatter_lambda"], float)
+    if lam.shape != (r["n_harmonics"],):
+        raise EndostateInputError(
+            where, f"key 'removal.chatter_lambda': expected {r['n_harmonics']} numbers "
+                   f"(n_harmonics), got {lam.shape[0]}")
+    for key in ("transmission_alpha_w", "transmission_beta_deg"):
+        if len(r[key]) != 2:
+            raise EndostateInputError(where, f"key 'removal.{key}': expected 2 numbers (i = 1, 2)")
+
+    from endostate.physics.mechanics import uniform_psi
+
+    endoscope = EndoscopeParams(
+        link_length_mm=jnp.asarray(float(e["link_length_mm"])),
+        ring_radius_mm=jnp.asarray(float(e["ring_radius_mm"])),
+        stiffness_nmm_per_rad=jnp.asarray(k),
+        psi=uniform_psi(n),
+        intrinsic_slope_n_per_mm=jnp.asarray(float(e["intrinsic_slope_n_per_mm"])),
+        intrinsic_offset_n=jnp.asarray(float(e["intrinsic_offset_n"])),
+        force_gain=jnp.asarray(float(e["force_gain"])),
+    )
+    filt = FilterParams(**{key: jnp.asarray(float(v)) for key, v in f.items()})
+    removal = RemovalParams(
+        spindle_rpm=jnp.asarray(float(r["spindle_rpm"])),
+        tool_diameter_mm=jnp.asarray(float(r["tool_diameter_mm"])),
+        mu_amplitude=jnp.asarray(float(r["mu_amplitude"])),
+        mu_phase_rad=jnp.asarray(float(r["mu_phase_rad"])),
+        band_halfwidth_hz=jnp.asarray(float(r["band_halfwidth_hz"])),
+        chatter_lambda=jnp.asarray(lam),
+        transmission_alpha_w=jnp.asarray(np.asarray(r["transmission_alpha_w"], float)),
+        transmission_beta_deg=jnp.asarray(np.asarray(r["transmission_beta_deg"], float)),
+        kappa_mg_per_j=jnp.asarray(float(r["kappa_mg_per_j"])),
+        scale_resolution_g=jnp.asarray(float(r["scale_resolution_g"])),
+    )
+    meta = doc.get("meta", {})
+    name = meta.get("name", path.stem) if isinstance(meta, dict) else path.stem
+    return Model(
+        name=str(name),
+        path=path,
+        fingerprint=hashlib.sha256(raw).hexdigest(),
+        endoscope=endoscope,
+        filter=filt,
+        removal=removal,
+        max_force_n=float(e["max_force_n"]),
+    )

@@ -1,0 +1,115 @@
+"""Bending-section mechanics (DESIGN 3.2-3.5). Pure JAX, jit/vmap/grad-friendly.
+
+Units: mm, N, N*mm, rad. Shapes: N joints; functions act on one sample and are
+vmapped over logs by the callers.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from endostate.params import EndoscopeParams
+from endostate.physics.kinematics import chain_points, tip_tangent
+
+#: Fixed-point iterations and relaxation for self-consistent arms. With the
+#: default relaxation the iteration contracts for F in [0, 5] N over bends of
+#: 90-150 deg (tests/test_mechanics.py checks the residual).
+SELF_CONSISTENT_ITERATIONS = 60
+SELF_CONSISTENT_RELAXATION = 0.6
+
+
+def total_angle_rad(delta_mm: Array, slack_mm: Array, ring_radius_mm: Array) -> Array:
+    """Locked-cable total bend theta = (delta - b) / R_ring (DESIGN 3.2), rad."""
+    return (delta_mm - slack_mm) / ring_radius_mm
+
+
+def cable_displacement_mm(theta_rad: Array, slack_mm: Array, ring_radius_mm: Array) -> Array:
+    """Inverse of :func:`total_angle_rad`: delta = R_ring theta + b, mm."""
+    return ring_radius_mm * theta_rad + slack_mm
+
+
+def uniform_psi(n_links: int) -> Array:
+    """The paper's redistribution matrix: Psi_ij = 1/(N-1) off the diagonal, 0 on it. (N, N)."""
+    if n_links < 2:
+        raise ValueError(f"uniform_psi needs n_links >= 2, got {n_links}")
+    return (jnp.ones((n_links, n_links)) - jnp.eye(n_links)) / (n_links - 1)
+
+
+def moment_arms_mm(q_rad: Array, link_length_mm: Array) -> Array:
+    """Moment arm of each joint about the tip force, d_i = (E - p_(i-1)) . t (DESIGN 3.4).
+
+    q_rad: (N,) -> (N,) mm. The force is perpendicular to the tip tangent t.
+    """
+    points = chain_points(q_rad, link_length_mm)
+    t = tip_tangent(jnp.sum(q_rad, axis=-1))
+    return jnp.sum((points[..., -1:, :] - points[..., :-1, :]) * t[..., None, :], axis=-1)
+
+
+def redistribute(dtheta_rad: Array, psi: Array) -> Array:
+    """Locked-cable redistribution dtheta'_i = dtheta_i - sum_(j != i) Psi_ij dtheta_j (Eq. 4-5).
+
+    dtheta_rad: (N,); psi: (N, N) (its diagonal is ignored). With each
+    off-diagonal column of Psi summing to 1 the result sums to zero.
+    """
+    off = psi * (1.0 - jnp.eye(psi.shape[-1], dtype=psi.dtype))
+    return dtheta_rad - off @ dtheta_rad
+
+
+def _forced_from_arms(theta_rad: Array, force_n: Array, arms_mm: Array,
+                      params: EndoscopeParams) -> Array:
+    n = params.stiffness_nmm_per_rad.shape[-1]
+    dtheta = force_n * arms_mm / params.stiffness_nmm_per_rad
+    return theta_rad / n - redistribute(dtheta, params.psi)
+
+
+def free_joints(theta_rad: Array, n_links: int) -> Array:
+    """Joint angles with no external force: every joint takes theta/N. () -> (N,)."""
+    return jnp.full((n_links,), 1.0, dtype=jnp.result_type(theta_rad, float)) * theta_rad / n_links
+
+
+def forced_joints(theta_rad: Array, force_n: Array, params: EndoscopeParams,
+                  self_consistent: bool = False,
+                  iterations: int = SELF_CONSISTENT_ITERATIONS,
+                  relaxation: float = SELF_CONSISTENT_RELAXATION) -> Array:
+    """Joint angles q (N,) rad for total bend theta (rad) and tip force F (N) (DESIGN 3.4).
+
+    ``self_consistent=False`` takes the arms from the free shape (the paper);
+    ``True`` iterates the arms on the deflected shape (relaxed fixed point,
+    fixed iteration count so it stays jit- and grad-friendly). sum(q) = theta
+    in both cases.
+    """
+    n = params.stiffness_nmm_per_rad.shape[-1]
+    q_free = free_joints(theta_rad, n)
+    q = _forced_from_arms(theta_rad, force_n, moment_arms_mm(q_free, params.link_length_mm), params)
+    if not self_consistent:
+        return q
+
+    def body(_, q):
+        target = _forced_from_arms(theta_rad, force_n, moment_arms_mm(q, params.link_length_mm), params)
+        return (1.0 - relaxation) * q + relaxation * target
+
+    return jax.lax.fori_loop(0, iterations, body, q)
+
+
+def self_consistency_residual(q_rad: Array, theta_rad: Array, force_n: Array,
+                              params: EndoscopeParams) -> Array:
+    """Max |q - forced(q's own arms)| in rad: zero at the self-consistent solution."""
+    target = _forced_from_arms(theta_rad, force_n, moment_arms_mm(q_rad, params.link_length_mm), params)
+    return jnp.max(jnp.abs(q_rad - target))
+
+
+def intrinsic_force_n(delta_mm: Array, params: EndoscopeParams) -> Array:
+    """Intrinsic cable force F_int(delta) = a1 delta + a0 (DESIGN 3.5), N."""
+    return params.intrinsic_slope_n_per_mm * delta_mm + params.intrinsic_offset_n
+
+
+def loadcell_force_n(delta_mm: Array, force_n: Array, params: EndoscopeParams) -> Array:
+    """Noise-free load-cell reading F_cell = F_int(delta) + G F (Eq. 9), N."""
+    return intrinsic_force_n(delta_mm, params) + params.force_gain * force_n
+
+
+def static_force_estimate_n(fcell_n: Array, delta_mm: Array, params: EndoscopeParams) -> Array:
+    """The paper's static force estimate F_est = (F_cell - F_int(delta)) / G, N."""
+    return (fcell_n - intrinsic_force_n(delta_mm, params)) / params.force_gain
