@@ -1,0 +1,5 @@
+import sys
+
+from endostate.cli import main
+
+sys.exit(main())

@@ -1,0 +1,557 @@
+"""A generic unscented Kalman filter and RTS smoother in pure JAX (DESIGN 4).
+
+Knows nothing of endoscopes: a state-space model is a :class:`ProcessModel` and
+one :class:`MeasurementModel` per sensor, plain callables over JAX arrays and a
+parameter pytree ``params`` that is passed through untouched (so it can be
+traced, vmapped or differentiated).
+
+Model callables (all pure JAX, one state at a time; the filter vmaps them over
+the sigma points)::
+
+    f(x, u, dt, params) -> x'      state transition over dt seconds, x: (n,)
+    Q(x, u, dt, params) -> (n, n)  additive process noise, evaluated once per
+                                   step at the posterior mean x (may depend on
+                                   dt, on the state and on the inputs)
+    h(x, u, params)     -> y       measurement of one sensor, y: (m,)
+    R(x, u, params)     -> (m, m)  additive measurement noise, evaluated at the
+                                   mean the update starts from
+
+``u`` is the per-step input pytree (any structure, or None).
+
+Timeline (the same as filterpy's ``batch_filter``): ``init_mean, init_cov`` is
+the belief just before the first sample; step k predicts over ``dt[k]`` with
+``u[k]``, then updates with the sensors in the order of ``measurements``. Give
+``dt[0] = 0`` (and an f with f(x, u, 0) = x, Q(0) = 0) when the initial belief is
+at the first sample's time.
+
+Sigma points (Merwe scaled, :class:`SigmaPointParams`): 2n+1 points, ordered
+x, x + c L[:, 0..n-1], x - c L[:, 0..n-1] with c = sqrt(n + lambda), L the lower
+Cholesky factor of P. That is filterpy's ``MerweScaledSigmaPoints`` ordering
+(its upper factor's rows are our columns). Sigma points are regenerated from
+the current mean and covariance before the predict and before every sensor's
+update (so a second sensor sees the first one's posterior); filterpy 2.0 does
+the same for the first update after predict.
+
+Missing data: a measurement element is used where its mask is True and its
+value is finite (NaN means missing). Masked rows and columns of the innovation
+covariance S are replaced by the identity and the masked columns of the
+cross-covariance by zeros, which is exactly the update with the observed
+elements only, at fixed shapes and without Python branching on data. The
+log-likelihood counts only observed elements.
+
+Innovation gate (optional, per sensor): the normalised innovation squared of
+the observed elements, NIS = v' S^-1 v, is compared to the chi-square quantile
+at ``gate_prob`` with dof = number of observed elements; a sensor that fails
+is not used in that step (no update, no log-likelihood term) and is reported
+as ``SENSOR_GATED``.
+
+Numerical-safety policy (every step, no Python branching on data):
+
+* covariances are symmetrised, (P + P') / 2, after every predict, update and
+  smoothing step;
+* the square root for sigma points is the Cholesky factor of P; if it is not
+  finite, P + JITTER_REL * diag(d) is tried, with d = |diag P| floored at
+  1e-6 max|diag P| (scale-free, so mixed units are fine) -> flag
+  ``HEALTH_JITTER``; if that fails too, the eigenvalues of P are clipped to
+  EIG_FLOOR_REL * max|eigenvalue| and the root is V sqrt(w) -> flag
+  ``HEALTH_EIG_CLIP``. The repaired P is the one the step uses. The chain is a
+  ``lax.cond`` on ``isfinite(cholesky(P))``: on one log only the Cholesky runs
+  in the normal case; under ``vmap`` JAX evaluates both branches (select);
+* a measurement element marked present but not finite is treated as missing
+  -> ``HEALTH_NAN_MEASUREMENT``; a non-finite dt or input -> ``HEALTH_BAD_INPUT``;
+* a gate rejection -> ``HEALTH_GATE_REJECTED``;
+* if a predict would give a non-finite mean or covariance, the step keeps the
+  previous posterior -> ``HEALTH_PREDICT_FAILED``; if an update would, it keeps
+  the mean and covariance it started from and adds no log-likelihood ->
+  ``HEALTH_UPDATE_FAILED`` (sensor status ``SENSOR_FAILED``). The filter thus
+  never returns NaN silently: every fallback sets a bit in ``health``.
+
+Speed: one ``lax.scan`` over the log, no host sync inside; Cholesky and
+triangular solves only (no inverse). ``ukf_filter`` is jitted with the model
+callables as static arguments: build the models once and reuse them, or every
+new lambda compiles anew.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array, lax
+from jax.scipy.linalg import cho_solve, solve_triangular
+
+__all__ = [
+    "SigmaPointParams",
+    "ProcessModel",
+    "MeasurementModel",
+    "UKFInputs",
+    "UKFOutput",
+    "UpdateResult",
+    "SmootherOutput",
+    "merwe_weights",
+    "safe_sqrt",
+    "sigma_points",
+    "unscented_transform",
+    "ukf_predict",
+    "ukf_update",
+    "ukf_filter",
+    "ukf_smoother",
+    "describe_health",
+    "HEALTH_JITTER",
+    "HEALTH_EIG_CLIP",
+    "HEALTH_NAN_MEASUREMENT",
+    "HEALTH_GATE_REJECTED",
+    "HEALTH_PREDICT_FAILED",
+    "HEALTH_UPDATE_FAILED",
+    "HEALTH_BAD_INPUT",
+    "SENSOR_MISSING",
+    "SENSOR_USED",
+    "SENSOR_GATED",
+    "SENSOR_FAILED",
+]
+
+# Health bit flags (int32, OR-ed over a step).
+HEALTH_JITTER = 1           # Cholesky needed diagonal jitter
+HEALTH_EIG_CLIP = 2         # jitter was not enough: eigenvalues clipped
+HEALTH_NAN_MEASUREMENT = 4  # a present-marked measurement element was not finite
+HEALTH_GATE_REJECTED = 8    # a sensor failed its innovation gate
+HEALTH_PREDICT_FAILED = 16  # predict was non-finite: previous posterior kept
+HEALTH_UPDATE_FAILED = 32   # an update was non-finite: its prior kept
+HEALTH_BAD_INPUT = 64       # dt or an input u was not finite
+_HEALTH_NAMES = {
+    HEALTH_JITTER: "jitter", HEALTH_EIG_CLIP: "eig_clip",
+    HEALTH_NAN_MEASUREMENT: "nan_measurement", HEALTH_GATE_REJECTED: "gate_rejected",
+    HEALTH_PREDICT_FAILED: "predict_failed", HEALTH_UPDATE_FAILED: "update_failed",
+    HEALTH_BAD_INPUT: "bad_input",
+}
+
+# Per-sensor status codes (int8).
+SENSOR_MISSING = 0  # no observed element this step
+SENSOR_USED = 1     # update applied
+SENSOR_GATED = 2    # rejected by the innovation gate
+SENSOR_FAILED = 3   # update non-finite (e.g. S not positive definite): skipped
+
+JITTER_REL = 1e-9      # relative diagonal jitter of the first fallback
+EIG_FLOOR_REL = 1e-10  # eigenvalue floor of the second fallback, relative to max|w|
+_TINY = 1e-300
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+class SigmaPointParams(NamedTuple):
+    """Merwe scaled sigma points: lambda = alpha^2 (n + kappa) - n.
+
+    The defaults alpha=1, beta=2, kappa=0 give lambda = 0, mean weights
+    (0, 1/2n, ..., 1/2n) and a centre covariance weight of 2: all sane at n ~ 12.
+    The textbook alpha=1e-3 gives n + lambda = 1.2e-5 at n = 12 and a centre
+    mean weight of about -1e6, whose cancellation loses about six digits and
+    can make covariances indefinite.
+    """
+
+    alpha: Any = 1.0
+    beta: Any = 2.0
+    kappa: Any = 0.0
+
+
+class ProcessModel(NamedTuple):
+    """f(x, u, dt, params) -> x' and Q(x, u, dt, params) -> (n, n); see module doc."""
+
+    f: Callable
+    Q: Callable
+
+
+class MeasurementModel(NamedTuple):
+    """One sensor: h(x, u, params) -> (m,), R(x, u, params) -> (m, m).
+
+    gate_prob: None (no gate) or a Python float in (0, 1), the chi-square
+    probability below which the NIS of the observed elements must lie.
+    """
+
+    h: Callable
+    R: Callable
+    gate_prob: Optional[float] = None
+
+
+class UKFInputs(NamedTuple):
+    """One log, T steps.
+
+    dt: (T,) s. u: input pytree with leading axis T (or None). ys: tuple, one
+    (T, m_i) array per measurement model (NaN = missing). masks: tuple of
+    (T, m_i) bool (True = present) or None entries / None (all present where
+    finite).
+    """
+
+    dt: Array
+    u: Any
+    ys: tuple
+    masks: Any = None
+
+
+class UKFOutput(NamedTuple):
+    """Filter output for T steps, n states, S sensors.
+
+    filtered_means (T, n), filtered_covs (T, n, n): after step k's updates.
+    predicted_means (T, n), predicted_covs (T, n, n): after step k's predict
+    (None with ``store_predicted=False``; the smoother needs them).
+    log_likelihood (): sum of log_likelihoods (T,), each the Gaussian log
+    density of the used observed innovations of that step.
+    health (T,) int32: HEALTH_* bit flags. sensor_status (T, S) int8:
+    SENSOR_* codes. nis (T, S): normalised innovation squared of the observed
+    elements (0 where SENSOR_MISSING or SENSOR_FAILED). n_observed (T, S) int32.
+    """
+
+    filtered_means: Array
+    filtered_covs: Array
+    predicted_means: Optional[Array]
+    predicted_covs: Optional[Array]
+    log_likelihood: Array
+    log_likelihoods: Array
+    health: Array
+    sensor_status: Array
+    nis: Array
+    n_observed: Array
+
+
+class UpdateResult(NamedTuple):
+    """One sensor update: posterior mean (n,), cov (n, n), log_likelihood (),
+    nis (), n_observed () int32, status () int8 SENSOR_*, health () int32."""
+
+    mean: Array
+    cov: Array
+    log_likelihood: Array
+    nis: Array
+    n_observed: Array
+    status: Array
+    health: Array
+
+
+class SmootherOutput(NamedTuple):
+    """Smoothed means (T, n), covs (T, n, n), health (T,) int32 (HEALTH_* of the
+    sigma-point square root; HEALTH_UPDATE_FAILED where a smoothing step was
+    non-finite and the filtered estimate was kept)."""
+
+    means: Array
+    covs: Array
+    health: Array
+
+
+# ---------------------------------------------------------------------------
+# Sigma points and the unscented transform
+
+
+def merwe_weights(n: int, sigma_params: SigmaPointParams = SigmaPointParams()):
+    """Merwe weights for an n-state: (wm (2n+1,), wc (2n+1,), c = sqrt(n + lambda)).
+
+    n is static; alpha, beta, kappa may be traced.
+    """
+    alpha, beta, kappa = (jnp.asarray(v, jnp.float64) for v in sigma_params)
+    lam = alpha**2 * (n + kappa) - n
+    w = 0.5 / (n + lam)
+    wm = jnp.full(2 * n + 1, w).at[0].set(lam / (n + lam))
+    wc = wm.at[0].add(1.0 - alpha**2 + beta)
+    return wm, wc, jnp.sqrt(n + lam)
+
+
+def _sym(P: Array) -> Array:
+    return 0.5 * (P + P.T)
+
+
+def _all_finite(*xs) -> Array:
+    return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
+
+
+def safe_sqrt(cov: Array):
+    """Square root of a covariance by the fallback chain of the module doc.
+
+    cov: (n, n). Returns (root (n, n) with root root' = cov_used, cov_used
+    (n, n) symmetric, health int32 HEALTH_JITTER / HEALTH_EIG_CLIP / 0).
+    A non-finite cov gives a non-finite root (caught by the callers' guards).
+    """
+    cov = _sym(cov)
+    n = cov.shape[-1]
+    eye = jnp.eye(n, dtype=cov.dtype)
+    L = jnp.linalg.cholesky(cov)
+
+    def eig_clip(_):
+        w, V = jnp.linalg.eigh(cov)
+        floor = EIG_FLOOR_REL * jnp.maximum(jnp.max(jnp.abs(w)), _TINY)
+        w = jnp.maximum(w, floor)
+        root = V * jnp.sqrt(w)
+        return root, _sym((V * w) @ V.T), jnp.int32(HEALTH_EIG_CLIP)
+
+    def jitter(_):
+        d = jnp.abs(jnp.diag(cov))
+        d = jnp.maximum(d, jnp.maximum(1e-6 * jnp.max(d), _TINY))
+        cj = cov + JITTER_REL * d * eye
+        Lj = jnp.linalg.cholesky(cj)
+        return lax.cond(_all_finite(Lj),
+                        lambda _: (Lj, cj, jnp.int32(HEALTH_JITTER)), eig_clip, None)
+
+    return lax.cond(_all_finite(L), lambda _: (L, cov, jnp.int32(0)), jitter, None)
+
+
+def sigma_points(mean: Array, cov: Array,
+                 sigma_params: SigmaPointParams = SigmaPointParams()):
+    """Merwe sigma points of N(mean, cov).
+
+    Returns (points (2n+1, n), wm (2n+1,), wc (2n+1,), cov_used (n, n), health).
+    Ordering: mean, mean + c root[:, j] (j = 0..n-1), mean - c root[:, j].
+    """
+    n = mean.shape[-1]
+    wm, wc, c = merwe_weights(n, sigma_params)
+    root, cov_used, health = safe_sqrt(cov)
+    S = c * root.T
+    pts = jnp.concatenate([mean[None, :], mean[None, :] + S, mean[None, :] - S], axis=0)
+    return pts, wm, wc, cov_used, health
+
+
+def _moments(pts: Array, wm: Array, wc: Array):
+    m = wm @ pts
+    d = pts - m
+    return m, (d.T * wc) @ d, d
+
+
+def unscented_transform(mean: Array, cov: Array, fn: Callable,
+                        sigma_params: SigmaPointParams = SigmaPointParams()):
+    """Push N(mean, cov) through fn: (n,) -> (p,) by the unscented transform.
+
+    Returns (mean (p,), cov (p, p)), no noise added. For T steps, vmap it over
+    (mean (T, n), cov (T, n, n)).
+    """
+    pts, wm, wc, _, _ = sigma_points(mean, cov, sigma_params)
+    y = jax.vmap(fn)(pts)
+    m, P, _ = _moments(y, wm, wc)
+    return m, _sym(P)
+
+
+# ---------------------------------------------------------------------------
+# Predict and update
+
+
+def _inputs_finite(u, dt) -> Array:
+    leaves = [jnp.asarray(x) for x in jax.tree_util.tree_leaves(u)]
+    leaves = [x for x in leaves if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return _all_finite(jnp.asarray(dt), *leaves)
+
+
+def ukf_predict(mean: Array, cov: Array, u: Any, dt: Array, process: ProcessModel,
+                params: Any = None, sigma_params: SigmaPointParams = SigmaPointParams()):
+    """Predict N(mean, cov) over dt seconds with input u.
+
+    Returns (mean (n,), cov (n, n), health int32). On a non-finite result the
+    input mean and covariance are returned with HEALTH_PREDICT_FAILED.
+    """
+    pts, wm, wc, cov_used, health = sigma_points(mean, cov, sigma_params)
+    fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u, dt, params)
+    m, P, _ = _moments(fx, wm, wc)
+    P = _sym(P + process.Q(mean, u, dt, params))
+    ok = _all_finite(m, P)
+    health = health | jnp.where(_inputs_finite(u, dt), 0, HEALTH_BAD_INPUT).astype(jnp.int32)
+    health = health | jnp.where(ok, 0, HEALTH_PREDICT_FAILED).astype(jnp.int32)
+    return jnp.where(ok, m, mean), jnp.where(ok, P, _sym(cov)), health
+
+
+def _chi2_table(gate_prob: Optional[float], m: int) -> Optional[np.ndarray]:
+    if gate_prob is None:
+        return None
+    from scipy.stats import chi2
+
+    table = np.zeros(m + 1)
+    table[1:] = chi2.ppf(float(gate_prob), np.arange(1, m + 1))
+    return table
+
+
+def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
+               measurement: MeasurementModel, params: Any = None,
+               sigma_params: SigmaPointParams = SigmaPointParams()) -> UpdateResult:
+    """Update N(mean, cov) with one sensor's measurement y (m,).
+
+    mask: (m,) bool, True = present (None: all present); non-finite y elements
+    are missing too. Sigma points are generated afresh from (mean, cov).
+    """
+    y = jnp.asarray(y)
+    m_dim = y.shape[-1]
+    present = jnp.ones(m_dim, bool) if mask is None else jnp.asarray(mask, bool)
+    finite_y = jnp.isfinite(y)
+    obs = present & finite_y
+    health = jnp.where(jnp.any(present & ~finite_y), HEALTH_NAN_MEASUREMENT, 0).astype(jnp.int32)
+
+    pts, wm, wc, cov_used, h_sqrt = sigma_points(mean, cov, sigma_params)
+    health = health | h_sqrt
+    hy = jax.vmap(measurement.h, in_axes=(0, None, None))(pts, u, params)
+    if hy.shape != (pts.shape[0], m_dim):
+        raise ValueError(f"measurement h returns shape {hy.shape[1:]}, "
+                         f"but its data have {m_dim} elements per step")
+    y_hat, Pyy, dy = _moments(hy, wm, wc)
+    Pxy = ((pts - mean).T * wc) @ dy
+    S = Pyy + measurement.R(mean, u, params)
+
+    both = obs[:, None] & obs[None, :]
+    S = jnp.where(both, _sym(S), jnp.eye(m_dim, dtype=S.dtype))
+    Pxy = jnp.where(obs[None, :], Pxy, 0.0)
+    v = jnp.where(obs, jnp.where(obs, y, 0.0) - y_hat, 0.0)
+
+    Ls = jnp.linalg.cholesky(S)
+    W = solve_triangular(Ls, Pxy.T, lower=True)   # (m, n): Ls^-1 Pxy'
+    e = solve_triangular(Ls, v, lower=True)       # whitened innovation
+    nis = e @ e
+    n_obs = jnp.sum(obs).astype(jnp.int32)
+    loglik = -0.5 * (nis + 2.0 * jnp.sum(jnp.log(jnp.diag(Ls))) + n_obs * _LOG_2PI)
+    new_mean = mean + W.T @ e
+    new_cov = _sym(cov_used - W.T @ W)
+
+    table = _chi2_table(measurement.gate_prob, m_dim)
+    passed = jnp.bool_(True) if table is None else nis <= jnp.asarray(table)[n_obs]
+    ok = _all_finite(new_mean, new_cov, loglik)
+    has = n_obs > 0
+    apply = has & passed & ok
+    status = jnp.where(~has, SENSOR_MISSING,
+                       jnp.where(~ok, SENSOR_FAILED,
+                                 jnp.where(passed, SENSOR_USED, SENSOR_GATED))).astype(jnp.int8)
+    health = health | jnp.where(status == SENSOR_GATED, HEALTH_GATE_REJECTED, 0).astype(jnp.int32)
+    health = health | jnp.where(status == SENSOR_FAILED, HEALTH_UPDATE_FAILED, 0).astype(jnp.int32)
+    return UpdateResult(
+        mean=jnp.where(apply, new_mean, mean),
+        cov=jnp.where(apply, new_cov, _sym(cov)),
+        log_likelihood=jnp.where(apply, loglik, 0.0),
+        nis=jnp.where(has & ok, nis, 0.0),
+        n_observed=n_obs,
+        status=status,
+        health=health,
+    )
+
+
+# ---------------------------------------------------------------------------
+# Filter and smoother over a log
+
+
+def _check_models(process, measurements, inputs):
+    if not isinstance(process, ProcessModel):
+        raise TypeError("process must be a ProcessModel(f, Q)")
+    measurements = tuple(measurements)
+    for i, mm in enumerate(measurements):
+        if not isinstance(mm, MeasurementModel):
+            raise TypeError(f"measurements[{i}] must be a MeasurementModel(h, R, gate_prob)")
+        if mm.gate_prob is not None and not (isinstance(mm.gate_prob, float)
+                                             and 0.0 < mm.gate_prob < 1.0):
+            raise ValueError(f"measurements[{i}].gate_prob must be None or a Python "
+                             f"float in (0, 1), got {mm.gate_prob!r}")
+    ys = tuple(inputs.ys)
+    if len(ys) != len(measurements):
+        raise ValueError(f"inputs.ys has {len(ys)} arrays but there are "
+                         f"{len(measurements)} measurement models")
+    masks = inputs.masks
+    masks = (None,) * len(ys) if masks is None else tuple(masks)
+    if len(masks) != len(ys):
+        raise ValueError(f"inputs.masks has {len(masks)} entries, inputs.ys {len(ys)}")
+    T = jnp.shape(inputs.dt)[0]
+    for i, (yi, mi) in enumerate(zip(ys, masks)):
+        if jnp.ndim(yi) != 2 or jnp.shape(yi)[0] != T:
+            raise ValueError(f"inputs.ys[{i}] must have shape (T={T}, m), got {jnp.shape(yi)}")
+        if mi is not None and jnp.shape(mi) != jnp.shape(yi):
+            raise ValueError(f"inputs.masks[{i}] shape {jnp.shape(mi)} != ys shape "
+                             f"{jnp.shape(yi)}")
+    return measurements, UKFInputs(inputs.dt, inputs.u, ys, masks)
+
+
+def ukf_filter(process: ProcessModel, measurements: Sequence[MeasurementModel],
+               init_mean: Array, init_cov: Array, inputs: UKFInputs, params: Any = None,
+               sigma_params: SigmaPointParams = SigmaPointParams(),
+               store_predicted: bool = True, unroll: int = 1) -> UKFOutput:
+    """Run the UKF over one log (a ``lax.scan``; vmap it over logs).
+
+    process, measurements: the models (static: hashed by identity).
+    init_mean (n,), init_cov (n, n): belief before step 0. inputs: UKFInputs.
+    params: pytree passed to every model callable. store_predicted: keep the
+    predicted moments (needed by :func:`ukf_smoother`). unroll: scan unroll.
+    """
+    measurements, inputs = _check_models(process, measurements, inputs)
+    return _ukf_filter(process, measurements, jnp.asarray(init_mean, jnp.float64),
+                       jnp.asarray(init_cov, jnp.float64), inputs, params,
+                       SigmaPointParams(*sigma_params), store_predicted, unroll)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 7, 8))
+def _ukf_filter(process, measurements, init_mean, init_cov, inputs, params,
+                sigma_params, store_predicted, unroll):
+    def step(carry, xs):
+        mean, cov = carry
+        dt, u, ys, masks = xs
+        mean, cov, health = ukf_predict(mean, cov, u, dt, process, params, sigma_params)
+        pm, pc = mean, cov
+        ll = jnp.zeros((), mean.dtype)
+        stats = []
+        for mm, y, mk in zip(measurements, ys, masks):
+            r = ukf_update(mean, cov, y, mk, u, mm, params, sigma_params)
+            mean, cov = r.mean, r.cov
+            ll = ll + r.log_likelihood
+            health = health | r.health
+            stats.append((r.status, r.nis, r.n_observed))
+        status = jnp.stack([s[0] for s in stats]) if stats else jnp.zeros(0, jnp.int8)
+        nis = jnp.stack([s[1] for s in stats]) if stats else jnp.zeros(0)
+        nobs = jnp.stack([s[2] for s in stats]) if stats else jnp.zeros(0, jnp.int32)
+        out = (mean, cov, (pm, pc) if store_predicted else None, ll, health, status, nis, nobs)
+        return (mean, cov), out
+
+    xs = (jnp.asarray(inputs.dt, jnp.float64), inputs.u, inputs.ys, inputs.masks)
+    _, (fm, fc, pred, lls, health, status, nis, nobs) = lax.scan(
+        step, (init_mean, _sym(init_cov)), xs, unroll=unroll)
+    pm, pc = pred if store_predicted else (None, None)
+    return UKFOutput(fm, fc, pm, pc, jnp.sum(lls), lls, health, status, nis, nobs)
+
+
+def ukf_smoother(process: ProcessModel, filtered: UKFOutput, inputs: UKFInputs,
+                 params: Any = None, sigma_params: SigmaPointParams = SigmaPointParams(),
+                 unroll: int = 1) -> SmootherOutput:
+    """Unscented RTS smoother over a :func:`ukf_filter` output (backward scan).
+
+    For k = T-2..0: sigma points of the filtered N(m_k, P_k) go through
+    f(., u[k+1], dt[k+1]); C = sum wc (X_i - m_k)(f(X_i) - fbar)', the gain
+    G = C P^-_{k+1}^-1 (Cholesky solve with the stored predicted covariance),
+    m^s_k = m_k + G (m^s_{k+1} - m^-_{k+1}),
+    P^s_k = P_k + G (P^s_{k+1} - P^-_{k+1}) G'. Step T-1 is the filtered one.
+    inputs, params and sigma_params must be those given to the filter.
+    """
+    if filtered.predicted_means is None or filtered.predicted_covs is None:
+        raise ValueError("ukf_smoother needs the predicted moments: run ukf_filter "
+                         "with store_predicted=True")
+    return _ukf_smoother(process, filtered.filtered_means, filtered.filtered_covs,
+                         filtered.predicted_means, filtered.predicted_covs,
+                         jnp.asarray(inputs.dt, jnp.float64), inputs.u, params,
+                         SigmaPointParams(*sigma_params), unroll)
+
+
+@partial(jax.jit, static_argnums=(0, 9))
+def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll):
+    u_next = jax.tree_util.tree_map(lambda a: a[1:], u)
+
+    def step(carry, xs):
+        ms_next, Ps_next = carry
+        m, P, mp, Pp, dt1, u1 = xs
+        pts, wm, wc, _, health = sigma_points(m, P, sigma_params)
+        fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u1, dt1, params)
+        fbar = wm @ fx
+        C = ((pts - m).T * wc) @ (fx - fbar)
+        Lp = jnp.linalg.cholesky(_sym(Pp))
+        G = cho_solve((Lp, True), C.T).T
+        ms = m + G @ (ms_next - mp)
+        Ps = _sym(P + G @ (Ps_next - Pp) @ G.T)
+        ok = _all_finite(ms, Ps)
+        health = health | jnp.where(ok, 0, HEALTH_UPDATE_FAILED).astype(jnp.int32)
+        ms, Ps = jnp.where(ok, ms, m), jnp.where(ok, Ps, P)
+        return (ms, Ps), (ms, Ps, health)
+
+    xs = (fm[:-1], fc[:-1], pm[1:], pc[1:], dt[1:], u_next)
+    _, (ms, Ps, health) = lax.scan(step, (fm[-1], fc[-1]), xs, reverse=True, unroll=unroll)
+    means = jnp.concatenate([ms, fm[-1:]], axis=0)
+    covs = jnp.concatenate([Ps, fc[-1:]], axis=0)
+    health = jnp.concatenate([health, jnp.zeros(1, jnp.int32)])
+    return SmootherOutput(means, covs, health)
+
+
+def describe_health(flags: int) -> list[str]:
+    """Names of the HEALTH_* bits set in one flag value (host side)."""
+    return [name for bit, name in _HEALTH_NAMES.items() if int(flags) & bit]

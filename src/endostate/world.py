@@ -1,0 +1,673 @@
+"""The synthetic world (DESIGN 6): campaigns of grinding runs with known truth.
+
+The world is harder than the estimator's model: its endoscope has per-joint
+stiffness off the model's (spread about +-10 % per joint, mean off by up to
+15 %), intrinsic-force line and force gain off by up to 5 %, moment arms that
+follow the deflected shape (self-consistent DESIGN 3.4), a cable that creeps
+with the load it has carried plus a slow random walk, an unknown initial
+slack, a load cell that rings at the spindle harmonics, a contact force that
+wanders around its preset, and a camera that drops fixes and now and then
+takes the wrong marker. Removed mass follows DESIGN 5 with a batch-level kappa
+and run-level scatter, weighed to 0.1 mg.
+
+Protocol of one run (paper section 1.4, times scaled by
+``WorldConfig.duration_scale``): the scope starts free at 90 deg; at
+``ramp_start_s`` the operator turns the knob, over ``ramp_duration_s``, to the
+preset bend and force (a raised-cosine ramp), locks it for the grinding window
+``[grind_start_s, grind_end_s]`` (about 30 s; the spindle runs, and the load
+cell rings, only inside it), then releases over ``release_duration_s`` back to
+the starting knob position with no contact; the log runs 35 s at 1 kHz.
+
+The locked cable: the operator sets the cable displacement. The knob position
+that gives bend theta_cmd is ``delta = R_ring theta_cmd + b0`` (b0 the slack
+at the start of the run, so the run starts exactly at 90 deg). The true bend
+is ``theta = (delta - b(t)) / R_ring``: it sags slightly as the cable
+stretches, ``b(t) = b0 + creep * int_0^t T_cable dt + walk(t)``, where
+``T_cable = a1 delta + a0 + G F`` is the true (noise- and chatter-free) cable
+tension.
+
+Randomness: numpy ``Generator`` streams derived from the campaign seed with
+fixed ``SeedSequence`` spawn keys (endoscope: (0,), removal truth: (1,), run
+i: (2, i)), so a run's data do not depend on how many runs the campaign has.
+The heavy per-sample work (self-consistent joints, tip pose, load-cell signal
+with chatter) is one jitted JAX kernel vmapped over samples; all runs of a
+campaign have the same number of samples, so it compiles once.
+
+Files (DESIGN 7): ``runs.csv``, ``logs/rNN.parquet`` (or ``.csv``), and
+``truth/``: ``rNN.parquet`` (t_s, q1_rad..qN_rad, force_n, slack_mm,
+tip_x_mm, tip_y_mm, tip_theta_deg), ``removal_params.json``,
+``endoscope.json`` (the world's true scope) and ``runs_truth.csv`` (per run:
+mass_true_mg, the true energies, band powers, P_cell and protocol draws).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from scipy.signal import lfilter
+
+from endostate.errors import EndostateInputError
+from endostate.io import SensorLog, write_campaign_runs, write_log, write_table, write_text
+from endostate.params import EndoscopeParams, Model, load_model
+from endostate.physics import removal as rm
+from endostate.physics.kinematics import tip_pose
+from endostate.physics.mechanics import forced_joints, self_consistency_residual
+
+LOG_FORMATS = ("parquet", "csv")
+
+
+# --- configuration -------------------------------------------------------------
+
+class WorldConfig(NamedTuple):
+    """Every range and level of the synthetic world (DESIGN 6), with its default.
+
+    Pairs ``(lo, hi)`` are uniform ranges (log-uniform for kappa). Times are
+    multiplied by ``duration_scale`` (tests use short runs: 0.1 gives 3.5 s
+    logs with 3 s of grinding); rates and noise levels are not scaled.
+    """
+
+    # time base
+    sample_rate_hz: float = 1000.0
+    log_duration_s: float = 35.0
+    duration_scale: float = 1.0
+    # protocol (paper section 1.4)
+    free_bend_deg: float = 90.0
+    ramp_start_s: tuple = (0.5, 1.0)
+    ramp_duration_s: tuple = (1.0, 2.0)
+    grind_duration_s: tuple = (29.5, 30.5)
+    release_duration_s: tuple = (0.5, 1.0)
+    bend_deg: tuple = (95.0, 150.0)
+    force_n: tuple = (0.5, 5.0)
+    #: weight of the bend's quantile in the force's quantile (harder presses at
+    #: larger bends): u_F = c u_bend + (1 - c) u, u ~ U(0, 1).
+    force_bend_coupling: float = 0.6
+    force_wander_frac: float = 0.03       # sd of the slow relative force wander
+    force_wander_tau_s: float = 2.0       # its correlation time (OU process)
+    max_force_n: float = 5.0              # forces are clipped to [0, max_force_n]
+    spindle_rpm: float = 5000.0           # nominal (written to runs.csv)
+    spindle_tolerance_frac: float = 0.01  # true rpm within +-1 % of nominal
+    tool_diameter_mm: float = 3.0
+    # endoscope mismatch against the model
+    stiffness_joint_spread_frac: float = 0.10
+    stiffness_mean_offset_frac: float = 0.15
+    gain_offset_frac: float = 0.05        # a1, a0, G each off by up to this
+    # cable
+    creep_mm_per_n_s: tuple = (2e-4, 1e-3)
+    slack_walk_mm_per_sqrt_s: float = 0.002
+    initial_slack_sd_mm: float = 0.2      # b0 ~ N(0, sd^2)
+    # sensors
+    lvdt_sd_mm: float = 0.01
+    loadcell_sd_n: float = 0.05
+    chatter_fundamental_n_per_n: tuple = (0.1, 0.3)   # A_1 = c F
+    #: A_h / A_1 for h = 2..H at the weakest press (share factor 1); the share
+    #: factor falls linearly with force and bend (see :func:`chatter_share`).
+    chatter_harmonic_share: tuple = ((0.6, 1.0), (0.1, 0.25))
+    chatter_share_floor: float = 0.05
+    camera_rate_hz: float = 30.0
+    camera_pos_sd_mm: float = 0.5
+    camera_angle_sd_deg: float = 0.5
+    camera_missing_prob: float = 0.2
+    camera_outlier_prob: float = 0.02     # of the fixes that are present
+    camera_outlier_mm: tuple = (5.0, 20.0)
+    camera_outlier_deg: tuple = (5.0, 20.0)
+    # removal truth (DESIGN 6 ranges)
+    kappa_mg_per_j: tuple = (0.05, 0.5)
+    log_kappa_batch_sd: tuple = (0.02, 0.2)
+    chatter_lambda_rest: tuple = ((0.5, 2.0), (5.0, 30.0))   # lambda_2..lambda_H
+    transmission_alpha_1_w_per_deg: tuple = (0.005, 0.04)
+    transmission_beta_1_deg: tuple = (85.0, 100.0)
+    sigma_run: tuple = (0.05, 0.2)
+    mass_before_g: tuple = (74.0, 76.0)
+    scale_resolution_g: float = 1e-4
+
+    @property
+    def n_samples(self) -> int:
+        """Samples per run (the same for every run, so the kernel compiles once)."""
+        return int(round(self.log_duration_s * self.duration_scale * self.sample_rate_hz))
+
+    @property
+    def n_harmonics(self) -> int:
+        return 1 + len(self.chatter_harmonic_share)
+
+
+# --- truth -------------------------------------------------------------------
+
+class RemovalTruth(NamedTuple):
+    """True removal parameters of a world (DESIGN 5, ranges of DESIGN 6).
+
+    kappa_batch_mg_per_j: (B,); chatter_lambda: (H,), lambda_1 = 1;
+    transmission_alpha_w, transmission_beta_deg: (2,), alpha_2 = 0.
+    """
+
+    kappa_pop_mg_per_j: float
+    log_kappa_batch_sd: float
+    kappa_batch_mg_per_j: np.ndarray
+    chatter_lambda: np.ndarray
+    transmission_alpha_w: np.ndarray
+    transmission_beta_deg: np.ndarray
+    sigma_run: float
+
+    def to_json_dict(self) -> dict:
+        return {k: (np.asarray(v).tolist() if np.ndim(v) else float(v))
+                for k, v in self._asdict().items()}
+
+
+class World(NamedTuple):
+    """A drawn world: the true endoscope, the true removal parameters, and the
+    force-ratio law mu(gamma) (shared with the model: Table 3)."""
+
+    endoscope: EndoscopeParams
+    removal: RemovalTruth
+    mu_amplitude: float
+    mu_phase_rad: float
+
+
+class RunProtocol(NamedTuple):
+    """One run's drawn protocol and nuisance parameters (times in s on the sample grid)."""
+
+    bend_deg: float               # preset bend
+    force_n: float                # preset contact force
+    ramp_start_s: float
+    grind_start_s: float          # end of the ramp
+    grind_end_s: float            # start of the release
+    release_end_s: float
+    spindle_rpm: float            # true rpm (runs.csv holds the nominal)
+    creep_mm_per_n_s: float
+    initial_slack_mm: float
+    chatter_fundamental_n_per_n: float
+    chatter_share: np.ndarray     # (H,) A_h/A_1 at share factor 1; [0] = 1
+    chatter_phase_rad: np.ndarray  # (H,)
+    run_scatter_z: float          # standard normal of the run-level removal scatter
+    mass_before_true_g: float
+
+
+class RunTruth(NamedTuple):
+    """True per-sample states of one run. Shapes (T,), q_rad (T, N), tip (T, 3):
+    x mm, y mm, theta rad. fcell_n is the noise-free load-cell reading
+    (chatter included); chatter_n the chatter alone; amplitude_n (T, H) the
+    chatter amplitudes A_h(t) (zero outside the grinding window)."""
+
+    t_s: np.ndarray
+    q_rad: np.ndarray
+    force_n: np.ndarray
+    slack_mm: np.ndarray
+    delta_mm: np.ndarray
+    theta_rad: np.ndarray
+    tip: np.ndarray
+    fcell_n: np.ndarray
+    chatter_n: np.ndarray
+    amplitude_n: np.ndarray
+    camera_frame: np.ndarray     # (T,) bool: a camera frame falls on this sample
+    camera_outlier: np.ndarray   # (T,) bool: the fix there is a gross outlier
+
+
+class RunSimulation(NamedTuple):
+    """One simulated run: the log the sensors give, the truth, and the removal.
+
+    band_power_n2: (H,) true band powers, time-mean of A_h^2/2 over the window.
+    Energies in J over the grinding window; masses in mg / g.
+    """
+
+    log: SensorLog
+    truth: RunTruth
+    protocol: RunProtocol
+    band_power_n2: np.ndarray
+    p_cell: float
+    e_tot_j: float
+    e_t_j: float
+    e_s_j: float
+    kappa_mg_per_j: float
+    mass_true_mg: float
+    mass_before_g: float
+    mass_after_g: float
+    max_residual_rad: float
+
+
+class CampaignSummary(NamedTuple):
+    """What :func:`simulate_campaign` wrote."""
+
+    outdir: str
+    runs: int
+    batches: int
+    seed: int
+    camera: bool
+    mass_true_mg_mean: float
+    seconds: float
+
+
+# --- drawing -------------------------------------------------------------------
+
+def _rng(seed: Any) -> np.random.Generator:
+    if isinstance(seed, np.random.Generator):
+        return seed
+    return np.random.default_rng(seed)
+
+
+def _child(seed: int, *key: int) -> np.random.SeedSequence:
+    """A fixed child stream of the campaign seed (independent of call order)."""
+    return np.random.SeedSequence(int(seed), spawn_key=tuple(key))
+
+
+def _uniform(rng: np.random.Generator, lohi: tuple, size=None):
+    lo, hi = lohi
+    return rng.uniform(lo, hi, size)
+
+
+def draw_removal_truth(rng: Any, n_batches: int, config: WorldConfig = WorldConfig()
+                       ) -> RemovalTruth:
+    """Draw the true removal parameters from the DESIGN 6 ranges.
+
+    kappa_pop log-uniform on ``config.kappa_mg_per_j``; batch kappas
+    kappa_pop exp(s z_b), z_b ~ N(0, 1), s uniform on ``log_kappa_batch_sd``;
+    lambda_2.., alpha_1, beta_1, sigma_run uniform; lambda_1 = 1, alpha_2 = 0
+    (beta_2 = 90 deg, immaterial).
+    """
+    rng = _rng(rng)
+    lo, hi = config.kappa_mg_per_j
+    kappa_pop = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+    sd = float(_uniform(rng, config.log_kappa_batch_sd))
+    kappa_batch = kappa_pop * np.exp(sd * rng.standard_normal(n_batches))
+    lam = np.array([1.0] + [float(_uniform(rng, r)) for r in config.chatter_lambda_rest])
+    alpha = np.array([float(_uniform(rng, config.transmission_alpha_1_w_per_deg)), 0.0])
+    beta = np.array([float(_uniform(rng, config.transmission_beta_1_deg)), 90.0])
+    sigma = float(_uniform(rng, config.sigma_run))
+    return RemovalTruth(kappa_pop_mg_per_j=kappa_pop, log_kappa_batch_sd=sd,
+                        kappa_batch_mg_per_j=kappa_batch, chatter_lambda=lam,
+                        transmission_alpha_w=alpha, transmission_beta_deg=beta,
+                        sigma_run=sigma)
+
+
+def draw_endoscope(rng: Any, nominal: EndoscopeParams, config: WorldConfig = WorldConfig()
+                   ) -> EndoscopeParams:
+    """The world's true scope: the model's geometry and Psi, with stiffness
+    K_i = mean(K_model) (1 + m)(1 + s_i), m ~ U(+-15 %), s_i ~ U(+-10 %), and
+    a1, a0, G each times (1 + U(+-5 %))."""
+    rng = _rng(rng)
+    k_model = np.asarray(nominal.stiffness_nmm_per_rad, float)
+    m = rng.uniform(-1, 1) * config.stiffness_mean_offset_frac
+    s = rng.uniform(-1, 1, k_model.shape[0]) * config.stiffness_joint_spread_frac
+    g = 1.0 + rng.uniform(-1, 1, 3) * config.gain_offset_frac
+    return nominal._replace(
+        stiffness_nmm_per_rad=jnp.asarray(k_model * (1 + m) * (1 + s)),
+        intrinsic_slope_n_per_mm=jnp.asarray(float(nominal.intrinsic_slope_n_per_mm) * g[0]),
+        intrinsic_offset_n=jnp.asarray(float(nominal.intrinsic_offset_n) * g[1]),
+        force_gain=jnp.asarray(float(nominal.force_gain) * g[2]))
+
+
+def draw_world(seed: int, model: Model, n_batches: int, config: WorldConfig = WorldConfig(),
+               removal_truth: RemovalTruth | None = None) -> World:
+    """The world of a campaign seed (endoscope stream (0,), removal stream (1,))."""
+    endoscope = draw_endoscope(np.random.default_rng(_child(seed, 0)), model.endoscope, config)
+    if removal_truth is None:
+        removal_truth = draw_removal_truth(np.random.default_rng(_child(seed, 1)),
+                                           n_batches, config)
+    return World(endoscope=endoscope, removal=removal_truth,
+                 mu_amplitude=float(model.removal.mu_amplitude),
+                 mu_phase_rad=float(model.removal.mu_phase_rad))
+
+
+def draw_protocol(rng: Any, config: WorldConfig = WorldConfig()) -> RunProtocol:
+    """Draw one run's protocol and nuisance parameters (DESIGN 6)."""
+    rng = _rng(rng)
+    sc, fs = config.duration_scale, config.sample_rate_hz
+
+    def grid(x):
+        return round(x * fs) / fs
+
+    ramp_start = grid(_uniform(rng, config.ramp_start_s) * sc)
+    grind_start = grid(ramp_start + _uniform(rng, config.ramp_duration_s) * sc)
+    grind_end = grid(grind_start + _uniform(rng, config.grind_duration_s) * sc)
+    release_end = grid(grind_end + _uniform(rng, config.release_duration_s) * sc)
+    u_bend = rng.uniform()
+    u_force = config.force_bend_coupling * u_bend + (1 - config.force_bend_coupling) * rng.uniform()
+    lo, hi = config.bend_deg
+    bend = lo + (hi - lo) * u_bend
+    lo, hi = config.force_n
+    force = lo + (hi - lo) * u_force
+    rpm = config.spindle_rpm * (1 + rng.uniform(-1, 1) * config.spindle_tolerance_frac)
+    share = np.array([1.0] + [float(_uniform(rng, r)) for r in config.chatter_harmonic_share])
+    return RunProtocol(
+        bend_deg=float(bend), force_n=float(force), ramp_start_s=ramp_start,
+        grind_start_s=grind_start, grind_end_s=grind_end, release_end_s=release_end,
+        spindle_rpm=float(rpm),
+        creep_mm_per_n_s=float(_uniform(rng, config.creep_mm_per_n_s)),
+        initial_slack_mm=float(rng.normal(0.0, config.initial_slack_sd_mm)),
+        chatter_fundamental_n_per_n=float(_uniform(rng, config.chatter_fundamental_n_per_n)),
+        chatter_share=share,
+        chatter_phase_rad=rng.uniform(0, 2 * np.pi, share.shape[0]),
+        run_scatter_z=float(rng.standard_normal()),
+        mass_before_true_g=float(_uniform(rng, config.mass_before_g)))
+
+
+# --- per-sample physics (JAX) ---------------------------------------------------
+
+def raised_cosine(t_s: Any, start_s: float, duration_s: float) -> Any:
+    """0 before start, 1 after start + duration, a half cosine between."""
+    u = jnp.clip((t_s - start_s) / duration_s, 0.0, 1.0)
+    return 0.5 - 0.5 * jnp.cos(jnp.pi * u)
+
+
+def chatter_share(force_n: Any, theta_rad: Any, max_force_n: float, free_bend_rad: float,
+                  max_bend_rad: float, floor: float) -> Any:
+    """Share factor of the higher harmonics, in [floor, 1]: 1 for a weak press
+    at the free bend, falling linearly with force and with bend:
+    clip(1 - F/(2 F_max) - (theta - theta_free)/(2 (theta_max - theta_free)), floor, 1)."""
+    s = (1.0 - 0.5 * force_n / max_force_n
+         - 0.5 * (theta_rad - free_bend_rad) / (max_bend_rad - free_bend_rad))
+    return jnp.clip(s, floor, 1.0)
+
+
+class _ChatterArgs(NamedTuple):
+    spindle_hz: Any
+    fundamental_n_per_n: Any
+    share: Any        # (H,)
+    phase_rad: Any    # (H,)
+    max_force_n: Any
+    free_bend_rad: Any
+    max_bend_rad: Any
+    floor: Any
+
+
+@jax.jit
+def _run_kernel(t_s, delta_mm, theta_rad, force_n, in_window, chatter: _ChatterArgs,
+                endoscope: EndoscopeParams):
+    """Self-consistent joints, tip pose, residual and load-cell signal, per sample."""
+    def joints(th, f):
+        q = forced_joints(th, f, endoscope, self_consistent=True)
+        return q, self_consistency_residual(q, th, f, endoscope)
+
+    q, residual = jax.vmap(joints)(theta_rad, force_n)
+    tip = tip_pose(q, endoscope.link_length_mm)
+    n_h = chatter.share.shape[0]
+    h = jnp.arange(1, n_h + 1)
+    s = chatter_share(force_n, theta_rad, chatter.max_force_n, chatter.free_bend_rad,
+                      chatter.max_bend_rad, chatter.floor)
+    rel = jnp.where(h == 1, 1.0, chatter.share[None, :] * s[:, None])          # (T, H)
+    amp = in_window[:, None] * chatter.fundamental_n_per_n * force_n[:, None] * rel
+    phase = 2 * jnp.pi * chatter.spindle_hz * t_s[:, None] * h[None, :] + chatter.phase_rad
+    chatter_n = jnp.sum(amp * jnp.sin(phase), axis=-1)
+    clean = (endoscope.intrinsic_slope_n_per_mm * delta_mm + endoscope.intrinsic_offset_n
+             + endoscope.force_gain * force_n)
+    return q, tip, jnp.max(residual), amp, chatter_n, clean
+
+
+def _cumtrapz(t_s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(y)
+    out[1:] = np.cumsum(0.5 * (y[1:] + y[:-1]) * np.diff(t_s))
+    return out
+
+
+def _ou(rng: np.random.Generator, n: int, dt_s: float, sd: float, tau_s: float) -> np.ndarray:
+    """Stationary Ornstein-Uhlenbeck path (exact discretisation), shape (n,)."""
+    a = np.exp(-dt_s / tau_s)
+    z = rng.standard_normal(n) * sd * np.sqrt(1 - a * a)
+    z[0] = rng.standard_normal() * sd
+    return lfilter([1.0], [1.0, -a], z)
+
+
+# --- one run -------------------------------------------------------------------
+
+def simulate_run(seed: Any, world: World, batch_index: int = 0,
+                 config: WorldConfig = WorldConfig()) -> RunSimulation:
+    """Simulate one grinding run of ``world`` (batch ``batch_index``).
+
+    seed: int, SeedSequence or numpy Generator (all randomness of the run).
+    Returns the sensor log, the per-sample truth, the protocol, the true band
+    powers (time-mean of A_h^2/2 over the grinding window, N^2), P_cell, the
+    true energies E_tot, E_t, E_s (J), kappa of the batch, the true removed
+    mass M = kappa E_s exp(sigma_run z) (mg) and the two weighings (g, read
+    to ``scale_resolution_g``).
+    """
+    rng = _rng(seed)
+    endo = world.endoscope
+    truth_rm = world.removal
+    n_h = truth_rm.chatter_lambda.shape[0]
+    if n_h != config.n_harmonics:
+        raise EndostateInputError("world", f"chatter_lambda has {n_h} harmonics, the config "
+                                           f"{config.n_harmonics}")
+    proto = draw_protocol(rng, config)
+    fs = config.sample_rate_hz
+    n = config.n_samples
+    t = np.arange(n) / fs
+    dt = 1.0 / fs
+    r_ring = float(endo.ring_radius_mm)
+
+    # commanded bend and preset force, with the slow force wander
+    up = raised_cosine(t, proto.ramp_start_s, proto.grind_start_s - proto.ramp_start_s)
+    down = raised_cosine(t, proto.grind_end_s, proto.release_end_s - proto.grind_end_s)
+    profile = np.asarray(up * (1.0 - down))
+    theta_free = np.deg2rad(config.free_bend_deg)
+    theta_cmd = theta_free + (np.deg2rad(proto.bend_deg) - theta_free) * profile
+    wander = _ou(rng, n, dt, config.force_wander_frac, config.force_wander_tau_s)
+    force = np.clip(proto.force_n * profile * (1.0 + wander), 0.0, config.max_force_n)
+
+    # locked cable: knob at R theta_cmd + b0; the cable creeps with its tension
+    delta = r_ring * theta_cmd + proto.initial_slack_mm
+    tension = np.maximum(float(endo.intrinsic_slope_n_per_mm) * delta
+                         + float(endo.intrinsic_offset_n) + float(endo.force_gain) * force, 0.0)
+    walk = np.concatenate([[0.0], np.cumsum(rng.standard_normal(n - 1))]) \
+        * config.slack_walk_mm_per_sqrt_s * np.sqrt(dt)
+    slack = proto.initial_slack_mm + proto.creep_mm_per_n_s * _cumtrapz(t, tension) + walk
+    theta = (delta - slack) / r_ring
+
+    in_window = ((t >= proto.grind_start_s) & (t <= proto.grind_end_s)).astype(float)
+    chatter_args = _ChatterArgs(
+        spindle_hz=proto.spindle_rpm / 60.0,
+        fundamental_n_per_n=proto.chatter_fundamental_n_per_n,
+        share=jnp.asarray(proto.chatter_share), phase_rad=jnp.asarray(proto.chatter_phase_rad),
+        max_force_n=config.max_force_n, free_bend_rad=theta_free,
+        max_bend_rad=np.deg2rad(config.bend_deg[1]), floor=config.chatter_share_floor)
+    q, tip, residual, amp, chatter, fcell_clean = (np.asarray(a) for a in _run_kernel(
+        jnp.asarray(t), jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(force),
+        jnp.asarray(in_window), chatter_args, endo))
+
+    # sensors
+    delta_meas = delta + rng.normal(0.0, config.lvdt_sd_mm, n)
+    fcell_meas = fcell_clean + chatter + rng.normal(0.0, config.loadcell_sd_n, n)
+    cam, frame, outlier = _camera(rng, t, tip, config)
+
+    # removal (DESIGN 5) from the true states over the grinding window
+    g0, g1 = proto.grind_start_s, proto.grind_end_s
+    p_grind = rm.grinding_power_w(jnp.asarray(theta), jnp.asarray(force), proto.spindle_rpm,
+                                  config.tool_diameter_mm, world.mu_amplitude,
+                                  world.mu_phase_rad)
+    e_tot = float(rm.window_integral(t, p_grind, g0, g1))
+    p_t = rm.transmission_power_w(jnp.asarray(theta), jnp.asarray(truth_rm.transmission_alpha_w),
+                                  jnp.asarray(truth_rm.transmission_beta_deg))
+    e_t = float(rm.window_integral(t, p_t, g0, g1))
+    band = np.array([float(rm.window_integral(t, 0.5 * amp[:, i] ** 2, g0, g1))
+                     for i in range(n_h)]) / (g1 - g0)
+    p_cell = float(rm.chatter_fraction(jnp.asarray(band), jnp.asarray(truth_rm.chatter_lambda)))
+    e_s = float(rm.useful_energy_j(e_tot, e_t, p_cell))
+    kappa = float(truth_rm.kappa_batch_mg_per_j[batch_index])
+    mass_mg = float(rm.removed_mass_mg(kappa, e_s)) * float(np.exp(truth_rm.sigma_run
+                                                                  * proto.run_scatter_z))
+    res = config.scale_resolution_g
+    before = _read_scale(proto.mass_before_true_g, res)
+    after = _read_scale(proto.mass_before_true_g - mass_mg / 1000.0, res)
+
+    log = SensorLog(t_s=t, delta_mm=delta_meas, fcell_n=fcell_meas, cam_x_mm=cam[:, 0],
+                    cam_y_mm=cam[:, 1], cam_theta_deg=cam[:, 2])
+    truth = RunTruth(t_s=t, q_rad=q, force_n=force, slack_mm=slack, delta_mm=delta,
+                     theta_rad=theta, tip=tip, fcell_n=fcell_clean + chatter, chatter_n=chatter,
+                     amplitude_n=amp, camera_frame=frame, camera_outlier=outlier)
+    return RunSimulation(log=log, truth=truth, protocol=proto, band_power_n2=band,
+                         p_cell=p_cell, e_tot_j=e_tot, e_t_j=e_t, e_s_j=e_s,
+                         kappa_mg_per_j=kappa, mass_true_mg=mass_mg, mass_before_g=before,
+                         mass_after_g=after, max_residual_rad=float(residual))
+
+
+def _read_scale(mass_g: float, resolution_g: float) -> float:
+    """A scale reading: the mass rounded to the resolution (decimal-clean float)."""
+    steps = round(mass_g / resolution_g)
+    decimals = max(0, int(-np.floor(np.log10(resolution_g))))
+    return round(steps * resolution_g, decimals)
+
+
+def _camera(rng: np.random.Generator, t_s: np.ndarray, tip: np.ndarray, config: WorldConfig):
+    """Camera fixes at ``camera_rate_hz`` (random phase), each missing with
+    ``camera_missing_prob``; a present fix is a gross outlier with
+    ``camera_outlier_prob``: its position off by U(camera_outlier_mm) in a
+    random direction and its angle by U(camera_outlier_deg) with a random
+    sign (a marker taken for another). Returns (T, 3) fixes (NaN where none),
+    the frame mask and the outlier mask."""
+    n = t_s.shape[0]
+    fs = config.sample_rate_hz
+    period = 1.0 / config.camera_rate_hz
+    times = rng.uniform(0, period) + np.arange(0.0, t_s[-1] + period, period)
+    idx = np.unique(np.round(times * fs).astype(int))
+    idx = idx[idx < n]
+    k = idx.shape[0]
+    present = rng.uniform(size=k) >= config.camera_missing_prob
+    outlier = present & (rng.uniform(size=k) < config.camera_outlier_prob)
+    noise = np.column_stack([rng.normal(0, config.camera_pos_sd_mm, (k, 2)),
+                             rng.normal(0, config.camera_angle_sd_deg, k)])
+    dist = rng.uniform(*config.camera_outlier_mm, k)
+    direction = rng.uniform(0, 2 * np.pi, k)
+    turn = rng.uniform(*config.camera_outlier_deg, k) * rng.choice([-1.0, 1.0], k)
+    gross = np.column_stack([dist * np.cos(direction), dist * np.sin(direction), turn])
+    fix = np.column_stack([tip[idx, 0], tip[idx, 1], np.rad2deg(tip[idx, 2])]) + noise
+    fix = fix + np.where(outlier[:, None], gross, 0.0)
+    cam = np.full((n, 3), np.nan)
+    cam[idx[present]] = fix[present]
+    frame = np.zeros(n, bool)
+    frame[idx] = True
+    out_mask = np.zeros(n, bool)
+    out_mask[idx[outlier]] = True
+    return cam, frame, out_mask
+
+
+# --- tables --------------------------------------------------------------------
+
+def truth_frame(sim: RunSimulation) -> pd.DataFrame:
+    """The DESIGN 7 per-run truth table: t_s, q1_rad..qN_rad, force_n, slack_mm,
+    tip_x_mm, tip_y_mm, tip_theta_deg."""
+    tr = sim.truth
+    cols: dict[str, np.ndarray] = {"t_s": tr.t_s}
+    cols.update({f"q{i + 1}_rad": tr.q_rad[:, i] for i in range(tr.q_rad.shape[1])})
+    cols.update(force_n=tr.force_n, slack_mm=tr.slack_mm, tip_x_mm=tr.tip[:, 0],
+                tip_y_mm=tr.tip[:, 1], tip_theta_deg=np.rad2deg(tr.tip[:, 2]))
+    return pd.DataFrame(cols)
+
+
+def _truth_row(run_id: str, batch: str, sim: RunSimulation) -> dict:
+    p = sim.protocol
+    row = {"run_id": run_id, "batch": batch, "mass_true_mg": sim.mass_true_mg,
+           "e_tot_j": sim.e_tot_j, "e_t_j": sim.e_t_j, "e_s_j": sim.e_s_j,
+           "p_cell": sim.p_cell}
+    row.update({f"band_power_{h + 1}_n2": float(v) for h, v in enumerate(sim.band_power_n2)})
+    row.update(kappa_mg_per_j=sim.kappa_mg_per_j, run_scatter_z=p.run_scatter_z,
+               spindle_rpm_true=p.spindle_rpm, bend_preset_deg=p.bend_deg,
+               force_preset_n=p.force_n, creep_mm_per_n_s=p.creep_mm_per_n_s,
+               initial_slack_mm=p.initial_slack_mm,
+               slack_growth_mm=float(sim.truth.slack_mm[-1] - sim.truth.slack_mm[0]),
+               chatter_fundamental_n_per_n=p.chatter_fundamental_n_per_n)
+    row.update({f"chatter_share_{h + 1}": float(v) for h, v in enumerate(p.chatter_share)
+                if h > 0})
+    row.update(camera_fixes=int(np.sum(sim.log.has_camera)),
+               camera_outliers=int(np.sum(sim.truth.camera_outlier)),
+               max_residual_rad=sim.max_residual_rad)
+    return row
+
+
+def _endoscope_json(endo: EndoscopeParams) -> dict:
+    return {"link_length_mm": float(endo.link_length_mm),
+            "ring_radius_mm": float(endo.ring_radius_mm),
+            "stiffness_nmm_per_rad": np.asarray(endo.stiffness_nmm_per_rad).tolist(),
+            "intrinsic_slope_n_per_mm": float(endo.intrinsic_slope_n_per_mm),
+            "intrinsic_offset_n": float(endo.intrinsic_offset_n),
+            "force_gain": float(endo.force_gain)}
+
+
+def batch_assignment(n_runs: int, n_batches: int) -> np.ndarray:
+    """Batch index of each run: contiguous, as even as possible (r01.. in b1, ...)."""
+    return np.concatenate([np.full(len(c), b) for b, c in
+                           enumerate(np.array_split(np.arange(n_runs), n_batches))])
+
+
+# --- campaign ------------------------------------------------------------------
+
+def _check_outdir(outdir: Path) -> None:
+    if outdir.exists() and not outdir.is_dir():
+        raise EndostateInputError(outdir, "exists and is not a folder")
+    if outdir.is_dir() and any(outdir.iterdir()) and not (outdir / "runs.csv").is_file():
+        raise EndostateInputError(outdir, "folder is not empty and is not a campaign "
+                                          "(no runs.csv); give a new or empty folder")
+
+
+def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, seed: int = 0,
+                      model_path: str | Path | Model | None = None, camera: bool = True,
+                      removal_truth: RemovalTruth | None = None,
+                      config: WorldConfig = WorldConfig(), log_format: str = "parquet",
+                      progress: bool = True) -> CampaignSummary:
+    """Simulate a campaign and write it as DESIGN 7 says (``endostate simulate``).
+
+    outdir: a new or empty folder, or an existing campaign (one with runs.csv),
+    whose files are then replaced one by one, atomically (files of a bigger
+    earlier campaign that the new runs.csv does not name are left as they are).
+    Any other non-empty folder is refused. model_path: model file (or a loaded
+    Model; default the shipped one): the world's scope is drawn around it.
+    camera=False writes logs without camera columns (no fixes at all; the rest
+    of the data are the same as with the camera). removal_truth: fixed true
+    removal parameters (default: drawn from the seed). Deterministic for a seed.
+    """
+    start = time.perf_counter()
+    outdir = Path(outdir)
+    if isinstance(n_runs, bool) or int(n_runs) != n_runs or n_runs < 1:
+        raise EndostateInputError("--runs", f"expected a positive whole number, got {n_runs}")
+    if isinstance(n_batches, bool) or int(n_batches) != n_batches or not 1 <= n_batches <= n_runs:
+        raise EndostateInputError("--batches", f"expected a whole number from 1 to the number "
+                                               f"of runs ({n_runs}), got {n_batches}")
+    if log_format not in LOG_FORMATS:
+        raise EndostateInputError("log_format", f"expected one of {', '.join(LOG_FORMATS)}, "
+                                                f"got '{log_format}'")
+    if removal_truth is not None and len(removal_truth.kappa_batch_mg_per_j) != n_batches:
+        raise EndostateInputError("removal_truth", f"has {len(removal_truth.kappa_batch_mg_per_j)}"
+                                                   f" batch kappas, expected {n_batches}")
+    _check_outdir(outdir)
+    model = model_path if isinstance(model_path, Model) else load_model(model_path)
+    world = draw_world(seed, model, n_batches, config, removal_truth)
+    batches = batch_assignment(n_runs, n_batches)
+    width = max(2, len(str(n_runs)))
+
+    from tqdm.auto import tqdm
+
+    rows, truth_rows = [], []
+    for i in tqdm(range(n_runs), desc="simulate", unit="run", disable=not progress):
+        run_id, batch = f"r{i + 1:0{width}d}", f"b{batches[i] + 1}"
+        sim = simulate_run(np.random.default_rng(_child(seed, 2, i)), world,
+                           int(batches[i]), config)
+        log_rel = f"logs/{run_id}.{log_format}"
+        write_log(sim.log, outdir / log_rel, camera=camera)
+        write_table(truth_frame(sim), outdir / "truth" / f"{run_id}.{log_format}")
+        rows.append({"run_id": run_id, "batch": batch, "log": log_rel,
+                     "spindle_rpm": config.spindle_rpm,
+                     "tool_diameter_mm": config.tool_diameter_mm,
+                     "grind_start_s": sim.protocol.grind_start_s,
+                     "grind_end_s": sim.protocol.grind_end_s,
+                     "mass_before_g": sim.mass_before_g, "mass_after_g": sim.mass_after_g})
+        truth_rows.append(_truth_row(run_id, batch, sim))
+
+    rem = world.removal.to_json_dict()
+    rem["kappa_batch_mg_per_j"] = {f"b{b + 1}": v for b, v in
+                                   enumerate(rem["kappa_batch_mg_per_j"])}
+    rem.update(mu_amplitude=world.mu_amplitude, mu_phase_rad=world.mu_phase_rad)
+    write_text(json.dumps(rem, indent=2) + "\n", outdir / "truth" / "removal_params.json")
+    endo = _endoscope_json(world.endoscope)
+    endo.update(seed=int(seed), model=model.name, model_fingerprint=model.fingerprint,
+                camera=bool(camera), config=config._asdict())
+    write_text(json.dumps(endo, indent=2) + "\n", outdir / "truth" / "endoscope.json")
+    write_table(pd.DataFrame(truth_rows), outdir / "truth" / "runs_truth.csv")
+    write_campaign_runs(pd.DataFrame(rows), outdir)
+    masses = np.array([r["mass_true_mg"] for r in truth_rows])
+    return CampaignSummary(outdir=str(outdir), runs=int(n_runs), batches=int(n_batches),
+                           seed=int(seed), camera=bool(camera),
+                           mass_true_mg_mean=float(masses.mean()),
+                           seconds=time.perf_counter() - start)
