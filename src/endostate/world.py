@@ -61,6 +61,11 @@ from endostate.physics.kinematics import tip_pose
 from endostate.physics.mechanics import forced_joints, self_consistency_residual
 
 LOG_FORMATS = ("parquet", "csv")
+#: Fixed-point iterations of the world's self-consistent arms (mechanics'
+#: relaxation). 30 reach machine precision over F in [0, 5] N, bends 85-150
+#: deg, for the softest world scope (K 15 % low and 10 % spread); every run
+#: reports its largest residual (``max_residual_rad``, tests check it).
+WORLD_ITERATIONS = 30
 
 
 # --- configuration -------------------------------------------------------------
@@ -135,6 +140,19 @@ class WorldConfig(NamedTuple):
     @property
     def n_harmonics(self) -> int:
         return 1 + len(self.chatter_harmonic_share)
+
+    def check(self) -> "WorldConfig":
+        """Raise EndostateInputError if the longest protocol does not fit in the log."""
+        longest = (self.ramp_start_s[1] + self.ramp_duration_s[1] + self.grind_duration_s[1]
+                   + self.release_duration_s[1])
+        if longest >= self.log_duration_s:
+            raise EndostateInputError("WorldConfig", f"the longest run protocol ({longest} s) "
+                                                     f"does not fit in log_duration_s "
+                                                     f"({self.log_duration_s} s)")
+        if self.n_samples < 2 or self.duration_scale <= 0:
+            raise EndostateInputError("WorldConfig", "duration_scale too small: fewer than "
+                                                     "2 samples a run")
+        return self
 
 
 # --- truth -------------------------------------------------------------------
@@ -380,7 +398,7 @@ def _run_kernel(t_s, delta_mm, theta_rad, force_n, in_window, chatter: _ChatterA
                 endoscope: EndoscopeParams):
     """Self-consistent joints, tip pose, residual and load-cell signal, per sample."""
     def joints(th, f):
-        q = forced_joints(th, f, endoscope, self_consistent=True)
+        q = forced_joints(th, f, endoscope, self_consistent=True, iterations=WORLD_ITERATIONS)
         return q, self_consistency_residual(q, th, f, endoscope)
 
     q, residual = jax.vmap(joints)(theta_rad, force_n)
@@ -425,6 +443,7 @@ def simulate_run(seed: Any, world: World, batch_index: int = 0,
     mass M = kappa E_s exp(sigma_run z) (mg) and the two weighings (g, read
     to ``scale_resolution_g``).
     """
+    config.check()
     rng = _rng(seed)
     endo = world.endoscope
     truth_rm = world.removal
@@ -475,15 +494,14 @@ def simulate_run(seed: Any, world: World, batch_index: int = 0,
 
     # removal (DESIGN 5) from the true states over the grinding window
     g0, g1 = proto.grind_start_s, proto.grind_end_s
-    p_grind = rm.grinding_power_w(jnp.asarray(theta), jnp.asarray(force), proto.spindle_rpm,
-                                  config.tool_diameter_mm, world.mu_amplitude,
-                                  world.mu_phase_rad)
-    e_tot = float(rm.window_integral(t, p_grind, g0, g1))
-    p_t = rm.transmission_power_w(jnp.asarray(theta), jnp.asarray(truth_rm.transmission_alpha_w),
-                                  jnp.asarray(truth_rm.transmission_beta_deg))
-    e_t = float(rm.window_integral(t, p_t, g0, g1))
-    band = np.array([float(rm.window_integral(t, 0.5 * amp[:, i] ** 2, g0, g1))
-                     for i in range(n_h)]) / (g1 - g0)
+    th, fo = jnp.asarray(theta), jnp.asarray(force)
+    e_tot = float(rm.total_energy_j(t, th, fo, g0, g1, proto.spindle_rpm,
+                                    config.tool_diameter_mm, world.mu_amplitude,
+                                    world.mu_phase_rad))
+    e_t = float(rm.transmission_energy_j(t, th, g0, g1,
+                                         jnp.asarray(truth_rm.transmission_alpha_w),
+                                         jnp.asarray(truth_rm.transmission_beta_deg)))
+    band = np.asarray(rm.window_integral(t, 0.5 * amp.T ** 2, g0, g1)) / (g1 - g0)
     p_cell = float(rm.chatter_fraction(jnp.asarray(band), jnp.asarray(truth_rm.chatter_lambda)))
     e_s = float(rm.useful_energy_j(e_tot, e_t, p_cell))
     kappa = float(truth_rm.kappa_batch_mg_per_j[batch_index])
@@ -631,6 +649,7 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
     if removal_truth is not None and len(removal_truth.kappa_batch_mg_per_j) != n_batches:
         raise EndostateInputError("removal_truth", f"has {len(removal_truth.kappa_batch_mg_per_j)}"
                                                    f" batch kappas, expected {n_batches}")
+    config.check()
     _check_outdir(outdir)
     model = model_path if isinstance(model_path, Model) else load_model(model_path)
     world = draw_world(seed, model, n_batches, config, removal_truth)
