@@ -151,12 +151,13 @@ def test_linear_equals_exact_kalman_and_rts(sp):
 def test_all_masked_step_is_pure_predict():
     inputs = lin_log(1)
     out = U.ukf_filter(LIN_PROCESS, LIN_MEAS, LIN_M0, LIN_P0, inputs)
+    predict = jax.jit(U.ukf_predict, static_argnums=(4,))
     for k in (10, 11, 12):  # fully masked in lin_log
         np.testing.assert_array_equal(out.filtered_means[k], out.predicted_means[k])
         np.testing.assert_array_equal(out.filtered_covs[k], out.predicted_covs[k])
         assert out.log_likelihoods[k] == 0.0
         assert np.all(np.asarray(out.sensor_status[k]) == U.SENSOR_MISSING)
-        m, P, hflag = U.ukf_predict(out.filtered_means[k - 1], out.filtered_covs[k - 1],
+        m, P, hflag = predict(out.filtered_means[k - 1], out.filtered_covs[k - 1],
                                     inputs.u[k], inputs.dt[k], LIN_PROCESS)
         np.testing.assert_allclose(m, out.filtered_means[k], rtol=1e-14, atol=1e-14)
         np.testing.assert_allclose(P, out.filtered_covs[k], rtol=1e-14, atol=1e-14)
@@ -267,7 +268,7 @@ def test_cholesky_fallback_jitter_and_eig_clip():
 
 
 def test_nonfinite_inputs_keep_estimate_and_flag():
-    inputs = lin_log(6, T=60)
+    inputs = lin_log(6)
     dt = np.asarray(inputs.dt).copy()
     u = np.asarray(inputs.u).copy()
     dt[20] = np.nan
@@ -328,8 +329,8 @@ def test_bad_model_arguments_raise():
         U.ukf_filter(LIN_PROCESS, (LIN_MEAS[0]._replace(gate_prob=1.5), LIN_MEAS[1]),
                      LIN_M0, LIN_P0, inputs)
     with pytest.raises(ValueError, match="smoother needs"):
-        out = U.ukf_filter(LIN_PROCESS, LIN_MEAS, LIN_M0, LIN_P0, inputs, store_predicted=False)
-        U.ukf_smoother(LIN_PROCESS, out, inputs)
+        # what ukf_filter(..., store_predicted=False) returns: no predicted moments
+        U.ukf_smoother(LIN_PROCESS, U.UKFOutput(*([None] * len(U.UKFOutput._fields))), inputs)
 
 
 # ---------------------------------------------------------------------------
@@ -456,3 +457,23 @@ def test_smoother_cross_check_filterpy_constant_dt():
     # smoothing helps: smaller variances than filtering everywhere but the last step
     assert np.all(np.diagonal(np.asarray(sm.covs[:-1]), axis1=1, axis2=2)
                   <= np.diagonal(np.asarray(out.filtered_covs[:-1]), axis1=1, axis2=2) * (1 + 1e-9))
+
+
+def test_log_likelihood_gradient_wrt_params_matches_finite_difference():
+    # params pytree reaches Q and R; the filter is differentiable through its guards
+    proc = U.ProcessModel(LIN_PROCESS.f, lambda x, u, dt, p: p["q"] * _jQ(x, u, dt, p))
+    meas = (U.MeasurementModel(LIN_MEAS[0].h, lambda x, u, p: p["r"] * jnp.asarray(R1), 0.9999),)
+    inputs = lin_log(8, T=40)
+    inputs = inputs._replace(ys=inputs.ys[:1], masks=inputs.masks[:1])
+
+    def ll(p):
+        return U.ukf_filter(proc, meas, LIN_M0, LIN_P0, inputs, p).log_likelihood
+
+    p = {"q": jnp.asarray(1.3), "r": jnp.asarray(0.8)}
+    g = jax.grad(ll)(p)
+    for k in p:
+        h = 1e-6
+        up = dict(p, **{k: p[k] + h})
+        dn = dict(p, **{k: p[k] - h})
+        fd = (ll(up) - ll(dn)) / (2 * h)
+        np.testing.assert_allclose(g[k], fd, rtol=1e-5)

@@ -56,7 +56,9 @@ Numerical-safety policy (every step, no Python branching on data):
   EIG_FLOOR_REL * max|eigenvalue| and the root is V sqrt(w) -> flag
   ``HEALTH_EIG_CLIP``. The repaired P is the one the step uses. The chain is a
   ``lax.cond`` on ``isfinite(cholesky(P))``: on one log only the Cholesky runs
-  in the normal case; under ``vmap`` JAX evaluates both branches (select);
+  in the normal case; under ``vmap`` JAX evaluates both branches (select). It
+  repairs a covariance that rounding made indefinite; it does not make a bad
+  model good (a flag set on many steps means the model or its noise is wrong);
 * a measurement element marked present but not finite is treated as missing
   -> ``HEALTH_NAN_MEASUREMENT``; a non-finite dt or input -> ``HEALTH_BAD_INPUT``;
 * a gate rejection -> ``HEALTH_GATE_REJECTED``;
@@ -67,9 +69,13 @@ Numerical-safety policy (every step, no Python branching on data):
   never returns NaN silently: every fallback sets a bit in ``health``.
 
 Speed: one ``lax.scan`` over the log, no host sync inside; Cholesky and
-triangular solves only (no inverse). ``ukf_filter`` is jitted with the model
-callables as static arguments: build the models once and reuse them, or every
-new lambda compiles anew.
+triangular solves only (no inverse); a sensor with no observed element in a step
+is skipped by a ``lax.cond`` (on one log its sigma points and solves are not
+computed; under ``vmap`` both branches run). ``ukf_filter`` is jitted with the
+model callables as static arguments: build the models once and reuse them, or
+every new lambda compiles anew. On a CPU a loop of single-log calls was faster
+than ``vmap`` over logs in our measurements (small batched LAPACK calls); keep
+``vmap`` for accelerators.
 """
 
 from __future__ import annotations
@@ -263,6 +269,11 @@ def _all_finite(*xs) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
 
 
+def _chol(A: Array) -> Array:
+    """Lower Cholesky factor (NaN where A is not positive definite); A symmetric."""
+    return jnp.linalg.cholesky(A, symmetrize_input=False)
+
+
 def safe_sqrt(cov: Array):
     """Square root of a covariance by the fallback chain of the module doc.
 
@@ -273,24 +284,23 @@ def safe_sqrt(cov: Array):
     cov = _sym(cov)
     n = cov.shape[-1]
     eye = jnp.eye(n, dtype=cov.dtype)
-    L = jnp.linalg.cholesky(cov)
+    L = _chol(cov)
 
-    def eig_clip(_):
-        w, V = jnp.linalg.eigh(cov)
-        floor = EIG_FLOOR_REL * jnp.maximum(jnp.max(jnp.abs(w)), _TINY)
-        w = jnp.maximum(w, floor)
-        root = V * jnp.sqrt(w)
-        return root, _sym((V * w) @ V.T), jnp.int32(HEALTH_EIG_CLIP)
-
-    def jitter(_):
+    def fallback(_):
+        # jitter first; eigenvalue clipping where jitter is not enough (rare path:
+        # both are computed, then selected, to keep one cond in the graph)
         d = jnp.abs(jnp.diag(cov))
         d = jnp.maximum(d, jnp.maximum(1e-6 * jnp.max(d), _TINY))
         cj = cov + JITTER_REL * d * eye
-        Lj = jnp.linalg.cholesky(cj)
-        return lax.cond(_all_finite(Lj),
-                        lambda _: (Lj, cj, jnp.int32(HEALTH_JITTER)), eig_clip, None)
+        Lj = _chol(cj)
+        w, V = jnp.linalg.eigh(cov)
+        w = jnp.maximum(w, EIG_FLOOR_REL * jnp.maximum(jnp.max(jnp.abs(w)), _TINY))
+        ok_j = _all_finite(Lj)
+        return (jnp.where(ok_j, Lj, V * jnp.sqrt(w)),
+                jnp.where(ok_j, cj, _sym((V * w) @ V.T)),
+                jnp.where(ok_j, HEALTH_JITTER, HEALTH_EIG_CLIP).astype(jnp.int32))
 
-    return lax.cond(_all_finite(L), lambda _: (L, cov, jnp.int32(0)), jitter, None)
+    return lax.cond(_all_finite(L), lambda _: (L, cov, jnp.int32(0)), fallback, None)
 
 
 def sigma_points(mean: Array, cov: Array,
@@ -314,12 +324,14 @@ def _moments(pts: Array, wm: Array, wc: Array):
     return m, (d.T * wc) @ d, d
 
 
+@partial(jax.jit, static_argnames=("fn",))
 def unscented_transform(mean: Array, cov: Array, fn: Callable,
                         sigma_params: SigmaPointParams = SigmaPointParams()):
     """Push N(mean, cov) through fn: (n,) -> (p,) by the unscented transform.
 
     Returns (mean (p,), cov (p, p)), no noise added. For T steps, vmap it over
-    (mean (T, n), cov (T, n, n)).
+    (mean (T, n), cov (T, n, n)). Jitted with fn static (pass the same function
+    object to reuse the compiled code).
     """
     pts, wm, wc, _, _ = sigma_points(mean, cov, sigma_params)
     y = jax.vmap(fn)(pts)
@@ -377,51 +389,52 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
     present = jnp.ones(m_dim, bool) if mask is None else jnp.asarray(mask, bool)
     finite_y = jnp.isfinite(y)
     obs = present & finite_y
-    health = jnp.where(jnp.any(present & ~finite_y), HEALTH_NAN_MEASUREMENT, 0).astype(jnp.int32)
-
-    pts, wm, wc, cov_used, h_sqrt = sigma_points(mean, cov, sigma_params)
-    health = health | h_sqrt
-    hy = jax.vmap(measurement.h, in_axes=(0, None, None))(pts, u, params)
-    if hy.shape != (pts.shape[0], m_dim):
-        raise ValueError(f"measurement h returns shape {hy.shape[1:]}, "
-                         f"but its data have {m_dim} elements per step")
-    y_hat, Pyy, dy = _moments(hy, wm, wc)
-    Pxy = ((pts - mean).T * wc) @ dy
-    S = Pyy + measurement.R(mean, u, params)
-
-    both = obs[:, None] & obs[None, :]
-    S = jnp.where(both, _sym(S), jnp.eye(m_dim, dtype=S.dtype))
-    Pxy = jnp.where(obs[None, :], Pxy, 0.0)
-    v = jnp.where(obs, jnp.where(obs, y, 0.0) - y_hat, 0.0)
-
-    Ls = jnp.linalg.cholesky(S)
-    W = solve_triangular(Ls, Pxy.T, lower=True)   # (m, n): Ls^-1 Pxy'
-    e = solve_triangular(Ls, v, lower=True)       # whitened innovation
-    nis = e @ e
     n_obs = jnp.sum(obs).astype(jnp.int32)
-    loglik = -0.5 * (nis + 2.0 * jnp.sum(jnp.log(jnp.diag(Ls))) + n_obs * _LOG_2PI)
-    new_mean = mean + W.T @ e
-    new_cov = _sym(cov_used - W.T @ W)
-
+    nan_flag = jnp.where(jnp.any(present & ~finite_y), HEALTH_NAN_MEASUREMENT, 0).astype(jnp.int32)
     table = _chi2_table(measurement.gate_prob, m_dim)
-    passed = jnp.bool_(True) if table is None else nis <= jnp.asarray(table)[n_obs]
-    ok = _all_finite(new_mean, new_cov, loglik)
-    has = n_obs > 0
-    apply = has & passed & ok
-    status = jnp.where(~has, SENSOR_MISSING,
-                       jnp.where(~ok, SENSOR_FAILED,
-                                 jnp.where(passed, SENSOR_USED, SENSOR_GATED))).astype(jnp.int8)
-    health = health | jnp.where(status == SENSOR_GATED, HEALTH_GATE_REJECTED, 0).astype(jnp.int32)
-    health = health | jnp.where(status == SENSOR_FAILED, HEALTH_UPDATE_FAILED, 0).astype(jnp.int32)
-    return UpdateResult(
-        mean=jnp.where(apply, new_mean, mean),
-        cov=jnp.where(apply, new_cov, _sym(cov)),
-        log_likelihood=jnp.where(apply, loglik, 0.0),
-        nis=jnp.where(has & ok, nis, 0.0),
-        n_observed=n_obs,
-        status=status,
-        health=health,
-    )
+    cov = _sym(cov)
+
+    def observe(_):
+        pts, wm, wc, cov_used, health = sigma_points(mean, cov, sigma_params)
+        hy = jax.vmap(measurement.h, in_axes=(0, None, None))(pts, u, params)
+        if hy.shape != (pts.shape[0], m_dim):
+            raise ValueError(f"measurement h returns shape {hy.shape[1:]}, "
+                             f"but its data have {m_dim} elements per step")
+        y_hat, Pyy, dy = _moments(hy, wm, wc)
+        Pxy = ((pts - mean).T * wc) @ dy
+        S = Pyy + measurement.R(mean, u, params)
+        # masked rows/columns: identity in S, zero in Pxy, zero innovation
+        both = obs[:, None] & obs[None, :]
+        S = jnp.where(both, _sym(S), jnp.eye(m_dim, dtype=S.dtype))
+        Pxy = jnp.where(obs[None, :], Pxy, 0.0)
+        v = jnp.where(obs, jnp.where(obs, y, 0.0) - y_hat, 0.0)
+        Ls = _chol(S)
+        # one triangular solve for Ls^-1 [Pxy' | v]
+        We = solve_triangular(Ls, jnp.concatenate([Pxy.T, v[:, None]], axis=1), lower=True)
+        W, e = We[:, :-1], We[:, -1]
+        nis = e @ e
+        loglik = -0.5 * (nis + 2.0 * jnp.sum(jnp.log(jnp.diag(Ls))) + n_obs * _LOG_2PI)
+        new_mean = mean + W.T @ e
+        new_cov = _sym(cov_used - W.T @ W)
+        passed = jnp.bool_(True) if table is None else nis <= jnp.asarray(table)[n_obs]
+        ok = _all_finite(new_mean, new_cov, loglik)
+        apply = passed & ok
+        status = jnp.where(~ok, SENSOR_FAILED,
+                           jnp.where(passed, SENSOR_USED, SENSOR_GATED)).astype(jnp.int8)
+        health = health | jnp.where(status == SENSOR_GATED, HEALTH_GATE_REJECTED, 0).astype(jnp.int32)
+        health = health | jnp.where(status == SENSOR_FAILED, HEALTH_UPDATE_FAILED, 0).astype(jnp.int32)
+        return (jnp.where(apply, new_mean, mean), jnp.where(apply, new_cov, cov),
+                jnp.where(apply, loglik, 0.0), jnp.where(ok, nis, 0.0), status, health)
+
+    def skip(_):
+        zero = jnp.zeros((), mean.dtype)
+        return mean, cov, zero, zero, jnp.int8(SENSOR_MISSING), jnp.int32(0)
+
+    # nothing observed: skip the sigma points and solves (lax.cond, so on one log
+    # the work is not done; under vmap both branches run and are selected)
+    new_mean, new_cov, loglik, nis, status, health = lax.cond(n_obs > 0, observe, skip, None)
+    return UpdateResult(mean=new_mean, cov=new_cov, log_likelihood=loglik, nis=nis,
+                        n_observed=n_obs, status=status, health=health | nan_flag)
 
 
 # ---------------------------------------------------------------------------
@@ -431,10 +444,16 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
 def _check_models(process, measurements, inputs):
     if not isinstance(process, ProcessModel):
         raise TypeError("process must be a ProcessModel(f, Q)")
+    if not (callable(process.f) and callable(process.Q)):
+        raise TypeError("ProcessModel f and Q must be callables (x, u, dt, params); "
+                        "wrap a constant Q as lambda x, u, dt, p: Q")
     measurements = tuple(measurements)
     for i, mm in enumerate(measurements):
         if not isinstance(mm, MeasurementModel):
             raise TypeError(f"measurements[{i}] must be a MeasurementModel(h, R, gate_prob)")
+        if not (callable(mm.h) and callable(mm.R)):
+            raise TypeError(f"measurements[{i}]: h and R must be callables (x, u, params); "
+                            "wrap a constant R as lambda x, u, p: R")
         if mm.gate_prob is not None and not (isinstance(mm.gate_prob, float)
                                              and 0.0 < mm.gate_prob < 1.0):
             raise ValueError(f"measurements[{i}].gate_prob must be None or a Python "
@@ -535,7 +554,7 @@ def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll):
         fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u1, dt1, params)
         fbar = wm @ fx
         C = ((pts - m).T * wc) @ (fx - fbar)
-        Lp = jnp.linalg.cholesky(_sym(Pp))
+        Lp = _chol(_sym(Pp))
         G = cho_solve((Lp, True), C.T).T
         ms = m + G @ (ms_next - mp)
         Ps = _sym(P + G @ (Ps_next - Pp) @ G.T)
