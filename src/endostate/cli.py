@@ -25,10 +25,60 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 def _cmd_filter(args: argparse.Namespace) -> None:
     from endostate.estimate.run import filter_file
 
+    extra = {}
+    if args.netcdf is not None:
+        extra["netcdf_path"] = args.netcdf
+    if args.spindle_rpm is not None:
+        extra["spindle_rpm"] = args.spindle_rpm
     result = filter_file(args.log, model_path=args.model, out_path=args.out,
-                         method=args.method, smooth=args.smooth,
-                         **({"netcdf_path": args.netcdf} if args.netcdf else {}))
+                         method=args.method, smooth=args.smooth, **extra)
     print(_one_line(result.summary))
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> None:
+    from endostate.calibrate.fit import calibrate_campaign
+
+    result = calibrate_campaign(args.campaign, model_path=args.model, out=args.out,
+                                chains=args.chains, draws=args.draws, warmup=args.warmup,
+                                seed=args.seed, method=args.method, progress=not args.quiet)
+    print(result.format(with_warnings=False))
+    for line in result.warnings:
+        print(f"WARNING: {line}", file=sys.stderr)
+    print(f"posterior: {result.path}")
+
+
+def _cmd_predict(args: argparse.Namespace) -> None:
+    from endostate.calibrate.predict import predict_campaign
+
+    table = predict_campaign(args.campaign, args.posterior, out=args.out, model_path=args.model,
+                             seed=args.seed)
+    import pandas as pd
+
+    with pd.option_context("display.width", 200, "display.max_columns", 50):
+        print(table.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
+
+
+def _cmd_report(args: argparse.Namespace) -> None:
+    from endostate.report import build_report
+
+    path = build_report(args.campaign, posterior=args.posterior, out=args.out,
+                        model_path=args.model, method=args.method, progress=not args.quiet)
+    print(f"report: {path}")
+
+
+def _cmd_coverage(args: argparse.Namespace) -> None:
+    from endostate.coverage import run_coverage
+
+    result = run_coverage(reps=args.reps, out=args.out, scheduler=args.scheduler,
+                          seed=args.seed, progress=not args.quiet)
+    print(result if isinstance(result, str) else getattr(result, "text", _one_line(result)))
+
+
+def _cmd_demo(args: argparse.Namespace) -> None:
+    from endostate.demo import run_demo
+
+    summary = run_demo(out=args.out, quick=args.quick, seed=args.seed, progress=not args.quiet)
+    print(summary if isinstance(summary, str) else getattr(summary, "text", _one_line(summary)))
 
 
 def _one_line(summary) -> str:
@@ -69,10 +119,66 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--model", type=Path, default=None, help=model_help)
     f.add_argument("--out", type=Path, default=None,
                    help="output table, .csv or .parquet (default: LOG_filtered.csv)")
-    f.add_argument("--method", default="paper", help="estimator: paper")
-    f.add_argument("--smooth", action="store_true", help="smoothed estimates")
-    f.add_argument("--netcdf", type=Path, default=None, help="also write full covariances")
+    f.add_argument("--method", default="ukf", choices=("ukf", "paper"),
+                   help="estimator: ukf (default) or paper (the baseline, no uncertainty)")
+    f.add_argument("--smooth", action="store_true", help="smoothed estimates (ukf)")
+    f.add_argument("--netcdf", type=Path, default=None,
+                   help="also write full state covariances to this NetCDF file")
+    f.add_argument("--spindle-rpm", type=float, default=None,
+                   help="spindle speed for the chatter filter (default: the model's)")
     f.set_defaults(func=_cmd_filter)
+
+    c = sub.add_parser("calibrate", help="calibrate the removal model on weighed runs "
+                                         "(endostate.calibrate.fit.calibrate_campaign)")
+    c.add_argument("campaign", type=Path)
+    c.add_argument("--model", type=Path, default=None, help=model_help)
+    c.add_argument("--out", type=Path, default=None,
+                   help="posterior NetCDF (default: CAMPAIGN/posterior.nc)")
+    c.add_argument("--chains", type=int, default=4)
+    c.add_argument("--draws", type=int, default=1000)
+    c.add_argument("--warmup", type=int, default=1000)
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--method", default="ukf", choices=("ukf", "paper"),
+                   help="estimator behind the run features")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=_cmd_calibrate)
+
+    r = sub.add_parser("predict", help="predict removed mass with intervals "
+                                       "(endostate.calibrate.predict.predict_campaign)")
+    r.add_argument("campaign", type=Path)
+    r.add_argument("--posterior", type=Path, required=True)
+    r.add_argument("--out", type=Path, default=None,
+                   help="prediction table (default: CAMPAIGN/predictions.csv)")
+    r.add_argument("--model", type=Path, default=None, help=model_help)
+    r.add_argument("--seed", type=int, default=0)
+    r.set_defaults(func=_cmd_predict)
+
+    g = sub.add_parser("report", help="HTML report of a campaign (endostate.report.build_report)")
+    g.add_argument("campaign", type=Path)
+    g.add_argument("--posterior", type=Path, default=None)
+    g.add_argument("--out", type=Path, default=None, help="report folder (default: reports/NAME)")
+    g.add_argument("--model", type=Path, default=None, help=model_help)
+    g.add_argument("--method", default="ukf", choices=("ukf", "paper"))
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.set_defaults(func=_cmd_report)
+
+    v = sub.add_parser("coverage", help="simulation-based calibration "
+                                        "(endostate.coverage.run_coverage)")
+    v.add_argument("--reps", type=int, default=100)
+    v.add_argument("--out", type=Path, default=Path("reports/coverage"))
+    v.add_argument("--scheduler", default=None,
+                   help="address of an existing Dask scheduler (default: a local cluster)")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_cmd_coverage)
+
+    d = sub.add_parser("demo", help="the whole chain on a fresh synthetic campaign "
+                                    "(endostate.demo.run_demo)")
+    d.add_argument("--out", type=Path, default=Path("reports/demo"))
+    d.add_argument("--quick", action="store_true", help="reduced size (CI)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=_cmd_demo)
     return p
 
 
