@@ -81,6 +81,20 @@ def transmission_power_w(theta_rad: Array, alpha_w: Array, beta_deg: Array) -> A
     return jnp.sum(alpha_w * excess ** powers, axis=-1)
 
 
+def transmission_power_smooth_w(theta_rad: Array, alpha_w: Array, beta_deg: Array,
+                                width_deg: Array) -> Array:
+    """:func:`transmission_power_w` with the hinge (x)+ replaced by w softplus(x / w) (W).
+
+    Smooth in beta and theta, for gradient-based samplers; it exceeds the
+    exact hinge by at most w ln 2 deg (at x = 0) and by less than w e^(-|x|/w)
+    elsewhere. width_deg: () w > 0.
+    """
+    theta_deg = jnp.rad2deg(jnp.asarray(theta_rad))[..., None]
+    powers = jnp.arange(1, alpha_w.shape[-1] + 1, dtype=theta_deg.dtype)
+    excess = width_deg * jax.nn.softplus((theta_deg - beta_deg) / width_deg)
+    return jnp.sum(alpha_w * excess ** powers, axis=-1)
+
+
 def window_integral(t_s: Array, values: Array, start_s: Array, end_s: Array) -> Array:
     """Trapezoid integral of ``values`` over [start_s, end_s] (J when values are W).
 
@@ -228,6 +242,21 @@ def locate_fundamental_hz(freq_hz: Array, psd: Array, nominal_hz: Array,
     return jnp.where(jnp.any(in_band), found, nominal_hz)
 
 
+def _bands_and_floor(freq_hz: Array, psd: Array, fundamental_hz: Array, n_harmonics: int,
+                     halfwidth_hz: Array, floor_outer_hz: float):
+    df = freq_hz[1] - freq_hz[0]
+    centres = fundamental_hz * jnp.arange(1, n_harmonics + 1)
+    dist = jnp.abs(freq_hz[None, :] - centres[:, None])  # (H, K)
+    band = dist <= halfwidth_hz
+    flank = (dist > halfwidth_hz) & (dist <= floor_outer_hz)
+    p = psd[..., None, :]  # (..., 1, K)
+    floor = jnp.nanmedian(jnp.where(flank, p, jnp.nan), axis=-1)  # (..., H) N^2/Hz
+    raw = jnp.sum(jnp.where(band, p, 0.0), axis=-1) * df
+    n_band = jnp.sum(band, axis=-1)
+    n_flank = jnp.sum(flank, axis=-1)
+    return jnp.maximum(raw - floor * n_band * df, 0.0), floor, n_band, n_flank, df
+
+
 def harmonic_band_powers(freq_hz: Array, psd: Array, fundamental_hz: Array,
                          n_harmonics: int, halfwidth_hz: Array,
                          floor_outer_hz: float = FLOOR_OUTER_HZ) -> Array:
@@ -235,39 +264,34 @@ def harmonic_band_powers(freq_hz: Array, psd: Array, fundamental_hz: Array,
 
     P_h = sum over bins with |f - h f_1| <= halfwidth of (PSD - floor_h) df, where
     floor_h is the median PSD over halfwidth < |f - h f_1| <= floor_outer_hz.
-    psd: (..., K) (a mean spectrum or per-segment spectra) -> (..., H).
+    psd: (..., K) -> (..., H).
     """
-    df = freq_hz[1] - freq_hz[0]
-    centres = fundamental_hz * jnp.arange(1, n_harmonics + 1)
-    dist = jnp.abs(freq_hz[None, :] - centres[:, None])  # (H, K)
-    band = dist <= halfwidth_hz
-    flank = (dist > halfwidth_hz) & (dist <= floor_outer_hz)
-    p = psd[..., None, :]  # (..., 1, K)
-    floor = jnp.nanmedian(jnp.where(flank, p, jnp.nan), axis=-1)  # (..., H)
-    raw = jnp.sum(jnp.where(band, p, 0.0), axis=-1) * df
-    width = jnp.sum(band, axis=-1) * df
-    return jnp.maximum(raw - floor * width, 0.0)
+    return _bands_and_floor(freq_hz, psd, fundamental_hz, n_harmonics, halfwidth_hz,
+                            floor_outer_hz)[0]
 
 
 class ChatterBands(NamedTuple):
     """Chatter spectrum summary of one run.
 
     band_powers_n2: (H,) P_h from the mean spectrum (N^2);
-    band_powers_se_n2: (H,) standard error of P_h from the spread of the
-    per-segment band powers (sd / sqrt(n_used), inflated for the 50 % overlap);
+    band_powers_se_n2: (H,) standard error of P_h from the measurement noise
+    (see :func:`chatter_band_powers`); noise_floor_n2_per_hz: (H,) the floors;
     fundamental_hz: () located spindle frequency; n_segments: () segments used.
     """
 
     band_powers_n2: Array
     band_powers_se_n2: Array
+    noise_floor_n2_per_hz: Array
     fundamental_hz: Array
     n_segments: Array
 
 
 #: Variance inflation of a mean over 50 %-overlapping Hann segments relative to
-#: independent ones: 1 + 2 rho with rho = 0.167 the overlap correlation of the
-#: periodogram (Welch 1967, Hann, 50 % overlap).
+#: independent ones, 1 + 2 c with c = 0.167 the correlation of neighbouring
+#: Hann periodograms at 50 % overlap (Welch 1967).
 _OVERLAP_VARIANCE_FACTOR = 1.0 + 2.0 * 0.167
+#: Equivalent noise bandwidth of the Hann window, in bins.
+_HANN_ENBW_BINS = 1.5
 
 
 @partial(jax.jit, static_argnames=("nperseg", "n_harmonics"))
@@ -277,17 +301,26 @@ def chatter_band_powers(t_s: Array, fcell_n: Array, start_s: Array, end_s: Array
     """Band powers of F_cell at the spindle harmonics over the grinding window.
 
     t_s, fcell_n: (T,); the fundamental is located within 2 % of rpm / 60.
+
+    Standard error: what the window-mean band power is estimated to, given the
+    broadband noise under it (the chatter itself varies over the window, but
+    its window mean is what E_s needs, so that variation is not an error).
+    Per segment, a band holding power P over a floor N (N^2/Hz) has variance
+    (2 P N df + n_band (N df)^2) ENBW (signal x noise, noise x noise; the Hann
+    window's ENBW of 1.5 bins accounts for its correlated neighbours); the mean
+    over n segments divides by n (times the 50 %-overlap factor); the floor,
+    a median of n_flank averaged bins, adds (pi/2) N^2 / (n n_flank) (n_band df)^2.
     """
     w = welch_psd(t_s, fcell_n, start_s, end_s, nperseg)
     f1 = locate_fundamental_hz(w.freq_hz, w.psd, spindle_rpm / 60.0)
-    bands = harmonic_band_powers(w.freq_hz, w.psd, f1, n_harmonics, halfwidth_hz)
-    seg = harmonic_band_powers(w.freq_hz, w.segment_psd, f1, n_harmonics, halfwidth_hz)
+    bands, floor, n_band, n_flank, df = _bands_and_floor(
+        w.freq_hz, w.psd, f1, n_harmonics, halfwidth_hz, FLOOR_OUTER_HZ)
     n = jnp.maximum(w.n_used, 1)
-    mean = jnp.sum(jnp.where(w.used[:, None], seg, 0.0), axis=0) / n
-    var = jnp.sum(jnp.where(w.used[:, None], (seg - mean) ** 2, 0.0), axis=0) / jnp.maximum(n - 1, 1)
-    se = jnp.sqrt(var * _OVERLAP_VARIANCE_FACTOR / n)
-    return ChatterBands(band_powers_n2=bands, band_powers_se_n2=se, fundamental_hz=f1,
-                        n_segments=w.n_used)
+    var_seg = (2.0 * bands * floor * df + n_band * (floor * df) ** 2) * _HANN_ENBW_BINS
+    var_floor = 0.5 * jnp.pi * floor ** 2 / (n * jnp.maximum(n_flank, 1)) * (n_band * df) ** 2
+    se = jnp.sqrt(var_seg * _OVERLAP_VARIANCE_FACTOR / n + var_floor * _OVERLAP_VARIANCE_FACTOR)
+    return ChatterBands(band_powers_n2=bands, band_powers_se_n2=se, noise_floor_n2_per_hz=floor,
+                        fundamental_hz=f1, n_segments=w.n_used)
 
 
 def welch_nperseg(fs_hz: float, segment_s: float = WELCH_SEGMENT_S) -> int:

@@ -1,0 +1,292 @@
+"""Per-run inputs of the removal calibration (DESIGN 5), computed once and cached.
+
+For each run of a campaign, from the (smoothed) filter output of its log and the
+raw load cell, :func:`run_features` reduces the histories to the few numbers the
+hierarchical model needs (a row of :data:`FEATURE_COLUMNS`):
+
+- ``e_tot_j``: E_tot = int_W mu(gamma) F v dt from the filtered means (J), with
+  the model file's c_mu, gamma_mu and the run's tool diameter; the spindle
+  speed in v is the fundamental located in the load-cell spectrum
+  (``spindle_rpm_used``; the spindle runs within 1 % of the nominal rpm of
+  runs.csv, which is used instead when the load cell shows no fundamental).
+- Its uncertainty from the filter, as two fully correlated components:
+  ``e_tot_force_sd_j`` = int_W |mu| v sd_F dt (the force error taken as one
+  common shift over the window) and, for a common tip-angle offset of
+  ``theta_sd_deg`` (the window mean of tip_theta_deg_sd), the slope
+  ``e_tot_dtheta_j_per_deg`` = int_W dP/dtheta dt. Assumption: the filter's
+  errors are fully correlated in time within the window (force and angle
+  errors come from slow states, slack and force offset, and treating them as
+  one shift is conservative: it gives the largest sd the per-sample sds allow);
+  force and angle errors are taken as independent of each other.
+  ``e_tot_sd_j`` combines both (reported only; the model uses the components).
+- What E_t needs of the angle history: ``theta_q{k}_deg``, k < K, the
+  time-weighted quantiles of the filtered tip angle over W at probabilities
+  (k + 0.5)/K, and the window length ``duration_s``. Then
+  E_t(alpha, beta) ~= duration/K sum_k P_t(theta_k) for any alpha, beta; the
+  model shifts all theta_k by the common angle offset above.
+- The chatter band powers ``band_power{h}_n2`` (N^2, h = 1..H) of the detrended
+  raw F_cell over W (:func:`endostate.physics.removal.chatter_band_powers`),
+  their standard errors ``band_power{h}_se_n2`` (from the broadband noise under
+  each band), the located fundamental.
+- The paper's deterministic prediction with the model file's (Table 3)
+  removal numbers, ``paper_mass_mg`` (and its E_t, P_cell), as a baseline.
+
+:func:`campaign_features` does this for every run and caches the rows in
+``CAMPAIGN/.endostate_cache/features.parquet``, keyed by the log file's sha256,
+the model fingerprint, the filter method, the run's window, rpm and diameter,
+and :data:`FEATURE_VERSION`; a changed log or model recomputes that run only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import warnings
+from pathlib import Path
+from typing import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from endostate.errors import EndostateInputError
+from endostate.io import Campaign, SensorLog, read_log, write_table
+from endostate.params import Model
+from endostate.physics import removal as rm
+
+#: Bump when a feature's definition changes (invalidates every cache).
+FEATURE_VERSION = 3
+#: Number of time-weighted tip-angle quantiles kept per run.
+N_THETA_POINTS = 32
+CACHE_DIR = ".endostate_cache"
+CACHE_FILE = "features.parquet"
+#: Relative deviation of a time step from the median above which the log is
+#: resampled onto a uniform grid before the spectrum.
+UNIFORM_TOLERANCE = 1e-3
+
+KEY_COLUMNS = ("run_id", "log_sha256", "model_fingerprint", "method", "feature_version",
+               "grind_start_s", "grind_end_s", "spindle_rpm", "tool_diameter_mm")
+
+
+def theta_columns(n_points: int = N_THETA_POINTS) -> list[str]:
+    return [f"theta_q{k:02d}_deg" for k in range(n_points)]
+
+
+def band_columns(n_harmonics: int) -> tuple[list[str], list[str]]:
+    return ([f"band_power{h + 1}_n2" for h in range(n_harmonics)],
+            [f"band_power{h + 1}_se_n2" for h in range(n_harmonics)])
+
+
+def feature_columns(n_harmonics: int, n_points: int = N_THETA_POINTS) -> list[str]:
+    """The cached feature columns, in order (keys first)."""
+    bands, ses = band_columns(n_harmonics)
+    return (list(KEY_COLUMNS) + ["batch", "duration_s", "e_tot_j", "e_tot_force_sd_j",
+                                 "e_tot_dtheta_j_per_deg", "theta_sd_deg", "e_tot_sd_j",
+                                 "theta_mean_deg", "force_mean_n"]
+            + theta_columns(n_points) + bands + ses
+            + ["fundamental_hz", "spindle_rpm_used", "n_segments", "resampled", "paper_e_t_j", "paper_p_cell",
+               "paper_mass_mg"])
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def window_weights(t_s: np.ndarray, start_s: float, end_s: float) -> np.ndarray:
+    """Per-sample weights w with sum(w * v) = window_integral(t, v, start, end) (s)."""
+    t = jnp.asarray(t_s)
+    grad = jax.grad(lambda v: rm.window_integral(t, v, start_s, end_s))
+    return np.asarray(grad(jnp.zeros_like(t)))
+
+
+def weighted_quantiles(values: np.ndarray, weights: np.ndarray, n_points: int) -> np.ndarray:
+    """Quantiles of ``values`` under ``weights`` at probabilities (k + 0.5)/n_points."""
+    keep = weights > 0
+    v, w = values[keep], weights[keep]
+    order = np.argsort(v)
+    v, w = v[order], w[order]
+    cdf = (np.cumsum(w) - 0.5 * w) / np.sum(w)
+    probs = (np.arange(n_points) + 0.5) / n_points
+    return np.interp(probs, cdf, v)
+
+
+def _uniform(t_s: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+    dt = np.diff(t_s)
+    med = float(np.median(dt))
+    if np.max(np.abs(dt / med - 1.0)) <= UNIFORM_TOLERANCE:
+        return t_s, x, False
+    grid = t_s[0] + med * np.arange(int(np.floor((t_s[-1] - t_s[0]) / med)) + 1)
+    return grid, np.interp(grid, t_s, x), True
+
+
+def filter_table(log: SensorLog, model: Model, method: str = "ukf") -> tuple[pd.DataFrame, str]:
+    """Filter output for features: smoothed where the method has a smoother.
+
+    Returns (table, method used). If ``method`` is not available in
+    :mod:`endostate.estimate.run`, falls back to "paper" with a warning (its _sd
+    columns are NaN: the energies then carry no filter uncertainty).
+    """
+    from endostate.estimate import run as est
+
+    used = method
+    if method not in est.METHODS:
+        warnings.warn(f"filter method '{method}' is not available (have "
+                      f"{', '.join(est.METHODS)}); run features use the paper's "
+                      "estimator, without filter uncertainty", stacklevel=2)
+        used = "paper"
+    smooth = used != "paper"
+    return est.filter_log(log, model, method=used, smooth=smooth).table, used
+
+
+def run_features(log: SensorLog, table: pd.DataFrame, run: Mapping, model: Model,
+                 where: str = "runs.csv", n_points: int = N_THETA_POINTS) -> dict:
+    """Features of one run (a dict of :func:`feature_columns` values, keys excepted).
+
+    log: the raw sensor log; table: its DESIGN 7 filter output (same samples);
+    run: a runs.csv row (grind_start_s, grind_end_s, spindle_rpm,
+    tool_diameter_mm). ``where`` names the row in error messages.
+    """
+    p = model.removal
+    t = np.asarray(table["t_s"], float)
+    a, b = float(run["grind_start_s"]), float(run["grind_end_s"])
+    if a < t[0] or b > t[-1]:
+        raise EndostateInputError(where, f"grinding window [{a:g}, {b:g}] s lies outside "
+                                         f"the log's time range [{t[0]:g}, {t[-1]:g}] s")
+    rpm, dia = float(run["spindle_rpm"]), float(run["tool_diameter_mm"])
+    tl, fl, resampled = _uniform(np.asarray(log.t_s, float), np.asarray(log.fcell_n, float))
+    fs = 1.0 / float(np.median(np.diff(tl)))
+    nperseg = rm.welch_nperseg(fs)
+    if b - a < nperseg / fs or tl.shape[0] < nperseg:
+        raise EndostateInputError(where, f"grinding window of {b - a:g} s is shorter than one "
+                                         f"spectrum segment ({nperseg / fs:g} s)")
+    bands = rm.chatter_band_powers(jnp.asarray(tl), jnp.asarray(fl), a, b, rpm,
+                                   p.band_halfwidth_hz, nperseg, p.n_harmonics)
+    if int(bands.n_segments) < 1:
+        raise EndostateInputError(where, f"grinding window [{a:g}, {b:g}] s holds no whole "
+                                         f"spectrum segment of {nperseg / fs:g} s")
+    # the spindle speed: the located fundamental where the load cell rings at it
+    # (it runs within 1 % of nominal), else the nominal rpm of runs.csv
+    rpm_used = 60.0 * float(bands.fundamental_hz) if float(bands.band_powers_n2[0]) > 0 else rpm
+    theta_deg = np.asarray(table["tip_theta_deg"], float)
+    force = np.asarray(table["force_n"], float)
+    sd_f = np.nan_to_num(np.asarray(table["force_n_sd"], float), nan=0.0)
+    sd_th = np.nan_to_num(np.asarray(table["tip_theta_deg_sd"], float), nan=0.0)
+    th = jnp.deg2rad(jnp.asarray(theta_deg))
+    tj = jnp.asarray(t)
+    v = rm.surface_speed_m_per_s(rpm_used, dia)
+    gamma = rm.grinding_angle_rad(th)
+    mu = rm.force_ratio(gamma, p.mu_amplitude, p.mu_phase_rad)
+    dmu = -p.mu_amplitude * jnp.sin(gamma - p.mu_phase_rad)
+    integ = lambda vals: float(rm.window_integral(tj, jnp.asarray(vals), a, b))  # noqa: E731
+    duration = b - a
+    e_tot = integ(mu * force * v)
+    e_f = integ(jnp.abs(mu) * v * sd_f)
+    de_dth = integ(dmu * force * v) * np.pi / 180.0
+    th_sd = integ(sd_th) / duration
+    w = window_weights(t, a, b)
+    q = weighted_quantiles(theta_deg, w, n_points)
+
+    e_t = integ(rm.transmission_power_w(th, p.transmission_alpha_w, p.transmission_beta_deg))
+    p_cell = float(rm.chatter_fraction(bands.band_powers_n2, p.chatter_lambda))
+    e_s = float(rm.useful_energy_j(e_tot, e_t, p_cell))
+    out = {
+        "duration_s": duration, "e_tot_j": e_tot, "e_tot_force_sd_j": e_f,
+        "e_tot_dtheta_j_per_deg": de_dth, "theta_sd_deg": th_sd,
+        "e_tot_sd_j": float(np.hypot(e_f, th_sd * de_dth)),
+        "theta_mean_deg": integ(theta_deg) / duration, "force_mean_n": integ(force) / duration,
+    }
+    out.update(dict(zip(theta_columns(n_points), q.tolist())))
+    names, ses = band_columns(p.n_harmonics)
+    out.update(dict(zip(names, np.asarray(bands.band_powers_n2).tolist())))
+    out.update(dict(zip(ses, np.asarray(bands.band_powers_se_n2).tolist())))
+    out.update({"fundamental_hz": float(bands.fundamental_hz), "spindle_rpm_used": rpm_used,
+                "n_segments": int(bands.n_segments), "resampled": bool(resampled),
+                "paper_e_t_j": e_t, "paper_p_cell": p_cell,
+                "paper_mass_mg": float(rm.removed_mass_mg(p.kappa_mg_per_j, e_s))})
+    return out
+
+
+def _cache_path(campaign: Campaign) -> Path:
+    return campaign.root / CACHE_DIR / CACHE_FILE
+
+
+def _read_cache(path: Path) -> pd.DataFrame | None:
+    if not path.is_file():
+        return None
+    try:
+        return pd.read_parquet(path)
+    except Exception:  # a broken cache is rebuilt, never trusted
+        return None
+
+
+def _key(run: Mapping, sha: str, model: Model, method: str) -> tuple:
+    return (str(run["run_id"]), sha, model.fingerprint, method, FEATURE_VERSION,
+            float(run["grind_start_s"]), float(run["grind_end_s"]),
+            float(run["spindle_rpm"]), float(run["tool_diameter_mm"]))
+
+
+def campaign_features(campaign: Campaign, model: Model, method: str = "ukf",
+                      cache: bool = True, progress: bool = False) -> pd.DataFrame:
+    """Features of every run of a campaign, in runs.csv order, plus ``mass_obs_mg``.
+
+    mass_obs_mg = (mass_before_g - mass_after_g) * 1000 (NaN for runs to predict).
+    Cached rows are reused when their key (log sha256, model fingerprint, method,
+    window, rpm, diameter, feature version) matches; others are recomputed and
+    the cache rewritten atomically.
+    """
+    from endostate.estimate import run as est
+
+    used = method if method in est.METHODS else "paper"
+    if used != method:
+        warnings.warn(f"filter method '{method}' is not available (have "
+                      f"{', '.join(est.METHODS)}); run features use the paper's "
+                      "estimator, without filter uncertainty", stacklevel=2)
+    cols = feature_columns(model.removal.n_harmonics)
+    path = _cache_path(campaign)
+    cached = _read_cache(path) if cache else None
+    index: dict[tuple, dict] = {}
+    if cached is not None and set(cols) <= set(cached.columns):
+        for rec in cached[cols].to_dict("records"):
+            index[tuple(rec[c] for c in KEY_COLUMNS)] = rec
+    rows, changed = [], False
+    runs = campaign.runs
+    iterator = range(len(runs))
+    if progress:
+        from tqdm.auto import tqdm
+        iterator = tqdm(iterator, desc="run features", unit="run")
+    for i in iterator:
+        run = runs.iloc[i]
+        log_path = campaign.root / str(run["log"])
+        if not log_path.is_file():
+            raise EndostateInputError(campaign.root / "runs.csv",
+                                      f"row {i + 1}, run '{run['run_id']}': log file "
+                                      f"'{run['log']}' not found")
+        sha = file_sha256(log_path)
+        key = _key(run, sha, model, used)
+        rec = index.get(key)
+        if rec is None:
+            log = read_log(log_path)
+            table, _ = filter_table(log, model, used)
+            feats = run_features(log, table, run, model,
+                                 where=f"{campaign.root / 'runs.csv'}: row {i + 1}, run "
+                                       f"'{run['run_id']}'")
+            rec = dict(zip(KEY_COLUMNS, key))
+            rec.update(feats)
+            changed = True
+        rec = dict(rec)
+        rec["batch"] = str(run["batch"])
+        rows.append(rec)
+    df = pd.DataFrame(rows, columns=cols)
+    if cache and changed:
+        keep = [] if cached is None or not set(cols) <= set(cached.columns) else [
+            r for k, r in index.items() if k not in {tuple(x[c] for c in KEY_COLUMNS)
+                                                       for x in rows}]
+        store = pd.concat([df, pd.DataFrame(keep, columns=cols)], ignore_index=True)
+        store = store.drop_duplicates(subset=list(KEY_COLUMNS), keep="first")
+        write_table(store, path)
+    df["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"]) * 1000.0).to_numpy()
+    return df

@@ -1,0 +1,403 @@
+"""Removal calibration (DESIGN 5, issue 4): features, priors, recovery, coverage, bad input.
+
+Statistical checks use fixed seeds, so they are deterministic; each states the
+nominal level and the tolerance it allows. The MCMC runs are small (2 chains)
+to keep the file well under two minutes; the full-size criteria (R-hat,
+ESS, time) are in benchmarks/eval_removal.py.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from endostate import io
+from endostate.calibrate import features as feat
+from endostate.calibrate.fit import calibrate_campaign, fit_features
+from endostate.calibrate.model import (Priors, default_config, draw_from_samples, energies,
+                                       model_data, predict_draws, removal_model)
+from endostate.calibrate.predict import PREDICTION_COLUMNS, predict_campaign, read_posterior
+from endostate.calibrate.synthetic import draw_removal_truth, simulate_features
+from endostate.errors import EndostateInputError
+from endostate.params import load_model
+from endostate.physics import removal as rm
+from endostate.world import WorldConfig, simulate_campaign
+
+FS = 1000.0
+
+
+# --- features ----------------------------------------------------------------
+
+def _constant_run(theta_deg=120.0, force_n=2.0, sd_f=0.05, sd_th=0.4, amps=(0.4, 0.1, 0.02),
+                  rpm_true=5030.0, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(12000) / FS
+    fcell = 1.0 + 0.05 * rng.normal(size=t.size)
+    for h, a in enumerate(amps):
+        fcell += a * np.sin(2 * np.pi * (h + 1) * rpm_true / 60 * t + h)
+    log = io.SensorLog(t_s=t, delta_mm=np.zeros_like(t), fcell_n=fcell,
+                       cam_x_mm=np.full_like(t, np.nan), cam_y_mm=np.full_like(t, np.nan),
+                       cam_theta_deg=np.full_like(t, np.nan))
+    table = pd.DataFrame({"t_s": t, "force_n": force_n, "force_n_sd": sd_f,
+                          "tip_theta_deg": theta_deg, "tip_theta_deg_sd": sd_th})
+    run = {"grind_start_s": 1.0, "grind_end_s": 11.0, "spindle_rpm": 5000.0,
+           "tool_diameter_mm": 3.0}
+    return log, table, run
+
+
+def test_run_features_of_a_constant_run(model):
+    log, table, run = _constant_run()
+    f = feat.run_features(log, table, run, model)
+    rpm = f["spindle_rpm_used"]
+    assert abs(rpm - 5030.0) < 3.0  # the spindle speed comes from the spectrum
+    v = np.pi * 0.003 * rpm / 60
+    gamma = np.deg2rad(30.0)
+    mu = 1.2 * np.cos(gamma - 0.815)
+    assert f["duration_s"] == pytest.approx(10.0)
+    assert f["e_tot_j"] == pytest.approx(mu * 2.0 * v * 10.0, rel=1e-9)
+    assert f["e_tot_force_sd_j"] == pytest.approx(mu * v * 0.05 * 10.0, rel=1e-9)
+    assert f["e_tot_dtheta_j_per_deg"] == pytest.approx(
+        -1.2 * np.sin(gamma - 0.815) * 2.0 * v * 10.0 * np.pi / 180, rel=1e-9)
+    assert f["theta_sd_deg"] == pytest.approx(0.4)
+    q = [f[c] for c in feat.theta_columns()]
+    np.testing.assert_allclose(q, 120.0)
+    bands = np.array([f[c] for c in feat.band_columns(3)[0]])
+    se = np.array([f[c] for c in feat.band_columns(3)[1]])
+    true = 0.5 * np.array([0.4, 0.1, 0.02]) ** 2
+    assert np.all(np.abs(bands - true) < 4 * se + 0.01 * true), (bands, se)
+    # the paper's Table 3 prediction, recomputed
+    e_t = 0.08 * 30.0 * 10.0
+    p_cell = float(rm.chatter_fraction(np.array(bands), np.array([1.0, 0.9, 20.0])))
+    assert f["paper_mass_mg"] == pytest.approx(1.3e-3 * max(f["e_tot_j"] - e_t, 0) * (1 - p_cell))
+
+
+def test_time_weighted_theta_quantiles_reproduce_transmission_energy(model):
+    """E_t from the K quantiles equals the exact window integral for a ramp of angles."""
+    t = np.arange(0, 10.0, 1e-3)
+    theta = 90.0 + 4.0 * t  # 90 .. 130 deg
+    w = feat.window_weights(t, 1.5, 8.5)
+    q = feat.weighted_quantiles(theta, w, feat.N_THETA_POINTS)
+    alpha, beta = np.array([0.02, 0.0]), np.array([100.0, 100.0])
+    exact = float(rm.transmission_energy_j(t, np.deg2rad(theta), 1.5, 8.5, alpha, beta))
+    approx = 7.0 * float(np.mean(rm.transmission_power_w(np.deg2rad(q), alpha, beta)))
+    assert approx == pytest.approx(exact, rel=2e-3)
+
+
+def test_window_outside_log_is_one_clear_error(model):
+    log, table, run = _constant_run()
+    run = dict(run, grind_end_s=20.0)
+    with pytest.raises(EndostateInputError, match="outside the log"):
+        feat.run_features(log, table, run, model, where="runs.csv: row 1")
+
+
+@pytest.fixture(scope="module")
+def tiny_campaign(tmp_path_factory):
+    """A tiny simulated campaign (6 short runs, 2 batches); r06 left unweighed."""
+    root = tmp_path_factory.mktemp("tiny") / "camp"
+    simulate_campaign(root, n_runs=6, n_batches=2, seed=11,
+                      config=WorldConfig(duration_scale=0.1), progress=False)
+    runs = pd.read_csv(root / "runs.csv")
+    runs.loc[5, ["mass_before_g", "mass_after_g"]] = np.nan
+    runs.to_csv(root / "runs.csv", index=False)
+    return root
+
+
+def _copy(src, tmp_path, name="c"):
+    dst = tmp_path / name
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(".endostate_cache", "*.nc"))
+    return dst
+
+
+def test_features_cache_reuse_and_invalidation(tiny_campaign, tmp_path, model, monkeypatch):
+    root = _copy(tiny_campaign, tmp_path)
+    camp = io.read_campaign(root)
+    calls = []
+    real = feat.filter_table
+
+    def counting(log, m, method="ukf"):
+        calls.append(method)
+        return real(log, m, method)
+
+    monkeypatch.setattr(feat, "filter_table", counting)
+    first = feat.campaign_features(camp, model, method="paper")
+    assert len(calls) == 6 and (root / ".endostate_cache" / "features.parquet").is_file()
+    again = feat.campaign_features(camp, model, method="paper")
+    assert len(calls) == 6  # all from the cache
+    pd.testing.assert_frame_equal(first, again)
+    assert again["mass_obs_mg"].isna().sum() == 1
+    # a changed log recomputes that run only
+    log = io.read_log(root / "logs" / "r02.parquet")
+    io.write_log(log._replace(fcell_n=log.fcell_n + 0.01), root / "logs" / "r02.parquet")
+    changed = feat.campaign_features(camp, model, method="paper")
+    assert len(calls) == 7
+    assert changed.loc[1, "log_sha256"] != first.loc[1, "log_sha256"]
+    # another model file recomputes everything
+    other = tmp_path / "other.toml"
+    other.write_text(model.path.read_text() + "\n# another model\n")
+    feat.campaign_features(camp, load_model(other), method="paper")
+    assert len(calls) == 13
+
+
+def test_missing_filter_method_falls_back_with_a_warning(tiny_campaign, tmp_path, model,
+                                                         monkeypatch):
+    from endostate.estimate import run as est
+
+    monkeypatch.setattr(est, "METHODS", ("paper",))
+    camp = io.read_campaign(_copy(tiny_campaign, tmp_path))
+    with pytest.warns(UserWarning, match="not available"):
+        f = feat.campaign_features(camp, model, method="ukf")
+    assert set(f["method"]) == {"paper"}
+
+
+# --- the model at feature level ----------------------------------------------
+
+def test_features_of_the_generator_reproduce_its_truth(model):
+    """With no filter error, the model's energies at the true parameters give the true E_s."""
+    truth_p = draw_removal_truth(np.random.default_rng(4), 2)
+    f, truth = simulate_features(5, truth_p, 20, 2, force_sd_n=0.0, theta_sd_deg=0.0,
+                                 band_rel_se=0.0)
+    data = model_data(f, ["b1", "b2"], 3, 1e-4)
+    e_tot, e_t, p_cell = energies(data, np.asarray(truth_p.chatter_lambda),
+                                  np.asarray(truth_p.transmission_alpha_w),
+                                  np.asarray(truth_p.transmission_beta_deg))
+    np.testing.assert_allclose(np.asarray(e_tot), truth["e_tot_j"], rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(p_cell), truth["p_cell"], rtol=1e-9)
+    # E_t differs only by the smoothed hinge: at most alpha_1 w ln2 per second
+    bound = truth_p.transmission_alpha_w[0] * 0.5 * np.log(2) * data.duration_s
+    assert np.all(np.abs(np.asarray(e_t) - truth["e_t_j"]) <= np.asarray(bound) + 1e-9)
+
+
+def test_prior_covers_design_ranges():
+    """Prior predictive (20,000 draws): each DESIGN 6 range holds at least half the
+    prior mass and each end lies inside the prior (at least 2 % beyond it), and
+    the prior predictive mass of a typical run spans the masses those ranges give."""
+    from numpyro.infer import Predictive
+
+    truth_p = draw_removal_truth(np.random.default_rng(0), 3)
+    f, _ = simulate_features(1, truth_p, 9, 3)
+    data = model_data(f, ["b1", "b2", "b3"], 3, 1e-4)
+    config = default_config(data, 3)
+    prior = Predictive(removal_model, num_samples=20000)(
+        jax.random.PRNGKey(0), data, config, Priors(), observe=False)
+    kb = np.exp(np.asarray(prior["log_kappa_batch"]))
+    ranges = {
+        "kappa_pop": (np.asarray(prior["kappa_pop_mg_per_j"]), 0.05, 0.5),
+        "kappa_batch": (kb.ravel(), 0.05, 0.5),
+        "batch_sd": (np.asarray(prior["batch_sd_log_kappa"]), 0.02, 0.2),
+        "lambda_2": (np.asarray(prior["chatter_lambda"])[:, 1], 0.5, 2.0),
+        "lambda_3": (np.asarray(prior["chatter_lambda"])[:, 2], 5.0, 30.0),
+        "alpha_1": (np.asarray(prior["transmission_alpha_w"])[:, 0], 0.005, 0.04),
+        "beta_1": (np.asarray(prior["transmission_beta_deg"])[:, 0], 85.0, 100.0),
+        "sigma_run": (np.asarray(prior["sigma_run"]), 0.05, 0.2),
+    }
+    for name, (x, lo, hi) in ranges.items():
+        inside = np.mean((x >= lo) & (x <= hi))
+        assert inside >= 0.5, (name, inside)
+        assert np.mean(x < lo) >= 0.02 and np.mean(x > hi) >= 0.02, name
+    # masses: kappa 0.05..0.5 times the run's true E_s must lie inside the
+    # prior predictive's 1..99 % range
+    obs = np.asarray(prior["mass_obs_mg"])  # (S, runs)
+    q_lo, q_hi = np.quantile(obs, [0.01, 0.99], axis=0)
+    med_es = np.median(np.asarray(prior["e_s_j"]), axis=0)
+    assert np.all(q_lo < 0.05 * med_es) and np.all(q_hi > 0.5 * med_es)
+
+
+# four campaigns of 40 runs in 4 batches of 10: calibrate on the first 9 runs of
+# batches 1-3 (27 runs, the paper's campaign size), predict the last run of
+# those batches and all of the unseen batch 4 (13 held-out runs a campaign)
+N_RUNS, N_BATCHES, N_CAL = 40, 4, 9
+CAL_DRAWS = dict(chains=2, draws=500, warmup=500)
+
+
+def _campaign(seed):
+    truth_p = draw_removal_truth(np.random.default_rng(seed), N_BATCHES)
+    f, truth = simulate_features(100 + seed, truth_p, N_RUNS, N_BATCHES)
+    in_batch = f.groupby("batch").cumcount()
+    cal = (f["batch"] != f"b{N_BATCHES}") & (in_batch < N_CAL)
+    return truth_p, f, truth, cal.to_numpy()
+
+
+def _fit(f, model, seed):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return fit_features(f, model, seed=seed, **CAL_DRAWS)
+
+
+@pytest.fixture(scope="module")
+def feature_fits(model):
+    out = []
+    for seed in range(4):
+        truth_p, f, truth, cal = _campaign(seed)
+        fcal = f.copy()
+        fcal.loc[~cal, "mass_obs_mg"] = np.nan
+        idata, config, batches = _fit(fcal, model, seed)
+        out.append((truth_p, f, truth, cal, idata, config, batches))
+    return out
+
+
+def _interval(x, level):
+    return np.quantile(x, [(1 - level) / 2, (1 + level) / 2], axis=0)
+
+
+def test_parameter_recovery(feature_fits):
+    """True batch kappas, lambda_3 and alpha_1 against their 90 % posterior intervals,
+    4 campaigns of 27 weighed runs in 3 batches, truths drawn from DESIGN 6's ranges.
+
+    A calibrated posterior misses each 90 % interval 10 % of the time, so fixed
+    seeds alone would only pick which misses happen. The check: at most 5 of
+    the 20 (campaign, quantity) pairs miss (2 expected; for independent checks
+    P(6 or more) = 0.011, and the three batch kappas of a campaign miss
+    together, which widens that), and the truths' mean posterior rank lies in
+    [0.3, 0.7] (0.5 expected, sd 0.065 for independent checks), so a bias in
+    kappa or along the kappa-alpha-lambda ridge fails it.
+    """
+    ranks = []
+    for truth_p, f, truth, cal, idata, config, batches in feature_fits:
+        post = idata.posterior
+        kb = np.exp(post["log_kappa_batch"].values.reshape(-1, len(batches)))
+        for j, b in enumerate(batches):
+            ranks.append(np.mean(kb[:, j] < truth_p.kappa_batch_mg_per_j[int(b[1:]) - 1]))
+        ranks.append(np.mean(post["chatter_lambda"].values[..., 2] < truth_p.chatter_lambda[2]))
+        ranks.append(np.mean(post["transmission_alpha_w"].values[..., 0]
+                             < truth_p.transmission_alpha_w[0]))
+    ranks = np.array(ranks)
+    misses = int(np.sum((ranks < 0.05) | (ranks > 0.95)))
+    assert len(ranks) == 20
+    assert misses <= 5, ranks.round(3)
+    assert 0.3 <= ranks.mean() <= 0.7, ranks.round(3)
+
+
+def test_heldout_predictive_coverage(feature_fits, model):
+    """Held-out runs (seen and unseen batches) inside the 50 % and 90 % predictive
+    intervals: 4 campaigns x 13 runs = 52. Tolerance: the two-sided 99.9 %
+    binomial interval for 56 independent runs (the runs of one campaign share
+    its posterior, which widens the real spread, so this is a loose check of
+    gross miscalibration, not a precise one)."""
+    hits50 = hits90 = n = 0
+    for truth_p, f, truth, cal, idata, config, batches in feature_fits:
+        post = idata.posterior
+        samples = {v: post[v].values.reshape((-1,) + post[v].shape[2:]) for v in
+                   ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
+                    "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg",
+                    "sigma_run")}
+        held = f.loc[~cal].reset_index(drop=True)
+        data = model_data(held, batches, 3, 1e-4)
+        draws = predict_draws(jax.random.PRNGKey(7), draw_from_samples(samples), data, config,
+                              new_batch_ids=np.zeros(len(held), int))
+        m = np.asarray(draws.mass_mg)
+        true = truth.loc[~cal, "mass_true_mg"].to_numpy()
+        lo50, hi50 = _interval(m, 0.5)
+        lo90, hi90 = _interval(m, 0.9)
+        hits50 += int(np.sum((true >= lo50) & (true <= hi50)))
+        hits90 += int(np.sum((true >= lo90) & (true <= hi90)))
+        n += len(true)
+    assert n == 52
+    for hits, p in ((hits50, 0.5), (hits90, 0.9)):
+        lo, hi = stats.binom.ppf([0.0005, 0.9995], n, p)
+        assert lo <= hits <= hi, (p, hits, n, lo, hi)
+
+
+# --- the commands end to end on a tiny simulated campaign --------------------
+
+@pytest.fixture(scope="module")
+def calibrated(tiny_campaign, tmp_path_factory):
+    out = tmp_path_factory.mktemp("post") / "posterior.nc"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = calibrate_campaign(tiny_campaign, out=out, chains=2, draws=200, warmup=200,
+                                    method="paper", progress=False)
+    return result, out
+
+
+def test_calibrate_writes_posterior_and_diagnostics(calibrated):
+    result, out = calibrated
+    assert out.is_file() and result.path == out
+    idata, attrs = read_posterior(out, load_model().fingerprint)
+    for group in ("posterior", "sample_stats", "prior", "observed_data", "constant_data"):
+        assert group in idata.groups(), group
+    assert json.loads(attrs["batch_names"]) == ["b1", "b2"]
+    assert attrs["method"] == "paper"
+    assert list(result.diagnostics.columns) == ["variable", "size", "r_hat_max",
+                                                "ess_bulk_min", "ess_tail_min"]
+    assert "kappa_pop_mg_per_j" in set(result.diagnostics["variable"])
+    assert len(result.features) == 5 and result.bfmi.shape == (2,)
+    # 2 chains of 200 draws cannot reach ESS 400: the warning must say so
+    assert any("ESS below 400" in w for w in result.warnings)
+    assert "divergences:" in result.format()
+
+
+def test_predict_every_run(calibrated, tiny_campaign, tmp_path):
+    _, post = calibrated
+    out = tmp_path / "pred.csv"
+    table = predict_campaign(tiny_campaign, post, out=out)
+    assert list(table.columns) == PREDICTION_COLUMNS
+    assert list(table["run_id"]) == [f"r0{i}" for i in range(1, 7)]
+    back = pd.read_csv(out)
+    assert list(back.columns) == PREDICTION_COLUMNS and len(back) == 6
+    for p in ("mass_", "expected_mass_"):
+        assert np.all(table[f"{p}q05_mg"] <= table[f"{p}q50_mg"])
+        assert np.all(table[f"{p}q50_mg"] <= table[f"{p}q95_mg"])
+        assert np.all(table[f"{p}sd_mg"] > 0)
+    # the predictive interval carries the run scatter: wider than the mean's
+    assert np.all(table["mass_sd_mg"] > table["expected_mass_sd_mg"])
+    # deterministic for the same posterior and seed
+    pd.testing.assert_frame_equal(table, predict_campaign(tiny_campaign, post,
+                                                          out=tmp_path / "again.csv"))
+
+
+def test_posterior_from_another_model_or_format(calibrated, tiny_campaign, tmp_path):
+    _, post = calibrated
+    other = tmp_path / "other.toml"
+    other.write_text(load_model().path.read_text().replace(
+        'mu_amplitude = { value = 1.2,', 'mu_amplitude = { value = 1.3,'))
+    with pytest.raises(EndostateInputError, match="another model file") as err:
+        predict_campaign(tiny_campaign, post, out=tmp_path / "p.csv", model_path=other)
+    assert "\n" not in str(err.value)
+    import arviz as az
+
+    idata = az.from_netcdf(str(post))
+    idata.posterior.attrs["posterior_format"] = "endostate-removal-posterior/0"
+    old = tmp_path / "old.nc"
+    idata.to_netcdf(str(old), engine="h5netcdf")
+    with pytest.raises(EndostateInputError, match="posterior format"):
+        predict_campaign(tiny_campaign, old, out=tmp_path / "p.csv")
+    with pytest.raises(EndostateInputError, match="not found"):
+        predict_campaign(tiny_campaign, tmp_path / "none.nc", out=tmp_path / "p.csv")
+    assert not (tmp_path / "p.csv").exists()
+
+
+def _edit_runs(root, fn):
+    runs = pd.read_csv(root / "runs.csv")
+    fn(runs)
+    runs.to_csv(root / "runs.csv", index=False)
+
+
+def test_bad_inputs_are_one_clear_line(tiny_campaign, tmp_path):
+    # no weighed run
+    root = _copy(tiny_campaign, tmp_path, "none")
+    _edit_runs(root, lambda r: r.__setitem__("mass_before_g", np.nan) or
+               r.__setitem__("mass_after_g", np.nan))
+    with pytest.raises(EndostateInputError, match="no weighed run") as err:
+        calibrate_campaign(root, progress=False, method="paper")
+    assert "\n" not in str(err.value)
+    # a missing log
+    root = _copy(tiny_campaign, tmp_path, "missing")
+    (root / "logs" / "r03.parquet").unlink()
+    with pytest.raises(EndostateInputError, match="r03.*not found"):
+        calibrate_campaign(root, progress=False, method="paper")
+    # mass_after above mass_before
+    root = _copy(tiny_campaign, tmp_path, "heavier")
+
+    def heavier(r):
+        r.loc[1, "mass_after_g"] = r.loc[1, "mass_before_g"] + 0.001
+    _edit_runs(root, heavier)
+    with pytest.raises(EndostateInputError, match="mass_after_g .* above"):
+        calibrate_campaign(root, progress=False, method="paper")
+    assert not (root / "posterior.nc").exists()
