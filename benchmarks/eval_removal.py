@@ -49,8 +49,7 @@ from scipy import optimize
 import endostate  # noqa: F401  (float64)
 from endostate.calibrate.features import campaign_features, theta_columns
 from endostate.calibrate.fit import diagnostics_table, fit_features
-from endostate.calibrate.model import (ModelConfig, draw_from_samples, model_data,
-                                       predict_draws)
+from endostate.calibrate.model import draw_from_samples, model_data, predict_draws
 from endostate.io import read_campaign, read_table
 from endostate.params import load_model
 from endostate.physics import removal as rm
@@ -61,10 +60,11 @@ SAMPLE_VARS = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
                "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
 
 
-def campaign(workdir: Path, seed: int, runs: int, batches: int) -> Path:
+def campaign(workdir: Path, seed: int, runs: int, batches: int, model) -> Path:
     root = workdir / f"campaign_{seed}"
     if not (root / "truth" / "runs_truth.csv").is_file():
-        simulate_campaign(root, n_runs=runs, n_batches=batches, seed=seed, progress=False)
+        simulate_campaign(root, n_runs=runs, n_batches=batches, seed=seed, model_path=model,
+                          progress=False)
     return root
 
 
@@ -106,8 +106,10 @@ def fit_and_predict(feats: pd.DataFrame, cal_mask: np.ndarray, model, args, seed
     t = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        idata, config, batches = fit_features(fcal, model, chains=args.chains, draws=args.draws,
-                                              warmup=args.warmup, seed=seed)
+        idata, config, batches = fit_features(
+            fcal, model, chains=args.chains, draws=args.draws, warmup=args.warmup, seed=seed,
+            centred_batches=None if args.batches_param == "default"
+            else args.batches_param == "centred")
         diag = diagnostics_table(idata)
     seconds = time.perf_counter() - t
     post = idata.posterior
@@ -145,6 +147,7 @@ def evaluate(held: pd.DataFrame, draws: np.ndarray, truth: pd.DataFrame, rem: di
         "batch": held["batch"].to_numpy(), "mass_true_mg": m_true,
         "median_mg": np.median(draws, axis=0),
         "in50": (m_true >= lo50) & (m_true <= hi50), "in90": (m_true >= lo90) & (m_true <= hi90),
+        "pit": np.mean(draws < m_true, axis=0),
         "paper_fit_mg": paper_style_fit(cal, held), "paper_table3_mg": held["paper_mass_mg"],
         "oracle_features_mg": oracle_feat, "oracle_true_energy_mg": oracle_true})
 
@@ -178,6 +181,8 @@ def summarise(rows: pd.DataFrame, fits: pd.DataFrame) -> str:
         out.append(f"coverage of the 50 % predictive interval: {c50:.3f} ({int(r['in50'].sum())}/{n})")
         out.append(f"coverage of the 90 % predictive interval: {c90:.3f} ({int(r['in90'].sum())}/{n})"
                    f"  [required 0.80-0.97: {'PASS' if 0.80 <= c90 <= 0.97 else 'FAIL'}]")
+        hist = np.histogram(r["pit"], bins=10, range=(0, 1))[0]
+        out.append(f"  PIT of the true mass in the predictive, 10 bins: {' '.join(map(str, hist))}")
         per = r.groupby("seed")["in90"].mean()
         out.append(f"  90 % coverage per campaign: min {per.min():.2f}, max {per.max():.2f}")
         out.append(f"fits: max R-hat {f['r_hat_max'].max():.4f}, min bulk ESS "
@@ -192,13 +197,14 @@ def timing(campaign_dir: str, args) -> None:
     from endostate.calibrate.fit import calibrate_campaign
 
     camp = read_campaign(campaign_dir)
-    model = load_model()
+    model = load_model(args.model)
     t = time.perf_counter()
     campaign_features(camp, model, method=args.method)
     print(f"features (cached after the first call): {time.perf_counter() - t:.1f} s")
     for rep in range(args.timing_reps):
         t = time.perf_counter()
-        res = calibrate_campaign(camp, out=Path(tempfile.mkdtemp()) / "posterior.nc",
+        res = calibrate_campaign(camp, model_path=args.model,
+                                 out=Path(tempfile.mkdtemp()) / "posterior.nc",
                                  chains=args.chains, draws=args.draws, warmup=args.warmup,
                                  seed=args.seed0 + rep, method=args.method, progress=False)
         wall = time.perf_counter() - t
@@ -222,7 +228,11 @@ def main(argv=None) -> int:
     ap.add_argument("--draws", type=int, default=1000)
     ap.add_argument("--warmup", type=int, default=1000)
     ap.add_argument("--workdir", default=None)
+    ap.add_argument("--model", default=None, help="model file (default: the shipped one)")
     ap.add_argument("--no-lobo", action="store_true")
+    ap.add_argument("--batches-param", default="default",
+                    choices=("default", "centred", "noncentred"),
+                    help="batch offsets' parameterisation (default: the model's)")
     ap.add_argument("--timing", metavar="CAMPAIGN", default=None)
     ap.add_argument("--timing-reps", type=int, default=2)
     ap.add_argument("--out", default=None, help="CSV of every held-out prediction")
@@ -231,7 +241,7 @@ def main(argv=None) -> int:
     if args.timing:
         timing(args.timing, args)
         return 0
-    model = load_model()
+    model = load_model(args.model)
     workdir = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="eval_removal_"))
     workdir.mkdir(parents=True, exist_ok=True)
     rows, fits = [], []
@@ -239,7 +249,7 @@ def main(argv=None) -> int:
     for k in range(args.campaigns):
         seed = args.seed0 + k
         t = time.perf_counter()
-        root = campaign(workdir, seed, args.runs, args.batches)
+        root = campaign(workdir, seed, args.runs, args.batches, model)
         feats = campaign_features(read_campaign(root), model, method=args.method)
         truth = read_table(root / "truth" / "runs_truth.csv")
         rem = json.loads((root / "truth" / "removal_params.json").read_text())

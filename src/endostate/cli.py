@@ -96,6 +96,8 @@ def _one_line(summary) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from endostate.estimate.run import METHODS
+
     p = argparse.ArgumentParser(
         prog="endostate",
         description="State estimation and calibrated removal for endoscopic grinding.")
@@ -119,8 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--model", type=Path, default=None, help=model_help)
     f.add_argument("--out", type=Path, default=None,
                    help="output table, .csv or .parquet (default: LOG_filtered.csv)")
-    f.add_argument("--method", default="ukf", choices=("ukf", "paper"),
-                   help="estimator: ukf (default) or paper (the baseline, no uncertainty)")
+    f.add_argument("--method", default=METHODS[0], choices=METHODS,
+                   help=f"estimator (default {METHODS[0]}); paper is the baseline, "
+                        "with no uncertainty")
     f.add_argument("--smooth", action="store_true", help="smoothed estimates (ukf)")
     f.add_argument("--netcdf", type=Path, default=None,
                    help="also write full state covariances to this NetCDF file")
@@ -138,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--draws", type=int, default=1000)
     c.add_argument("--warmup", type=int, default=1000)
     c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--method", default="ukf", choices=("ukf", "paper"),
+    c.add_argument("--method", default=METHODS[0], choices=METHODS,
                    help="estimator behind the run features")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=_cmd_calibrate)
@@ -158,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--posterior", type=Path, default=None)
     g.add_argument("--out", type=Path, default=None, help="report folder (default: reports/NAME)")
     g.add_argument("--model", type=Path, default=None, help=model_help)
-    g.add_argument("--method", default="ukf", choices=("ukf", "paper"))
+    g.add_argument("--method", default=METHODS[0], choices=METHODS)
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.set_defaults(func=_cmd_report)
 

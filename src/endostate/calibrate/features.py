@@ -84,8 +84,8 @@ def feature_columns(n_harmonics: int, n_points: int = N_THETA_POINTS) -> list[st
                                  "e_tot_dtheta_j_per_deg", "theta_sd_deg", "e_tot_sd_j",
                                  "theta_mean_deg", "force_mean_n"]
             + theta_columns(n_points) + bands + ses
-            + ["fundamental_hz", "spindle_rpm_used", "n_segments", "resampled", "paper_e_t_j", "paper_p_cell",
-               "paper_mass_mg"])
+            + ["fundamental_hz", "spindle_rpm_used", "n_segments", "resampled", "paper_e_t_j",
+               "paper_p_cell", "paper_mass_mg"])
 
 
 def file_sha256(path: str | Path) -> str:
@@ -282,11 +282,18 @@ def campaign_features(campaign: Campaign, model: Model, method: str = "ukf",
         rows.append(rec)
     df = pd.DataFrame(rows, columns=cols)
     if cache and changed:
-        keep = [] if cached is None or not set(cols) <= set(cached.columns) else [
-            r for k, r in index.items() if k not in {tuple(x[c] for c in KEY_COLUMNS)
-                                                       for x in rows}]
-        store = pd.concat([df, pd.DataFrame(keep, columns=cols)], ignore_index=True)
-        store = store.drop_duplicates(subset=list(KEY_COLUMNS), keep="first")
-        write_table(store, path)
+        # keep the other methods' rows of this campaign's runs (switching
+        # methods back and forth recomputes nothing); drop stale ones
+        current = {tuple(x[c] for c in KEY_COLUMNS) for x in rows}
+        run_ids = set(str(r) for r in runs["run_id"])
+        keep = [r for k, r in index.items() if k not in current and r["method"] != used
+                and str(r["run_id"]) in run_ids
+                and r["model_fingerprint"] == model.fingerprint]
+        store = pd.DataFrame(rows + keep, columns=cols)
+        try:
+            write_table(store, path)
+        except OSError as exc:  # a read-only campaign: features still returned
+            warnings.warn(f"{path}: cannot write the features cache ({exc.strerror})",
+                          stacklevel=2)
     df["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"]) * 1000.0).to_numpy()
     return df

@@ -17,7 +17,6 @@ model switches and the batch names (JSON).
 from __future__ import annotations
 
 import json
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -40,11 +39,15 @@ POSTERIOR_FORMAT = "endostate-removal-posterior/1"
 RHAT_MAX = 1.01
 ESS_MIN = 400.0
 BFMI_MIN = 0.3
-#: NUTS chains on CPU: "vectorized" measured ~3.5x faster than "sequential" for
-#: 4 chains on 2 cores (27 runs; see .notes/BENCH_removal.md).
-CHAIN_METHOD = "vectorized"
+#: NUTS chains on CPU: "sequential" (lax.map over chains) measured faster than
+#: "vectorized" (vmap: the chains wait for the deepest tree) for 4 chains on
+#: 2 cores, 27 runs: 7.0 s against 9.4 s a fit once compiled (.notes/BENCH_removal.md).
+CHAIN_METHOD = "sequential"
+#: NUTS target acceptance (dual averaging of the step size).
+TARGET_ACCEPT = 0.95
 
-DIMS = {"batch_z": ["batch"], "log_kappa_batch": ["batch"], "lambda_z": ["harmonic_above_1"],
+DIMS = {"batch_z": ["batch"], "batch_offset_c": ["batch_contrast"],
+        "log_kappa_batch": ["batch"], "lambda_z": ["harmonic_above_1"],
         "chatter_lambda": ["harmonic"], "transmission_alpha_w": ["term"],
         "transmission_beta_deg": ["term"], "energy_force_z": ["run"],
         "energy_theta_z": ["run"], "band_z": ["run", "harmonic"], "e_s_j": ["run"],
@@ -186,7 +189,8 @@ class Sampler:
     built once per (config, priors, chains, draws, warmup, chain method, mass
     matrix) and reused for every data set of the same shapes, so benchmarks,
     tests and coverage runs that fit many campaigns pay the tracing once.
-    NUTS settings: target acceptance 0.9, maximum tree depth 10, step size and
+    NUTS settings: target acceptance 0.95 (0.9 left about one divergence per
+    4000 draws at small sigma_run), maximum tree depth 10, step size and
     mass matrix adapted over the warmup (numpyro's windowed schedule); a dense
     mass matrix over the global coordinates (kappa, tau, lambda, alpha, beta,
     sigma trade off against each other, e.g. alpha_1 against beta_1 through
@@ -213,11 +217,13 @@ class Sampler:
         dense = []
         if dense_globals:
             names = ("log_kappa_mean_z", "log_kappa_pop_z", "batch_sd_log_kappa", "lambda_z",
-                     "alpha1_z", "beta1_z", "sigma_run_z", "batch_z", "alpha2_z", "beta2_z")
+                     "alpha1_z", "beta1_z", "sigma_run_z", "batch_z", "batch_offset_c",
+                     "alpha2_z", "beta2_z")
             dense = [tuple(n for n in names if n in info.z)]
 
         def init_one(key, z, data):
-            return init_fn(z, num_warmup=warmup, dense_mass=dense, target_accept_prob=0.9,
+            return init_fn(z, num_warmup=warmup, dense_mass=dense,
+                           target_accept_prob=TARGET_ACCEPT,
                            max_tree_depth=10, model_args=(data,), rng_key=key)
 
         def advance(state, data, n, collect):
@@ -322,7 +328,7 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
                  warmup: int = 1000, seed: int = 0, priors: Priors = Priors(),
                  use_alpha2: bool = False, progress: bool = False,
                  attrs: dict | None = None, chain_method: str = CHAIN_METHOD,
-                 dense_globals: bool = True):
+                 dense_globals: bool = True, centred_batches: bool | None = None):
     """NUTS on a features table's weighed rows; returns (InferenceData, config, batch names).
 
     features: rows with mass_obs_mg (NaN rows are ignored), as from
@@ -334,11 +340,13 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
     batch_names = list(dict.fromkeys(str(b) for b in feats["batch"]))
     h = model.removal.n_harmonics
     data = model_data(feats, batch_names, h, float(model.removal.scale_resolution_g))
-    config = default_config(data, len(batch_names), use_alpha2=use_alpha2)
+    config = default_config(data, len(batch_names), use_alpha2=use_alpha2,
+                            centred_batches=centred_batches)
     sampler = _sampler(data, config, priors, chains, draws, warmup, chain_method, dense_globals)
     samples, stats, prior = sampler.run(jax.random.PRNGKey(seed), data, progress=progress)
     run_ids = list(feats["run_id"].astype(str))
     coords = {"run": run_ids, "batch": batch_names,
+              "batch_contrast": list(range(1, len(batch_names))),
               "harmonic": list(range(1, h + 1)), "harmonic_above_1": list(range(2, h + 1)),
               "term": [1, 2]}
     observed = ["mass_obs_mg"]
@@ -387,13 +395,19 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
 
     campaign: a folder or :class:`~endostate.io.Campaign`; out: the NetCDF
     (default CAMPAIGN/posterior.nc); method: filter for the run features ("ukf",
-    smoothed; falls back to "paper" with a warning if unavailable). With
-    progress, shows progress bars and prints the diagnostics table; warnings
-    (R-hat > 1.01, ESS < 400, divergences) always go to stderr.
+    smoothed; falls back to "paper" with a warning if unavailable). progress:
+    progress bars for the features and the sampler. Prints nothing else: the
+    diagnostics table is ``result.format()`` (``endostate calibrate`` prints it)
+    and ``result.warnings`` holds a line for each of R-hat > 1.01, ESS < 400,
+    divergences, low E-BFMI and a missing filter method.
     Raises EndostateInputError for a campaign without weighed runs (and for
     every bad input :func:`~endostate.io.read_campaign` finds).
     """
     t0 = time.perf_counter()
+    for name, value, low in (("--chains", chains, 1), ("--draws", draws, 1),
+                             ("--warmup", warmup, 0)):
+        if isinstance(value, bool) or int(value) != value or value < low:
+            raise EndostateInputError(name, f"expected a whole number >= {low}, got {value!r}")
     camp = _coerce_campaign(campaign)
     if camp.weighed.empty:
         raise EndostateInputError(camp.root / "runs.csv",
@@ -424,10 +438,4 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
         warnings=notes, features=features.loc[features["mass_obs_mg"].notna()],
         seconds={"features": t1 - t0, "sampling": t2 - t1,
                  "total": time.perf_counter() - t0})
-    if progress:
-        print(result.format(with_warnings=False))
-        print(f"posterior: {path} ({len(result.features)} weighed runs, "
-              f"{chains} chains x {draws} draws, {result.seconds['sampling']:.1f} s sampling)")
-    for w in notes:
-        print(f"WARNING: {w}", file=sys.stderr)
     return result

@@ -2,9 +2,11 @@
 
 Generative story for run i of batch b (features from :mod:`.features`):
 
-    log kappa_b = log kappa_pop + tau z_b,             z_b ~ N(0, 1)    (non-centred;
-                  sampled as batch mean, zero-sum offsets and kappa_pop | mean,
-                  an exact change of coordinates, see removal_model)
+    log kappa_b = log kappa_pop + tau z_b,             z_b ~ N(0, 1)
+                  (sampled as the batch mean, the zero-sum offsets and
+                  kappa_pop given the mean: an exact change of coordinates,
+                  see removal_model; offsets non-centred, or centred where
+                  every batch has >= 3 weighed runs)
     E_tot,i = e_tot_i + zF_i sF_i + zT_i sT_i dE_i                  (filter uncertainty)
     theta_ik = theta_obs_ik + zT_i sT_i,  k < K                     (same angle offset)
     E_t,i = (T_i / K) sum_k sum_j alpha_j ((theta_ik - beta_j)+)^j
@@ -26,14 +28,17 @@ r / sqrt(6) = 0.041 mg. The exact (triangular) likelihood has hard edges that
 make NUTS diverge; the normal with the same sd is smooth and, since the run
 scatter (5-20 % of masses of milligrams) is 10-100 times wider, the shape of
 the reading error does not matter. M_i is integrated out where the weighed
-mass is large against the reading (obs >= 20 s_read = 0.82 mg): then
+mass is large against the reading (obs >= 5 s_read = 0.2 mg): then
 obs ~ LogNormal(log(kappa_b E_s + m0), sqrt(sigma_run^2 + (s_read/obs)^2)),
-the delta-method marginal, exact to O((s_read/obs)^2) < 0.25 %; this removes
+the delta-method marginal (its neglected terms are of relative order
+(s_read/obs)^2: 0.2 % at 1 mg, 4 % at the 0.2 mg threshold); this removes
 one stiff latent a run (the weighing pins M_i to a fraction of a per cent,
 which made NUTS take small steps and diverge where sigma_run moved): u_i is
-then left to its prior. Smaller masses use u_i (non-centred: there the
-weighing informs M_i weakly against the scatter) with the normal reading
-likelihood, valid down to zero. Which runs are which is a mask computed from
+then left to its prior. Smaller masses (0 or 0.1 mg read) use u_i
+(non-centred: there the weighing informs M_i weakly against the scatter)
+with the normal reading likelihood, valid down to zero. A threshold of 20 s_read
+put masses of 0.2-0.8 mg, which the weighing pins to 5-20 %, on the
+non-centred latent and made NUTS stick (benchmarks). Which runs are which is a mask computed from
 the data inside the model, so the compiled sampler does not depend on it.
 
 Priors (all sampled through standard normals, ``*_z`` sites, so every sampled
@@ -43,9 +48,12 @@ checks the prior predictive covers them:
 
 - log kappa_pop ~ N(log 0.16, 1.0): the range 0.05-0.5 mg/J is centre +-1.15 sd;
   wide because the paper's own kappa has unclear units (DESIGN 5).
-- tau (batch sd of log kappa) ~ HalfNormal(0.15): P(tau < 0.02) = 0.11,
-  P(tau > 0.2) = 0.18; a few batches barely inform tau, so its prior is what
-  the predictive interval of an unseen batch carries: it must not exclude 0.2.
+- tau (batch sd of log kappa) ~ LogNormal(log 0.075, 0.75): P(tau < 0.02) =
+  0.04, P(tau > 0.2) = 0.10, mean 0.10; a few batches barely inform tau, so
+  its prior is what the predictive interval of an unseen batch carries: it
+  must not exclude 0.2. Log-normal rather than half-normal: with batches
+  weighed to a few per cent, a prior with mass at tau = 0 opens a funnel
+  (offsets z_b = delta_b / tau) where NUTS diverged.
 - lambda_2 ~ LogNormal(log 1.1, 0.5): 0.5-2 is -1.6..+1.2 sd (the paper's 0.9 inside).
 - lambda_h, h >= 3 ~ LogNormal(log 15, 0.6): 5-30 is -1.8..+1.2 sd (paper 20).
 - alpha_1 ~ LogNormal(log 0.018, 0.7) W/deg: 0.005-0.04 is -1.8..+1.1 sd.
@@ -80,11 +88,13 @@ from endostate.physics import removal as rm
 
 #: Width of the smoothed hinge in E_t (deg), see :func:`energies`.
 HINGE_WIDTH_DEG = 0.5
+#: Batches with at least this many weighed runs each get centred offsets.
+CENTRED_MIN_RUNS = 3
 #: Band-power errors below this sd of log(1 - P_cell) in every run are left out.
 BAND_LOG_SD_MIN = 0.005
-#: A weighed mass below this many reading sds (0.82 mg at 0.1 mg readings)
+#: A weighed mass below this many reading sds (0.2 mg at 0.1 mg readings)
 #: gets an explicit latent true mass; above it the true mass is marginalised.
-SMALL_MASS_READINGS = 20.0
+SMALL_MASS_READINGS = 5.0
 #: Floor added to the expected mass (mg) so log M stays finite when E_s = 0.
 MASS_FLOOR_MG = 1e-6
 
@@ -94,7 +104,8 @@ class Priors(NamedTuple):
 
     log_kappa_loc: float = math.log(0.16)
     log_kappa_scale: float = 1.0
-    batch_sd_scale: float = 0.15
+    batch_sd_median: float = 0.075
+    batch_sd_log_sd: float = 0.75
     lambda2_median: float = 1.1
     lambda2_log_sd: float = 0.5
     lambda_high_median: float = 15.0
@@ -145,6 +156,14 @@ class ModelConfig(NamedTuple):
     use_alpha2: bool = False
     energy_uncertainty: bool = True
     band_uncertainty: bool = True
+    centred_batches: bool = False
+
+
+def zero_sum_basis(n: int) -> np.ndarray:
+    """(n, n-1) orthonormal columns spanning the vectors that sum to zero."""
+    a = np.eye(n)[:, : n - 1] - 1.0 / n
+    q, _ = np.linalg.qr(a)
+    return q
 
 
 def reading_sd_mg(scale_resolution_g: float) -> float:
@@ -186,19 +205,26 @@ def band_log_sd(data: ModelData, priors: Priors = Priors()) -> np.ndarray:
 
 
 def default_config(data: ModelData, n_batches: int, use_alpha2: bool = False,
-                   priors: Priors = Priors()) -> ModelConfig:
+                   priors: Priors = Priors(), centred_batches: bool | None = None) -> ModelConfig:
     """The static switches for a data set.
 
     The energy errors are latent when the features carry filter uncertainty;
     the band-power errors when they move log(1 - P_cell) by more than
     BAND_LOG_SD_MIN in some run (below that, at sigma_run >= 0.05, they add
-    under 1 % to a run's variance).
+    under 1 % to a run's variance). The batch offsets are centred (see
+    :func:`removal_model`) when every batch has at least CENTRED_MIN_RUNS
+    weighed runs, non-centred otherwise; ``centred_batches`` forces either.
     """
     energy = bool(np.any(np.asarray(data.e_tot_force_sd_j) > 0)
                   or np.any(np.asarray(data.theta_sd_deg) > 0))
     band = bool(np.max(band_log_sd(data, priors), initial=0.0) > BAND_LOG_SD_MIN)
+    if centred_batches is None:
+        idx = np.asarray(data.batch_index)
+        counts = np.bincount(idx[idx >= 0], minlength=n_batches)
+        centred_batches = bool(n_batches > 1 and counts.min() >= CENTRED_MIN_RUNS)
     return ModelConfig(n_batches=n_batches, n_harmonics=int(data.band_powers_n2.shape[1]),
-                       use_alpha2=use_alpha2, energy_uncertainty=energy, band_uncertainty=band)
+                       use_alpha2=use_alpha2, energy_uncertainty=energy, band_uncertainty=band,
+                       centred_batches=bool(centred_batches))
 
 
 # --- physical parameters from the standard-normal coordinates ---------------
@@ -263,14 +289,27 @@ def removal_model(data: ModelData, config: ModelConfig, priors: Priors = Priors(
     # log kappa_pop ~ N(loc, s), log kappa_b = log kappa_pop + tau z_b, z_b ~ N(0, 1),
     # sampled exactly but in coordinates that the data do not bend: the batch
     # mean m = log kappa_pop + tau mean(z) (what the weighings pin down), the
-    # zero-sum offsets z_b - mean(z), and log kappa_pop given m.
+    # zero-sum offsets tau (z_b - mean(z)), and log kappa_pop given m. The
+    # offsets are non-centred (tau times standard normals) or, when every batch
+    # is weighed enough to pin its kappa (config.centred_batches), centred
+    # contrasts c ~ N(0, tau) in an orthonormal zero-sum basis: with 9 runs a
+    # batch the non-centred offsets (z = delta / tau) bend along tau, and NUTS
+    # diverged in 18 of 30 two-batch fits against 8 centred (benchmarks).
     b = config.n_batches
     s2, t2 = p.log_kappa_scale ** 2, None
-    tau = numpyro.sample("batch_sd_log_kappa", dist.HalfNormal(p.batch_sd_scale))
+    tau = numpyro.sample("batch_sd_log_kappa",
+                         dist.LogNormal(math.log(p.batch_sd_median), p.batch_sd_log_sd))
     t2 = tau ** 2 / b
     m = p.log_kappa_loc + jnp.sqrt(s2 + t2) * numpyro.sample(
         "log_kappa_mean_z", dist.Normal(0.0, 1.0))
-    if b > 1:
+    if b > 1 and config.centred_batches:
+        # the zero-sum offsets in an orthonormal basis of the zero-sum subspace,
+        # centred: c ~ N(0, tau^2 I_(B-1)), offsets = Q c
+        q = jnp.asarray(zero_sum_basis(b))
+        with numpyro.plate("batch_contrast", b - 1):
+            c = numpyro.sample("batch_offset_c", dist.Normal(0.0, tau))
+        offsets = q @ c
+    elif b > 1:
         with numpyro.plate("batch", b):
             z_b = numpyro.sample("batch_z", dist.Normal(0.0, 1.0))
         offsets = tau * (z_b - jnp.mean(z_b))
@@ -378,8 +417,9 @@ def predict_draws(rng_key: Array, draw: RemovalDraw, data: ModelData,
     z_p = (jax.random.normal(kp, (s, r, h)) if config.band_uncertainty
            else jnp.zeros((s, r, h)))
     e_tot, e_t, p_cell = jax.vmap(lambda lam, a, b, zf, zt, zp: energies(
-        data, lam, a, b, zf, zt, zp, use_alpha2=config.use_alpha2))(draw.chatter_lambda, draw.transmission_alpha_w,
-                                      draw.transmission_beta_deg, z_f, z_t, z_p)
+        data, lam, a, b, zf, zt, zp, use_alpha2=config.use_alpha2))(
+            draw.chatter_lambda, draw.transmission_alpha_w, draw.transmission_beta_deg,
+            z_f, z_t, z_p)
     e_s = rm.useful_energy_j(e_tot, e_t, p_cell)  # (S, R)
     seen = data.batch_index >= 0
     if new_batch_ids is None:

@@ -17,7 +17,7 @@ from endostate.errors import EndostateInputError
 from endostate.io import SensorLog, read_log, write_table
 from endostate.params import Model, load_model
 
-METHODS = ("paper",)
+METHODS = ("paper",)  # "ukf" joins when estimate/endoscope.py is finished (issue 3)
 
 
 class FilterResult(NamedTuple):
@@ -60,17 +60,36 @@ def _paper_table(log: SensorLog, model: Model) -> pd.DataFrame:
     return estimate_table(log.t_s, means, {}, q.shape[1])
 
 
-def filter_log(log: SensorLog, model: Model, method: str = "paper",
-               smooth: bool = False) -> FilterResult:
+def _ukf_result(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
+                full_cov: bool):
+    from endostate.estimate.endoscope import filter_arrays
+
+    est = filter_arrays(log, model, smooth=smooth, spindle_rpm=spindle_rpm, full_cov=full_cov)
+    means, sds = est.columns(smoothed=smooth)
+    table = estimate_table(log.t_s, means, sds, est.n_links)
+    summary = {"method": "ukf", "smoothed": smooth, "samples": log.n_samples,
+               "fixes_used": est.fixes_used, "fixes_rejected": est.fixes_rejected,
+               "loglik": float(est.log_likelihood)}
+    summary.update({f"flag_{k}": v for k, v in est.health_counts().items()})
+    return table, summary, est
+
+
+def filter_log(log: SensorLog, model: Model, method: str = "ukf",
+               smooth: bool = False, spindle_rpm: float | None = None) -> FilterResult:
     """Estimate pose, force and slack for every sample of a log.
 
-    method: "paper" (the baseline; its _sd columns are NaN).
+    method: "ukf" (the unscented Kalman filter of estimate/endoscope.py, with
+    sds; ``smooth=True`` for the unscented RTS smoother) or "paper" (the
+    baseline; its _sd columns are NaN). spindle_rpm: for the load cell's
+    chatter filter (default: the model's).
     """
     if method not in METHODS:
         raise EndostateInputError("--method", f"unknown method '{method}' "
                                               f"(expected one of {', '.join(METHODS)})")
     start = time.perf_counter()
-    if method == "paper":
+    if method == "ukf":
+        table, summary, _ = _ukf_result(log, model, smooth, spindle_rpm, full_cov=False)
+    else:
         if smooth:
             raise EndostateInputError("--smooth", "the paper's method has no smoother "
                                                   "(use --method ukf)")
@@ -81,16 +100,53 @@ def filter_log(log: SensorLog, model: Model, method: str = "paper",
     return FilterResult(table=table, summary=summary)
 
 
+def write_covariances(est, path: str | Path, smoothed: bool = False) -> Path:
+    """Write the full per-sample state and output covariances as NetCDF, atomically."""
+    import xarray as xr
+
+    from endostate.estimate.endoscope import output_names, state_names
+    from endostate.io import atomic_path
+
+    m = est.smoothed if smoothed else est.filtered
+    outs, states = list(output_names(est.n_links)), list(state_names(est.n_links))
+    ds = xr.Dataset(
+        {"output_mean": (("t", "output"), np.asarray(m.mean)),
+         "output_cov": (("t", "output", "output2"), np.asarray(m.cov)),
+         "state_mean": (("t", "state"), np.asarray(m.state_mean)),
+         "state_cov": (("t", "state", "state2"), np.asarray(m.state_cov))},
+        coords={"t_s": ("t", np.asarray(est.t_s)), "output": outs, "output2": outs,
+                "state": states, "state2": states},
+        attrs={"smoothed": int(smoothed), "log_likelihood": float(est.log_likelihood)})
+    with atomic_path(path) as tmp:
+        ds.to_netcdf(tmp, engine="h5netcdf")
+    return Path(path)
+
+
 def filter_file(log_path: str | Path, model_path: str | Path | None = None,
-                out_path: str | Path | None = None, method: str = "paper",
-                smooth: bool = False) -> FilterResult:
-    """Read a log, filter it, write the table (default: LOG_filtered.csv beside it)."""
+                out_path: str | Path | None = None, method: str = "ukf",
+                smooth: bool = False, netcdf_path: str | Path | None = None,
+                spindle_rpm: float | None = None) -> FilterResult:
+    """Read a log, filter it, write the table (default: LOG_filtered.csv beside it).
+
+    netcdf_path: also write the full covariances (ukf only).
+    """
+    start = time.perf_counter()
     log_path = Path(log_path)
     model = load_model(model_path)
     log = read_log(log_path)
-    result = filter_log(log, model, method=method, smooth=smooth)
+    if netcdf_path is not None and method != "ukf":
+        raise EndostateInputError("--netcdf", "full covariances need --method ukf")
+    if method == "ukf" and netcdf_path is not None:
+        table, summary, est = _ukf_result(log, model, smooth, spindle_rpm, full_cov=True)
+        result = FilterResult(table=table, summary=summary)
+    else:
+        result = filter_log(log, model, method=method, smooth=smooth, spindle_rpm=spindle_rpm)
     out = Path(out_path) if out_path is not None else log_path.with_name(
         f"{log_path.stem}_filtered.csv")
     write_table(result.table, out)
+    if netcdf_path is not None:
+        write_covariances(est, netcdf_path, smoothed=smooth)
+        result.summary["netcdf"] = str(netcdf_path)
+    result.summary["seconds"] = time.perf_counter() - start
     result.summary["out"] = str(out)
     return result

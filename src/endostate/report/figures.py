@@ -1,0 +1,347 @@
+"""The report's figures (matplotlib, Agg backend), each returned as compressed PNG bytes.
+
+Every function takes plain arrays / DataFrames and returns ``bytes`` (a PNG,
+quantised to a 256-colour palette and optimised, at ``DPI``), so the pages stay
+a few MB at most. Nothing here reads files or knows about campaigns.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Mapping, NamedTuple, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.ticker  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from endostate.report.parameters import analysis_scale, is_positive, label  # noqa: E402
+
+DPI = 85
+#: Most points drawn per time series (longer series are thinned evenly).
+MAX_POINTS = 1200
+BATCH_COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+_STYLE = {"font.size": 8, "axes.titlesize": 8, "axes.labelsize": 8, "legend.fontsize": 7,
+          "xtick.labelsize": 7, "ytick.labelsize": 7, "axes.grid": True, "grid.alpha": 0.3}
+
+
+def png_bytes(fig, dpi: int = DPI) -> bytes:
+    """Render a figure to a palette PNG (256 colours, optimised) and close it."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
+    plt.close(fig)
+    buf.seek(0)
+    img = Image.open(buf).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
+    out = io.BytesIO()
+    img.save(out, format="PNG", optimize=True)
+    return out.getvalue()
+
+
+def _thin(n: int, max_points: int = MAX_POINTS) -> np.ndarray:
+    return np.arange(0, n, max(1, int(np.ceil(n / max_points))))
+
+
+def _band(ax, t, mean, sd, color, label_=None, k: float = 2.0):
+    ax.plot(t, mean, color=color, lw=0.9, label=label_)
+    if sd is not None and np.any(np.isfinite(sd)):
+        ax.fill_between(t, mean - k * sd, mean + k * sd, color=color, alpha=0.25, lw=0)
+
+
+class RunTrace(NamedTuple):
+    """One quantity of one run over time: mean, sd (NaN where the method has none),
+    the grinding window (s) and, for a synthetic campaign, the truth (or None)."""
+
+    run_id: str
+    batch: str
+    t_s: np.ndarray
+    mean: np.ndarray
+    sd: np.ndarray
+    window: tuple
+    truth: np.ndarray | None = None
+
+
+def run_grid_figure(traces: Sequence[RunTrace], ylabel: str, ncols: int = 6) -> bytes:
+    """Small multiples: one panel a run, the mean with its 2-sd band, the window shaded."""
+    n = len(traces)
+    ncols = min(ncols, n)
+    nrows = int(np.ceil(n / ncols))
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(nrows, ncols, figsize=(1.9 * ncols, 1.35 * nrows),
+                                 sharex=True, squeeze=False)
+        for ax, tr in zip(axes.flat, traces):
+            i = _thin(len(tr.t_s))
+            ax.axvspan(*tr.window, color="0.9", lw=0)
+            if tr.truth is not None:
+                ax.plot(tr.t_s[i], tr.truth[i], color="k", lw=0.6, ls="--")
+            _band(ax, tr.t_s[i], tr.mean[i], tr.sd[i], "C0")
+            ax.set_title(f"{tr.run_id} ({tr.batch})", pad=2)
+        for ax in axes.flat[n:]:
+            ax.set_visible(False)
+        for ax in axes[-1]:
+            ax.set_xlabel("t (s)")
+        for ax in axes[:, 0]:
+            ax.set_ylabel(ylabel)
+        fig.tight_layout(pad=0.4)
+    return png_bytes(fig)
+
+
+def run_detail_figure(run_id: str, table: pd.DataFrame, camera_t_s: np.ndarray,
+                      camera: np.ndarray, camera_status: np.ndarray | None, window: tuple,
+                      truth: pd.DataFrame | None = None) -> bytes:
+    """One run in detail: tip x, y, angle, force and slack with 2-sd bands; camera
+    fixes marked accepted (dots) or rejected (red crosses), or plain if the method
+    does not report it; truth dashed when known.
+
+    table: t_s and each quantity with its _sd; camera_t_s (K,), camera (K, 3):
+    the fixes (x mm, y mm, theta deg); camera_status: (K,) > 0 accepted, < 0
+    rejected (or None: not reported).
+    """
+    rows = [("tip_x_mm", "tip x (mm)", 0), ("tip_y_mm", "tip y (mm)", 1),
+            ("tip_theta_deg", "tip angle (deg)", 2), ("force_n", "tip force (N)", None),
+            ("slack_mm", "cable slack (mm)", None)]
+    t = table["t_s"].to_numpy(float)
+    i = _thin(len(t))
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(len(rows), 1, figsize=(8.5, 1.35 * len(rows)), sharex=True)
+        for ax, (col, ylab, cam_col) in zip(axes, rows):
+            ax.axvspan(*window, color="0.92", lw=0)
+            if truth is not None and col in truth:
+                ax.plot(truth["t_s"].to_numpy(), truth[col].to_numpy(), color="k",
+                        lw=0.7, ls="--", label="truth (synthetic)")
+            _band(ax, t[i], table[col].to_numpy(float)[i], table[f"{col}_sd"].to_numpy(float)[i],
+                  "C0", "estimate, 2-sd band")
+            if cam_col is not None and len(camera_t_s):
+                if camera_status is None:
+                    ax.plot(camera_t_s, camera[:, cam_col], ".", ms=2, color="C2",
+                            label="camera fix")
+                else:
+                    acc, rej = camera_status > 0, camera_status < 0
+                    ax.plot(camera_t_s[acc], camera[acc, cam_col], ".", ms=2, color="C2",
+                            label="camera fix, accepted")
+                    ax.plot(camera_t_s[rej], camera[rej, cam_col], "x", ms=4, color="C3",
+                            label="camera fix, rejected")
+                lo, hi = np.nanpercentile(table[col].to_numpy(float), [0, 100])
+                pad = max(0.5, 0.15 * (hi - lo))
+                ax.set_ylim(lo - pad, hi + pad)  # gross outliers may lie far off the plot
+            ax.set_ylabel(ylab)
+        axes[0].set_title(f"run {run_id}: filtered state with 2-sd bands "
+                          "(grey: grinding window)")
+        axes[-1].set_xlabel("t (s)")
+        handles = {}
+        for ax in axes:
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                handles.setdefault(lab, h)
+        fig.legend(list(handles.values()), list(handles), loc="lower center",
+                   ncol=len(handles), frameon=False, bbox_to_anchor=(0.5, -0.02))
+        fig.tight_layout(rect=(0, 0.03, 1, 1), pad=0.4)
+    return png_bytes(fig)
+
+
+def energy_figure(run_ids: Sequence[str], parts: Mapping[str, np.ndarray],
+                  total_interval: np.ndarray, useful_interval: np.ndarray) -> bytes:
+    """Energy breakdown per run (the paper's Fig. 15, with uncertainty).
+
+    parts: name -> (R,) mean energy (J), stacked bottom to top in the given
+    order (useful, chatter loss, transmission loss: they add up to E_tot);
+    total_interval, useful_interval: (2, R) 90 % intervals of E_tot and E_s.
+    """
+    r = len(run_ids)
+    x = np.arange(r)
+    colors = ["C2", "C1", "C7"]
+    with plt.rc_context(_STYLE):
+        fig, ax = plt.subplots(figsize=(max(6.0, 0.3 * r + 2), 3.0))
+        bottom = np.zeros(r)
+        for (name, vals), c in zip(parts.items(), colors):
+            ax.bar(x, vals, bottom=bottom, color=c, width=0.75, label=name)
+            bottom = bottom + vals
+        tot_mid = bottom
+        ax.errorbar(x, tot_mid, yerr=np.abs(total_interval - tot_mid), fmt="none", ecolor="k",
+                    elinewidth=0.8, capsize=2, label="E_tot, 90 % interval")
+        use = np.asarray(next(iter(parts.values())))
+        ax.errorbar(x + 0.18, use, yerr=np.abs(useful_interval - use), fmt="none",
+                    ecolor="darkgreen", elinewidth=0.8, capsize=2,
+                    label="useful E_s, 90 % interval")
+        ax.set_xticks(x, run_ids, rotation=90)
+        ax.set_ylabel("energy over the grinding window (J)")
+        ax.legend(ncol=5, loc="upper center", bbox_to_anchor=(0.5, 1.18), frameon=False)
+        fig.tight_layout(pad=0.4)
+    return png_bytes(fig)
+
+
+def mass_figure(df: pd.DataFrame) -> bytes:
+    """Predicted against measured removed mass (the paper's Fig. 14, with intervals).
+
+    df columns: measured_mg, mass_q05_mg, mass_q50_mg, mass_q95_mg, batch,
+    in_calibration (bool), and optionally paper_mass_mg.
+    """
+    d = df.loc[np.isfinite(df["measured_mg"])]
+    batches = list(dict.fromkeys(d["batch"].astype(str)))
+    with plt.rc_context(_STYLE):
+        fig, ax = plt.subplots(figsize=(4.6, 4.2))
+        top = float(np.nanmax(np.r_[d["measured_mg"], d["mass_q95_mg"], 1e-9])) * 1.08
+        ax.plot([0, top], [0, top], color="0.5", lw=0.8, label="predicted = measured")
+        for k, b in enumerate(batches):
+            s = d.loc[d["batch"].astype(str) == b]
+            c = BATCH_COLORS[k % len(BATCH_COLORS)]
+            for cal, marker_face in ((True, c), (False, "white")):
+                ss = s.loc[s["in_calibration"] == cal]
+                if ss.empty:
+                    continue
+                yerr = np.vstack([ss["mass_q50_mg"] - ss["mass_q05_mg"],
+                                  ss["mass_q95_mg"] - ss["mass_q50_mg"]])
+                ax.errorbar(ss["measured_mg"], ss["mass_q50_mg"], yerr=yerr, fmt="o", ms=4,
+                            color=c, mfc=marker_face, elinewidth=0.8, capsize=2,
+                            label=f"{b}, {'in calibration' if cal else 'held out'}")
+        if "paper_mass_mg" in d:
+            ax.plot(d["measured_mg"], d["paper_mass_mg"], "x", color="0.35", ms=4,
+                    label="paper's model (Table 3)")
+        ax.set_xlim(0, top)
+        ax.set_ylim(0, max(top, float(np.nanmax(np.r_[d.get("paper_mass_mg", [0]), 0])) * 1.05))
+        ax.set_xlabel("measured removed mass (mg)")
+        ax.set_ylabel("predicted (median, 90 % interval) (mg)")
+        ax.legend(loc="upper left", frameon=False)
+        fig.tight_layout(pad=0.4)
+    return png_bytes(fig)
+
+
+def marginals_figure(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndarray],
+                     ncols: int = 4) -> bytes:
+    """Prior (grey) against posterior (blue) marginal of each parameter (log x for
+    positive parameters)."""
+    names = list(post)
+    nrows = int(np.ceil(len(names) / ncols))
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(nrows, ncols, figsize=(2.4 * ncols, 1.7 * nrows), squeeze=False)
+        for ax, name in zip(axes.flat, names):
+            p = np.asarray(post[name], float)
+            q = np.asarray(prior.get(name, np.array([])), float)
+            both = np.r_[p, q]
+            if is_positive(name):
+                both = both[both > 0]
+                lo, hi = np.quantile(both, [0.005, 0.995])
+                bins = np.geomspace(max(lo, 1e-12), hi, 40)
+                ax.set_xscale("log")
+                ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+            else:
+                lo, hi = np.quantile(both, [0.005, 0.995])
+                bins = np.linspace(lo, hi, 40)
+            if q.size:
+                ax.hist(q, bins=bins, density=True, color="0.7", alpha=0.8, label="prior")
+            ax.hist(p, bins=bins, density=True, color="C0", alpha=0.7, label="posterior")
+            ax.set_title(label(name), pad=2)
+            ax.set_yticks([])
+        for ax in axes.flat[len(names):]:
+            ax.set_visible(False)
+        axes.flat[0].legend(frameon=False)
+        fig.tight_layout(pad=0.4)
+    return png_bytes(fig)
+
+
+def pairs_figure(post: Mapping[str, np.ndarray], max_points: int = 800) -> bytes:
+    """Pair plot: scatter below the diagonal, correlation r above (log of positive
+    parameters), marginal histograms on it."""
+    names = list(post)
+    k = len(names)
+    vals = {n: analysis_scale(n, post[n]) for n in names}
+    s = len(next(iter(vals.values())))
+    idx = np.linspace(0, s - 1, min(s, max_points)).astype(int)
+    with plt.rc_context({**_STYLE, "axes.grid": False}):
+        fig, axes = plt.subplots(k, k, figsize=(1.15 * k, 1.15 * k))
+        for i, a in enumerate(names):
+            for j, b in enumerate(names):
+                ax = axes[i, j]
+                ax.set_xticks([])
+                ax.set_yticks([])
+                if i == j:
+                    ax.hist(vals[a], bins=30, color="C0")
+                elif i > j:
+                    ax.plot(vals[b][idx], vals[a][idx], ".", ms=1, color="C0", alpha=0.5)
+                else:
+                    r = np.corrcoef(vals[a], vals[b])[0, 1]
+                    ax.text(0.5, 0.5, f"{r:+.2f}", ha="center", va="center",
+                            fontsize=8 + 4 * abs(r),
+                            color="C3" if abs(r) > 0.8 else "k", transform=ax.transAxes)
+                if j == 0:
+                    ax.set_ylabel(_short(a), rotation=0, ha="right", va="center")
+                if i == k - 1:
+                    ax.set_xlabel(_short(b), rotation=45, ha="right")
+        fig.subplots_adjust(wspace=0.05, hspace=0.05)
+    return png_bytes(fig)
+
+
+def _short(name: str) -> str:
+    pre = "log " if is_positive(name) else ""
+    name = "tau" if name == "batch_sd_log_kappa" else name
+    return pre + name.replace("_mg_per_j", "").replace("_w_per_deg", "").replace("_deg", "")
+
+
+def rank_histograms_figure(ranks: Mapping[str, np.ndarray], n_draws: int, bins: int = 10,
+                           pit: Mapping[str, np.ndarray] | None = None, ncols: int = 4) -> bytes:
+    """SBC rank histograms (ranks 0..n_draws in ``bins`` bins) with the 99 % band of a
+    bin count under uniformity; ``pit`` adds histograms of values in [0, 1]."""
+    from scipy.stats import binom
+
+    items = [(n, np.asarray(r, float) / (n_draws + 1)) for n, r in ranks.items()]
+    items += [(n, np.asarray(v, float)) for n, v in (pit or {}).items()]
+    nrows = int(np.ceil(len(items) / ncols))
+    with plt.rc_context(_STYLE):
+        fig, axes = plt.subplots(nrows, ncols, figsize=(2.4 * ncols, 1.6 * nrows), squeeze=False)
+        for ax, (name, u) in zip(axes.flat, items):
+            m = len(u)
+            lo, hi = binom.ppf([0.005, 0.995], m, 1.0 / bins)
+            ax.axhspan(lo, hi, color="0.85", lw=0)
+            ax.axhline(m / bins, color="0.5", lw=0.7)
+            ax.hist(np.clip(u, 0, 1 - 1e-12), bins=np.linspace(0, 1, bins + 1), color="C0",
+                    alpha=0.85)
+            ax.set_title(label(name), pad=2)
+            ax.set_xticks([0, 0.5, 1])
+        for ax in axes.flat[len(items):]:
+            ax.set_visible(False)
+        fig.tight_layout(pad=0.4)
+    return png_bytes(fig)
+
+
+def coverage_figure(levels: pd.DataFrame) -> bytes:
+    """Empirical against nominal coverage with 95 % binomial intervals, per quantity."""
+    with plt.rc_context(_STYLE):
+        fig, ax = plt.subplots(figsize=(4.6, 3.8))
+        ax.plot([0.45, 1.0], [0.45, 1.0], color="0.5", lw=0.8, label="nominal")
+        for k, (q, g) in enumerate(levels.groupby("quantity", sort=False)):
+            off = (k - 1) * 0.006
+            ax.errorbar(g["level"] + off, g["coverage"],
+                        yerr=np.vstack([g["coverage"] - g["ci_low"], g["ci_high"] - g["coverage"]]),
+                        fmt="o", ms=3.5, capsize=2, elinewidth=0.8, label=q)
+        ax.set_xlabel("nominal level of the central interval")
+        ax.set_ylabel("empirical coverage (95 % binomial interval)")
+        ax.set_xlim(0.45, 1.0)
+        ax.set_ylim(0.3, 1.02)
+        ax.legend(frameon=False, loc="upper left")
+        fig.tight_layout(pad=0.4)
+    return png_bytes(fig)
+
+
+def filter_coverage_figure(filt: pd.DataFrame, band: tuple = (0.90, 0.98)) -> bytes:
+    """Fraction of samples within 2 sd of the truth per quantity, with and without camera."""
+    quantities = list(dict.fromkeys(filt["quantity"]))
+    cams = list(dict.fromkeys(filt["camera"]))
+    x = np.arange(len(quantities))
+    w = 0.8 / max(len(cams), 1)
+    with plt.rc_context(_STYLE):
+        fig, ax = plt.subplots(figsize=(5.5, 2.8))
+        ax.axhspan(*band, color="0.88", lw=0, label=f"target {band[0]:.2f}-{band[1]:.2f}")
+        ax.axhline(0.9545, color="0.4", lw=0.8, ls="--", label="Gaussian 2 sd (0.954)")
+        for k, cam in enumerate(cams):
+            g = filt.loc[filt["camera"] == cam].set_index("quantity").reindex(quantities)
+            ax.bar(x + (k - (len(cams) - 1) / 2) * w, g["within_2sd"], width=w,
+                   label=f"{cam} camera")
+        ax.set_xticks(x, quantities)
+        ax.set_ylim(0.5, 1.0)
+        ax.set_ylabel("fraction within 2 sd")
+        ax.legend(frameon=False, fontsize=6, ncol=2, loc="lower right")
+        fig.tight_layout(pad=0.4)
+    return png_bytes(fig)

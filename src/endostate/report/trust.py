@@ -1,0 +1,117 @@
+"""What to trust: plain-language flags from a calibration (the report's last section).
+
+Three kinds of problem, each a pure function of arrays:
+
+- weak identifiability: pairs of parameters whose posterior correlation (log
+  scale for positive parameters) exceeds ``CORRELATION_MAX`` in magnitude (the
+  data pin down a combination, not each one), and parameters whose posterior
+  sd is more than ``PRIOR_RATIO_MAX`` of the prior's (the data say little:
+  the interval is mostly the prior);
+- runs the model fits badly: a measured mass outside the central 99 % posterior
+  predictive interval, i.e. a predictive PIT below ``PIT_TAIL`` or above
+  1 - ``PIT_TAIL``;
+- sampler diagnostics warnings (R-hat, ESS, divergences, E-BFMI), as
+  :func:`endostate.calibrate.fit.diagnostic_warnings` words them.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, NamedTuple, Sequence
+
+import numpy as np
+import pandas as pd
+
+from endostate.report.parameters import analysis_scale, label
+
+CORRELATION_MAX = 0.8
+PRIOR_RATIO_MAX = 0.9
+PIT_TAIL = 0.005
+
+
+class Flag(NamedTuple):
+    """One finding: kind ("identifiability", "prior", "fit", "sampler", "ok") and text."""
+
+    kind: str
+    text: str
+    warning: bool = True
+
+
+def correlated_pairs(post: Mapping[str, np.ndarray], threshold: float = CORRELATION_MAX
+                     ) -> list[tuple[str, str, float]]:
+    """Pairs (a, b, r) with |r| > threshold, strongest first."""
+    names = list(post)
+    x = np.vstack([analysis_scale(n, post[n]) for n in names])
+    ok = np.std(x, axis=1) > 0
+    r = np.full((len(names), len(names)), np.nan)
+    if ok.sum() >= 2:
+        r[np.ix_(ok, ok)] = np.corrcoef(x[ok])
+    out = [(names[i], names[j], float(r[i, j])) for i in range(len(names))
+           for j in range(i + 1, len(names)) if np.isfinite(r[i, j]) and abs(r[i, j]) > threshold]
+    return sorted(out, key=lambda t: -abs(t[2]))
+
+
+def prior_ratios(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndarray]) -> dict:
+    """Posterior sd / prior sd per parameter (on the analysis scale)."""
+    out = {}
+    for n, d in post.items():
+        if n in prior and len(prior[n]) > 1:
+            sp = float(np.std(analysis_scale(n, prior[n]), ddof=1))
+            out[n] = float(np.std(analysis_scale(n, d), ddof=1)) / sp if sp > 0 else np.nan
+    return out
+
+
+def predictive_pit(draws: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """PIT of each measured value under its predictive draws: (S, R), (R,) -> (R,)
+    (NaN where nothing was measured)."""
+    d = np.asarray(draws, float)
+    m = np.asarray(measured, float)
+    pit = np.mean(d < m[None, :], axis=0)
+    return np.where(np.isfinite(m), pit, np.nan)
+
+
+def flags(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndarray],
+          runs: pd.DataFrame, sampler_warnings: Sequence[str],
+          correlation_max: float = CORRELATION_MAX, prior_ratio_max: float = PRIOR_RATIO_MAX,
+          pit_tail: float = PIT_TAIL) -> list[Flag]:
+    """All findings, warnings first; one "ok" line per clean check.
+
+    runs: run_id, measured_mg, pit, in_calibration (rows without a measurement
+    are skipped).
+    """
+    out: list[Flag] = []
+    pairs = correlated_pairs(post, correlation_max)
+    for a, b, r in pairs:
+        out.append(Flag("identifiability",
+                        f"{label(a)} and {label(b)} are strongly correlated (r = {r:+.2f}): "
+                        "the data fix a combination of the two rather than each; read their "
+                        "intervals together, not one by one."))
+    if not pairs:
+        out.append(Flag("ok", f"no pair of parameters has |posterior correlation| above "
+                              f"{correlation_max}.", warning=False))
+    ratios = prior_ratios(post, prior)
+    weak = [(n, r) for n, r in ratios.items() if np.isfinite(r) and r > prior_ratio_max]
+    for n, r in weak:
+        out.append(Flag("prior", f"{label(n)}: the posterior is not much narrower than the "
+                                 f"prior (sd ratio {r:.2f}); the data say little about it and "
+                                 "its interval mostly restates the prior."))
+    if not weak and ratios:
+        out.append(Flag("ok", f"every parameter's posterior sd is below {prior_ratio_max} "
+                              "of its prior's: the data inform each one.", warning=False))
+    m = runs.loc[np.isfinite(runs["measured_mg"].astype(float))]
+    bad = m.loc[(m["pit"] < pit_tail) | (m["pit"] > 1 - pit_tail)]
+    for rec in bad.itertuples(index=False):
+        where = "in the calibration" if rec.in_calibration else "not in the calibration"
+        side = "more" if rec.pit > 0.5 else "less"
+        out.append(Flag("fit", f"run {rec.run_id} ({where}): measured {rec.measured_mg:.2f} mg, "
+                               f"{side} than the model's 99 % predictive interval allows "
+                               f"(PIT {rec.pit:.4f}); check the run's log and weighing, or the "
+                               "model misses something about it."))
+    if len(m) and bad.empty:
+        out.append(Flag("ok", f"every one of the {len(m)} weighed runs lies inside its 99 % "
+                              "predictive interval.", warning=False))
+    for w in sampler_warnings:
+        out.append(Flag("sampler", w))
+    if not sampler_warnings:
+        out.append(Flag("ok", "the sampler diagnostics (R-hat, ESS, divergences, E-BFMI) "
+                              "raise no warning.", warning=False))
+    return sorted(out, key=lambda f: not f.warning)
