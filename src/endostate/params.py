@@ -50,7 +50,23 @@ class EndoscopeParams(NamedTuple):
 
 
 class FilterParams(NamedTuple):
-    """Noise levels and tuning of the unscented Kalman filter (DESIGN 4)."""
+    """Noise levels, priors and tuning of the unscented Kalman filter (DESIGN 4, 6).
+
+    Sensor noise: lvdt_sd_mm, loadcell_sd_n, camera_pos_sd_mm,
+    camera_angle_sd_deg; camera_gate_prob: chi-square level of the camera's
+    innovation gate. Process: the tip force follows the knob, f' = f + beta
+    d(delta), beta (N/mm) with prior knob_force_mean/sd_n_per_mm and walk
+    knob_force_walk_n_per_mm_sqrt_s, and wanders with intensity^2
+    force_walk_n_per_sqrt_s^2 + (force_walk_rel_per_sqrt_s F)^2;
+    slack_walk_mm_per_sqrt_s (cable slack, besides the modelled creep).
+    Priors of the persistent mismatch states (estimate/endoscope.py):
+    initial_slack_sd_mm, initial_force_sd_n, creep_mean/sd_mm_per_n_s,
+    intrinsic_slope_rel_sd and force_gain_rel_sd (relative errors of a1, G),
+    stiffness_common_log_sd and stiffness_joint_log_sd (log joint compliance:
+    common offset and per-joint spread). Load-cell boxcar: chatter_amplitude_n_per_n
+    (chatter amplitude per N of force that leaks into an imperfect window),
+    spindle_tolerance_frac (spindle speed off nominal). sigma_*: Merwe sigma points.
+    """
 
     lvdt_sd_mm: Any
     loadcell_sd_n: Any
@@ -58,9 +74,21 @@ class FilterParams(NamedTuple):
     camera_angle_sd_deg: Any
     camera_gate_prob: Any
     force_walk_n_per_sqrt_s: Any
+    force_walk_rel_per_sqrt_s: Any
+    knob_force_mean_n_per_mm: Any
+    knob_force_sd_n_per_mm: Any
+    knob_force_walk_n_per_mm_sqrt_s: Any
     slack_walk_mm_per_sqrt_s: Any
     initial_slack_sd_mm: Any
     initial_force_sd_n: Any
+    creep_mean_mm_per_n_s: Any
+    creep_sd_mm_per_n_s: Any
+    intrinsic_slope_rel_sd: Any
+    force_gain_rel_sd: Any
+    stiffness_common_log_sd: Any
+    stiffness_joint_log_sd: Any
+    chatter_amplitude_n_per_n: Any
+    spindle_tolerance_frac: Any
     sigma_alpha: Any
     sigma_beta: Any
     sigma_kappa: Any
@@ -126,9 +154,21 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "camera_angle_sd_deg": ("float", "deg", "pos"),
         "camera_gate_prob": ("float", "1", "prob"),
         "force_walk_n_per_sqrt_s": ("float", "N/s^0.5", "pos"),
+        "force_walk_rel_per_sqrt_s": ("float", "1/s^0.5", "nonneg"),
+        "knob_force_mean_n_per_mm": ("float", "N/mm", "any"),
+        "knob_force_sd_n_per_mm": ("float", "N/mm", "pos"),
+        "knob_force_walk_n_per_mm_sqrt_s": ("float", "N/(mm*s^0.5)", "nonneg"),
         "slack_walk_mm_per_sqrt_s": ("float", "mm/s^0.5", "pos"),
         "initial_slack_sd_mm": ("float", "mm", "pos"),
         "initial_force_sd_n": ("float", "N", "pos"),
+        "creep_mean_mm_per_n_s": ("float", "mm/(N*s)", "nonneg"),
+        "creep_sd_mm_per_n_s": ("float", "mm/(N*s)", "pos"),
+        "intrinsic_slope_rel_sd": ("float", "1", "pos"),
+        "force_gain_rel_sd": ("float", "1", "pos"),
+        "stiffness_common_log_sd": ("float", "1", "pos"),
+        "stiffness_joint_log_sd": ("float", "1", "pos"),
+        "chatter_amplitude_n_per_n": ("float", "N/N", "nonneg"),
+        "spindle_tolerance_frac": ("float", "1", "nonneg"),
         "sigma_alpha": ("float", "1", "pos"),
         "sigma_beta": ("float", "1", "nonneg"),
         "sigma_kappa": ("float", "1", "any"),

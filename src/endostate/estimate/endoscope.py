@@ -1,0 +1,774 @@
+"""The endoscope state-space model on the generic UKF core (DESIGN 3, 4, 6).
+
+State (n = N + 6 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
+
+    x = (scaled_force_n, slack_mm, creep_mm_per_n_s, eps_a1, eps_g,
+         knob_force_n_per_mm, c_1..c_N)
+
+* scaled_force_n f = (1 + eps_g) F: the tip force as the load cell sees it
+  through the model's gain G (the load cell reads a1 (1 + eps_a1) delta + a0
+  + G f). The tip force is F = f / (1 + eps_g). f follows the knob,
+  f' = f + beta (delta~' - delta~), plus a random walk of intensity^2
+  force_walk^2 + (force_walk_rel f)^2; delta~ is the LVDT reading smoothed
+  over +-KNOB_WINDOW_PERIODS spindle periods (a known input; centred, so it
+  looks ahead by that much). Prior N(0, initial_force_sd_n^2): a log starts
+  free (DESIGN 6 protocol).
+* knob_force_n_per_mm beta: force made per mm of knob travel; a slow random
+  walk with a wide prior, learned by the load cell within a few spindle
+  periods of a ramp.
+* slack_mm b: cable slack, b' = b + creep * T_cable * dt + walk, with the cable
+  tension of the model, T_cable = a1 (1 + eps_a1) delta + a0 + G f (the
+  world's creep law, DESIGN 6) and walk ``slack_walk_mm_per_sqrt_s``; prior
+  N(0, initial_slack_sd_mm^2).
+* creep_mm_per_n_s: creep coefficient, constant; prior centred on DESIGN 6's
+  range 2e-4..1e-3 mm per N s.
+* eps_a1, eps_g: relative errors of the intrinsic slope a1 and of the force
+  gain G; constants, prior sd from "off by up to 5 %".
+* c_i: log compliance scale of joint i, K_i = K_model_i exp(-c_i); constants,
+  prior covariance s_common^2 11' + s_joint^2 I (mean off by up to 15 %,
+  +-10 % per joint).
+
+Departures from the lead's design note (which has x = (F, b, creep, eps_a1,
+eps_g, c) with F a random walk), both for reasons measured on short runs:
+
+1. The walk is on f, not F. The load cell measures G (1 + eps_g) F; with the
+   walk on F, each change of the load cell is split between F and eps_g in the
+   ratio of their prior variances, so a force ramp faster than the walk allows
+   is partly "learned" as a gain error that stays for the rest of the run
+   (seen: eps_g driven to 5 prior sd, force 13 % low, 2-sd coverage of force
+   0.07). With the walk on f the load cell carries no information on eps_g,
+   as it should: eps_g is informed only by the camera (F = f / (1 + eps_g) in
+   the mechanics) and otherwise keeps its prior, which goes into the force sd.
+2. The force follows the knob (beta). The operator makes the contact force by
+   turning the knob and locks it for grinding (paper section 1.4), so the
+   force changes fast exactly when delta does. A plain random walk must be
+   either loose enough for the fastest ramp (then between two load-cell
+   updates the force's sd grows to several newtons, sigma points leave the
+   model's range and camera fixes during the ramp bias the slack; seen: F sd
+   2.2 N mid-ramp, slack 2.5 sd off afterwards) or tight (then ramps lag).
+
+Why not (q, F, b) at all: q is not free. Given the bend, the force and the
+scope's stiffness, the joint angles are the self-consistent equilibrium of
+DESIGN 3.4 (q = forced_joints(theta, F, K exp(-c), self_consistent=True),
+theta = (delta - b) / R_ring); a q state with process noise would let the
+shape wander off that equilibrium, and the quantities that really are unknown
+and persistent (stiffness, gains, creep; DESIGN 6) would show up as bias
+instead of uncertainty. With them as states the camera can learn them, and
+when there is no camera their prior spread goes into every stated sd. q and
+the tip pose (x, y, theta) are derived quantities: their means and
+covariances come from the unscented transform of the state's Gaussian,
+vectorised over time after the filter's scan (:func:`output_moments`), not
+inside it.
+
+Sensors:
+
+* LVDT: delta is a known input (not a measurement). Its noise (0.01 mm, 0.1
+  deg of bend) is an independent noise term wherever theta is used: in the
+  camera's measurement noise (lvdt_sd^2 J J', J = d h_camera / d delta at the
+  mean) and in the output transform (added to the slack's variance there).
+* Load cell: seen through a one-spindle-period boxcar, T_w = 60 / rpm s (12
+  samples at 5,000 rpm and 1 kHz). A boxcar of exactly one period nulls every
+  spindle harmonic, so chatter is not taken for force; with the spindle 1 %
+  off nominal about 1 % of each chatter amplitude leaks. Windows are in time
+  (so uneven dt and gaps work): each sample stands for the time around it (at
+  most one nominal dt), windows tile time from the first sample on, and a
+  sample straddling a window edge is split between the two. One update per
+  window, at its last sample (non-overlapping windows, so the averaged errors
+  are independent), with y = weighted mean of F_cell, the model's h at the
+  window's weighted mean delta, and R = loadcell_sd^2 sum(w^2)/sum(w)^2 +
+  (a1 lvdt_sd)^2 sum(w^2)/sum(w)^2 + chatter leakage
+  0.5 (A F)^2 (tolerance^2 + min((1 - rho)/rho, 1)^2) (rho: share of the period
+  covered by finite samples, A = chatter_amplitude_n_per_n) + G^2 q_f^2 T_w / 3
+  (q_f^2 the walk intensity of f: a random walk's window mean differs from
+  its end value with that variance). NaN F_cell samples are left out; a window with none is masked
+  (no update) and flagged HEALTH_EMPTY_WINDOW; a window short of a full period
+  is flagged HEALTH_PARTIAL_WINDOW.
+* Camera: h = (tip_x_mm, tip_y_mm, tip_theta_deg) of the self-consistent
+  chain; R = diag(camera sds^2) + the LVDT term; innovation gate at
+  ``camera_gate_prob`` (chi-square, dof = observed elements). Accepted and
+  rejected fixes are counted.
+
+Self-consistent arms: ``forced_joints(..., iterations=FIXED_POINT_ITERATIONS)``
+with 15 iterations; over F in [0, 7] N, bends 80-160 deg and stiffness down to
+0.7 of the model's (+-15 % alternating, beyond the widest sigma point) the tip
+is then within 3e-4 mm of the 300-iteration solution (1e-7 mm at the model's
+stiffness), against tip sds of 0.1 mm and more (measured, see the report in
+.notes/BENCH_filter.md). 60 iterations would quadruple the output transform.
+
+Time and gaps: the filter steps sample by sample with dt = t_k - t_(k-1)
+(dt_0 = 0: the prior is the belief at the first sample); process noise grows
+with dt. A step longer than GAP_FACTOR times the median dt is flagged
+HEALTH_TIME_GAP.
+
+Health flags per sample (int32 bits): the core's HEALTH_* (1..64, see
+:mod:`endostate.estimate.ukf`) and this module's HEALTH_TIME_GAP,
+HEALTH_FCELL_MISSING, HEALTH_EMPTY_WINDOW, HEALTH_PARTIAL_WINDOW.
+
+Everything here is pure JAX over :class:`EndoscopeModelParams` (a NamedTuple
+pytree), except the host-side log preparation (:func:`prepare_inputs`, numpy)
+and the friendly wrappers :func:`filter_arrays` and :func:`filter_batch`.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array, lax
+
+from endostate.errors import EndostateInputError
+from endostate.estimate import ukf as U
+from endostate.io import SensorLog
+from endostate.params import EndoscopeParams, FilterParams, Model
+from endostate.physics.kinematics import tip_pose
+from endostate.physics.mechanics import forced_joints, total_angle_rad
+
+__all__ = [
+    "FIXED_POINT_ITERATIONS", "GAP_FACTOR", "KNOB_WINDOW_PERIODS", "I_FORCE", "I_SLACK", "I_CREEP", "I_EPS_A1",
+    "I_EPS_G", "I_BETA", "I_C", "HEALTH_TIME_GAP", "HEALTH_FCELL_MISSING", "HEALTH_EMPTY_WINDOW",
+    "HEALTH_PARTIAL_WINDOW", "EndoscopeModelParams", "StepInputs", "StateSpace",
+    "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
+    "output_names", "initial_belief", "process_f", "process_Q", "loadcell_h", "loadcell_R",
+    "camera_h", "camera_R", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
+    "estimate_core", "smoothed_delta_mm", "filter_arrays", "filter_batch", "describe_flags",
+]
+
+#: Fixed-point iterations of the self-consistent arms (module doc: measured).
+FIXED_POINT_ITERATIONS = 15
+#: A step longer than this many median dt is flagged HEALTH_TIME_GAP.
+GAP_FACTOR = 2.5
+#: Smoothed LVDT delta~: centred moving average over +- this many spindle periods.
+KNOB_WINDOW_PERIODS = 2.0
+#: Samples per chunk of the output transform (bounds its memory).
+OUTPUT_CHUNK = 512
+
+# state layout
+I_FORCE, I_SLACK, I_CREEP, I_EPS_A1, I_EPS_G, I_BETA, I_C = 0, 1, 2, 3, 4, 5, 6
+N_EXTRA = 6
+
+# this module's health bits (above the core's 1..64)
+HEALTH_TIME_GAP = 1 << 8        # dt > GAP_FACTOR median dt before this sample
+HEALTH_FCELL_MISSING = 1 << 9   # this sample's F_cell is NaN: left out of its window
+HEALTH_EMPTY_WINDOW = 1 << 10   # a load-cell window with no finite F_cell ends here: no update
+HEALTH_PARTIAL_WINDOW = 1 << 11  # a window covering less than a full period ends here
+_FLAG_NAMES = {HEALTH_TIME_GAP: "time_gap", HEALTH_FCELL_MISSING: "fcell_missing",
+               HEALTH_EMPTY_WINDOW: "empty_window", HEALTH_PARTIAL_WINDOW: "partial_window"}
+
+
+class EndoscopeModelParams(NamedTuple):
+    """Everything the model functions read: the scope (DESIGN 3), the filter's
+    noise and priors (FilterParams) and the load-cell window T_w (s)."""
+
+    endoscope: EndoscopeParams
+    filter: FilterParams
+    window_s: Any
+
+
+class StepInputs(NamedTuple):
+    """Per-step known inputs, each (T,) (one step: scalars).
+
+    delta_mm: LVDT reading. knob_step_mm: delta~_k - delta~_(k-1), the step of
+    the smoothed LVDT (0 at k = 0). win_delta_mm: weighted mean delta of the
+    load-cell window ending at this step (delta_mm elsewhere). win_lag_mm:
+    delta~ here minus its weighted mean over that window (0 elsewhere).
+    win_inv_neff: sum(w^2) / sum(w)^2 of that window (1 elsewhere).
+    win_coverage: share of the period covered by finite F_cell samples (1
+    elsewhere).
+    """
+
+    delta_mm: Any
+    knob_step_mm: Any
+    win_delta_mm: Any
+    win_lag_mm: Any
+    win_inv_neff: Any
+    win_coverage: Any
+
+
+class StateSpace(NamedTuple):
+    """The model as the core wants it: ukf_filter(process, measurements,
+    init_mean, init_cov, inputs, params, sigma_params)."""
+
+    process: U.ProcessModel
+    measurements: tuple
+    init_mean: Array
+    init_cov: Array
+    sigma_params: U.SigmaPointParams
+
+
+class PreparedLog(NamedTuple):
+    """A log made ready for the filter (host side). inputs: UKFInputs with
+    u = StepInputs, ys = (load cell (T, 1), camera (T, 3)); flags (T,) int32
+    (this module's bits); windows (int), empty_windows (int)."""
+
+    t_s: np.ndarray
+    inputs: U.UKFInputs
+    flags: np.ndarray
+    windows: int
+    empty_windows: int
+
+
+class EndoscopeMoments(NamedTuple):
+    """Per-sample moments. mean, sd: (T, 5 + N) in :func:`output_names` order
+    (force_n, slack_mm, tip_x_mm, tip_y_mm, tip_theta_deg, q1_rad..qN_rad);
+    cov: (T, 5 + N, 5 + N) or None. state_mean, state_sd: (T, n);
+    state_cov: (T, n, n) or None (see :func:`state_names`)."""
+
+    mean: Any
+    sd: Any
+    cov: Any
+    state_mean: Any
+    state_sd: Any
+    state_cov: Any
+
+
+class EndoscopeEstimate(NamedTuple):
+    """A filtered log.
+
+    filtered, smoothed: EndoscopeMoments (smoothed None unless asked).
+    log_likelihood: float. health: (T,) int32 bits (core + module).
+    smoother_health: (T,) int32 or None. loadcell_status, camera_status: (T,)
+    int8 SENSOR_* codes. camera_nis: (T,). fixes_used / fixes_rejected: camera
+    fixes applied / refused by the gate; fixes_failed: numerically failed.
+    windows / windows_used / windows_empty: load-cell windows.
+    """
+
+    t_s: np.ndarray
+    filtered: EndoscopeMoments
+    smoothed: Optional[EndoscopeMoments]
+    log_likelihood: float
+    health: np.ndarray
+    smoother_health: Optional[np.ndarray]
+    loadcell_status: np.ndarray
+    camera_status: np.ndarray
+    camera_nis: np.ndarray
+    fixes_used: int
+    fixes_rejected: int
+    fixes_failed: int
+    windows: int
+    windows_used: int
+    windows_empty: int
+    window_s: float
+    n_links: int
+
+    def columns(self, smoothed: bool = False) -> tuple[dict, dict]:
+        """(means, sds) dicts keyed by DESIGN 7 column name, (T,) each."""
+        m = self.smoothed if smoothed else self.filtered
+        if m is None:
+            raise ValueError("no smoothed estimate: call with smooth=True")
+        names = output_names(self.n_links)
+        mean, sd = np.asarray(m.mean), np.asarray(m.sd)
+        return ({k: mean[:, i] for i, k in enumerate(names)},
+                {k: sd[:, i] for i, k in enumerate(names)})
+
+    def health_counts(self) -> dict:
+        """Samples with each health bit set (core and module names), nonzero only."""
+        return _flag_counts(self.health)
+
+
+# ---------------------------------------------------------------------------
+# Parameters, names, prior
+
+
+def model_params(model: Model, spindle_rpm: float | None = None) -> EndoscopeModelParams:
+    """Parameters of the endoscope model from a loaded Model.
+
+    spindle_rpm: spindle speed for the load-cell boxcar (default
+    model.removal.spindle_rpm); must be positive.
+    """
+    rpm = float(model.removal.spindle_rpm) if spindle_rpm is None else float(spindle_rpm)
+    if not np.isfinite(rpm) or rpm <= 0:
+        raise EndostateInputError("--spindle-rpm", f"expected a positive speed in rpm, got {rpm}")
+    return EndoscopeModelParams(endoscope=model.endoscope, filter=model.filter,
+                                window_s=jnp.asarray(60.0 / rpm))
+
+
+def state_names(n_links: int) -> tuple[str, ...]:
+    """Names of the state elements, in order."""
+    return ("scaled_force_n", "slack_mm", "creep_mm_per_n_s", "eps_a1", "eps_g",
+            "knob_force_n_per_mm") + tuple(
+        f"c{i + 1}" for i in range(n_links))
+
+
+def output_names(n_links: int) -> tuple[str, ...]:
+    """Names of the output quantities (DESIGN 7), in order."""
+    return ("force_n", "slack_mm", "tip_x_mm", "tip_y_mm", "tip_theta_deg") + tuple(
+        f"q{i + 1}_rad" for i in range(n_links))
+
+
+def _n_links(params: EndoscopeModelParams) -> int:
+    return params.endoscope.stiffness_nmm_per_rad.shape[-1]
+
+
+def initial_belief(params: EndoscopeModelParams) -> tuple[Array, Array]:
+    """Prior mean (n,) and covariance (n, n) at the first sample (module doc)."""
+    f = params.filter
+    n_links = _n_links(params)
+    mean = (jnp.zeros(N_EXTRA + n_links).at[I_CREEP].set(f.creep_mean_mm_per_n_s)
+            .at[I_BETA].set(f.knob_force_mean_n_per_mm))
+    head = jnp.stack([f.initial_force_sd_n, f.initial_slack_sd_mm, f.creep_sd_mm_per_n_s,
+                      f.intrinsic_slope_rel_sd, f.force_gain_rel_sd,
+                      f.knob_force_sd_n_per_mm]) ** 2
+    cc = (f.stiffness_common_log_sd ** 2 * jnp.ones((n_links, n_links))
+          + f.stiffness_joint_log_sd ** 2 * jnp.eye(n_links))
+    cov = jnp.zeros((N_EXTRA + n_links,) * 2)
+    cov = cov.at[:N_EXTRA, :N_EXTRA].set(jnp.diag(head)).at[N_EXTRA:, N_EXTRA:].set(cc)
+    return mean, cov
+
+
+def sigma_point_params(params: EndoscopeModelParams) -> U.SigmaPointParams:
+    f = params.filter
+    return U.SigmaPointParams(f.sigma_alpha, f.sigma_beta, f.sigma_kappa)
+
+
+# ---------------------------------------------------------------------------
+# Model functions (one state at a time; the core vmaps them)
+
+
+def _tension_n(x: Array, delta_mm: Array, e: EndoscopeParams) -> Array:
+    return (e.intrinsic_slope_n_per_mm * (1.0 + x[I_EPS_A1]) * delta_mm + e.intrinsic_offset_n
+            + e.force_gain * x[I_FORCE])
+
+
+def force_n(x: Array) -> Array:
+    """Tip force F = f / (1 + eps_g) of a state, N."""
+    return x[I_FORCE] / (1.0 + x[I_EPS_G])
+
+
+def force_walk_rate(x: Array, params: EndoscopeModelParams) -> Array:
+    """Intensity^2 of the scaled force's random walk, N^2/s (module doc)."""
+    f = params.filter
+    return f.force_walk_n_per_sqrt_s ** 2 + (f.force_walk_rel_per_sqrt_s * x[I_FORCE]) ** 2
+
+
+def process_f(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) -> Array:
+    """x' over dt s: f follows the knob, b grows by creep * T_cable * dt, the rest stay."""
+    creep = x[I_CREEP] * _tension_n(x, u.delta_mm, params.endoscope) * dt
+    return x.at[I_SLACK].add(creep).at[I_FORCE].add(x[I_BETA] * u.knob_step_mm)
+
+
+def process_Q(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) -> Array:
+    """Process noise over dt: force, knob-force and slack walks, none on the constants."""
+    f = params.filter
+    q = (jnp.zeros(x.shape[-1]).at[I_FORCE].set(force_walk_rate(x, params) * dt)
+         .at[I_BETA].set(f.knob_force_walk_n_per_mm_sqrt_s ** 2 * dt)
+         .at[I_SLACK].set(f.slack_walk_mm_per_sqrt_s ** 2 * dt))
+    return jnp.diag(q)
+
+
+def loadcell_h(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
+    """Window-mean load cell (1,), N: a1 (1 + eps_a1) mean(delta) + a0 + G mean(f)."""
+    e = params.endoscope
+    f_mean = x[I_FORCE] - x[I_BETA] * u.win_lag_mm
+    return (e.intrinsic_slope_n_per_mm * (1.0 + x[I_EPS_A1]) * u.win_delta_mm
+            + e.intrinsic_offset_n + e.force_gain * f_mean)[None]
+
+
+def loadcell_R(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
+    """(1, 1) N^2: averaged noise, LVDT in h, chatter leakage, in-window force walk."""
+    e, f = params.endoscope, params.filter
+    noise = (f.loadcell_sd_n ** 2 + (e.intrinsic_slope_n_per_mm * f.lvdt_sd_mm) ** 2) * u.win_inv_neff
+    rho = jnp.clip(u.win_coverage, 1e-6, 1.0)
+    leak = jnp.minimum((1.0 - rho) / rho, 1.0)
+    chatter = 0.5 * (f.chatter_amplitude_n_per_n * x[I_FORCE]) ** 2 * (
+        f.spindle_tolerance_frac ** 2 + leak ** 2)
+    walk = e.force_gain ** 2 * force_walk_rate(x, params) * params.window_s / 3.0
+    return jnp.reshape(noise + chatter + walk, (1, 1))
+
+
+def joints_rad(force_n: Array, slack_mm: Array, c: Array, delta_mm: Array,
+               params: EndoscopeModelParams) -> Array:
+    """Self-consistent joint angles (N,) rad for force, slack, log compliance c (N,), delta."""
+    e = params.endoscope
+    theta = total_angle_rad(delta_mm, slack_mm, e.ring_radius_mm)
+    scope = e._replace(stiffness_nmm_per_rad=e.stiffness_nmm_per_rad * jnp.exp(-c))
+    return forced_joints(theta, force_n, scope, self_consistent=True,
+                         iterations=FIXED_POINT_ITERATIONS)
+
+
+def _pose(q: Array, params: EndoscopeModelParams) -> Array:
+    p = tip_pose(q, params.endoscope.link_length_mm)
+    return jnp.stack([p[0], p[1], jnp.rad2deg(p[2])])
+
+
+def _camera_h_delta(x: Array, delta_mm: Array, params: EndoscopeModelParams) -> Array:
+    q = joints_rad(force_n(x), x[I_SLACK], x[I_C:], delta_mm, params)
+    return _pose(q, params)
+
+
+def camera_h(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
+    """Camera fix (3,): tip_x_mm, tip_y_mm, tip_theta_deg of the self-consistent chain."""
+    return _camera_h_delta(x, u.delta_mm, params)
+
+
+def camera_R(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
+    """(3, 3): camera sds^2 on the diagonal plus lvdt_sd^2 J J', J = dh/d delta at x."""
+    f = params.filter
+    _, J = jax.jvp(lambda d: _camera_h_delta(x, d, params), (u.delta_mm,),
+                   (jnp.ones_like(u.delta_mm),))
+    sd = jnp.stack([f.camera_pos_sd_mm, f.camera_pos_sd_mm, f.camera_angle_sd_deg])
+    return jnp.diag(sd ** 2) + f.lvdt_sd_mm ** 2 * jnp.outer(J, J)
+
+
+PROCESS = U.ProcessModel(process_f, process_Q)
+
+
+@functools.lru_cache(maxsize=None)
+def _measurements(gate_prob: float) -> tuple:
+    # one object per gate level, so the core's jit (static models) compiles once
+    return (U.MeasurementModel(loadcell_h, loadcell_R, None),
+            U.MeasurementModel(camera_h, camera_R, gate_prob))
+
+
+def _gate(params: EndoscopeModelParams) -> float:
+    return float(params.filter.camera_gate_prob)
+
+
+def state_space(params: EndoscopeModelParams) -> StateSpace:
+    """The model for :func:`endostate.estimate.ukf.ukf_filter` (sensors: load cell, camera)."""
+    m0, P0 = initial_belief(params)
+    return StateSpace(PROCESS, _measurements(_gate(params)), m0, P0, sigma_point_params(params))
+
+
+# ---------------------------------------------------------------------------
+# Log preparation (host side, numpy)
+
+
+def _check_log(log: SensorLog, where: str) -> tuple[np.ndarray, ...]:
+    t = np.asarray(log.t_s, float)
+    d = np.asarray(log.delta_mm, float)
+    fc = np.asarray(log.fcell_n, float)
+    cam = np.stack([np.asarray(log.cam_x_mm, float), np.asarray(log.cam_y_mm, float),
+                    np.asarray(log.cam_theta_deg, float)], axis=-1)
+    n = t.shape[0]
+    if t.ndim != 1 or n < 2:
+        raise EndostateInputError(where, f"expected at least 2 samples, got {n}")
+    for name, a in (("delta_mm", d), ("fcell_n", fc)):
+        if a.shape != (n,):
+            raise EndostateInputError(where, f"column '{name}' has {a.shape} values, t_s {n}")
+    if cam.shape != (n, 3):
+        raise EndostateInputError(where, f"camera columns have shape {cam.shape}, expected ({n}, 3)")
+    if not np.all(np.isfinite(t)):
+        raise EndostateInputError(where, f"row {int(np.flatnonzero(~np.isfinite(t))[0]) + 1}, "
+                                         "column 't_s': expected a finite time")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.flatnonzero(dt <= 0)[0]) + 1
+        raise EndostateInputError(where, f"row {i + 1}, column 't_s': time must increase, got "
+                                         f"{t[i]:.6g} s after {t[i - 1]:.6g} s")
+    if not np.all(np.isfinite(d)):
+        raise EndostateInputError(where, f"row {int(np.flatnonzero(~np.isfinite(d))[0]) + 1}, "
+                                         "column 'delta_mm': expected a finite number "
+                                         "(the LVDT is the filter's input)")
+    return t, d, fc, cam
+
+
+def smoothed_delta_mm(delta_mm: np.ndarray, m: int) -> np.ndarray:
+    """delta~: centred moving average of delta over samples k-m..k+m (truncated
+    at the ends), (T,) mm (host side)."""
+    n = delta_mm.shape[0]
+    cs = np.r_[0.0, np.cumsum(delta_mm)]
+    k = np.arange(n)
+    lo, hi = np.maximum(k - m, 0), np.minimum(k + m, n - 1)
+    return (cs[hi + 1] - cs[lo]) / (hi - lo + 1)
+
+
+def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
+                   where: str = "log") -> PreparedLog:
+    """Time steps, load-cell windows, camera fixes and flags of one log (module doc).
+
+    Raises EndostateInputError for a log the filter cannot take (fewer than 2
+    samples, time not increasing, non-finite delta, a spindle period shorter
+    than two samples).
+    """
+    t, delta, fcell, cam = _check_log(log, where)
+    n = t.shape[0]
+    dts = np.diff(t)
+    d = float(np.median(dts))
+    win = float(params.window_s)
+    if win < 2.0 * d:
+        raise EndostateInputError(where, f"spindle period {win * 1e3:.3g} ms is shorter than two "
+                                         f"samples ({d * 1e3:.3g} ms): cannot average a period")
+    flags = np.zeros(n, np.int32)
+    flags[1:][dts > GAP_FACTOR * d] |= HEALTH_TIME_GAP
+    finite = np.isfinite(fcell)
+    flags[~finite] |= HEALTH_FCELL_MISSING
+
+    # each sample stands for [a, b], at most one nominal dt long, centred on it
+    half_prev = 0.5 * np.minimum(np.r_[d, dts], d)
+    half_next = 0.5 * np.minimum(np.r_[dts, d], d)
+    a, b = t - half_prev, t + half_next
+    origin = a[0]
+    ja = np.floor((a - origin) / win).astype(np.int64)
+    jb = np.floor((b - origin) / win).astype(np.int64)
+    edge = origin + jb * win
+    split = jb > ja
+    wa = np.where(split, edge - a, b - a)
+    wb = np.where(split, b - edge, 0.0)
+    sliver = 1e-9 * d
+    wa = np.where(wa > sliver, wa, 0.0)
+    wb = np.where(wb > sliver, wb, 0.0)
+    n_win = int(max(ja.max(), jb.max())) + 1
+    idx = np.arange(n)
+
+    def acc(vals_a, vals_b):
+        out = np.zeros(n_win)
+        np.add.at(out, ja, vals_a)
+        np.add.at(out, jb, vals_b)
+        return out
+
+    fa, fb = np.where(finite, wa, 0.0), np.where(finite, wb, 0.0)
+    f0 = np.where(finite, fcell, 0.0)
+    sw = acc(fa, fb)
+    sw2 = acc(fa ** 2, fb ** 2)
+    swf = acc(fa * f0, fb * f0)
+    swd = acc(fa * delta, fb * delta)
+    smooth_d = smoothed_delta_mm(delta, max(1, int(round(KNOB_WINDOW_PERIODS * win / d))))
+    sws = acc(fa * smooth_d, fb * smooth_d)
+    end = np.full(n_win, -1, np.int64)
+    np.maximum.at(end, ja[wa > 0], idx[wa > 0])
+    np.maximum.at(end, jb[wb > 0], idx[wb > 0])
+    present = end >= 0                        # windows that hold any sample
+    used = present & (sw > 0)
+    empty = present & ~(sw > 0)
+    coverage = np.minimum(sw / win, 1.0)
+    partial = used & (coverage < 1.0 - 1e-6)
+
+    y_lc = np.full((n, 1), np.nan)
+    win_delta = delta.copy()
+    win_lag = np.zeros(n)
+    inv_neff = np.ones(n)
+    cov_s = np.ones(n)
+    k = end[used]
+    y_lc[k, 0] = swf[used] / sw[used]
+    win_delta[k] = swd[used] / sw[used]
+    win_lag[k] = smooth_d[k] - sws[used] / sw[used]
+    inv_neff[k] = sw2[used] / sw[used] ** 2
+    cov_s[k] = coverage[used]
+    flags[end[empty]] |= HEALTH_EMPTY_WINDOW
+    flags[end[partial]] |= HEALTH_PARTIAL_WINDOW
+
+    dt = np.r_[0.0, dts]
+    knob_step = np.r_[0.0, np.diff(smooth_d)]
+    u = StepInputs(jnp.asarray(delta), jnp.asarray(knob_step), jnp.asarray(win_delta),
+                   jnp.asarray(win_lag), jnp.asarray(inv_neff), jnp.asarray(cov_s))
+    inputs = U.UKFInputs(jnp.asarray(dt), u, (jnp.asarray(y_lc), jnp.asarray(cam)),
+                         (jnp.asarray(np.isfinite(y_lc)), jnp.asarray(np.isfinite(cam))))
+    return PreparedLog(t_s=t, inputs=inputs, flags=flags, windows=int(present.sum()),
+                       empty_windows=int(empty.sum()))
+
+
+# ---------------------------------------------------------------------------
+# Output transform (per sample; vmapped / chunked over time)
+
+
+def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeModelParams,
+                   full_cov: bool = False):
+    """Moments of the DESIGN 7 quantities at one sample.
+
+    mean (n,), cov (n, n): the state's belief; delta_mm: the sample's LVDT
+    reading. slack_mm is a state element (exact). The force, the tip pose and
+    q come from the unscented transform of z = (f, eps_g, b + e_delta, c), with
+    e_delta ~ N(0, lvdt_sd^2) the LVDT noise (the chain depends on b and delta
+    only through theta). Returns (mean (5 + N,), var (5 + N,), cov (5 + N,
+    5 + N) or None); the slack's cross-covariances are by statistical linear
+    regression on z (the unscented transform's own linearisation).
+    """
+    n_links = mean.shape[-1] - N_EXTRA
+    idx = np.r_[I_FORCE, I_EPS_G, I_SLACK, np.arange(I_C, I_C + n_links)]
+    zm = mean[idx]
+    Pzz = cov[np.ix_(idx, idx)].at[2, 2].add(params.filter.lvdt_sd_mm ** 2)
+
+    def g(z):
+        force = z[0] / (1.0 + z[1])
+        q = joints_rad(force, z[2], z[3:], delta_mm, params)
+        return jnp.concatenate([force[None], _pose(q, params), q])
+
+    pts, wm, wc, _, _ = U.sigma_points(zm, Pzz, sigma_point_params(params))
+    G = jax.vmap(g)(pts)
+    gm = wm @ G
+    dG = G - gm
+    Pgg = (dG.T * wc) @ dG
+    out_mean = jnp.concatenate([gm[:1], mean[I_SLACK][None], gm[1:]])
+    dgg = jnp.diag(Pgg)
+    out_var = jnp.concatenate([dgg[:1], cov[I_SLACK, I_SLACK][None], dgg[1:]])
+    if not full_cov:
+        return out_mean, out_var, None
+    Pzg = ((pts - zm).T * wc) @ dG
+    cov_bg = cov[I_SLACK, idx] @ jnp.linalg.solve(Pzz, Pzg)      # (1 + 3 + N,)
+    order = np.r_[0, np.arange(1, 4 + n_links)]
+    full = jnp.zeros((5 + n_links, 5 + n_links))
+    gi = np.r_[0, np.arange(2, 5 + n_links)]                     # g's rows in the output
+    full = full.at[np.ix_(gi, gi)].set(0.5 * (Pgg + Pgg.T)[np.ix_(order, order)])
+    full = full.at[1, gi].set(cov_bg).at[gi, 1].set(cov_bg).at[1, 1].set(cov[I_SLACK, I_SLACK])
+    return out_mean, out_var, full
+
+
+def _moments_over_time(means, covs, delta_mm, params, full_cov):
+    def one(args):
+        m, P, d = args
+        return output_moments(m, P, d, params, full_cov)
+
+    # Chunks of OUTPUT_CHUNK samples, padded with copies of the last sample (a
+    # scan over vmapped chunks, no remainder pass: lax.map's batch_size, which
+    # runs the remainder beside the scan, stalled XLA CPU here).
+    T = means.shape[0]
+    chunk = min(OUTPUT_CHUNK, T)
+    n_chunks = -(-T // chunk)
+    pad = n_chunks * chunk - T
+
+    def blocks(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
+        return a.reshape((n_chunks, chunk) + a.shape[1:])
+
+    res = lax.map(jax.vmap(one), (blocks(means), blocks(covs), blocks(delta_mm)))
+    om, ov, oc = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:T], res)
+    sd = jnp.sqrt(jnp.maximum(ov, 0.0))
+    ssd = jnp.sqrt(jnp.maximum(jnp.diagonal(covs, axis1=-2, axis2=-1), 0.0))
+    return EndoscopeMoments(mean=om, sd=sd, cov=oc, state_mean=means, state_sd=ssd,
+                            state_cov=covs if full_cov else None)
+
+
+def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: bool = False,
+                  full_cov: bool = False, gate_prob: float = 0.999) -> dict:
+    """Filter (and smooth) one prepared log and derive the outputs. Pure JAX:
+    jit it with smooth, full_cov, gate_prob static, vmap or lax.map it over logs.
+
+    Returns a dict: filtered (EndoscopeMoments), smoothed (or None),
+    log_likelihood, health, smoother_health, sensor_status (T, 2), nis (T, 2).
+    """
+    m0, P0 = initial_belief(params)
+    sp = sigma_point_params(params)
+    out = U.ukf_filter(PROCESS, _measurements(gate_prob), m0, P0, inputs, params, sp,
+                       store_predicted=smooth)
+    delta = inputs.u.delta_mm
+    res = {"smoothed": None, "smoother_health": None,
+           "log_likelihood": out.log_likelihood, "health": out.health,
+           "sensor_status": out.sensor_status, "nis": out.nis}
+    if not smooth:
+        res["filtered"] = _moments_over_time(out.filtered_means, out.filtered_covs, delta,
+                                             params, full_cov)
+        return res
+    sm = U.ukf_smoother(PROCESS, out, inputs, params, sp)
+    # one output transform over both
+    T = delta.shape[0]
+    both = _moments_over_time(jnp.concatenate([out.filtered_means, sm.means]),
+                              jnp.concatenate([out.filtered_covs, sm.covs]),
+                              jnp.concatenate([delta, delta]), params, full_cov)
+    res["filtered"] = jax.tree_util.tree_map(lambda a: a[:T], both)
+    res["smoothed"] = jax.tree_util.tree_map(lambda a: a[T:], both)
+    res["smoother_health"] = sm.health
+    return res
+
+
+_estimate_jit = jax.jit(estimate_core, static_argnames=("smooth", "full_cov", "gate_prob"))
+
+
+def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams) -> EndoscopeEstimate:
+    def host(m):
+        if m is None:
+            return None
+        return EndoscopeMoments(*(None if a is None else np.asarray(a) for a in m))
+
+    status = np.asarray(res["sensor_status"])
+    lc, cam = status[:, 0], status[:, 1]
+    health = np.asarray(res["health"]).astype(np.int32) | prep.flags
+    sh = res["smoother_health"]
+    return EndoscopeEstimate(
+        t_s=prep.t_s, filtered=host(res["filtered"]), smoothed=host(res["smoothed"]),
+        log_likelihood=float(res["log_likelihood"]), health=health,
+        smoother_health=None if sh is None else np.asarray(sh),
+        loadcell_status=lc, camera_status=cam, camera_nis=np.asarray(res["nis"])[:, 1],
+        fixes_used=int(np.sum(cam == U.SENSOR_USED)),
+        fixes_rejected=int(np.sum(cam == U.SENSOR_GATED)),
+        fixes_failed=int(np.sum(cam == U.SENSOR_FAILED)),
+        windows=prep.windows, windows_used=int(np.sum(lc == U.SENSOR_USED)),
+        windows_empty=prep.empty_windows, window_s=float(params.window_s),
+        n_links=_n_links(params))
+
+
+def filter_arrays(log: SensorLog, model: Model, smooth: bool = False,
+                  spindle_rpm: float | None = None, full_cov: bool = False,
+                  where: str = "log") -> EndoscopeEstimate:
+    """Filter one sensor log with the endoscope UKF.
+
+    log: a SensorLog (NaN F_cell and NaN camera entries allowed: left out).
+    smooth: also run the unscented RTS smoother (``.smoothed``). spindle_rpm:
+    for the load-cell boxcar (default model.removal.spindle_rpm). full_cov:
+    keep the full state and output covariances (T, n, n), (T, 5+N, 5+N).
+    where: name used in error messages.
+    """
+    params = model_params(model, spindle_rpm)
+    prep = prepare_inputs(log, params, where)
+    res = _estimate_jit(prep.inputs, params, smooth=smooth, full_cov=full_cov,
+                        gate_prob=_gate(params))
+    return _to_estimate(res, prep, params)
+
+
+def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
+                 spindle_rpm: float | None = None, full_cov: bool = False,
+                 batching: str = "map") -> list[EndoscopeEstimate]:
+    """Filter many logs of equal length with one compiled program.
+
+    batching: "map" (lax.map over logs in one call: the fastest on a CPU,
+    see .notes/BENCH_filter.md), "vmap" (for accelerators; on a CPU it also
+    evaluates the camera model at every step, because lax.cond becomes a
+    select under vmap) or "loop" (a Python loop of jitted single-log calls).
+    """
+    if batching not in ("map", "vmap", "loop"):
+        raise ValueError(f"batching must be 'map', 'vmap' or 'loop', got {batching!r}")
+    params = model_params(model, spindle_rpm)
+    preps = [prepare_inputs(log, params, where=f"logs[{i}]") for i, log in enumerate(logs)]
+    if not preps:
+        return []
+    lengths = {p.t_s.shape[0] for p in preps}
+    if len(lengths) != 1:
+        raise EndostateInputError("logs", f"filter_batch needs logs of equal length, got "
+                                          f"{sorted(lengths)} samples")
+    gate = _gate(params)
+    if batching == "loop":
+        return [_to_estimate(_estimate_jit(p.inputs, params, smooth=smooth, full_cov=full_cov,
+                                           gate_prob=gate), p, params) for p in preps]
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p.inputs for p in preps])
+    res = _batch_jit(stacked, params, smooth=smooth, full_cov=full_cov, gate_prob=gate,
+                     batching=batching)
+    out = []
+    for i, p in enumerate(preps):
+        ri = jax.tree_util.tree_map(lambda a: a[i], res)
+        out.append(_to_estimate(ri, p, params))
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("smooth", "full_cov", "gate_prob", "batching"))
+def _batch_jit(stacked, params, smooth, full_cov, gate_prob, batching):
+    def one(inp):
+        return estimate_core(inp, params, smooth, full_cov, gate_prob)
+
+    if batching == "vmap":
+        return jax.vmap(one)(stacked)
+    return lax.map(one, stacked)
+
+
+# ---------------------------------------------------------------------------
+# Flags
+
+
+def describe_flags(flags: int) -> list[str]:
+    """Names of the health bits (core and module) set in one flag value."""
+    names = U.describe_health(int(flags) & 0xFF)
+    return names + [name for bit, name in _FLAG_NAMES.items() if int(flags) & bit]
+
+
+def _flag_counts(health: np.ndarray) -> dict:
+    health = np.asarray(health)
+    core = [U.HEALTH_JITTER, U.HEALTH_EIG_CLIP, U.HEALTH_NAN_MEASUREMENT, U.HEALTH_GATE_REJECTED,
+            U.HEALTH_PREDICT_FAILED, U.HEALTH_UPDATE_FAILED, U.HEALTH_BAD_INPUT]
+    bits = {**{b: U.describe_health(b)[0] for b in core}, **_FLAG_NAMES}
+    out = {}
+    for bit, name in bits.items():
+        c = int(np.sum((health & bit) != 0))
+        if c:
+            out[name] = c
+    return out
