@@ -54,6 +54,7 @@ the other (tests, debugging).
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import sys
@@ -261,9 +262,16 @@ def thinned(draws: np.ndarray, n: int) -> np.ndarray:
     return draws[np.floor(np.arange(n) * s / n).astype(int)]
 
 
+@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """sha256 (first 12 hex) of the calibration's source files (model, fit, synthetic,
-    features): stored with every replication so a study spanning code changes shows it."""
+    """Fingerprint (12 hex) of the calibration's code (model, fit, synthetic, features),
+    stored with every replication so a study spanning code changes shows it.
+
+    The sha256 of each module's syntax tree with docstrings left out (so edits of
+    comments and docstrings do not count), computed once per process, after the
+    calibration modules are imported (the code that process runs).
+    """
+    import ast
     import hashlib
 
     import endostate.calibrate as cal
@@ -271,7 +279,16 @@ def code_version() -> str:
     h = hashlib.sha256()
     root = Path(cal.__file__).parent
     for name in ("model.py", "fit.py", "synthetic.py", "features.py"):
-        h.update((root / name).read_bytes())
+        tree = ast.parse((root / name).read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            body = getattr(node, "body", None)
+            if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef,
+                                  ast.AsyncFunctionDef)) and body
+                    and isinstance(body[0], ast.Expr)
+                    and isinstance(getattr(body[0], "value", None), ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                node.body = body[1:] or [ast.Pass()]
+        h.update(ast.dump(tree).encode())
     return h.hexdigest()[:12]
 
 

@@ -149,10 +149,10 @@ def _coerce_campaign(campaign: Campaign | str | Path) -> Campaign:
 def enable_compilation_cache() -> str | None:
     """Turn on JAX's persistent compilation cache, unless it is set or disabled.
 
-    Compiling the NUTS sampler takes 10-30 s on a laptop CPU, sampling a
-    campaign a few seconds; numpyro recompiles its loop on every run, but the
-    compiled program only depends on the data's shapes, so a disk cache makes
-    every calibration after the first of a shape fast. Uses
+    Compiling the sampler takes most of a first calibration (about 33 s of
+    it cold against 15 s warm for 27 runs on 2 cores, .notes/BENCH_removal.md);
+    the compiled programs depend only on the data's shapes and the model's
+    switches, so a disk cache makes every later process fast. Uses
     JAX_COMPILATION_CACHE_DIR (jax's own setting) if given, else
     $XDG_CACHE_HOME/endostate/jax (default ~/.cache/endostate/jax); set
     ENDOSTATE_NO_JAX_CACHE=1 to leave it off. Returns the folder used (or None).
@@ -172,8 +172,8 @@ def enable_compilation_cache() -> str | None:
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", path)
-    # also the many small programs of numpyro's eager set-up (each ~30 ms to
-    # compile, a few hundred a fit)
+    # also the many small programs of numpyro's eager set-up (about 30 ms each
+    # to compile, some 340 a fit)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
 

@@ -24,8 +24,9 @@ when E_s = 0 (a run whose transmission loss eats all the energy).
 The mass likelihood: each weighing is read to r = 0.1 mg (``scale_resolution_g``)
 and the removed mass is the difference of two readings, so the reading error is
 the difference of two uniform rounding errors: triangular on (-r, r) with sd
-r / sqrt(6) = 0.041 mg. The exact (triangular) likelihood has hard edges that
-make NUTS diverge; the normal with the same sd is smooth and, since the run
+r / sqrt(6) = 0.041 mg. The exact (triangular) likelihood has hard edges (log
+density -inf outside |obs - M| < r), which NUTS handles badly; the normal
+with the same sd is smooth and, since the run
 scatter (5-20 % of masses of milligrams) is 10-100 times wider, the shape of
 the reading error does not matter. M_i is integrated out where the weighed
 mass is large against the reading (obs >= 5 s_read = 0.2 mg): then
@@ -34,11 +35,12 @@ the delta-method marginal (its neglected terms are of relative order
 (s_read/obs)^2: 0.2 % at 1 mg, 4 % at the 0.2 mg threshold); this removes
 one stiff latent a run (the weighing pins M_i to a fraction of a per cent,
 which made NUTS take small steps and diverge where sigma_run moved): u_i is
-then left to its prior. Smaller masses (0 or 0.1 mg read) use u_i
+then left to its prior. Smaller masses (readings of 0 to 0.2 mg) use u_i
 (non-centred: there the weighing informs M_i weakly against the scatter)
 with the normal reading likelihood, valid down to zero. A threshold of 20 s_read
 put masses of 0.2-0.8 mg, which the weighing pins to 5-20 %, on the
-non-centred latent and made NUTS stick (benchmarks). Which runs are which is a mask computed from
+non-centred latent and made NUTS stick (campaign 105 of
+benchmarks/eval_removal.py, leave-one-batch-out: 140 divergences, R-hat 1.05). Which runs are which is a mask computed from
 the data inside the model, so the compiled sampler does not depend on it.
 
 Priors (all sampled through standard normals, ``*_z`` sites, so every sampled
@@ -66,8 +68,9 @@ checks the prior predictive covers them:
 The medians of lambda, alpha_1 and sigma_run sit nearer the middle of their
 ranges than the geometric centre: kappa, alpha_1 and lambda_h trade off
 (E_s rises as alpha_1 or lambda_h fall), so a prior centred low pulls kappa
-low along that ridge for a typical value in the range (seen as posterior
-ranks of the true kappa above 0.5 on DESIGN-uniform truths, benchmarks).
+low along that ridge for a typical value in the range (in exploratory runs
+with geometric-centre medians the true kappa's posterior rank averaged 0.64
+over 8 DESIGN-uniform campaigns).
 """
 
 from __future__ import annotations
