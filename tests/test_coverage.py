@@ -53,6 +53,18 @@ def test_execute_through_dask_localcluster():
     assert got == {"a": 32, "b": 9}
 
 
+def test_execute_through_an_existing_scheduler():
+    """scheduler=ADDRESS connects to a running Dask scheduler (here an in-process one)."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=None) as cluster:
+        got = {}
+        cov._execute([("a", pow, (2, 3))], got.__setitem__,
+                     scheduler=cluster.scheduler_address, n_workers=1, progress=False)
+    assert got == {"a": 8}
+
+
 def test_tiny_study_writes_outputs_and_resumes(tmp_path, monkeypatch):
     out = tmp_path / "coverage"
     kw = dict(out=out, scheduler="synchronous", seed=3, sbc=TINY, progress=False,

@@ -64,7 +64,8 @@ class DemoSummary(NamedTuple):
             f"demo: held-out runs: MAPE of the median prediction {100 * self.mape_held_out:.1f} % "
             f"(paper's model {100 * self.mape_paper_held_out:.1f} %); inside the 90 % interval "
             f"{100 * self.coverage90_held_out:.0f} %, inside the 50 % interval "
-            f"{100 * self.coverage50_held_out:.0f} %",
+            f"{100 * self.coverage50_held_out:.0f} % (runs of one batch share its kappa: "
+            "these are a few batch draws, not independent runs)",
             "demo: seconds " + ", ".join(f"{k} {v:.0f}" for k, v in s.items())])
 
 

@@ -55,7 +55,7 @@ from endostate.params import Model
 from endostate.physics import removal as rm
 
 #: Bump when a feature's definition changes (invalidates every cache).
-FEATURE_VERSION = 3
+FEATURE_VERSION = 4
 #: Number of time-weighted tip-angle quantiles kept per run.
 N_THETA_POINTS = 32
 CACHE_DIR = ".endostate_cache"
@@ -124,7 +124,8 @@ def _uniform(t_s: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, bo
 
 
 def filter_table(log: SensorLog, model: Model, method: str = "ukf") -> tuple[pd.DataFrame, str]:
-    """Filter output for features: smoothed where the method has a smoother.
+    """Filter output for features: smoothed where the method has a smoother, a row
+    every CAMPAIGN_STRIDE-th sample (:data:`endostate.estimate.run.CAMPAIGN_STRIDE`).
 
     Returns (table, method used). If ``method`` is not available in
     :mod:`endostate.estimate.run`, falls back to "paper" with a warning (its _sd
@@ -139,7 +140,8 @@ def filter_table(log: SensorLog, model: Model, method: str = "ukf") -> tuple[pd.
                       "estimator, without filter uncertainty", stacklevel=2)
         used = "paper"
     smooth = used != "paper"
-    return est.filter_log(log, model, method=used, smooth=smooth).table, used
+    return est.filter_log(log, model, method=used, smooth=smooth,
+                          output_stride=est.CAMPAIGN_STRIDE).table, used
 
 
 def run_features(log: SensorLog, table: pd.DataFrame, run: Mapping, model: Model,

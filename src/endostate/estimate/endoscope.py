@@ -10,8 +10,8 @@ State (n = N + 6 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
   + G f). The tip force is F = f / (1 + eps_g). f follows the knob,
   f' = f + beta (delta~' - delta~), plus a random walk of intensity^2
   force_walk^2 + (force_walk_rel f)^2; delta~ is the LVDT reading smoothed
-  over +-KNOB_WINDOW_PERIODS spindle periods (a known input; centred, so it
-  looks ahead by that much). Prior N(0, initial_force_sd_n^2): a log starts
+  by a local quadratic fit over +-KNOB_WINDOW_PERIODS spindle periods (a known
+  input; centred, so it looks ahead by that much). Prior N(0, initial_force_sd_n^2): a log starts
   free (DESIGN 6 protocol).
 * knob_force_n_per_mm beta: force made per mm of knob travel; a slow random
   walk with a wide prior, learned by the load cell within a few spindle
@@ -23,7 +23,8 @@ State (n = N + 6 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
 * creep_mm_per_n_s: creep coefficient, constant; prior centred on DESIGN 6's
   range 2e-4..1e-3 mm per N s.
 * eps_a1, eps_g: relative errors of the intrinsic slope a1 and of the force
-  gain G; constants, prior sd from "off by up to 5 %".
+  gain G; constants, prior sd from "off by up to 5 %". (a0's 5 % error, 1e-3 N
+  of load cell or 5e-4 N of force, is left out.)
 * c_i: log compliance scale of joint i, K_i = K_model_i exp(-c_i); constants,
   prior covariance s_common^2 11' + s_joint^2 I (mean off by up to 15 %,
   +-10 % per joint).
@@ -118,6 +119,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
+from scipy.signal import savgol_filter
 
 from endostate.errors import EndostateInputError
 from endostate.estimate import ukf as U
@@ -133,17 +135,21 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "loadcell_h", "loadcell_R",
     "camera_h", "camera_R", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "smoothed_delta_mm", "filter_arrays", "filter_batch", "describe_flags",
+    "estimate_core", "moments_over_time", "smoothed_delta_mm", "filter_arrays", "filter_batch", "describe_flags", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: measured).
 FIXED_POINT_ITERATIONS = 15
 #: A step longer than this many median dt is flagged HEALTH_TIME_GAP.
 GAP_FACTOR = 2.5
-#: Smoothed LVDT delta~: centred moving average over +- this many spindle periods.
+#: Smoothed LVDT delta~: local quadratic fit over +- this many spindle periods.
 KNOB_WINDOW_PERIODS = 2.0
-#: Samples per chunk of the output transform (bounds its memory).
-OUTPUT_CHUNK = 512
+#: Samples per chunk of the output transform (bounds its memory). With 512 the
+#: program (about 14,000 chains per vmapped batch) stalled for good in 3 of 4
+#: processes on this 2-core CPU (jax 0.10.2; not with
+#: XLA_FLAGS=--xla_cpu_multi_thread_eigen=false); 32-256 ran 12 of 12 calls at
+#: the same speed.
+OUTPUT_CHUNK = 64
 
 # state layout
 I_FORCE, I_SLACK, I_CREEP, I_EPS_A1, I_EPS_G, I_BETA, I_C = 0, 1, 2, 3, 4, 5, 6
@@ -227,6 +233,8 @@ class EndoscopeMoments(NamedTuple):
 class EndoscopeEstimate(NamedTuple):
     """A filtered log.
 
+    t_s: (T,) the log's times. output_index: samples at which the moments are
+    given (all, unless an output_stride was asked).
     filtered, smoothed: EndoscopeMoments (smoothed None unless asked).
     log_likelihood: float. health: (T,) int32 bits (core + module).
     smoother_health: (T,) int32 or None. loadcell_status, camera_status: (T,)
@@ -236,6 +244,7 @@ class EndoscopeEstimate(NamedTuple):
     """
 
     t_s: np.ndarray
+    output_index: np.ndarray
     filtered: EndoscopeMoments
     smoothed: Optional[EndoscopeMoments]
     log_likelihood: float
@@ -254,7 +263,7 @@ class EndoscopeEstimate(NamedTuple):
     n_links: int
 
     def columns(self, smoothed: bool = False) -> tuple[dict, dict]:
-        """(means, sds) dicts keyed by DESIGN 7 column name, (T,) each."""
+        """(means, sds) dicts keyed by DESIGN 7 column name, at output_index."""
         m = self.smoothed if smoothed else self.filtered
         if m is None:
             raise ValueError("no smoothed estimate: call with smooth=True")
@@ -466,13 +475,16 @@ def _check_log(log: SensorLog, where: str) -> tuple[np.ndarray, ...]:
 
 
 def smoothed_delta_mm(delta_mm: np.ndarray, m: int) -> np.ndarray:
-    """delta~: centred moving average of delta over samples k-m..k+m (truncated
-    at the ends), (T,) mm (host side)."""
+    """delta~: local quadratic (Savitzky-Golay) fit of delta over samples k-m..k+m,
+    (T,) mm (host side). A moving average would be biased by delta'' m^2 dt^2 / 6
+    where a ramp curves (0.1 mm on a 0.13 s ramp of 4 mm); the quadratic fit is
+    not. Logs shorter than the window get a single quadratic fit."""
     n = delta_mm.shape[0]
-    cs = np.r_[0.0, np.cumsum(delta_mm)]
-    k = np.arange(n)
-    lo, hi = np.maximum(k - m, 0), np.minimum(k + m, n - 1)
-    return (cs[hi + 1] - cs[lo]) / (hi - lo + 1)
+    w = 2 * m + 1
+    if n < w:
+        k = np.arange(n, dtype=float)
+        return np.polyval(np.polyfit(k, delta_mm, min(2, n - 1)), k)
+    return savgol_filter(delta_mm, w, 2, mode="interp")
 
 
 def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
@@ -606,7 +618,12 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     return out_mean, out_var, full
 
 
-def _moments_over_time(means, covs, delta_mm, params, full_cov):
+def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: EndoscopeModelParams,
+                      full_cov: bool = False) -> EndoscopeMoments:
+    """:func:`output_moments` over T samples (chunked vmap in a scan).
+
+    means (T, n), covs (T, n, n), delta_mm (T,) -> EndoscopeMoments.
+    """
     def one(args):
         m, P, d = args
         return output_moments(m, P, d, params, full_cov)
@@ -632,41 +649,48 @@ def _moments_over_time(means, covs, delta_mm, params, full_cov):
 
 
 def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: bool = False,
-                  full_cov: bool = False, gate_prob: float = 0.999) -> dict:
+                  full_cov: bool = False, gate_prob: float = 0.999,
+                  output_stride: int = 1) -> dict:
     """Filter (and smooth) one prepared log and derive the outputs. Pure JAX:
-    jit it with smooth, full_cov, gate_prob static, vmap or lax.map it over logs.
+    jit it with smooth, full_cov, gate_prob and output_stride static; vmap or
+    lax.map it over logs.
 
-    Returns a dict: filtered (EndoscopeMoments), smoothed (or None),
-    log_likelihood, health, smoother_health, sensor_status (T, 2), nis (T, 2).
+    Outputs (EndoscopeMoments) are derived at samples 0, s, 2s, ... (s =
+    output_stride). Returns a dict: filtered, smoothed (or None),
+    log_likelihood, health (T,), smoother_health (T,) or None, sensor_status
+    (T, 2), nis (T, 2).
     """
     m0, P0 = initial_belief(params)
     sp = sigma_point_params(params)
     out = U.ukf_filter(PROCESS, _measurements(gate_prob), m0, P0, inputs, params, sp,
                        store_predicted=smooth)
-    delta = inputs.u.delta_mm
+    sel = slice(None, None, output_stride)
+    delta = inputs.u.delta_mm[sel]
     res = {"smoothed": None, "smoother_health": None,
            "log_likelihood": out.log_likelihood, "health": out.health,
            "sensor_status": out.sensor_status, "nis": out.nis}
     if not smooth:
-        res["filtered"] = _moments_over_time(out.filtered_means, out.filtered_covs, delta,
-                                             params, full_cov)
+        res["filtered"] = moments_over_time(out.filtered_means[sel], out.filtered_covs[sel],
+                                            delta, params, full_cov)
         return res
     sm = U.ukf_smoother(PROCESS, out, inputs, params, sp)
     # one output transform over both
     T = delta.shape[0]
-    both = _moments_over_time(jnp.concatenate([out.filtered_means, sm.means]),
-                              jnp.concatenate([out.filtered_covs, sm.covs]),
-                              jnp.concatenate([delta, delta]), params, full_cov)
+    both = moments_over_time(jnp.concatenate([out.filtered_means[sel], sm.means[sel]]),
+                             jnp.concatenate([out.filtered_covs[sel], sm.covs[sel]]),
+                             jnp.concatenate([delta, delta]), params, full_cov)
     res["filtered"] = jax.tree_util.tree_map(lambda a: a[:T], both)
     res["smoothed"] = jax.tree_util.tree_map(lambda a: a[T:], both)
     res["smoother_health"] = sm.health
     return res
 
 
-_estimate_jit = jax.jit(estimate_core, static_argnames=("smooth", "full_cov", "gate_prob"))
+_STATIC = ("smooth", "full_cov", "gate_prob", "output_stride")
+_estimate_jit = jax.jit(estimate_core, static_argnames=_STATIC)
 
 
-def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams) -> EndoscopeEstimate:
+def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams,
+                 output_stride: int = 1) -> EndoscopeEstimate:
     def host(m):
         if m is None:
             return None
@@ -677,7 +701,8 @@ def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams) -> 
     health = np.asarray(res["health"]).astype(np.int32) | prep.flags
     sh = res["smoother_health"]
     return EndoscopeEstimate(
-        t_s=prep.t_s, filtered=host(res["filtered"]), smoothed=host(res["smoothed"]),
+        t_s=prep.t_s, output_index=np.arange(0, prep.t_s.shape[0], output_stride),
+        filtered=host(res["filtered"]), smoothed=host(res["smoothed"]),
         log_likelihood=float(res["log_likelihood"]), health=health,
         smoother_health=None if sh is None else np.asarray(sh),
         loadcell_status=lc, camera_status=cam, camera_nis=np.asarray(res["nis"])[:, 1],
@@ -691,25 +716,35 @@ def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams) -> 
 
 def filter_arrays(log: SensorLog, model: Model, smooth: bool = False,
                   spindle_rpm: float | None = None, full_cov: bool = False,
-                  where: str = "log") -> EndoscopeEstimate:
+                  where: str = "log", output_stride: int = 1) -> EndoscopeEstimate:
     """Filter one sensor log with the endoscope UKF.
 
     log: a SensorLog (NaN F_cell and NaN camera entries allowed: left out).
     smooth: also run the unscented RTS smoother (``.smoothed``). spindle_rpm:
     for the load-cell boxcar (default model.removal.spindle_rpm). full_cov:
     keep the full state and output covariances (T, n, n), (T, 5+N, 5+N).
-    where: name used in error messages.
+    where: name used in error messages. output_stride: derive the outputs at
+    every output_stride-th sample only (the filter still uses every sample).
     """
     params = model_params(model, spindle_rpm)
     prep = prepare_inputs(log, params, where)
+    stride = check_stride(output_stride)
     res = _estimate_jit(prep.inputs, params, smooth=smooth, full_cov=full_cov,
-                        gate_prob=_gate(params))
-    return _to_estimate(res, prep, params)
+                        gate_prob=_gate(params), output_stride=stride)
+    return _to_estimate(res, prep, params, stride)
+
+
+def check_stride(output_stride) -> int:
+    """output_stride as an int >= 1, else EndostateInputError."""
+    if isinstance(output_stride, bool) or int(output_stride) != output_stride or output_stride < 1:
+        raise EndostateInputError("output_stride", f"expected a whole number >= 1, got "
+                                                   f"{output_stride!r}")
+    return int(output_stride)
 
 
 def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
                  spindle_rpm: float | None = None, full_cov: bool = False,
-                 batching: str = "map") -> list[EndoscopeEstimate]:
+                 batching: str = "map", output_stride: int = 1) -> list[EndoscopeEstimate]:
     """Filter many logs of equal length with one compiled program.
 
     batching: "map" (lax.map over logs in one call: the fastest on a CPU,
@@ -728,23 +763,25 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
         raise EndostateInputError("logs", f"filter_batch needs logs of equal length, got "
                                           f"{sorted(lengths)} samples")
     gate = _gate(params)
+    stride = check_stride(output_stride)
     if batching == "loop":
         return [_to_estimate(_estimate_jit(p.inputs, params, smooth=smooth, full_cov=full_cov,
-                                           gate_prob=gate), p, params) for p in preps]
+                                           gate_prob=gate, output_stride=stride), p, params,
+                             stride) for p in preps]
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p.inputs for p in preps])
     res = _batch_jit(stacked, params, smooth=smooth, full_cov=full_cov, gate_prob=gate,
-                     batching=batching)
+                     output_stride=stride, batching=batching)
     out = []
     for i, p in enumerate(preps):
         ri = jax.tree_util.tree_map(lambda a: a[i], res)
-        out.append(_to_estimate(ri, p, params))
+        out.append(_to_estimate(ri, p, params, stride))
     return out
 
 
-@functools.partial(jax.jit, static_argnames=("smooth", "full_cov", "gate_prob", "batching"))
-def _batch_jit(stacked, params, smooth, full_cov, gate_prob, batching):
+@functools.partial(jax.jit, static_argnames=_STATIC + ("batching",))
+def _batch_jit(stacked, params, smooth, full_cov, gate_prob, output_stride, batching):
     def one(inp):
-        return estimate_core(inp, params, smooth, full_cov, gate_prob)
+        return estimate_core(inp, params, smooth, full_cov, gate_prob, output_stride)
 
     if batching == "vmap":
         return jax.vmap(one)(stacked)

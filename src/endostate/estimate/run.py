@@ -2,22 +2,33 @@
 
 :func:`filter_log` turns a :class:`~endostate.io.SensorLog` into the DESIGN 7
 filter-output table; :func:`filter_file` is what ``endostate filter`` calls.
+Methods: "ukf" (the default: the endoscope UKF of
+:mod:`endostate.estimate.endoscope`, filtered or, with smooth=True, smoothed)
+and "paper" (the baseline, no uncertainty). :func:`write_netcdf` writes the
+full covariances of a UKF estimate.
 """
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
 
 from endostate.errors import EndostateInputError
-from endostate.io import SensorLog, read_log, write_table
+from endostate.io import SensorLog, atomic_path, read_log, write_table
 from endostate.params import Model, load_model
 
-METHODS = ("paper",)  # "ukf" joins when estimate/endoscope.py is finished (issue 3)
+METHODS = ("ukf", "paper")  #: the first is the default
+#: Output stride of campaign-level work (run features, reports, the demo): a
+#: row every 10th sample, 100 Hz for 1 kHz logs. The filter still uses every
+#: sample; the unscented output transform, most of the UKF's cost, runs at the
+#: kept samples only. Force and tip angle change on the scale of seconds while
+#: grinding, so the energy integrals and angle quantiles of the run features
+#: do not need 1 kHz (a test compares stride 1 and 10).
+CAMPAIGN_STRIDE = 10
 
 
 class FilterResult(NamedTuple):
@@ -25,6 +36,7 @@ class FilterResult(NamedTuple):
 
     table: pd.DataFrame
     summary: dict
+    estimate: Any = None  #: the EndoscopeEstimate (method "ukf"), else None
 
 
 def output_columns(n_links: int) -> list[str]:
@@ -60,66 +72,107 @@ def _paper_table(log: SensorLog, model: Model) -> pd.DataFrame:
     return estimate_table(log.t_s, means, {}, q.shape[1])
 
 
-def _ukf_result(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
-                full_cov: bool):
+def _ukf(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
+         full_cov: bool, output_stride: int = 1):
     from endostate.estimate.endoscope import filter_arrays
 
-    est = filter_arrays(log, model, smooth=smooth, spindle_rpm=spindle_rpm, full_cov=full_cov)
+    est = filter_arrays(log, model, smooth=smooth, spindle_rpm=spindle_rpm, full_cov=full_cov,
+                        output_stride=output_stride)
     means, sds = est.columns(smoothed=smooth)
-    table = estimate_table(log.t_s, means, sds, est.n_links)
-    summary = {"method": "ukf", "smoothed": smooth, "samples": log.n_samples,
+    table = estimate_table(log.t_s[est.output_index], means, sds, est.n_links)
+    summary = {"method": "ukf", "smoothed": bool(smooth), "samples": log.n_samples,
                "fixes_used": est.fixes_used, "fixes_rejected": est.fixes_rejected,
                "loglik": float(est.log_likelihood)}
-    summary.update({f"flag_{k}": v for k, v in est.health_counts().items()})
+    summary.update({f"health_{k}": v for k, v in est.health_counts().items()})
     return table, summary, est
 
 
-def filter_log(log: SensorLog, model: Model, method: str = "ukf",
-               smooth: bool = False, spindle_rpm: float | None = None) -> FilterResult:
+def filter_log(log: SensorLog, model: Model, method: str = "ukf", smooth: bool = False,
+               spindle_rpm: float | None = None, full_cov: bool = False,
+               output_stride: int = 1) -> FilterResult:
     """Estimate pose, force and slack for every sample of a log.
 
-    method: "ukf" (the unscented Kalman filter of estimate/endoscope.py, with
-    sds; ``smooth=True`` for the unscented RTS smoother) or "paper" (the
-    baseline; its _sd columns are NaN). spindle_rpm: for the load cell's
-    chatter filter (default: the model's).
+    method: "ukf" (default) or "paper" (the baseline; its _sd columns are NaN,
+    it has no smoother). smooth: the unscented RTS smoother's estimates instead
+    of the filtered ones. spindle_rpm: spindle speed for the load-cell boxcar
+    (default: the model's). full_cov: keep the full covariances in
+    ``result.estimate`` (for :func:`write_netcdf`). output_stride: a row at
+    every output_stride-th sample only (the filter still uses every sample;
+    the UKF's output transform is most of its cost, so campaign-level work
+    such as run features uses a stride).
     """
     if method not in METHODS:
         raise EndostateInputError("--method", f"unknown method '{method}' "
                                               f"(expected one of {', '.join(METHODS)})")
     start = time.perf_counter()
-    if method == "ukf":
-        table, summary, _ = _ukf_result(log, model, smooth, spindle_rpm, full_cov=False)
-    else:
+    estimate = None
+    if method == "paper":
         if smooth:
             raise EndostateInputError("--smooth", "the paper's method has no smoother "
                                                   "(use --method ukf)")
-        table = _paper_table(log, model)
-        summary = {"method": method, "samples": log.n_samples,
+        table = _paper_table(log, model).iloc[::_stride(output_stride)].reset_index(drop=True)
+        summary = {"method": method, "smoothed": False, "samples": log.n_samples,
                    "fixes_used": 0, "fixes_rejected": 0, "loglik": float("nan")}
+    else:
+        table, summary, estimate = _ukf(log, model, smooth, spindle_rpm, full_cov,
+                                        _stride(output_stride))
     summary["seconds"] = time.perf_counter() - start
-    return FilterResult(table=table, summary=summary)
+    return FilterResult(table=table, summary=summary, estimate=estimate)
 
 
-def write_covariances(est, path: str | Path, smoothed: bool = False) -> Path:
-    """Write the full per-sample state and output covariances as NetCDF, atomically."""
+def _stride(output_stride) -> int:
+    from endostate.estimate.endoscope import check_stride
+
+    return check_stride(output_stride)
+
+
+def estimate_dataset(estimate, model: Model, smoothed: bool):
+    """An xarray Dataset of a UKF estimate with its full covariances.
+
+    Variables: mean (time, quantity), cov (time, quantity, quantity_b) of the
+    DESIGN 7 quantities; state_mean (time, state), state_cov (time, state,
+    state_b); health, loadcell_status, camera_status (time). Attributes: model,
+    model_fingerprint, smoothed, log_likelihood, fixes_used, fixes_rejected,
+    window_s.
+    """
     import xarray as xr
 
     from endostate.estimate.endoscope import output_names, state_names
-    from endostate.io import atomic_path
 
-    m = est.smoothed if smoothed else est.filtered
-    outs, states = list(output_names(est.n_links)), list(state_names(est.n_links))
+    m = estimate.smoothed if smoothed else estimate.filtered
+    if m is None or m.cov is None or m.state_cov is None:
+        raise ValueError("the estimate has no full covariances: filter with full_cov=True")
+    q = list(output_names(estimate.n_links))
+    st = list(state_names(estimate.n_links))
+    idx = estimate.output_index
+    t = estimate.t_s[idx]
     ds = xr.Dataset(
-        {"output_mean": (("t", "output"), np.asarray(m.mean)),
-         "output_cov": (("t", "output", "output2"), np.asarray(m.cov)),
-         "state_mean": (("t", "state"), np.asarray(m.state_mean)),
-         "state_cov": (("t", "state", "state2"), np.asarray(m.state_cov))},
-        coords={"t_s": ("t", np.asarray(est.t_s)), "output": outs, "output2": outs,
-                "state": states, "state2": states},
-        attrs={"smoothed": int(smoothed), "log_likelihood": float(est.log_likelihood)})
+        {"mean": (("time", "quantity"), m.mean), "cov": (("time", "quantity", "quantity_b"), m.cov),
+         "state_mean": (("time", "state"), m.state_mean),
+         "state_cov": (("time", "state", "state_b"), m.state_cov),
+         "health": ("time", estimate.health[idx].astype(np.int32)),
+         "loadcell_status": ("time", estimate.loadcell_status[idx].astype(np.int8)),
+         "camera_status": ("time", estimate.camera_status[idx].astype(np.int8))},
+        coords={"time": ("time", t, {"units": "s", "long_name": "t_s"}),
+                "quantity": q, "quantity_b": q, "state": st, "state_b": st},
+        attrs={"model": model.name, "model_fingerprint": model.fingerprint,
+               "smoothed": int(bool(smoothed)), "log_likelihood": float(estimate.log_likelihood),
+               "fixes_used": int(estimate.fixes_used),
+               "fixes_rejected": int(estimate.fixes_rejected),
+               "window_s": float(estimate.window_s),
+               "health_bits": "ukf core 1..64 (endostate.estimate.ukf.HEALTH_*), "
+                              "256 time_gap, 512 fcell_missing, 1024 empty_window, "
+                              "2048 partial_window"})
+    return ds
+
+
+def write_netcdf(estimate, model: Model, path: str | Path, smoothed: bool) -> Path:
+    """Write :func:`estimate_dataset` to a NetCDF file (h5netcdf), atomically."""
+    path = Path(path)
+    ds = estimate_dataset(estimate, model, smoothed)
     with atomic_path(path) as tmp:
         ds.to_netcdf(tmp, engine="h5netcdf")
-    return Path(path)
+    return path
 
 
 def filter_file(log_path: str | Path, model_path: str | Path | None = None,
@@ -128,25 +181,23 @@ def filter_file(log_path: str | Path, model_path: str | Path | None = None,
                 spindle_rpm: float | None = None) -> FilterResult:
     """Read a log, filter it, write the table (default: LOG_filtered.csv beside it).
 
-    netcdf_path: also write the full covariances (ukf only).
+    netcdf_path: also write the full covariances there (method "ukf" only).
+    spindle_rpm: spindle speed for the load-cell boxcar (default: the model's).
+    The summary gains "out" (and "netcdf").
     """
-    start = time.perf_counter()
     log_path = Path(log_path)
+    if netcdf_path is not None and method != "ukf":
+        raise EndostateInputError("--netcdf", f"method '{method}' has no covariances "
+                                              "(use --method ukf)")
     model = load_model(model_path)
     log = read_log(log_path)
-    if netcdf_path is not None and method != "ukf":
-        raise EndostateInputError("--netcdf", "full covariances need --method ukf")
-    if method == "ukf" and netcdf_path is not None:
-        table, summary, est = _ukf_result(log, model, smooth, spindle_rpm, full_cov=True)
-        result = FilterResult(table=table, summary=summary)
-    else:
-        result = filter_log(log, model, method=method, smooth=smooth, spindle_rpm=spindle_rpm)
+    result = filter_log(log, model, method=method, smooth=smooth, spindle_rpm=spindle_rpm,
+                        full_cov=netcdf_path is not None)
     out = Path(out_path) if out_path is not None else log_path.with_name(
         f"{log_path.stem}_filtered.csv")
     write_table(result.table, out)
-    if netcdf_path is not None:
-        write_covariances(est, netcdf_path, smoothed=smooth)
-        result.summary["netcdf"] = str(netcdf_path)
-    result.summary["seconds"] = time.perf_counter() - start
     result.summary["out"] = str(out)
+    if netcdf_path is not None:
+        write_netcdf(result.estimate, model, netcdf_path, smoothed=smooth)
+        result.summary["netcdf"] = str(netcdf_path)
     return result

@@ -84,26 +84,16 @@ def resolve_posterior(camp: Campaign, posterior, model_path, method: str | None,
 def filter_run(log, model, method: str):
     """Filter one log for the report: (FilterResult, camera codes (T,) or None).
 
-    "ukf": smoothed, through :func:`endostate.estimate.endoscope.filter_arrays`
-    and :func:`endostate.estimate.run.estimate_table` (the same table
-    :func:`endostate.estimate.run.filter_log` makes), keeping the per-sample
-    camera sensor codes that filter_log does not return. Other methods: through
-    filter_log, without codes.
+    Through :func:`endostate.estimate.run.filter_log`, a row every
+    CAMPAIGN_STRIDE-th sample: "ukf" smoothed, with the per-sample camera
+    sensor codes of its estimate; other methods without codes.
     """
-    from endostate.estimate.run import FilterResult, estimate_table, filter_log
+    from endostate.estimate.run import CAMPAIGN_STRIDE, filter_log
 
-    if method != "ukf":
-        return filter_log(log, model, method=method, smooth=False), None
-    from endostate.estimate.endoscope import filter_arrays
-
-    t0 = time.perf_counter()
-    est = filter_arrays(log, model, smooth=True)
-    means, sds = est.columns(smoothed=True)
-    table = estimate_table(log.t_s, means, sds, est.n_links)
-    summary = {"method": "ukf", "smoothed": True, "samples": log.n_samples,
-               "fixes_used": est.fixes_used, "fixes_rejected": est.fixes_rejected,
-               "loglik": float(est.log_likelihood), "seconds": time.perf_counter() - t0}
-    return FilterResult(table=table, summary=summary), np.asarray(est.camera_status)
+    result = filter_log(log, model, method=method, smooth=method == "ukf",
+                        output_stride=CAMPAIGN_STRIDE)
+    codes = None if result.estimate is None else np.asarray(result.estimate.camera_status)
+    return result, codes
 
 
 def camera_marks(codes: np.ndarray | None) -> np.ndarray | None:
@@ -135,7 +125,8 @@ def view_of(camp: Campaign, i: int, log, result, method: str,
         path = camp.root / "truth" / f"{run_id}{suffix}"
         if path.is_file():
             try:
-                truth = read_table(path).iloc[idx].reset_index(drop=True)
+                rows = np.searchsorted(np.asarray(log.t_s), table["t_s"].to_numpy())
+                truth = read_table(path).iloc[rows[idx]].reset_index(drop=True)
             except Exception:  # truth is optional decoration; never fail the report on it
                 truth = None
             break
@@ -202,8 +193,9 @@ def predictive_draws(features: pd.DataFrame, idata, attrs: dict, scale_resolutio
     z_p = (jax.random.normal(kp, (s, r, h)) if config.band_uncertainty
            else jnp.zeros((s, r, h)))
     e_tot, e_t, p_cell = jax.vmap(lambda lam, a, b, zf, zt, zp: energies(
-        data, lam, a, b, zf, zt, zp))(draw.chatter_lambda, draw.transmission_alpha_w,
-                                      draw.transmission_beta_deg, z_f, z_t, z_p)
+        data, lam, a, b, zf, zt, zp, use_alpha2=config.use_alpha2))(
+            draw.chatter_lambda, draw.transmission_alpha_w, draw.transmission_beta_deg,
+            z_f, z_t, z_p)
     return Predictive(mass_mg=np.asarray(out.mass_mg),
                       expected_mass_mg=np.asarray(out.expected_mass_mg),
                       e_tot_j=np.asarray(e_tot), e_t_j=np.asarray(e_t),

@@ -125,9 +125,14 @@ def run_detail_figure(run_id: str, table: pd.DataFrame, camera_t_s: np.ndarray,
                             label="camera fix, accepted")
                     ax.plot(camera_t_s[rej], camera[rej, cam_col], "x", ms=4, color="C3",
                             label="camera fix, rejected")
-                lo, hi = np.nanpercentile(table[col].to_numpy(float), [0, 100])
+                est = table[col].to_numpy(float)
+                sd = np.nan_to_num(table[f"{col}_sd"].to_numpy(float), nan=0.0)
+                span = [est - 2 * sd, est + 2 * sd]
+                if truth is not None and col in truth:
+                    span.append(truth[col].to_numpy(float))
+                lo, hi = np.nanmin(np.concatenate(span)), np.nanmax(np.concatenate(span))
                 pad = max(0.5, 0.15 * (hi - lo))
-                ax.set_ylim(lo - pad, hi + pad)  # gross outliers may lie far off the plot
+                ax.set_ylim(lo - pad, hi + pad)  # gross camera outliers may lie off the plot
             ax.set_ylabel(ylab)
         axes[0].set_title(f"run {run_id}: filtered state with 2-sd bands "
                           "(grey: grinding window)")

@@ -80,11 +80,17 @@ def flags(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndarray],
     """
     out: list[Flag] = []
     pairs = correlated_pairs(post, correlation_max)
-    for a, b, r in pairs:
-        out.append(Flag("identifiability",
-                        f"{label(a)} and {label(b)} are strongly correlated (r = {r:+.2f}): "
-                        "the data fix a combination of the two rather than each; read their "
-                        "intervals together, not one by one."))
+    if pairs:
+        listed = "; ".join(f"{label(a)} and {label(b)} (r = {r:+.2f})" for a, b, r in pairs)
+        text = (f"strongly correlated in the posterior (|r| > {correlation_max}): {listed}. "
+                "The data fix a combination of each pair rather than each one: read "
+                "their intervals together, not one by one.")
+        if any(a.startswith("kappa") and b.startswith("kappa") for a, b, _ in pairs):
+            text += (" Batch kappas moving with each other and with the population kappa "
+                     "are expected when the batch spread is small against the common "
+                     "uncertainty (they share the common level); predictions draw them "
+                     "jointly, so their intervals account for it.")
+        out.append(Flag("identifiability", text))
     if not pairs:
         out.append(Flag("ok", f"no pair of parameters has |posterior correlation| above "
                               f"{correlation_max}.", warning=False))

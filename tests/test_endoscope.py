@@ -1,0 +1,345 @@
+"""Tests of the endoscope state-space model (endostate.estimate.endoscope) and of
+the "ukf" method of endostate.estimate.run.
+
+Reference for the filter itself: filterpy 2.0's UnscentedKalmanFilter run on
+the same model functions (wrapped per sigma point) and the same data, with the
+same sigma points and the generic core's conventions (tests/test_ukf.py):
+agreement to 1e-6 relative over >= 1,000 steps, with and without camera fixes.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+import endostate  # noqa: F401  (float64)
+import jax
+import jax.numpy as jnp
+
+from endostate.errors import EndostateInputError
+from endostate.estimate import endoscope as E
+from endostate.estimate import ukf as U
+from endostate.io import SensorLog, write_log
+from endostate.physics.mechanics import forced_joints
+from endostate.physics.kinematics import tip_pose
+from endostate.world import WorldConfig, draw_world, simulate_run
+
+
+@functools.lru_cache(maxsize=None)
+def _sim(seed: int, scale: float, world_seed: int = 0):
+    from endostate.params import load_model
+
+    model = load_model()
+    cfg = WorldConfig(duration_scale=scale)
+    world = draw_world(world_seed, model, 1, cfg)
+    return world, simulate_run(seed, world, 0, cfg)
+
+
+def _true_state(world, sim, model, i):
+    """The filter's state x at sample i from the world's truth."""
+    e = world.endoscope
+    k_true = np.asarray(e.stiffness_nmm_per_rad)
+    eps_a1 = float(e.intrinsic_slope_n_per_mm) / float(model.endoscope.intrinsic_slope_n_per_mm) - 1
+    eps_g = float(e.force_gain) / float(model.endoscope.force_gain) - 1
+    c = np.log(np.asarray(model.endoscope.stiffness_nmm_per_rad) / k_true)
+    tr = sim.truth
+    head = [(1 + eps_g) * tr.force_n[i], tr.slack_mm[i], sim.protocol.creep_mm_per_n_s,
+            eps_a1, eps_g, 1.0]
+    return jnp.asarray(np.r_[head, c]), eps_a1
+
+
+# ---------------------------------------------------------------------------
+# The model against the world
+
+
+def test_camera_and_loadcell_models_match_the_world_at_the_true_state(model):
+    world, sim = _sim(3, 0.05)
+    p = E.model_params(model)
+    tr = sim.truth
+    for i in (0, 600, 1200):
+        x, _ = _true_state(world, sim, model, i)
+        u = E.StepInputs(jnp.asarray(tr.delta_mm[i]), 0.0, jnp.asarray(tr.delta_mm[i]), 0.0,
+                         1.0, 1.0)
+        cam = np.asarray(E.camera_h(x, u, p))
+        np.testing.assert_allclose(cam, [tr.tip[i, 0], tr.tip[i, 1], np.rad2deg(tr.tip[i, 2])],
+                                   atol=1e-6)
+        lc = float(E.loadcell_h(x, u, p)[0])
+        # the one mismatch the model leaves out: a0 (5 % of 0.027 N, 4e-4 N of force)
+        da0 = float(model.endoscope.intrinsic_offset_n - world.endoscope.intrinsic_offset_n)
+        assert abs(lc - (tr.fcell_n[i] - tr.chatter_n[i]) - da0) < 1e-9
+
+
+def test_fixed_point_iterations_reach_the_tip_within_1e3_mm(model):
+    # the worst sigma points: soft scope (0.7 x, +-15 % alternating), 7 N, 80-160 deg
+    e = model.endoscope
+    soft = e._replace(stiffness_nmm_per_rad=e.stiffness_nmm_per_rad * 0.7
+                      * (1 + 0.15 * jnp.array([1.0, -1.0] * 5)))
+    th, f = np.meshgrid(np.deg2rad(np.linspace(80, 160, 9)), np.linspace(0, 7, 8))
+    th, f = jnp.asarray(th.ravel()), jnp.asarray(f.ravel())
+
+    def tip(iters):
+        q = jax.vmap(lambda a, b: forced_joints(a, b, soft, True, iters))(th, f)
+        return np.asarray(tip_pose(q, e.link_length_mm))[:, :2]
+
+    assert np.max(np.abs(tip(E.FIXED_POINT_ITERATIONS) - tip(300))) < 1e-3
+
+
+def test_boxcar_windows_null_spindle_harmonics_and_cover_time(model):
+    p = E.model_params(model)                      # 5000 rpm: 12 ms windows
+    t = np.arange(600) / 1000.0
+    f_s = 5000 / 60
+    chatter = sum(np.sin(2 * np.pi * h * f_s * t + h) for h in (1, 2, 3))
+    log = SensorLog(t, np.full(600, 9.0), 2.0 + chatter, *(np.full(600, np.nan),) * 3)
+    prep = E.prepare_inputs(log, p)
+    y = np.asarray(prep.inputs.ys[0])[:, 0]
+    ends = np.flatnonzero(np.isfinite(y))
+    assert np.all(np.diff(ends) == 12) and prep.windows == 50
+    np.testing.assert_allclose(y[ends], 2.0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(prep.inputs.u.win_inv_neff)[ends], 1 / 12)
+    # a non-integer period (4,900 rpm: 12.24 samples): edge samples are split, so the
+    # leakage (0.4 % of the amplitude) stays below the 1 % the spindle tolerance
+    # already puts into R; whole-sample windows of 12 or 13 would leak up to ~8 %
+    p2 = E.model_params(model, spindle_rpm=4900.0)
+    chatter2 = np.sin(2 * np.pi * 4900 / 60 * t)
+    prep2 = E.prepare_inputs(log._replace(fcell_n=2.0 + chatter2), p2)
+    y2 = np.asarray(prep2.inputs.ys[0])[:, 0]
+    assert np.max(np.abs(y2[np.isfinite(y2)][:-1] - 2.0)) < 0.005   # last window is partial
+
+
+def test_nan_fcell_stretch_and_time_gap_are_left_out_and_flagged(model):
+    p = E.model_params(model)
+    n = 400
+    t = np.arange(n) / 1000.0
+    t[200:] += 0.05                                # a 50 ms gap
+    fc = np.full(n, 3.0)
+    fc[50:80] = np.nan                             # 30 samples: windows 4-6 hit, one empty
+    log = SensorLog(t, np.full(n, 9.0), fc, *(np.full(n, np.nan),) * 3)
+    prep = E.prepare_inputs(log, p)
+    assert prep.flags[200] & E.HEALTH_TIME_GAP and not np.any(prep.flags[1:200] & E.HEALTH_TIME_GAP)
+    assert np.all(prep.flags[50:80] & E.HEALTH_FCELL_MISSING)
+    assert prep.empty_windows == 1
+    assert np.sum((prep.flags & E.HEALTH_EMPTY_WINDOW) != 0) == 1
+    assert np.sum((prep.flags & E.HEALTH_PARTIAL_WINDOW) != 0) >= 3   # both NaN edges, gap
+    y = np.asarray(prep.inputs.ys[0])[:, 0]
+    np.testing.assert_allclose(y[np.isfinite(y)], 3.0)
+
+
+def test_bad_logs_raise_one_line(model):
+    t = np.arange(10) / 1000.0
+    good = SensorLog(t, np.full(10, 9.0), np.full(10, 3.0), *(np.full(10, np.nan),) * 3)
+    with pytest.raises(EndostateInputError, match="time must increase"):
+        E.prepare_inputs(good._replace(t_s=t[::-1].copy()), E.model_params(model))
+    bad_d = good.delta_mm.copy()
+    bad_d[4] = np.nan
+    with pytest.raises(EndostateInputError, match="row 5, column 'delta_mm'"):
+        E.prepare_inputs(good._replace(delta_mm=bad_d), E.model_params(model))
+    with pytest.raises(EndostateInputError, match="spindle"):
+        E.model_params(model, spindle_rpm=-1.0)
+    with pytest.raises(EndostateInputError, match="shorter than two samples"):
+        E.prepare_inputs(good, E.model_params(model, spindle_rpm=60000.0))
+
+
+# ---------------------------------------------------------------------------
+# Corrupted input: the filter keeps running, flags what it did, stays finite
+
+
+def test_corrupted_log_keeps_running_flags_and_stays_finite(model):
+    world, sim = _sim(4, 0.05)
+    log = sim.log
+    n = log.n_samples
+    t = log.t_s.copy()
+    t[900:] += 0.05                                   # 50 ms gap in time
+    fc = log.fcell_n.copy()
+    fc[300:420] = np.nan                              # NaN F_cell stretch (120 ms)
+    cam_x = log.cam_x_mm.copy()
+    fixes = np.flatnonzero(np.isfinite(cam_x))
+    bad = int(fixes[np.searchsorted(fixes, 1200)])
+    cam_x[bad] += 30.0                                # a fix 30 mm off
+    bad_log = log._replace(t_s=t, fcell_n=fc, cam_x_mm=cam_x)
+    est = E.filter_arrays(bad_log, model, smooth=True)
+    counts = est.health_counts()
+    for name in ("time_gap", "fcell_missing", "empty_window", "gate_rejected"):
+        assert counts.get(name, 0) > 0, (name, counts)
+    assert est.camera_status[bad] == U.SENSOR_GATED
+    assert counts["fcell_missing"] == 120
+    assert est.windows_empty >= 8
+    for m in (est.filtered, est.smoothed):
+        assert np.all(np.isfinite(m.mean)) and np.all(np.isfinite(m.sd)) and np.all(m.sd > 0)
+    assert np.isfinite(est.log_likelihood)
+    assert not np.any(est.health & (U.HEALTH_PREDICT_FAILED | U.HEALTH_UPDATE_FAILED))
+    # the force stays near the truth across the NaN stretch (smoothed, 3 sd)
+    err = est.smoothed.mean[:, 0] - sim.truth.force_n
+    assert np.all(np.abs(err[300:420]) < 3 * est.smoothed.sd[300:420, 0] + 0.02)
+
+
+# ---------------------------------------------------------------------------
+# Cross-check against filterpy 2.0
+
+
+def _filterpy_run(prep: E.PreparedLog, params, steps: int):
+    from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+    from scipy.stats import chi2
+
+    ss = E.state_space(params)
+    n = ss.init_mean.shape[0]
+    sp = ss.sigma_params
+    points = MerweScaledSigmaPoints(n, float(sp.alpha), float(sp.beta), float(sp.kappa),
+                                    sqrt_method=lambda P: np.linalg.cholesky(P).T)
+    jf = jax.jit(lambda x, u, dt: E.process_f(x, u, dt, params))
+    jQ = jax.jit(lambda x, u, dt: E.process_Q(x, u, dt, params))
+    jh = [jax.jit(lambda x, u, m=m: m.h(x, u, params)) for m in ss.measurements]
+    jR = [jax.jit(lambda x, u, m=m: m.R(x, u, params)) for m in ss.measurements]
+    gate = chi2.ppf(float(params.filter.camera_gate_prob), 3)
+    kf = UnscentedKalmanFilter(n, 1, dt=0.001, hx=None, fx=None, points=points)
+    kf.x, kf.P = np.asarray(ss.init_mean).copy(), np.asarray(ss.init_cov).copy()
+    dt = np.asarray(prep.inputs.dt)
+    u_all = jax.tree_util.tree_map(np.asarray, prep.inputs.u)
+    ys = [np.asarray(y) for y in prep.inputs.ys]
+    masks = [np.asarray(m) for m in prep.inputs.masks]
+    fm, fP, ll = np.zeros((steps, n)), np.zeros((steps, n, n)), np.zeros(steps)
+    gated = []
+    for k in range(steps):
+        u = E.StepInputs(*(float(a[k]) for a in u_all))
+        kf.Q = np.asarray(jQ(kf.x, u, dt[k]))
+        kf.predict(dt=dt[k], fx=lambda x, dt, u=u: np.asarray(jf(x, u, dt)))
+        first = True
+        for s in range(2):
+            obs = masks[s][k] & np.isfinite(ys[s][k])
+            if not obs.any():
+                continue
+            if not first:   # regenerate sigma points from the previous update's posterior
+                kf.sigmas_f = points.sigma_points(kf.x, kf.P)
+            R = np.asarray(jR[s](kf.x, u))
+            x0, P0 = kf.x.copy(), kf.P.copy()
+            kf.update(ys[s][k][obs], R=R[np.ix_(obs, obs)],
+                      hx=lambda x, s=s, obs=obs, u=u: np.asarray(jh[s](x, u))[obs])
+            if s == 1 and kf.y @ kf.SI @ kf.y > gate:        # the camera's innovation gate
+                kf.x, kf.P = x0, P0
+                gated.append(k)
+            else:
+                ll[k] += kf.log_likelihood
+            first = False
+        fm[k], fP[k] = kf.x, kf.P
+    return fm, fP, ll, gated
+
+
+def _rel_close(a, b, P, rtol):
+    sd = np.sqrt(np.abs(np.diagonal(P, axis1=-2, axis2=-1)))
+    err_m = np.max(np.abs(a[0] - b[0]) / (np.abs(b[0]) + sd))
+    scale = sd[..., :, None] * sd[..., None, :]
+    err_P = np.max(np.abs(a[1] - b[1]) / scale)
+    assert err_m <= rtol and err_P <= rtol, (err_m, err_P)
+
+
+@pytest.mark.parametrize("camera", [False, True])
+def test_cross_check_filterpy_1200_steps(model, camera):
+    world, sim = _sim(5, 0.04)
+    log = sim.log
+    steps = 1200
+    if not camera:
+        log = log._replace(cam_x_mm=log.cam_x_mm * np.nan, cam_y_mm=log.cam_y_mm * np.nan,
+                           cam_theta_deg=log.cam_theta_deg * np.nan)
+    else:
+        cam_y = log.cam_y_mm.copy()
+        fixes = np.flatnonzero(np.isfinite(cam_y))
+        cam_y[fixes[20]] += 30.0                                   # one the gate must refuse
+        log = log._replace(cam_y_mm=cam_y)
+    params = E.model_params(model)
+    prep = E.prepare_inputs(log, params)
+    ss = E.state_space(params)
+    out = U.ukf_filter(ss.process, ss.measurements, ss.init_mean, ss.init_cov, prep.inputs,
+                       params, ss.sigma_params)
+    fm, fP, ll, gated = _filterpy_run(prep, params, steps)
+    ours = (np.asarray(out.filtered_means)[:steps], np.asarray(out.filtered_covs)[:steps])
+    _rel_close(ours, (fm, fP), fP, 1e-6)
+    np.testing.assert_allclose(np.asarray(out.log_likelihoods)[:steps], ll, rtol=1e-6, atol=1e-6)
+    status = np.asarray(out.sensor_status)[:steps]
+    assert np.all(np.asarray(out.health)[:steps] & ~U.HEALTH_GATE_REJECTED == 0)
+    assert sorted(np.flatnonzero(status[:, 1] == U.SENSOR_GATED).tolist()) == gated
+    if camera:
+        assert len(gated) >= 1 and int(np.sum(status[:, 1] == U.SENSOR_USED)) >= 25
+    assert int(np.sum(status[:, 0] == U.SENSOR_USED)) >= 90      # load-cell windows
+
+
+# ---------------------------------------------------------------------------
+# Batches, smoother, outputs
+
+
+def test_batch_map_and_vmap_equal_single_logs(model):
+    sims = [_sim(s, 0.02)[1] for s in (6, 7)]
+    logs = [s.log for s in sims]
+    singles = [E.filter_arrays(log, model, smooth=True) for log in logs]
+    for batching in ("map", "vmap"):
+        batch = E.filter_batch(logs, model, smooth=True, batching=batching)
+        for a, b in zip(singles, batch):
+            np.testing.assert_allclose(b.smoothed.mean, a.smoothed.mean, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(b.filtered.sd, a.filtered.sd, rtol=1e-9, atol=1e-12)
+            assert b.fixes_used == a.fixes_used and b.log_likelihood == pytest.approx(a.log_likelihood)
+    with pytest.raises(EndostateInputError, match="equal length"):
+        E.filter_batch([logs[0], logs[1]._replace(**{k: getattr(logs[1], k)[:-5] for k in
+                                                      logs[1]._fields})], model)
+
+
+def test_outputs_consistent_and_smoother_tightens(model):
+    world, sim = _sim(8, 0.05)
+    est = E.filter_arrays(sim.log, model, smooth=True, full_cov=True)
+    names = E.output_names(model.endoscope.n_links)
+    i = names.index("tip_theta_deg")
+    for m in (est.filtered, est.smoothed):
+        # q sums to the tip angle; sd equals sqrt(diag(cov)); state sd likewise
+        np.testing.assert_allclose(np.rad2deg(m.mean[:, 5:].sum(1)), m.mean[:, i], atol=1e-9)
+        np.testing.assert_allclose(m.sd, np.sqrt(np.diagonal(m.cov, axis1=1, axis2=2)), rtol=1e-9)
+        np.testing.assert_allclose(m.state_sd, np.sqrt(np.diagonal(m.state_cov, axis1=1, axis2=2)))
+        assert np.all(np.linalg.eigvalsh(m.cov[::50, :5, :5]) > 0)
+    # smoothing does not inflate the state's variances (RTS: P^s <= P^f)
+    vf = np.diagonal(est.filtered.state_cov, axis1=1, axis2=2)
+    vs = np.diagonal(est.smoothed.state_cov, axis1=1, axis2=2)
+    assert np.all(vs <= vf * (1 + 1e-6) + 1e-18)
+    # stride: the same numbers at every 7th sample
+    thin = E.filter_arrays(sim.log, model, smooth=True, full_cov=True, output_stride=7)
+    np.testing.assert_allclose(thin.smoothed.mean, est.smoothed.mean[::7], rtol=1e-10, atol=1e-12)
+    assert np.array_equal(thin.output_index, np.arange(0, sim.log.n_samples, 7))
+
+
+# ---------------------------------------------------------------------------
+# run.py: the "ukf" method, tables, NetCDF
+
+
+def test_filter_file_ukf_default_with_netcdf(model, tmp_path):
+    import xarray as xr
+
+    from endostate.estimate.run import METHODS, filter_file, filter_log, output_columns
+
+    assert METHODS[0] == "ukf"
+    world, sim = _sim(9, 0.02)
+    path = write_log(sim.log, tmp_path / "run.csv")
+    nc = tmp_path / "cov.nc"
+    res = filter_file(path, smooth=True, netcdf_path=nc, spindle_rpm=5000.0)
+    s = res.summary
+    for key in ("method", "samples", "fixes_used", "fixes_rejected", "loglik", "seconds", "out",
+                "netcdf"):
+        assert key in s, key
+    assert s["method"] == "ukf" and s["smoothed"] and s["samples"] == sim.log.n_samples
+    assert list(res.table.columns) == output_columns(model.endoscope.n_links)
+    assert res.table.notna().all().all()
+    out = (tmp_path / "run_filtered.csv")
+    assert out.is_file()
+    ds = xr.open_dataset(nc, engine="h5netcdf")
+    n = model.endoscope.n_links
+    assert ds["cov"].shape == (sim.log.n_samples, 5 + n, 5 + n)
+    assert ds["state_cov"].shape == (sim.log.n_samples, 6 + n, 6 + n)
+    np.testing.assert_allclose(np.sqrt(ds["cov"].values[:, 0, 0]), res.table["force_n_sd"], rtol=1e-9)
+    assert ds.attrs["smoothed"] == 1
+    ds.close()
+    # filtered table differs from the smoothed one; the paper's method still works
+    filt = filter_log(sim.log, model)
+    assert not filt.summary["smoothed"]
+    assert not np.allclose(filt.table["force_n"], res.table["force_n"])
+    paper = filter_log(sim.log, model, method="paper")
+    assert paper.table["force_n_sd"].isna().all()
+    with pytest.raises(EndostateInputError, match="no covariances"):
+        filter_file(path, method="paper", netcdf_path=tmp_path / "x.nc")
+    with pytest.raises(EndostateInputError, match="unknown method"):
+        filter_log(sim.log, model, method="kalman")
