@@ -2,7 +2,8 @@
 the same model and the same simulated 34 s, 1 kHz log, then a batch of 27 logs.
 
     python benchmarks/bench_filter.py [--duration-scale 1.0] [--filterpy-steps 1000]
-                                      [--batch 27] [--batching map]
+                                      [--batch 27] [--batching threads]
+                                      [--compare map loop vmap]
 
 Measured in one run, steady state after compile (best of --reps calls;
 compile = first call minus the best call):
@@ -17,9 +18,12 @@ compile = first call minus the best call):
 3. dynamax's UKF, which takes one emission model with no masks and a fixed Q:
    both it and endostate run the same reduced problem (the load cell every
    sample, no camera, Q fixed at the median dt), so the ratio is like for like;
-4. --batch logs of equal length through ``filter_batch`` (default "map":
-   lax.map over logs, the fastest on a CPU) and, for comparison, "vmap" and a
-   Python "loop", filter scan plus outputs; peak resident memory of the process.
+4. --batch logs: the filter's scan over each (every sample's state mean and
+   covariance; a log's covariances are dropped once its scan is done), by
+   --batching (default "threads": one jitted program on a thread pool, one
+   thread per CPU, the fastest on a CPU; --compare adds lax.map, vmap or a
+   Python loop); then ``filter_batch`` (lax.map) with the DESIGN 7 outputs at
+   every CAMPAIGN_STRIDE-th sample; peak resident memory of the process.
 
 The last line reads ``speedup_vs_filterpy=X batch27_s=Y``: X = endostate's
 filter steps/s (item 1, scan) over filterpy's, Y = seconds for the batch with
@@ -42,6 +46,7 @@ import numpy as np
 import endostate  # noqa: F401  (float64)
 import jax
 import jax.numpy as jnp
+from jax import lax
 
 from endostate.estimate import endoscope as E
 from endostate.estimate import ukf as U
@@ -73,9 +78,9 @@ def main(argv=None) -> None:
     ap.add_argument("--duration-scale", type=float, default=1.0)
     ap.add_argument("--filterpy-steps", type=int, default=1000)
     ap.add_argument("--batch", type=int, default=27)
-    ap.add_argument("--batching", default="map", choices=("map", "vmap", "loop"))
-    ap.add_argument("--compare-batching", action="store_true",
-                    help="also time the other batchings (vmap, loop)")
+    ap.add_argument("--batching", default="threads", choices=("threads", "map", "vmap", "loop"))
+    ap.add_argument("--compare", nargs="*", default=[], choices=("threads", "map", "vmap", "loop"),
+                    help="also time these batchings of the scan (vmap is slow on a CPU)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -159,17 +164,44 @@ def main(argv=None) -> None:
     row("endostate scan (the same reduced problem)", n, t, c)
     ours_red_sps = n / t
 
-    # 4. batch
-    def batch(mode):
-        return lambda: [e.filtered.mean for e in E.filter_batch(logs, model, batching=mode)]
+    # 4. batch: the filter's scan over each log (every sample's state mean and
+    # covariance), logs side by side; the covariances of a log are dropped once
+    # its scan is done (only the means are kept), as a pipeline would reduce them.
+    from concurrent.futures import ThreadPoolExecutor
 
-    modes = [args.batching] + ([m for m in ("map", "vmap", "loop") if m != args.batching]
-                               if args.compare_batching else [])
+    preps = [E.prepare_inputs(lg, params) for lg in logs]
+
+    def scan_one(p):
+        out = U.ukf_filter(ss.process, ss.measurements, ss.init_mean, ss.init_cov, p.inputs,
+                           params, ss.sigma_params, store_predicted=False)
+        return np.asarray(out.filtered_means)
+
+    def scan_batch(mode, pool):
+        if mode == "threads":
+            return lambda: list(pool.map(scan_one, preps))
+        if mode == "loop":
+            return lambda: [scan_one(p) for p in preps]
+        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p.inputs for p in preps])
+        one = lambda inp: U.ukf_filter(ss.process, ss.measurements, ss.init_mean,  # noqa: E731
+                                       ss.init_cov, inp, params, ss.sigma_params,
+                                       store_predicted=False).filtered_means
+        fn = jax.jit(lambda st: jax.vmap(one)(st) if mode == "vmap" else lax.map(one, st))
+        return lambda: fn(stacked)
+
+    modes = [args.batching] + [m for m in args.compare if m != args.batching]
     batch_s = {}
     for mode in modes:
-        c, t = timed(batch(mode), 1)
+        with ThreadPoolExecutor(os.cpu_count()) as pool:
+            c, t = timed(scan_batch(mode, pool), 1)
         batch_s[mode] = t
-        row(f"endostate filter_batch x{args.batch} batching={mode} (total)", args.batch * n, t, c)
+        row(f"endostate filter scan x{args.batch} batching={mode} (total)", args.batch * n, t, c)
+        print(f"    peak resident memory so far {peak_rss_gb():.2f} GB", flush=True)
+    from endostate.estimate.run import CAMPAIGN_STRIDE
+
+    c, t = timed(lambda: [e.filtered.mean for e in E.filter_batch(
+        logs, model, batching="map", output_stride=CAMPAIGN_STRIDE)], 1)
+    row(f"endostate filter_batch x{args.batch} map, outputs every {CAMPAIGN_STRIDE}th sample",
+        args.batch * n, t, c)
 
     print(f"\nendostate / filterpy (full model scan): {ours_sps / fp_sps:.1f}x; "
           f"endostate / dynamax (reduced problem): {ours_red_sps / dyn_sps:.2f}x")

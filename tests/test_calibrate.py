@@ -115,6 +115,29 @@ def _copy(src, tmp_path, name="c"):
     return dst
 
 
+def test_features_at_campaign_stride_match_every_sample(tiny_campaign, model):
+    """Run features from the UKF table at CAMPAIGN_STRIDE agree with every-sample ones:
+    energies (E_tot, and E_t, which is what the angle quantiles are for) within
+    0.5 %, E_tot within 5 % of its own filter sd, and the angle quantiles on
+    average within a tenth of the angle sd the features carry (theta_sd_deg:
+    the model shifts every quantile by a common offset of that sd; the
+    extreme quantiles of a noisy 1 kHz series move more when thinned)."""
+    from endostate.estimate.run import CAMPAIGN_STRIDE, filter_log
+
+    camp = io.read_campaign(tiny_campaign)
+    row = camp.runs.iloc[0]
+    log = io.read_log(tiny_campaign / str(row["log"]))
+    full = feat.run_features(log, filter_log(log, model, smooth=True).table, row, model)
+    strided = feat.run_features(log, filter_log(log, model, smooth=True,
+                                                output_stride=CAMPAIGN_STRIDE).table, row, model)
+    assert CAMPAIGN_STRIDE > 1
+    for k in ("e_tot_j", "paper_e_t_j"):
+        assert abs(strided[k] - full[k]) <= 5e-3 * abs(full[k]), (k, strided[k], full[k])
+    assert abs(strided["e_tot_j"] - full["e_tot_j"]) <= 0.05 * full["e_tot_sd_j"]
+    diffs = [abs(strided[k] - full[k]) for k in feat.theta_columns(feat.N_THETA_POINTS)]
+    assert np.mean(diffs) <= 0.1 * full["theta_sd_deg"], (np.mean(diffs), full["theta_sd_deg"])
+
+
 def test_features_cache_reuse_and_invalidation(tiny_campaign, tmp_path, model, monkeypatch):
     root = _copy(tiny_campaign, tmp_path)
     camp = io.read_campaign(root)

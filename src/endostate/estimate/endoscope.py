@@ -747,10 +747,15 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
                  batching: str = "map", output_stride: int = 1) -> list[EndoscopeEstimate]:
     """Filter many logs of equal length with one compiled program.
 
-    batching: "map" (lax.map over logs in one call: the fastest on a CPU,
-    see .notes/BENCH_filter.md), "vmap" (for accelerators; on a CPU it also
+    batching: "map" (lax.map over logs in one call; on a CPU faster than
+    "vmap" and than "loop"), "vmap" (for accelerators; on a CPU it also
     evaluates the camera model at every step, because lax.cond becomes a
     select under vmap) or "loop" (a Python loop of jitted single-log calls).
+    Measured in benchmarks/bench_filter.py (BENCHMARKS.md). Not offered:
+    threads. Two of these programs running at once in one process (two
+    Python threads) stalled for good on XLA CPU (jax 0.10.2: every thread
+    idle, the callers waiting on results), although the filter's scan alone
+    runs on threads (the benchmark's batch does that).
     """
     if batching not in ("map", "vmap", "loop"):
         raise ValueError(f"batching must be 'map', 'vmap' or 'loop', got {batching!r}")
