@@ -69,8 +69,8 @@ def _cmd_report(args: argparse.Namespace) -> None:
 def _cmd_coverage(args: argparse.Namespace) -> None:
     from endostate.coverage import run_coverage
 
-    result = run_coverage(reps=args.reps, out=args.out, scheduler=args.scheduler,
-                          seed=args.seed, progress=not args.quiet)
+    result = run_coverage(reps=args.reps, filter_reps=args.filter_reps, out=args.out,
+                          scheduler=args.scheduler, seed=args.seed, progress=not args.quiet)
     print(result if isinstance(result, str) else getattr(result, "text", _one_line(result)))
 
 
@@ -168,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("coverage", help="simulation-based calibration "
                                         "(endostate.coverage.run_coverage)")
     v.add_argument("--reps", type=int, default=100)
+    v.add_argument("--filter-reps", type=int, default=20,
+                   help="filter replications, full simulated logs, half with camera fixes "
+                        "(default 20; 0 to skip)")
     v.add_argument("--out", type=Path, default=Path("reports/coverage"))
     v.add_argument("--scheduler", default=None,
                    help="address of an existing Dask scheduler (default: a local cluster)")

@@ -496,7 +496,7 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], on_result: Callable[[str,
 
 
 def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
-                 scheduler: str | None = None, seed: int = 0, filter_reps: int = 4,
+                 scheduler: str | None = None, seed: int = 0, filter_reps: int = 20,
                  progress: bool = True, n_workers: int = 2, sbc: SBCConfig = SBCConfig(),
                  filter_config: FilterCheckConfig = FilterCheckConfig(),
                  method: str | None = None, model_path: str | Path | None = None
