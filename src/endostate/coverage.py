@@ -81,8 +81,9 @@ WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallel
 
 
 class SBCConfig(NamedTuple):
-    """Settings of one removal-model replication (the defaults were measured: see
-    .notes/BENCH_report.md). ``chain_method`` is NumPyro's ("vectorized" or
+    """Settings of one removal-model replication (the defaults were measured on the 2-core
+    development machine; the notes of that measurement are not in the
+    repository). ``chain_method`` is NumPyro's ("vectorized" or
     "sequential")."""
 
     n_batches: int = 3

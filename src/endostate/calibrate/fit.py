@@ -41,7 +41,8 @@ ESS_MIN = 400.0
 BFMI_MIN = 0.3
 #: NUTS chains on CPU: "sequential" (lax.map over chains) measured faster than
 #: "vectorized" (vmap: the chains wait for the deepest tree) for 4 chains on
-#: 2 cores, 27 runs: 7.0 s against 9.4 s a fit once compiled (.notes/BENCH_removal.md).
+#: 2 cores, 27 runs: 7.0 s against 9.4 s a fit once compiled (a development
+#: measurement; its notes are not in the repository).
 CHAIN_METHOD = "sequential"
 #: NUTS target acceptance (dual averaging of the step size).
 TARGET_ACCEPT = 0.95
@@ -150,7 +151,7 @@ def enable_compilation_cache() -> str | None:
     """Turn on JAX's persistent compilation cache, unless it is set or disabled.
 
     Compiling the sampler takes most of a first calibration (about 33 s of
-    it cold against 15 s warm for 27 runs on 2 cores, .notes/BENCH_removal.md);
+    it cold against 15 s warm for 27 runs on 2 cores, a development measurement);
     the compiled programs depend only on the data's shapes and the model's
     switches, so a disk cache makes every later process fast. Uses
     JAX_COMPILATION_CACHE_DIR (jax's own setting) if given, else

@@ -29,7 +29,7 @@ State (n = N + 6 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
   prior covariance s_common^2 11' + s_joint^2 I (mean off by up to 15 %,
   +-10 % per joint).
 
-Departures from the lead's design note (which has x = (F, b, creep, eps_a1,
+Departures from a first design (x = (F, b, creep, eps_a1,
 eps_g, c) with F a random walk), both for reasons measured on short runs:
 
 1. The walk is on f, not F. The load cell measures G (1 + eps_g) F; with the
@@ -93,8 +93,9 @@ Self-consistent arms: ``forced_joints(..., iterations=FIXED_POINT_ITERATIONS)``
 with 15 iterations; over F in [0, 7] N, bends 80-160 deg and stiffness down to
 0.7 of the model's (+-15 % alternating, beyond the widest sigma point) the tip
 is then within 3e-4 mm of the 300-iteration solution (1e-7 mm at the model's
-stiffness), against tip sds of 0.1 mm and more (measured, see the report in
-.notes/BENCH_filter.md). 60 iterations would quadruple the output transform.
+stiffness), against tip sds of 0.1 mm and more (measured during development;
+tests/test_endoscope.py checks 1e-3 mm over that range). 60 iterations would
+quadruple the output transform.
 
 Time and gaps: the filter steps sample by sample with dt = t_k - t_(k-1)
 (dt_0 = 0: the prior is the belief at the first sample); process noise grows
