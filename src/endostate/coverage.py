@@ -40,8 +40,11 @@ camera fixes, through :func:`endostate.estimate.run.filter_log` with
 ``method``. Per quantity (force, tip x, tip y, tip angle, slack): the fraction
 of samples within 2 sd of the truth, and the normalised estimation error
 squared (NEES, one quantity at a time: the table has sds, not cross
-covariances) averaged over samples thinned to one per ``thin_s`` seconds,
-against the chi-square 95 % band of a mean of that many chi2(1) values.
+covariances) at ``nees_per_run`` samples per run, at times drawn uniformly
+(a fixed stream per replication), against the chi-square 95 % band of a mean
+of that many chi2(1) values. Few samples per run because the errors within a
+run are not independent: the scope's mismatch (stiffness, gains, creep) is
+constant over a run, so only different runs give independent terms.
 
 Parallelism: ``scheduler=None`` starts a ``distributed.LocalCluster`` of
 ``n_workers`` processes with one thread each (so JAX in each worker is separate
@@ -99,13 +102,13 @@ class SBCConfig(NamedTuple):
 class FilterCheckConfig(NamedTuple):
     """Settings of one filter replication: run length scale of the synthetic
     world, filter method, smoothing (ignored by methods without a smoother),
-    NEES thinning interval (s), camera: "alternate" (even replications with
-    fixes, odd without), "on" or "off"."""
+    NEES samples per run (at uniformly drawn times), camera: "alternate"
+    (even replications with fixes, odd without), "on" or "off"."""
 
     duration_scale: float = 0.3
     method: str = "ukf"
     smooth: bool = True
-    thin_s: float = 0.5
+    nees_per_run: int = 1
     camera: str = "alternate"
 
 
@@ -403,14 +406,16 @@ def filter_replication(index: int, seed: int, config: FilterCheckConfig = Filter
     result = filter_log(log, model, method=config.method, smooth=smooth)
     est, truth = result.table, truth_frame(sim)
     t = truth["t_s"].to_numpy()
-    step = max(1, int(round(config.thin_s / float(np.median(np.diff(t))))))
+    pick_rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(3, int(index))))
+    pick = pick_rng.choice(np.flatnonzero(t >= t[0] + 0.2), size=int(config.nees_per_run),
+                           replace=False)
     quantities = {}
     for q in FILTER_QUANTITIES:
         err = est[q].to_numpy(float) - truth[q].to_numpy(float)
         sd = est[f"{q}_sd"].to_numpy(float)
         ok = np.isfinite(err) & np.isfinite(sd) & (sd > 0)
         z = np.where(ok, err / np.where(ok, sd, 1.0), np.nan)
-        zt = z[::step]
+        zt = z[pick]
         zt = zt[np.isfinite(zt)]
         quantities[q] = {"n": int(ok.sum()), "inside_2sd": int(np.sum(np.abs(z[ok]) <= 2.0)),
                          "rmse": float(np.sqrt(np.mean(err ** 2))),
@@ -497,7 +502,7 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], on_result: Callable[[str,
 
 
 def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
-                 scheduler: str | None = None, seed: int = 0, filter_reps: int = 20,
+                 scheduler: str | None = None, seed: int = 0, filter_reps: int = 40,
                  progress: bool = True, n_workers: int = 2, sbc: SBCConfig = SBCConfig(),
                  filter_config: FilterCheckConfig = FilterCheckConfig(),
                  method: str | None = None, model_path: str | Path | None = None

@@ -109,9 +109,11 @@ def write_coverage_page(out: Path, tables: dict, sbc_recs: list[dict], flt_recs:
                          f"{' (smoothed)' if filter_config.smooth and filter_config.method != 'paper' else ''}"
                          ": fraction of samples whose truth lies within 2 sd of the estimate "
                          f"(target {FILTER_2SD_BAND[0]:.2f}-{FILTER_2SD_BAND[1]:.2f}), and the "
-                         "normalised estimation error squared averaged over samples thinned to "
-                         f"one per {filter_config.thin_s} s, with the 95 % chi-square band of "
-                         "that mean (1 dof a sample). The samples of a run are correlated, so "
+                         "normalised estimation error squared averaged over "
+                         f"{filter_config.nees_per_run} sample(s) per run at uniformly drawn "
+                         "times, with the 95 % chi-square band of that mean (1 dof a sample). "
+                         "The samples of a run are correlated (the scope's mismatch is constant "
+                         "over a run), so only different runs give independent NEES terms, and "
                          "no binomial interval is given for the 2-sd fraction. A method with "
                          "no uncertainty (the paper's) shows empty cells."),
             pg.figure(figs["filter"], "filter coverage"), pg.table(filt)))
