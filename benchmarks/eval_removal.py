@@ -24,6 +24,7 @@ sampler diagnostics of every fit, and the time of each fit.
 
     python benchmarks/eval_removal.py [--campaigns 10] [--seed0 100] [--method paper]
         [--chains 4 --draws 1000 --warmup 1000] [--workdir DIR] [--no-lobo]
+        [--tau-prior MEDIAN LOG_SD]   # a sensitivity study of the batch-spread prior
     python benchmarks/eval_removal.py --timing CAMPAIGN   # calibration time, cached features
 
 Simulated campaigns are kept in --workdir (default a temporary folder) and
@@ -100,6 +101,16 @@ def paper_style_fit(cal: pd.DataFrame, held: pd.DataFrame) -> np.ndarray:
     return point_mass_mg(held, np.full(len(held), lk), lam, a1, b1)
 
 
+def _priors(args):
+    """The calibration's default priors, with --tau-prior MEDIAN LOG_SD if given."""
+    from endostate.calibrate.model import Priors
+
+    if args.tau_prior is None:
+        return Priors()
+    med, lsd = args.tau_prior
+    return Priors(batch_sd_median=med, batch_sd_log_sd=lsd)
+
+
 def fit_and_predict(feats: pd.DataFrame, cal_mask: np.ndarray, model, args, seed: int):
     fcal = feats.copy()
     fcal.loc[~cal_mask, "mass_obs_mg"] = np.nan
@@ -109,7 +120,7 @@ def fit_and_predict(feats: pd.DataFrame, cal_mask: np.ndarray, model, args, seed
         idata, config, batches = fit_features(
             fcal, model, chains=args.chains, draws=args.draws, warmup=args.warmup, seed=seed,
             centred_batches=None if args.batches_param == "default"
-            else args.batches_param == "centred")
+            else args.batches_param == "centred", priors=_priors(args))
         diag = diagnostics_table(idata)
     seconds = time.perf_counter() - t
     post = idata.posterior
@@ -230,6 +241,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workdir", default=None)
     ap.add_argument("--model", default=None, help="model file (default: the shipped one)")
     ap.add_argument("--no-lobo", action="store_true")
+    ap.add_argument("--tau-prior", type=float, nargs=2, default=None, metavar=("MEDIAN", "LOG_SD"),
+                    help="LogNormal prior of the batch sd of log kappa, instead of the default "
+                         "(a sensitivity study)")
     ap.add_argument("--batches-param", default="default",
                     choices=("default", "centred", "noncentred"),
                     help="batch offsets' parameterisation (default: the model's)")
