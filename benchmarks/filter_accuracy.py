@@ -114,11 +114,12 @@ def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
 
 def evaluate(sims: list, model: Model, camera: bool, stride: int = 10,
              nees_every_s: float = 5.0, rng_seed: int = 12345,
-             spindle_rpm: float | None = None) -> dict:
+             spindle_rpm: float | None = None, smooth: bool = True) -> dict:
     """Filter every run (camera on or off) and tally paper / UKF errors against truth.
 
     Returns {"tally": {method: Tally}, "fixes_used", "fixes_rejected",
-    "outliers", "seconds", "health": {name: samples}}.
+    "outliers", "seconds", "health": {name: samples}}. smooth=False: no
+    smoother (the ukf_smoothed tally stays empty).
     """
     rng = np.random.default_rng(rng_seed)
     tallies = {m: Tally() for m in METHODS}
@@ -136,7 +137,7 @@ def evaluate(sims: list, model: Model, camera: bool, stride: int = 10,
                                  np.asarray(pe.tip[:, 0]), np.asarray(pe.tip[:, 1]),
                                  np.rad2deg(np.asarray(pe.tip[:, 2]))])
         tallies["paper"].add_errors(paper - truth, grind)
-        est = E.filter_arrays(log, model, smooth=True, full_cov=True, output_stride=stride,
+        est = E.filter_arrays(log, model, smooth=smooth, full_cov=True, output_stride=stride,
                               spindle_rpm=spindle_rpm)
         idx = est.output_index
         used += est.fixes_used
@@ -151,6 +152,8 @@ def evaluate(sims: list, model: Model, camera: bool, stride: int = 10,
         grid = np.flatnonzero(np.isclose(np.mod(t[idx] - t[0] + 1e-9, nees_every_s), 0.0,
                                          atol=0.5 * stride * np.median(np.diff(t))))
         for name, mom in (("ukf_filtered", est.filtered), ("ukf_smoothed", est.smoothed)):
+            if mom is None:
+                continue
             err = mom.mean[:, :5] - truth[idx]
             tallies[name].add_errors(err, grind[idx])
             tallies[name].add_coverage(err, mom.sd[:, :5])

@@ -47,7 +47,7 @@ def _true_state(world, sim, model, i):
     tr = sim.truth
     head = [(1 + eps_g) * tr.force_n[i], tr.slack_mm[i], sim.protocol.creep_mm_per_n_s,
             eps_a1, eps_g, 1.0]
-    return jnp.asarray(np.r_[head, c]), eps_a1
+    return jnp.asarray(np.r_[head, c, 0.0, 0.0]), eps_a1
 
 
 # ---------------------------------------------------------------------------
@@ -69,6 +69,30 @@ def test_camera_and_loadcell_models_match_the_world_at_the_true_state(model):
         # the one mismatch the model leaves out: a0 (5 % of 0.027 N, 4e-4 N of force)
         da0 = float(model.endoscope.intrinsic_offset_n - world.endoscope.intrinsic_offset_n)
         assert abs(lc - (tr.fcell_n[i] - tr.chatter_n[i]) - da0) < 1e-9
+
+
+def test_pose_discrepancy_adds_to_the_tip_position_under_load_only(model):
+    world, sim = _sim(3, 0.05)
+    p = E.model_params(model)
+    tr = sim.truth
+    f0 = float(model.filter.pose_discrepancy_force_n)
+    d = np.array([0.7, -0.4])
+    for i in (0, 600, 1200):
+        x, _ = _true_state(world, sim, model, i)
+        u = E.StepInputs(jnp.asarray(tr.delta_mm[i]), 0.0, jnp.asarray(tr.delta_mm[i]), 0.0,
+                         1.0, 1.0)
+        ip = E.N_EXTRA + model.endoscope.n_links
+        moved = np.asarray(E.camera_h(x.at[ip:].set(d), u, p)) - np.asarray(E.camera_h(x, u, p))
+        a = tr.force_n[i] / (tr.force_n[i] + f0)
+        np.testing.assert_allclose(moved, [a * d[0], a * d[1], 0.0], atol=1e-12)
+    # zero with no force, half of d at F_0, never negative weight
+    np.testing.assert_allclose(E.pose_discrepancy(jnp.asarray(0.0), jnp.asarray(d), p), 0.0)
+    np.testing.assert_allclose(E.pose_discrepancy(jnp.asarray(-1.0), jnp.asarray(d), p), 0.0)
+    np.testing.assert_allclose(E.pose_discrepancy(jnp.asarray(f0), jnp.asarray(d), p)[:2], d / 2)
+    m0, P0 = E.initial_belief(p)
+    sd = float(model.filter.pose_discrepancy_sd_mm)
+    np.testing.assert_allclose(np.diag(np.asarray(P0))[-2:], sd ** 2)
+    assert E.state_names(model.endoscope.n_links)[-2:] == ("pose_dx_mm", "pose_dy_mm")
 
 
 def test_fixed_point_iterations_reach_the_tip_within_1e3_mm(model):

@@ -19,9 +19,10 @@ from endostate import io
 from endostate.errors import EndostateInputError
 from endostate.physics import kinematics as kin
 from endostate.physics import removal as rm
-from endostate.world import (RemovalTruth, WorldConfig, batch_assignment, chatter_share,
-                             draw_endoscope, draw_removal_truth, draw_world, simulate_campaign,
-                             simulate_run)
+from endostate import world as world_module
+from endostate.world import (MISMATCHES, RemovalTruth, WorldConfig, batch_assignment,
+                             chatter_share, draw_endoscope, draw_removal_truth, draw_world,
+                             mismatch_names, simulate_campaign, simulate_run, with_mismatch)
 
 LEVEL = 1e-3  # two-sided miss probability of every statistical bound below
 FULL = WorldConfig()
@@ -387,3 +388,142 @@ def test_overwrites_a_campaign_with_fixed_removal_truth(tmp_path, model):
     params = json.loads((out / "truth" / "removal_params.json").read_text())
     assert params["kappa_batch_mg_per_j"] == {"b1": 0.12}
     assert params["transmission_alpha_w"] == [0.01, 0.0]
+
+
+# --- mismatch scenarios (DESIGN 6 last bullet) --------------------------------------
+
+def _mis_run(model, names, seed=21, config=SHORT):
+    cfg = with_mismatch(config, names)
+    w = draw_world(seed, model, 1, cfg)
+    sim = simulate_run(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(2, 0))),
+                       w, 0, cfg)
+    return w, sim, cfg
+
+
+@pytest.fixture(scope="module")
+def clean_short(model):
+    return _mis_run(model, "none")
+
+
+def test_mismatch_is_off_by_default_and_names_are_checked(model):
+    assert mismatch_names(FULL) == () and draw_world(11, model, 3, FULL).mismatch is None
+    assert with_mismatch(FULL, "none") == FULL and with_mismatch(FULL, []) == FULL
+    assert mismatch_names(with_mismatch(FULL, "all")) == tuple(MISMATCHES)
+    assert mismatch_names(with_mismatch(FULL, "force_drift, camera_latency")) == (
+        "force_drift", "camera_latency")
+    with pytest.raises(EndostateInputError, match="unknown scenario 'frict'"):
+        with_mismatch(FULL, "frict")
+
+
+def test_camera_mismatch_shifts_no_other_draw(model, clean_short):
+    # camera-only scenarios: the LVDT, the load cell, every truth array and the
+    # camera's noise/frames are the same draws as in the clean world
+    _, a, _ = clean_short
+    _, b, _ = _mis_run(model, "camera_calibration,camera_latency")
+    for name in ("t_s", "delta_mm", "fcell_n"):
+        np.testing.assert_array_equal(getattr(a.log, name), getattr(b.log, name))
+    np.testing.assert_array_equal(a.truth.tip, b.truth.tip)
+    np.testing.assert_array_equal(a.truth.camera_frame, b.truth.camera_frame)
+    np.testing.assert_array_equal(np.isfinite(a.log.cam_x_mm), np.isfinite(b.log.cam_x_mm))
+    assert a.mass_true_mg == b.mass_true_mg
+    assert not np.allclose(np.nan_to_num(a.log.cam_x_mm), np.nan_to_num(b.log.cam_x_mm))
+
+
+def test_stiffness_profile_is_graded_base_to_tip(model):
+    clean = draw_world(5, model, 1, FULL).endoscope.stiffness_nmm_per_rad
+    w = draw_world(5, model, 1, with_mismatch(FULL, "stiffness_profile"))
+    prof = np.asarray(w.endoscope.stiffness_nmm_per_rad) / np.asarray(clean)
+    np.testing.assert_allclose(prof, w.mismatch.stiffness_profile, rtol=1e-12)
+    np.testing.assert_allclose(np.diff(prof), np.diff(prof)[0], rtol=1e-9)   # linear
+    assert np.all(np.diff(prof) < 0) and prof.mean() == pytest.approx(1.0)  # stiff base
+    ratio = (prof[0] + 0.5 * (prof[0] - prof[1])) / (prof[-1] - 0.5 * (prof[0] - prof[1]))
+    assert 1.5 <= ratio <= 2.0
+
+
+def test_joint_friction_is_a_dead_band_with_memory(model, clean_short):
+    w, sim, cfg = _mis_run(model, "joint_friction")
+    _, clean, _ = clean_short
+    tr, r_ring = sim.truth, float(w.endoscope.ring_radius_mm)
+    # the locked cable still fixes the total bend; the tip is the chain's
+    np.testing.assert_allclose(tr.q_rad.sum(axis=1), (tr.delta_mm - tr.slack_mm) / r_ring,
+                               atol=1e-12)
+    np.testing.assert_allclose(tr.tip, np.asarray(kin.tip_pose(tr.q_rad, 8.2)), atol=1e-10)
+    # each joint within the dead band (plus the equal shift that restores the sum)
+    # of the frictionless equilibrium, and visibly off it
+    width = cfg.joint_deadband_nmm / np.asarray(w.endoscope.stiffness_nmm_per_rad)
+    dev = np.abs(tr.q_rad - clean.truth.q_rad)
+    assert np.all(dev <= 2 * width + 1e-12) and dev.max() > 0.5 * width.min()
+    # hysteresis: back at the free bend with no force, the frictionless joints
+    # are all theta/N again; with friction the shape keeps its path's memory
+    assert np.ptp(clean.truth.q_rad[-1]) < 1e-12 and np.ptp(tr.q_rad[-1]) > 0.5 * width.min()
+
+
+def test_camera_calibration_error_maps_the_fixes(model):
+    w, sim, _ = _mis_run(model, "camera_calibration")
+    m = w.mismatch
+    assert m.camera_scale != 1 and m.camera_rotation_deg != 0 and np.all(m.camera_offset_mm != 0)
+    ok = np.isfinite(sim.log.cam_x_mm) & ~sim.truth.camera_outlier
+    seen = world_module._seen_by_camera(sim.truth.tip[ok], m)
+    cam = np.column_stack([sim.log.cam_x_mm, sim.log.cam_y_mm, sim.log.cam_theta_deg])[ok]
+    res, n = cam - seen, int(ok.sum())
+    # the residual is the camera's own noise (0.5 mm, 0.5 deg): its mean is zero
+    # within 3.3 standard errors (two-sided 99.9 %), the mapped error is not
+    se = 0.5 / np.sqrt(n)
+    assert np.all(np.abs(res.mean(axis=0)) < 3.3 * se)
+    true = np.column_stack([sim.truth.tip[ok, :2], np.rad2deg(sim.truth.tip[ok, 2])])
+    assert np.max(np.abs((cam - true).mean(axis=0))) > 5 * se
+
+
+def test_loadcell_nonlinearity_is_the_stated_parabola(model, clean_short):
+    _, sim, cfg = _mis_run(model, "loadcell_nonlinearity")
+    _, clean, _ = clean_short
+    y, fs = clean.truth.fcell_n, cfg.loadcell_full_scale_n
+    np.testing.assert_allclose(sim.truth.fcell_n - y, 4 * 0.01 * y * (fs - y) / fs, atol=1e-12)
+    np.testing.assert_allclose(sim.log.fcell_n - sim.truth.fcell_n,
+                               clean.log.fcell_n - clean.truth.fcell_n, atol=1e-12)  # same noise
+
+
+def test_force_drift_is_slow_and_not_with_the_knob(model, clean_short):
+    _, sim, _ = _mis_run(model, "force_drift")
+    _, clean, _ = clean_short
+    np.testing.assert_array_equal(sim.truth.delta_mm, clean.truth.delta_mm)  # same knob
+    g = (clean.truth.force_n > 0.1) & (sim.truth.force_n > 0.1) & (sim.truth.force_n < 5.0)
+    extra = sim.truth.force_n[g] / clean.truth.force_n[g]
+    assert np.ptp(extra) > 1e-3                        # the force moves on its own
+    assert np.max(np.abs(np.diff(extra))) < 5e-3       # slowly (8 s time constant)
+
+
+def test_force_lever_moves_the_arms(model, clean_short):
+    w, sim, _ = _mis_run(model, "force_lever")
+    _, clean, _ = clean_short
+    lever = w.mismatch.force_lever_mm
+    assert 1.0 <= abs(lever) <= 2.0 and sim.max_residual_rad < 1e-10
+    # the joints solve DESIGN 3.4 with every arm shortened by the lever
+    k = int(np.argmax(sim.truth.force_n))
+    q, th, f = sim.truth.q_rad[k], sim.truth.theta_rad[k], sim.truth.force_n[k]
+    arms = np.asarray(world_module.moment_arms_mm(q, w.endoscope.link_length_mm)) - lever
+    dth = f * arms / np.asarray(w.endoscope.stiffness_nmm_per_rad)
+    target = th / q.size - np.asarray(world_module.redistribute(dth, w.endoscope.psi))
+    np.testing.assert_allclose(q, target, atol=1e-10)
+    assert np.max(np.abs(sim.truth.q_rad - clean.truth.q_rad)) > 1e-6
+
+
+def test_camera_latency_shows_the_past_tip(model):
+    _, sim, cfg = _mis_run(model, "camera_latency")
+    lag = int(round(cfg.camera_latency_s * cfg.sample_rate_hz))
+    ok = np.flatnonzero(np.isfinite(sim.log.cam_x_mm) & ~sim.truth.camera_outlier)
+    ok = ok[ok >= lag]
+    past = np.column_stack([sim.truth.tip[ok - lag, :2], np.rad2deg(sim.truth.tip[ok - lag, 2])])
+    cam = np.column_stack([sim.log.cam_x_mm, sim.log.cam_y_mm, sim.log.cam_theta_deg])[ok]
+    assert np.all(np.abs((cam - past).mean(axis=0)) < 3.3 * 0.5 / np.sqrt(ok.size))
+
+
+def test_campaign_records_its_mismatch(tmp_path, model):
+    out = tmp_path / "m"
+    simulate_campaign(out, n_runs=1, n_batches=1, seed=2, model_path=model, config=SHORT,
+                      progress=False, mismatch="camera_calibration,force_lever")
+    endo = json.loads((out / "truth" / "endoscope.json").read_text())
+    assert endo["mismatch"] == ["camera_calibration", "force_lever"]
+    assert endo["mismatch_truth"]["camera_scale"] != 1.0
+    assert 1.0 <= abs(endo["mismatch_truth"]["force_lever_mm"]) <= 2.0
+    assert endo["config"]["camera_rotation_sd_deg"] == 0.3

@@ -18,7 +18,8 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 
     summary = simulate_campaign(args.outdir, n_runs=args.runs, n_batches=args.batches,
                                 seed=args.seed, model_path=args.model,
-                                camera=not args.no_camera, progress=not args.quiet)
+                                camera=not args.no_camera, progress=not args.quiet,
+                                mismatch=args.mismatch)
     print(summary if isinstance(summary, str) else _one_line(summary))
 
 
@@ -112,6 +113,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--model", type=Path, default=None, help=model_help)
     s.add_argument("--no-camera", action="store_true", help="write no camera fixes")
+    s.add_argument("--mismatch", default="", metavar="NAME[,NAME]",
+                   help="mismatch scenarios to turn on (endostate.world.MISMATCHES): "
+                        "stiffness_profile, joint_friction, camera_calibration, "
+                        "loadcell_nonlinearity, force_drift, force_lever, camera_latency, "
+                        "or all")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
 

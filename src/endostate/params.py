@@ -66,6 +66,9 @@ class FilterParams(NamedTuple):
     common offset and per-joint spread). Load-cell boxcar: chatter_amplitude_n_per_n
     (chatter amplitude per N of force that leaks into an imperfect window),
     spindle_tolerance_frac (spindle speed off nominal). sigma_*: Merwe sigma points.
+    Pose discrepancy (estimate/endoscope.py): pose_discrepancy_sd_mm (prior sd of
+    the tip position's model error per axis, reached at forces well above
+    pose_discrepancy_force_n).
     """
 
     lvdt_sd_mm: Any
@@ -92,6 +95,8 @@ class FilterParams(NamedTuple):
     sigma_alpha: Any
     sigma_beta: Any
     sigma_kappa: Any
+    pose_discrepancy_sd_mm: Any
+    pose_discrepancy_force_n: Any
 
 
 class RemovalParams(NamedTuple):
@@ -172,6 +177,8 @@ SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
         "sigma_alpha": ("float", "1", "pos"),
         "sigma_beta": ("float", "1", "nonneg"),
         "sigma_kappa": ("float", "1", "any"),
+        "pose_discrepancy_sd_mm": ("float", "mm", "pos"),
+        "pose_discrepancy_force_n": ("float", "N", "pos"),
     },
     "removal": {
         "spindle_rpm": ("float", "rpm", "pos"),

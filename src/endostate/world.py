@@ -26,9 +26,18 @@ stretches, ``b(t) = b0 + creep * int_0^t T_cable dt + walk(t)``, where
 ``T_cable = a1 delta + a0 + G F`` is the true (noise- and chatter-free) cable
 tension.
 
+Mismatch scenarios (:data:`MISMATCHES`, DESIGN 6 last bullet; all off by
+default, any combination, ``endostate simulate --mismatch NAME[,NAME]``): a
+graded stiffness profile, joint friction (a torque dead band), camera
+calibration error, load-cell nonlinearity, a force that drifts on its own, the
+force applied off the tip, camera latency. Each entry gives its magnitude and
+its source (or "assumed").
+
 Randomness: numpy ``Generator`` streams derived from the campaign seed with
 fixed ``SeedSequence`` spawn keys (endoscope: (0,), removal truth: (1,), run
-i: (2, i)), so a run's data do not depend on how many runs the campaign has.
+i: (2, i), the world's mismatch draws: (3,); a run's own mismatch draws: its
+stream's key + (3,)), so a run's data do not depend on how many runs the
+campaign has, and turning a mismatch on shifts no other draw.
 The heavy per-sample work (self-consistent joints, tip pose, load-cell signal
 with chatter) is one jitted JAX kernel vmapped over samples; all runs of a
 campaign have the same number of samples, so it compiles once.
@@ -42,6 +51,7 @@ mass_true_mg, the true energies, band powers, P_cell and protocol draws).
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
@@ -58,7 +68,9 @@ from endostate.io import SensorLog, write_campaign_runs, write_log, write_table,
 from endostate.params import EndoscopeParams, Model, load_model
 from endostate.physics import removal as rm
 from endostate.physics.kinematics import tip_pose
-from endostate.physics.mechanics import forced_joints, self_consistency_residual
+from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, forced_joints, free_joints,
+                                         moment_arms_mm, redistribute,
+                                         self_consistency_residual)
 
 LOG_FORMATS = ("parquet", "csv")
 #: Fixed-point iterations of the world's self-consistent arms (mechanics'
@@ -131,6 +143,28 @@ class WorldConfig(NamedTuple):
     sigma_run: tuple = (0.05, 0.2)
     mass_before_g: tuple = (74.0, 76.0)
     scale_resolution_g: float = 1e-4
+    # mismatch scenarios (DESIGN 6 last bullet): all off by default; see MISMATCHES
+    #: base-to-tip joint stiffness ratio, drawn per world (1, 1) = off
+    stiffness_grade_ratio: tuple = (1.0, 1.0)
+    #: joint friction: torque dead band half-width (N mm) of every joint
+    joint_deadband_nmm: float = 0.0
+    #: camera calibration error, drawn per world: scale (sd, fraction),
+    #: rotation about the base (sd, deg), offset (sd per axis, mm)
+    camera_scale_sd_frac: float = 0.0
+    camera_rotation_sd_deg: float = 0.0
+    camera_offset_sd_mm: float = 0.0
+    #: load-cell nonlinearity: largest deviation from the straight line through
+    #: 0 and full scale, as a fraction of loadcell_full_scale_n (a parabola)
+    loadcell_nonlinearity_frac: float = 0.0
+    loadcell_full_scale_n: float = 20.0
+    #: a slow wander of the contact force of its own (OU, relative sd, tau s)
+    force_drift_frac: float = 0.0
+    force_drift_tau_s: float = 8.0
+    #: the force applied this far behind the tip along the tip tangent
+    #: (|lever| drawn per world from the range, random sign; (0, 0) = off), mm
+    force_lever_mm: tuple = (0.0, 0.0)
+    #: camera latency: a fix shows the tip this long before its time stamp, s
+    camera_latency_s: float = 0.0
 
     @property
     def n_samples(self) -> int:
@@ -153,6 +187,119 @@ class WorldConfig(NamedTuple):
             raise EndostateInputError("WorldConfig", "duration_scale too small: fewer than "
                                                      "2 samples a run")
         return self
+
+
+# --- mismatch scenarios --------------------------------------------------------
+
+class Mismatch(NamedTuple):
+    """A named mismatch scenario: the WorldConfig fields it sets, and why."""
+
+    fields: dict
+    doc: str
+
+
+#: What a real scope does that the estimator's model does not (DESIGN 6, last
+#: bullet). Each entry turns WorldConfig fields on at the magnitude given;
+#: scenarios combine (:func:`with_mismatch`).
+MISMATCHES: dict[str, Mismatch] = {
+    "stiffness_profile": Mismatch(
+        {"stiffness_grade_ratio": (1.5, 2.0)},
+        "joint stiffness graded linearly from base to tip, base/tip ratio U(1.5, 2) per world "
+        "(mean kept; on top of the +-10 % joint spread; the model's prior is i.i.d. per "
+        "joint). Assumed: a tapered section or wear at the tip."),
+    "joint_friction": Mismatch(
+        {"joint_deadband_nmm": 10.0},
+        "Coulomb friction in every joint: a joint moves only when its elastic torque "
+        "exceeds a dead band of +-10 N mm (0.017 rad at 600 N mm/rad; about 4 % of the base "
+        "joint's torque at 3 N), so the shape lags and keeps a memory of its path "
+        "(hysteresis). Assumed."),
+    "camera_calibration": Mismatch(
+        {"camera_scale_sd_frac": 0.005, "camera_rotation_sd_deg": 0.3,
+         "camera_offset_sd_mm": 0.3},
+        "camera calibration error drawn per world: scale N(1, 0.5 %), rotation about the "
+        "base N(0, 0.3 deg) (on position and angle), offset N(0, 0.3 mm) per axis. Assumed: "
+        "a residual well inside the paper's camera error (under 1 mm and 1 deg)."),
+    "loadcell_nonlinearity": Mismatch(
+        {"loadcell_nonlinearity_frac": 0.01},
+        "load cell reads y + 4 e y (FS - y) / FS^2, e = 1 % of FS = 20 N (0.2 N at mid "
+        "range): a parabolic nonlinearity at the level of a low-cost cell. Assumed."),
+    "force_drift": Mismatch(
+        {"force_drift_frac": 0.075},
+        "the contact force wanders on its own, not with the knob: a slow OU factor of sd "
+        "7.5 % and time constant 8 s on top of the 3 % / 2 s wander (issue 9: +-5-10 %, "
+        "slow). Assumed."),
+    "force_lever": Mismatch(
+        {"force_lever_mm": (1.0, 2.0)},
+        "the force acts 1-2 mm (U per world, random sign) along the tip tangent from the "
+        "tip, so every moment arm is off by that much (issue 9: a lever error of 1-2 mm; "
+        "the tool's 3 mm diameter)."),
+    "camera_latency": Mismatch(
+        {"camera_latency_s": 0.033},
+        "camera fixes show the tip one frame (33 ms at 30 Hz) before their time stamp: "
+        "exposure and transfer delay not corrected in the log. Assumed."),
+}
+
+
+def with_mismatch(config: "WorldConfig", names) -> "WorldConfig":
+    """config with the named scenarios on. names: iterable of MISMATCHES keys,
+    or a comma-separated string; "all" turns every scenario on, "none" none."""
+    if isinstance(names, str):
+        names = [n.strip() for n in names.split(",") if n.strip()]
+    names = list(names)
+    if "all" in names:
+        names = list(MISMATCHES)
+    fields: dict = {}
+    for name in names:
+        if name == "none":
+            continue
+        if name not in MISMATCHES:
+            raise EndostateInputError("--mismatch", f"unknown scenario '{name}'; expected "
+                                                    f"'all', 'none' or a comma-separated list "
+                                                    f"of {', '.join(MISMATCHES)}")
+        fields.update(MISMATCHES[name].fields)
+    return config._replace(**fields)
+
+
+def mismatch_names(config: "WorldConfig") -> tuple:
+    """Names of the scenarios whose fields are off their default (neutral) value."""
+    default = WorldConfig()
+    return tuple(name for name, m in MISMATCHES.items()
+                 if any(getattr(config, f) != getattr(default, f) for f in m.fields))
+
+
+def draw_mismatch(seed: Any, n_links: int, config: "WorldConfig") -> MismatchTruth:
+    """A world's mismatch from its own stream (seed: the campaign's child (3,)).
+
+    The draws are made whatever is on (so turning one scenario on does not
+    change another's draw); neutral values where a scenario is off."""
+    rng = _rng(seed)
+    u_ratio, u_lever, sign = rng.uniform(), rng.uniform(), rng.choice([-1.0, 1.0])
+    z = rng.standard_normal(4)
+    lo, hi = config.stiffness_grade_ratio
+    ratio = lo + (hi - lo) * u_ratio
+    g = (ratio - 1.0) / (ratio + 1.0)
+    pos = (np.arange(n_links) + 0.5) / n_links
+    lo, hi = config.force_lever_mm
+    return MismatchTruth(
+        names=mismatch_names(config),
+        stiffness_profile=1.0 + g * (1.0 - 2.0 * pos),
+        camera_scale=1.0 + config.camera_scale_sd_frac * float(z[0]),
+        camera_rotation_deg=config.camera_rotation_sd_deg * float(z[1]),
+        camera_offset_mm=config.camera_offset_sd_mm * z[2:4],
+        force_lever_mm=float(sign * (lo + (hi - lo) * u_lever)))
+
+
+def _mismatch_rng(seed: Any) -> np.random.Generator:
+    """A run's mismatch stream, apart from its main stream: the child
+    (spawn key + (3,)) of the run's SeedSequence (an int seed s: SeedSequence(s))."""
+    if isinstance(seed, np.random.Generator):
+        seq = seed.bit_generator.seed_seq
+    elif isinstance(seed, np.random.SeedSequence):
+        seq = seed
+    else:
+        seq = np.random.SeedSequence(seed)
+    return np.random.default_rng(np.random.SeedSequence(seq.entropy,
+                                                        spawn_key=tuple(seq.spawn_key) + (3,)))
 
 
 # --- truth -------------------------------------------------------------------
@@ -185,6 +332,29 @@ class World(NamedTuple):
     removal: RemovalTruth
     mu_amplitude: float
     mu_phase_rad: float
+    mismatch: "MismatchTruth | None" = None
+
+
+class MismatchTruth(NamedTuple):
+    """A world's drawn mismatch (all neutral when no scenario is on).
+
+    stiffness_profile: (N,) factor on the world's joint stiffness (base to
+    tip); camera_scale (1 + error), camera_rotation_deg, camera_offset_mm (2,):
+    the camera reports s R(rot) p + offset and theta + rot for a true tip pose
+    (p, theta); force_lever_mm: the force acts this far behind the tip.
+    """
+
+    names: tuple
+    stiffness_profile: np.ndarray
+    camera_scale: float
+    camera_rotation_deg: float
+    camera_offset_mm: np.ndarray
+    force_lever_mm: float
+
+    def to_json_dict(self) -> dict:
+        return {k: (list(v) if k == "names" else
+                    np.asarray(v).tolist() if np.ndim(v) else float(v))
+                for k, v in self._asdict().items()}
 
 
 class RunProtocol(NamedTuple):
@@ -321,14 +491,21 @@ def draw_endoscope(rng: Any, nominal: EndoscopeParams, config: WorldConfig = Wor
 
 def draw_world(seed: int, model: Model, n_batches: int, config: WorldConfig = WorldConfig(),
                removal_truth: RemovalTruth | None = None) -> World:
-    """The world of a campaign seed (endoscope stream (0,), removal stream (1,))."""
+    """The world of a campaign seed (endoscope stream (0,), removal stream (1,),
+    mismatch stream (3,), drawn only when a mismatch scenario is on)."""
     endoscope = draw_endoscope(np.random.default_rng(_child(seed, 0)), model.endoscope, config)
     if removal_truth is None:
         removal_truth = draw_removal_truth(np.random.default_rng(_child(seed, 1)),
                                            n_batches, config)
+    mismatch = None
+    if mismatch_names(config):
+        mismatch = draw_mismatch(np.random.default_rng(_child(seed, 3)),
+                                 endoscope.n_links, config)
+        endoscope = endoscope._replace(stiffness_nmm_per_rad=jnp.asarray(
+            np.asarray(endoscope.stiffness_nmm_per_rad) * mismatch.stiffness_profile))
     return World(endoscope=endoscope, removal=removal_truth,
                  mu_amplitude=float(model.removal.mu_amplitude),
-                 mu_phase_rad=float(model.removal.mu_phase_rad))
+                 mu_phase_rad=float(model.removal.mu_phase_rad), mismatch=mismatch)
 
 
 def draw_protocol(rng: Any, config: WorldConfig = WorldConfig()) -> RunProtocol:
@@ -393,11 +570,50 @@ class _ChatterArgs(NamedTuple):
     floor: Any
 
 
+def _lever_target(q, theta_rad, force_n, lever_mm, endoscope: EndoscopeParams):
+    """Forced joints for the arms of q shortened by lever_mm (force behind the tip)."""
+    n = endoscope.stiffness_nmm_per_rad.shape[-1]
+    arms = moment_arms_mm(q, endoscope.link_length_mm) - lever_mm
+    return theta_rad / n - redistribute(force_n * arms / endoscope.stiffness_nmm_per_rad,
+                                        endoscope.psi)
+
+
+def _lever_joints(theta_rad, force_n, lever_mm, endoscope: EndoscopeParams):
+    """Self-consistent joints with the force lever_mm behind the tip, and the residual
+    (the relaxed fixed point of mechanics.forced_joints with shifted arms)."""
+    q0 = _lever_target(free_joints(theta_rad, endoscope.n_links), theta_rad, force_n,
+                       lever_mm, endoscope)
+
+    def body(_, q):
+        return ((1.0 - SELF_CONSISTENT_RELAXATION) * q + SELF_CONSISTENT_RELAXATION
+                * _lever_target(q, theta_rad, force_n, lever_mm, endoscope))
+
+    q = jax.lax.fori_loop(0, WORLD_ITERATIONS, body, q0)
+    return q, jnp.max(jnp.abs(q - _lever_target(q, theta_rad, force_n, lever_mm, endoscope)))
+
+
 @jax.jit
+def _deadband_joints(q_rad, theta_rad, width_rad):
+    """Joint friction: each joint follows its equilibrium q_rad (T, N) only when
+    it leaves a dead band of +-width_rad (N,) around it (a play operator), then
+    the locked cable's sum(q) = theta_rad (T,) is restored by an equal shift."""
+    def step(p, args):
+        q, th = args
+        p = jnp.clip(p, q - width_rad, q + width_rad)
+        p = p - (jnp.sum(p) - th) / p.shape[0]
+        return p, p
+
+    _, out = jax.lax.scan(step, q_rad[0], (q_rad, theta_rad))
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("with_lever",))
 def _run_kernel(t_s, delta_mm, theta_rad, force_n, in_window, chatter: _ChatterArgs,
-                endoscope: EndoscopeParams):
+                endoscope: EndoscopeParams, lever_mm=0.0, with_lever=False):
     """Self-consistent joints, tip pose, residual and load-cell signal, per sample."""
     def joints(th, f):
+        if with_lever:
+            return _lever_joints(th, f, lever_mm, endoscope)
         q = forced_joints(th, f, endoscope, self_consistent=True, iterations=WORLD_ITERATIONS)
         return q, self_consistency_residual(q, th, f, endoscope)
 
@@ -465,6 +681,10 @@ def simulate_run(seed: Any, world: World, batch_index: int = 0,
     theta_free = np.deg2rad(config.free_bend_deg)
     theta_cmd = theta_free + (np.deg2rad(proto.bend_deg) - theta_free) * profile
     wander = _ou(rng, n, dt, config.force_wander_frac, config.force_wander_tau_s)
+    mis = world.mismatch
+    if mis is not None and config.force_drift_frac > 0:
+        wander = wander + _ou(_mismatch_rng(seed), n, dt, config.force_drift_frac,
+                              config.force_drift_tau_s)
     force = np.clip(proto.force_n * profile * (1.0 + wander), 0.0, config.max_force_n)
 
     # locked cable: knob at R theta_cmd + b0; the cable creeps with its tension
@@ -483,14 +703,24 @@ def simulate_run(seed: Any, world: World, batch_index: int = 0,
         share=jnp.asarray(proto.chatter_share), phase_rad=jnp.asarray(proto.chatter_phase_rad),
         max_force_n=config.max_force_n, free_bend_rad=theta_free,
         max_bend_rad=np.deg2rad(config.bend_deg[1]), floor=config.chatter_share_floor)
+    lever = 0.0 if mis is None else mis.force_lever_mm
     q, tip, residual, amp, chatter, fcell_clean = (np.asarray(a) for a in _run_kernel(
         jnp.asarray(t), jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(force),
-        jnp.asarray(in_window), chatter_args, endo))
+        jnp.asarray(in_window), chatter_args, endo, lever, with_lever=lever != 0.0))
+    if config.joint_deadband_nmm > 0:
+        width = config.joint_deadband_nmm / np.asarray(endo.stiffness_nmm_per_rad)
+        q = np.asarray(_deadband_joints(jnp.asarray(q), jnp.asarray(theta), jnp.asarray(width)))
+        tip = np.asarray(tip_pose(jnp.asarray(q), endo.link_length_mm))
+    fcell_true = fcell_clean + chatter
+    if config.loadcell_nonlinearity_frac > 0:
+        fs_n = config.loadcell_full_scale_n
+        fcell_true = fcell_true + (4.0 * config.loadcell_nonlinearity_frac * fcell_true
+                                   * (fs_n - fcell_true) / fs_n)
 
     # sensors
     delta_meas = delta + rng.normal(0.0, config.lvdt_sd_mm, n)
-    fcell_meas = fcell_clean + chatter + rng.normal(0.0, config.loadcell_sd_n, n)
-    cam, frame, outlier = _camera(rng, t, tip, config)
+    fcell_meas = fcell_true + rng.normal(0.0, config.loadcell_sd_n, n)
+    cam, frame, outlier = _camera(rng, t, tip, config, mis)
 
     # removal (DESIGN 5) from the true states over the grinding window
     g0, g1 = proto.grind_start_s, proto.grind_end_s
@@ -514,7 +744,7 @@ def simulate_run(seed: Any, world: World, batch_index: int = 0,
     log = SensorLog(t_s=t, delta_mm=delta_meas, fcell_n=fcell_meas, cam_x_mm=cam[:, 0],
                     cam_y_mm=cam[:, 1], cam_theta_deg=cam[:, 2])
     truth = RunTruth(t_s=t, q_rad=q, force_n=force, slack_mm=slack, delta_mm=delta,
-                     theta_rad=theta, tip=tip, fcell_n=fcell_clean + chatter, chatter_n=chatter,
+                     theta_rad=theta, tip=tip, fcell_n=fcell_true, chatter_n=chatter,
                      amplitude_n=amp, camera_frame=frame, camera_outlier=outlier)
     return RunSimulation(log=log, truth=truth, protocol=proto, band_power_n2=band,
                          p_cell=p_cell, e_tot_j=e_tot, e_t_j=e_t, e_s_j=e_s,
@@ -529,13 +759,15 @@ def _read_scale(mass_g: float, resolution_g: float) -> float:
     return round(steps * resolution_g, decimals)
 
 
-def _camera(rng: np.random.Generator, t_s: np.ndarray, tip: np.ndarray, config: WorldConfig):
+def _camera(rng: np.random.Generator, t_s: np.ndarray, tip: np.ndarray, config: WorldConfig,
+            mismatch: MismatchTruth | None = None):
     """Camera fixes at ``camera_rate_hz`` (random phase), each missing with
     ``camera_missing_prob``; a present fix is a gross outlier with
     ``camera_outlier_prob``: its position off by U(camera_outlier_mm) in a
     random direction and its angle by U(camera_outlier_deg) with a random
-    sign (a marker taken for another). Returns (T, 3) fixes (NaN where none),
-    the frame mask and the outlier mask."""
+    sign (a marker taken for another). Mismatch: the fix shows the tip
+    ``camera_latency_s`` earlier, through the world's calibration error.
+    Returns (T, 3) fixes (NaN where none), the frame mask and the outlier mask."""
     n = t_s.shape[0]
     fs = config.sample_rate_hz
     period = 1.0 / config.camera_rate_hz
@@ -551,7 +783,11 @@ def _camera(rng: np.random.Generator, t_s: np.ndarray, tip: np.ndarray, config: 
     direction = rng.uniform(0, 2 * np.pi, k)
     turn = rng.uniform(*config.camera_outlier_deg, k) * rng.choice([-1.0, 1.0], k)
     gross = np.column_stack([dist * np.cos(direction), dist * np.sin(direction), turn])
-    fix = np.column_stack([tip[idx, 0], tip[idx, 1], np.rad2deg(tip[idx, 2])]) + noise
+    if mismatch is None:
+        fix = np.column_stack([tip[idx, 0], tip[idx, 1], np.rad2deg(tip[idx, 2])]) + noise
+    else:
+        fix = _seen_by_camera(tip[np.maximum(idx - int(round(config.camera_latency_s * fs)), 0)],
+                              mismatch) + noise
     fix = fix + np.where(outlier[:, None], gross, 0.0)
     cam = np.full((n, 3), np.nan)
     cam[idx[present]] = fix[present]
@@ -560,6 +796,17 @@ def _camera(rng: np.random.Generator, t_s: np.ndarray, tip: np.ndarray, config: 
     out_mask = np.zeros(n, bool)
     out_mask[idx[outlier]] = True
     return cam, frame, out_mask
+
+
+def _seen_by_camera(tip: np.ndarray, mismatch: MismatchTruth) -> np.ndarray:
+    """Pose (K, 3) x mm, y mm, theta deg that a miscalibrated camera reports for
+    true tip poses (K, 3) x mm, y mm, theta rad: s R(rot) p + offset, theta + rot."""
+    a = np.deg2rad(mismatch.camera_rotation_deg)
+    x, y = tip[:, 0], tip[:, 1]
+    s = mismatch.camera_scale
+    return np.column_stack([s * (x * np.cos(a) + y * np.sin(a)) + mismatch.camera_offset_mm[0],
+                            s * (y * np.cos(a) - x * np.sin(a)) + mismatch.camera_offset_mm[1],
+                            np.rad2deg(tip[:, 2] + a)])
 
 
 # --- tables --------------------------------------------------------------------
@@ -624,7 +871,7 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
                       model_path: str | Path | Model | None = None, camera: bool = True,
                       removal_truth: RemovalTruth | None = None,
                       config: WorldConfig = WorldConfig(), log_format: str = "parquet",
-                      progress: bool = True) -> CampaignSummary:
+                      progress: bool = True, mismatch=()) -> CampaignSummary:
     """Simulate a campaign and write it as DESIGN 7 says (``endostate simulate``).
 
     outdir: a new or empty folder, or an existing campaign (one with runs.csv),
@@ -634,9 +881,12 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
     Model; default the shipped one): the world's scope is drawn around it.
     camera=False writes logs without camera columns (no fixes at all; the rest
     of the data are the same as with the camera). removal_truth: fixed true
-    removal parameters (default: drawn from the seed). Deterministic for a seed.
+    removal parameters (default: drawn from the seed). mismatch: scenario names
+    (MISMATCHES; "all"; a comma-separated string too), turned on in config;
+    truth/endoscope.json records them and their draws. Deterministic for a seed.
     """
     start = time.perf_counter()
+    config = with_mismatch(config, mismatch)
     outdir = Path(outdir)
     if isinstance(n_runs, bool) or int(n_runs) != n_runs or n_runs < 1:
         raise EndostateInputError("--runs", f"expected a positive whole number, got {n_runs}")
@@ -681,7 +931,9 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
     write_text(json.dumps(rem, indent=2) + "\n", outdir / "truth" / "removal_params.json")
     endo = _endoscope_json(world.endoscope)
     endo.update(seed=int(seed), model=model.name, model_fingerprint=model.fingerprint,
-                camera=bool(camera), config=config._asdict())
+                camera=bool(camera), config=config._asdict(),
+                mismatch=list(mismatch_names(config)),
+                mismatch_truth=None if world.mismatch is None else world.mismatch.to_json_dict())
     write_text(json.dumps(endo, indent=2) + "\n", outdir / "truth" / "endoscope.json")
     write_table(pd.DataFrame(truth_rows), outdir / "truth" / "runs_truth.csv")
     write_campaign_runs(pd.DataFrame(rows), outdir)

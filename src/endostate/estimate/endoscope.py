@@ -1,9 +1,9 @@
 """The endoscope state-space model on the generic UKF core (DESIGN 3, 4, 6).
 
-State (n = N + 6 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
+State (n = N + 8 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
 
     x = (scaled_force_n, slack_mm, creep_mm_per_n_s, eps_a1, eps_g,
-         knob_force_n_per_mm, c_1..c_N)
+         knob_force_n_per_mm, c_1..c_N, pose_dx_mm, pose_dy_mm)
 
 * scaled_force_n f = (1 + eps_g) F: the tip force as the load cell sees it
   through the model's gain G (the load cell reads a1 (1 + eps_a1) delta + a0
@@ -28,6 +28,21 @@ State (n = N + 6 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
 * c_i: log compliance scale of joint i, K_i = K_model_i exp(-c_i); constants,
   prior covariance s_common^2 11' + s_joint^2 I (mean off by up to 15 %,
   +-10 % per joint).
+* pose_dx_mm, pose_dy_mm (d): the model discrepancy of the tip position. The
+  tip (camera and outputs) is the chain's plus a(F) d, a = F / (F + F_0);
+  constants, prior N(0, pose_discrepancy_sd_mm^2) per axis.
+
+Model discrepancy: what a real scope does beyond this mechanics (joint
+friction, a stiffness profile the c prior does not hold; benchmarks/
+filter_mismatch.py) moves the loaded tip by millimetres. Without d the
+camera's fixes are explained through c and eps_g, the tip and the force come
+out biased and over-confident. With d the camera learns d instead (the
+position keeps the camera's accuracy; eps_g keeps its prior, so the force sd
+stays that of the gain prior), and without a camera d's prior widens the
+stated position sd. It is zero with no force (the free shape is geometry:
+the cable fixes the bend) and has no angle part (the cable fixes the tip
+angle whatever the shape). A constant camera calibration error is left out:
+it cannot be told from the tip pose in these logs (see docs/decisions.md).
 
 Departures from a first design (x = (F, b, creep, eps_a1,
 eps_g, c) with F a random walk), both for reasons measured on short runs:
@@ -135,7 +150,7 @@ __all__ = [
     "HEALTH_PARTIAL_WINDOW", "EndoscopeModelParams", "StepInputs", "StateSpace",
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "loadcell_h", "loadcell_R",
-    "camera_h", "camera_R", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
+    "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
     "estimate_core", "moments_over_time", "smoothed_delta_mm", "filter_arrays", "filter_batch", "describe_flags", "check_stride",
 ]
 
@@ -152,9 +167,10 @@ KNOB_WINDOW_PERIODS = 2.0
 #: the same speed.
 OUTPUT_CHUNK = 64
 
-# state layout
+# state layout: the N_EXTRA head, c_1..c_N, then the N_POSE pose discrepancy
 I_FORCE, I_SLACK, I_CREEP, I_EPS_A1, I_EPS_G, I_BETA, I_C = 0, 1, 2, 3, 4, 5, 6
 N_EXTRA = 6
+N_POSE = 2
 
 # this module's health bits (above the core's 1..64)
 HEALTH_TIME_GAP = 1 << 8        # dt > GAP_FACTOR median dt before this sample
@@ -299,7 +315,7 @@ def state_names(n_links: int) -> tuple[str, ...]:
     """Names of the state elements, in order."""
     return ("scaled_force_n", "slack_mm", "creep_mm_per_n_s", "eps_a1", "eps_g",
             "knob_force_n_per_mm") + tuple(
-        f"c{i + 1}" for i in range(n_links))
+        f"c{i + 1}" for i in range(n_links)) + ("pose_dx_mm", "pose_dy_mm")
 
 
 def output_names(n_links: int) -> tuple[str, ...]:
@@ -312,19 +328,27 @@ def _n_links(params: EndoscopeModelParams) -> int:
     return params.endoscope.stiffness_nmm_per_rad.shape[-1]
 
 
+def _i_pose(n_links: int) -> int:
+    """Index of the first pose-discrepancy state."""
+    return N_EXTRA + n_links
+
+
 def initial_belief(params: EndoscopeModelParams) -> tuple[Array, Array]:
     """Prior mean (n,) and covariance (n, n) at the first sample (module doc)."""
     f = params.filter
     n_links = _n_links(params)
-    mean = (jnp.zeros(N_EXTRA + n_links).at[I_CREEP].set(f.creep_mean_mm_per_n_s)
+    n = N_EXTRA + n_links + N_POSE
+    mean = (jnp.zeros(n).at[I_CREEP].set(f.creep_mean_mm_per_n_s)
             .at[I_BETA].set(f.knob_force_mean_n_per_mm))
     head = jnp.stack([f.initial_force_sd_n, f.initial_slack_sd_mm, f.creep_sd_mm_per_n_s,
                       f.intrinsic_slope_rel_sd, f.force_gain_rel_sd,
                       f.knob_force_sd_n_per_mm]) ** 2
     cc = (f.stiffness_common_log_sd ** 2 * jnp.ones((n_links, n_links))
           + f.stiffness_joint_log_sd ** 2 * jnp.eye(n_links))
-    cov = jnp.zeros((N_EXTRA + n_links,) * 2)
-    cov = cov.at[:N_EXTRA, :N_EXTRA].set(jnp.diag(head)).at[N_EXTRA:, N_EXTRA:].set(cc)
+    ip = _i_pose(n_links)
+    cov = jnp.zeros((n, n))
+    cov = cov.at[:N_EXTRA, :N_EXTRA].set(jnp.diag(head)).at[N_EXTRA:ip, N_EXTRA:ip].set(cc)
+    cov = cov.at[ip:, ip:].set(f.pose_discrepancy_sd_mm ** 2 * jnp.eye(N_POSE))
     return mean, cov
 
 
@@ -403,13 +427,24 @@ def _pose(q: Array, params: EndoscopeModelParams) -> Array:
     return jnp.stack([p[0], p[1], jnp.rad2deg(p[2])])
 
 
+def pose_discrepancy(force_n: Array, d_mm: Array, params: EndoscopeModelParams) -> Array:
+    """The tip pose's model discrepancy (3,): (a dx, a dy, 0), a = F+ / (F+ + F_0),
+    F+ = max(F, 0) (N), F_0 = pose_discrepancy_force_n; d_mm (2,) the states."""
+    fp = jnp.maximum(force_n, 0.0)
+    a = fp / (fp + params.filter.pose_discrepancy_force_n)
+    return jnp.concatenate([a * d_mm, jnp.zeros(1, d_mm.dtype)])
+
+
 def _camera_h_delta(x: Array, delta_mm: Array, params: EndoscopeModelParams) -> Array:
-    q = joints_rad(force_n(x), x[I_SLACK], x[I_C:], delta_mm, params)
-    return _pose(q, params)
+    n_links = _n_links(params)
+    ip = _i_pose(n_links)
+    q = joints_rad(force_n(x), x[I_SLACK], x[I_C:ip], delta_mm, params)
+    return _pose(q, params) + pose_discrepancy(force_n(x), x[ip:ip + N_POSE], params)
 
 
 def camera_h(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
-    """Camera fix (3,): tip_x_mm, tip_y_mm, tip_theta_deg of the self-consistent chain."""
+    """Camera fix (3,): tip_x_mm, tip_y_mm, tip_theta_deg of the self-consistent chain,
+    plus the pose discrepancy (module doc)."""
     return _camera_h_delta(x, u.delta_mm, params)
 
 
@@ -589,15 +624,17 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     5 + N) or None); the slack's cross-covariances are by statistical linear
     regression on z (the unscented transform's own linearisation).
     """
-    n_links = mean.shape[-1] - N_EXTRA
-    idx = np.r_[I_FORCE, I_EPS_G, I_SLACK, np.arange(I_C, I_C + n_links)]
+    n_links = _n_links(params)
+    ip = _i_pose(n_links)
+    idx = np.r_[I_FORCE, I_EPS_G, I_SLACK, np.arange(I_C, ip + N_POSE)]
     zm = mean[idx]
     Pzz = cov[np.ix_(idx, idx)].at[2, 2].add(params.filter.lvdt_sd_mm ** 2)
 
     def g(z):
         force = z[0] / (1.0 + z[1])
-        q = joints_rad(force, z[2], z[3:], delta_mm, params)
-        return jnp.concatenate([force[None], _pose(q, params), q])
+        q = joints_rad(force, z[2], z[3:3 + n_links], delta_mm, params)
+        pose = _pose(q, params) + pose_discrepancy(force, z[3 + n_links:], params)
+        return jnp.concatenate([force[None], pose, q])
 
     pts, wm, wc, _, _ = U.sigma_points(zm, Pzz, sigma_point_params(params))
     G = jax.vmap(g)(pts)
