@@ -353,7 +353,7 @@ def test_filter_file_ukf_default_with_netcdf(model, tmp_path):
     ds = xr.open_dataset(nc, engine="h5netcdf")
     n = model.endoscope.n_links
     assert ds["cov"].shape == (sim.log.n_samples, 5 + n, 5 + n)
-    assert ds["state_cov"].shape == (sim.log.n_samples, 6 + n, 6 + n)
+    assert ds["state_cov"].shape == (sim.log.n_samples, 8 + n, 8 + n)
     np.testing.assert_allclose(np.sqrt(ds["cov"].values[:, 0, 0]), res.table["force_n_sd"], rtol=1e-9)
     assert ds.attrs["smoothed"] == 1
     ds.close()

@@ -45,7 +45,8 @@ campaign have the same number of samples, so it compiles once.
 Files (DESIGN 7): ``runs.csv``, ``logs/rNN.parquet`` (or ``.csv``), and
 ``truth/``: ``rNN.parquet`` (t_s, q1_rad..qN_rad, force_n, slack_mm,
 tip_x_mm, tip_y_mm, tip_theta_deg), ``removal_params.json``,
-``endoscope.json`` (the world's true scope) and ``runs_truth.csv`` (per run:
+``endoscope.json`` (the world's true scope, the mismatch scenarios that were
+on and their draws) and ``runs_truth.csv`` (per run:
 mass_true_mg, the true energies, band powers, P_cell and protocol draws).
 """
 
@@ -286,7 +287,7 @@ def draw_mismatch(seed: Any, n_links: int, config: "WorldConfig") -> MismatchTru
         camera_scale=1.0 + config.camera_scale_sd_frac * float(z[0]),
         camera_rotation_deg=config.camera_rotation_sd_deg * float(z[1]),
         camera_offset_mm=config.camera_offset_sd_mm * z[2:4],
-        force_lever_mm=float(sign * (lo + (hi - lo) * u_lever)))
+        force_lever_mm=float(sign * (lo + (hi - lo) * u_lever)) + 0.0)  # no -0.0
 
 
 def _mismatch_rng(seed: Any) -> np.random.Generator:
