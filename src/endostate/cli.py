@@ -168,9 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("coverage", help="simulation-based calibration "
                                         "(endostate.coverage.run_coverage)")
     v.add_argument("--reps", type=int, default=100)
-    v.add_argument("--filter-reps", type=int, default=40,
+    v.add_argument("--filter-reps", type=int, default=200,
                    help="filter replications, full simulated logs, half with camera fixes "
-                        "(default 40; 0 to skip)")
+                        "(default 200; 0 to skip)")
     v.add_argument("--out", type=Path, default=Path("reports/coverage"))
     v.add_argument("--scheduler", default=None,
                    help="address of an existing Dask scheduler (default: a local cluster)")

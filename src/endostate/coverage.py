@@ -37,14 +37,22 @@ held-out runs pooled are shown beside it (correlated within a replication).
 Filter (full simulated logs): ``filter_reps`` short runs of the synthetic world
 (:mod:`endostate.world`, ``duration_scale``), alternately with and without
 camera fixes, through :func:`endostate.estimate.run.filter_log` with
-``method``. Per quantity (force, tip x, tip y, tip angle, slack): the fraction
-of samples within 2 sd of the truth, and the normalised estimation error
+``method`` (outputs at every ``output_stride``-th sample; the filter uses
+every sample). Per quantity (force, tip x, tip y, tip angle, slack): the fraction
+of those samples within 2 sd of the truth, with a 95 % Clopper-Pearson interval
+that counts runs, not samples (k = fraction x runs, n = runs: as if the
+samples of a run were perfectly correlated, which they nearly are without a
+camera, so the interval is conservative), and the normalised estimation error
 squared (NEES, one quantity at a time: the table has sds, not cross
 covariances) at ``nees_per_run`` samples per run, at times drawn uniformly
 (a fixed stream per replication), against the chi-square 95 % band of a mean
 of that many chi2(1) values. Few samples per run because the errors within a
 run are not independent: the scope's mismatch (stiffness, gains, creep) is
-constant over a run, so only different runs give independent terms.
+constant over a run, so only different runs give independent terms. Hence
+the default of 200 replications (100 a camera setting): with 20 a setting, a
+correct 2-sd fraction (0.954) of a quantity whose error is constant over a run
+reads 1.00 with probability 0.39, and a band of 0.90-0.98 holds it with
+probability 0.54 only; with 100, 0.94 (binomial).
 
 Parallelism: ``scheduler=None`` starts a ``distributed.LocalCluster`` of
 ``n_workers`` processes with one thread each (so JAX in each worker is separate
@@ -103,13 +111,16 @@ class FilterCheckConfig(NamedTuple):
     """Settings of one filter replication: run length scale of the synthetic
     world, filter method, smoothing (ignored by methods without a smoother),
     NEES samples per run (at uniformly drawn times), camera: "alternate"
-    (even replications with fixes, odd without), "on" or "off"."""
+    (even replications with fixes, odd without), "on" or "off";
+    output_stride: outputs (and the samples the statistics pool) at every
+    output_stride-th sample, as in benchmarks/filter_accuracy.py."""
 
     duration_scale: float = 0.3
     method: str = "ukf"
     smooth: bool = True
     nees_per_run: int = 1
     camera: str = "alternate"
+    output_stride: int = 10
 
 
 class CoverageResult(NamedTuple):
@@ -150,8 +161,9 @@ class CoverageResult(NamedTuple):
             if len(self.ranks):
                 parts.append(self.ranks.to_string(index=False, float_format=lambda x: f"{x:.3g}"))
             if len(self.filter):
-                cols = ["camera", "quantity", "within_2sd", "nees_thinned", "nees_band_low",
-                        "nees_band_high", "rmse"]
+                cols = ["camera", "quantity", "runs", "within_2sd", "ci_low_runs",
+                        "ci_high_runs", "nees_thinned", "nees_band_low", "nees_band_high",
+                        "rmse"]
                 parts.append(self.filter[cols].to_string(index=False,
                                                          float_format=lambda x: f"{x:.3f}"))
             parts.append("every tested level holds its nominal coverage inside its 95 % "
@@ -403,8 +415,9 @@ def filter_replication(index: int, seed: int, config: FilterCheckConfig = Filter
         raise EndostateInputError("method", f"unknown filter method '{config.method}' "
                                             f"(have {', '.join(METHODS)})")
     smooth = config.smooth and config.method != "paper"
-    result = filter_log(log, model, method=config.method, smooth=smooth)
-    est, truth = result.table, truth_frame(sim)
+    stride = int(config.output_stride)
+    result = filter_log(log, model, method=config.method, smooth=smooth, output_stride=stride)
+    est, truth = result.table, truth_frame(sim).iloc[::stride].reset_index(drop=True)
     t = truth["t_s"].to_numpy()
     pick_rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(3, int(index))))
     pick = pick_rng.choice(np.flatnonzero(t >= t[0] + 0.2), size=int(config.nees_per_run),
@@ -502,7 +515,7 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], on_result: Callable[[str,
 
 
 def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
-                 scheduler: str | None = None, seed: int = 0, filter_reps: int = 40,
+                 scheduler: str | None = None, seed: int = 0, filter_reps: int = 200,
                  progress: bool = True, n_workers: int = 2, sbc: SBCConfig = SBCConfig(),
                  filter_config: FilterCheckConfig = FilterCheckConfig(),
                  method: str | None = None, model_path: str | Path | None = None
@@ -641,8 +654,10 @@ def summarize(sbc_recs: list[dict], flt_recs: list[dict], sbc: SBCConfig = SBCCo
             rmse = float(np.sqrt(np.mean([x["quantities"][q]["rmse"] ** 2 for x in recs])))
             band = nees_band(nn) if nn else (np.nan, np.nan)
             cov = inside / n if n else np.nan
+            lo, hi = clopper_pearson(cov * len(recs), len(recs)) if n else (np.nan, np.nan)
             frows.append({"camera": "with" if cam else "without", "quantity": q,
                           "runs": len(recs), "samples": n, "within_2sd": cov,
+                          "ci_low_runs": lo, "ci_high_runs": hi,
                           "in_0.90_0.98": bool(FILTER_2SD_BAND[0] <= cov <= FILTER_2SD_BAND[1])
                           if n else False, "nees_thinned": ns / nn if nn else np.nan,
                           "nees_n": nn, "nees_band_low": band[0], "nees_band_high": band[1],

@@ -114,7 +114,8 @@ def write_coverage_page(out: Path, tables: dict, sbc_recs: list[dict], flt_recs:
                          "times, with the 95 % chi-square band of that mean (1 dof a sample). "
                          "The samples of a run are correlated (the scope's mismatch is constant "
                          "over a run), so only different runs give independent NEES terms, and "
-                         "no binomial interval is given for the 2-sd fraction. A method with "
+                         "the 2-sd fraction's 95 % interval (ci_low_runs, ci_high_runs) counts "
+                         "runs, not samples (conservative). A method with "
                          "no uncertainty (the paper's) shows empty cells."),
             pg.figure(figs["filter"], "filter coverage"), pg.table(filt)))
     if diag:
