@@ -22,7 +22,12 @@ Printed per (duration scale, camera, filtered/smoothed):
   with the 2-sd coverage of each block's contribution alone.
 
     python benchmarks/short_run_coverage.py [--reps 40] [--scales 0.3 1.0]
-                                            [--stride 10] [--seed 0]
+                                            [--stride 10] [--seed 0] [--draws-only]
+
+Also printed first: the RMS of the replications' mismatch draws (gains, mean
+log stiffness, initial slack) against the sd of the distributions they are
+drawn from, over all replications and over the study's camera (even) and
+no-camera (odd) replications.
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ import numpy as np
 import endostate  # noqa: F401  (float64)
 from endostate.estimate import endoscope as E
 from endostate.params import load_model
-from endostate.world import WorldConfig, draw_world, simulate_run
+from endostate.world import WorldConfig, draw_protocol, draw_world, simulate_run
 
 OUTPUTS = ("force_n", "slack_mm", "tip_x_mm", "tip_y_mm", "tip_theta_deg")
 PHASES = ("free", "ramp", "grind", "release", "after")
@@ -235,6 +240,35 @@ def report(acc: dict, scale: float, reps: int, out=print) -> None:
             out(f"    {name:14s} {cells}")
 
 
+def draw_summary(reps: int, seed: int, model, out=print) -> None:
+    """RMS of the replications' mismatch draws against the sd of their distributions
+    (all, even = the study's camera runs, odd = its runs without camera)."""
+    wc = WorldConfig()
+    rows = []
+    for i in range(reps):
+        s_world, s_run = np.random.SeedSequence(int(seed), spawn_key=(1, i)).generate_state(2)
+        w = draw_world(int(s_world), model, 1, wc)
+        p = draw_protocol(np.random.default_rng(int(s_run)), wc)
+        e, em = w.endoscope, model.endoscope
+        rows.append([float(e.intrinsic_slope_n_per_mm) / float(em.intrinsic_slope_n_per_mm) - 1,
+                     float(e.force_gain) / float(em.force_gain) - 1,
+                     float(np.mean(np.log(np.asarray(e.stiffness_nmm_per_rad)
+                                          / np.asarray(em.stiffness_nmm_per_rad)))),
+                     p.initial_slack_mm])
+    x = np.asarray(rows)
+    n_links = int(model.endoscope.stiffness_nmm_per_rad.shape[0])
+    # mean over the joints of log(1 + m) + log(1 + s_i), to first order
+    sd = np.array([wc.gain_offset_frac / np.sqrt(3), wc.gain_offset_frac / np.sqrt(3),
+                   np.sqrt(wc.stiffness_mean_offset_frac ** 2 / 3
+                           + wc.stiffness_joint_spread_frac ** 2 / 3 / n_links),
+                   wc.initial_slack_sd_mm])
+    out(f"mismatch draws of replications 0..{reps - 1}: RMS / sd of the world's distribution")
+    for name, j in (("eps_a1", 0), ("eps_g", 1), ("mean log K", 2), ("initial slack", 3)):
+        r = lambda a: np.sqrt(np.mean(a ** 2)) / sd[j]  # noqa: E731
+        out(f"  {name:14s} all {r(x[:, j]):.3f}  even (camera) {r(x[0::2, j]):.3f}  "
+            f"odd (no camera) {r(x[1::2, j]):.3f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=40)
@@ -242,9 +276,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stride", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--model", default=None)
+    ap.add_argument("--draws-only", action="store_true",
+                    help="only the mismatch draws' summary (no filtering)")
     args = ap.parse_args(argv)
     print("$ python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]))
     model = load_model(args.model)
+    draw_summary(args.reps, args.seed, model)
+    if args.draws_only:
+        return 0
     for scale in args.scales:
         t0 = time.perf_counter()
         acc = study(args.reps, args.seed, scale, args.stride, model)

@@ -166,10 +166,13 @@ class CoverageResult(NamedTuple):
                         "rmse"]
                 parts.append(self.filter[cols].to_string(index=False,
                                                          float_format=lambda x: f"{x:.3f}"))
-            parts.append("every tested level holds its nominal coverage inside its 95 % "
-                         "binomial interval" if self.passed else
-                         "NOT every tested level holds its nominal coverage inside its 95 % "
-                         "binomial interval")
+            if not len(self.levels):
+                parts.append("no removal-model replications: no nominal level tested")
+            else:
+                parts.append("every tested level holds its nominal coverage inside its 95 % "
+                             "binomial interval" if self.passed else
+                             "NOT every tested level holds its nominal coverage inside its 95 % "
+                             "binomial interval")
         return "\n".join(parts)
 
 

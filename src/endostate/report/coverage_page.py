@@ -35,6 +35,8 @@ def write_coverage_page(out: Path, tables: dict, sbc_recs: list[dict], flt_recs:
     verdict = ("every tested level's nominal coverage lies inside its 95 % binomial interval"
                if passed else "NOT every tested level's nominal coverage lies inside its 95 % "
                               "binomial interval (see the table)")
+    if not len(tested):
+        verdict = "no removal-model replications: no nominal level tested"
     intro = [
         pg.paragraph(
             "This page checks whether the uncertainty endostate states is honest. For the "
