@@ -23,6 +23,7 @@ Printed per (duration scale, camera, filtered/smoothed):
 
     python benchmarks/short_run_coverage.py [--reps 40] [--scales 0.3 1.0]
                                             [--stride 10] [--seed 0] [--draws-only]
+    python benchmarks/short_run_coverage.py --slack-camera 40 --reps 20 --scales 0.3
 
 Also printed first: the RMS of the replications' mismatch draws (gains, mean
 log stiffness, initial slack) against the sd of the distributions they are
@@ -269,6 +270,35 @@ def draw_summary(reps: int, seed: int, model, out=print) -> None:
             f"odd (no camera) {r(x[1::2, j]):.3f}")
 
 
+def slack_camera_check(first: int, reps: int, seed: int, scale: float, stride: int, model,
+                       out=print) -> None:
+    """Slack with camera, filtered against smoothed, full fixes against the angle
+    alone (x, y blanked): mean (err/sd)^2 over all output samples, 2-sd
+    fraction, (err/sd)^2 at mid-run; replications first, first + 2, ... (the
+    study's camera runs), ``reps`` of them."""
+    res: dict = {}
+    for i in range(first, first + 2 * reps, 2):
+        _, sim = replication_run(i, seed, scale, model)
+        for mode in ("full", "angle_only"):
+            log = sim.log
+            if mode == "angle_only":
+                nan = np.full(log.n_samples, np.nan)
+                log = log._replace(cam_x_mm=nan, cam_y_mm=nan)
+            est = E.filter_arrays(log, model, smooth=True, output_stride=stride)
+            idx = est.output_index
+            for which in ("filtered", "smoothed"):
+                m = getattr(est, which)
+                z = (np.asarray(m.mean)[:, 1] - sim.truth.slack_mm[idx]) / np.asarray(m.sd)[:, 1]
+                res.setdefault((mode, which), []).append(
+                    (np.mean(z ** 2), np.mean(np.abs(z) <= 2), z[len(z) // 2] ** 2))
+    out(f"slack with camera, replications {first}..{first + 2 * reps - 2} (every 2nd), "
+        f"duration scale {scale}")
+    for (mode, which), rows in res.items():
+        r = np.asarray(rows)
+        out(f"  {mode:10s} {which:8s} runs {len(r)}: mean z^2 (all samples) {r[:, 0].mean():.3f}, "
+            f"2-sd {r[:, 1].mean():.3f}, mid-run z^2 {r[:, 2].mean():.3f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=40)
@@ -278,9 +308,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default=None)
     ap.add_argument("--draws-only", action="store_true",
                     help="only the mismatch draws' summary (no filtering)")
+    ap.add_argument("--slack-camera", type=int, default=None, metavar="FIRST",
+                    help="only the slack-with-camera check (filtered against smoothed, full "
+                         "fixes against the angle alone) on --reps camera replications from FIRST")
     args = ap.parse_args(argv)
     print("$ python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]))
     model = load_model(args.model)
+    if args.slack_camera is not None:
+        slack_camera_check(args.slack_camera, args.reps, args.seed, args.scales[0], args.stride,
+                           model)
+        return 0
     draw_summary(args.reps, args.seed, model)
     if args.draws_only:
         return 0
