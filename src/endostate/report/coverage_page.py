@@ -35,6 +35,8 @@ def write_coverage_page(out: Path, tables: dict, sbc_recs: list[dict], flt_recs:
     verdict = ("every tested level's nominal coverage lies inside its 95 % binomial interval"
                if passed else "NOT every tested level's nominal coverage lies inside its 95 % "
                               "binomial interval (see the table)")
+    if not len(tested):
+        verdict = "no removal-model replications: no nominal level tested"
     intro = [
         pg.paragraph(
             "This page checks whether the uncertainty endostate states is honest. For the "
@@ -114,7 +116,8 @@ def write_coverage_page(out: Path, tables: dict, sbc_recs: list[dict], flt_recs:
                          "times, with the 95 % chi-square band of that mean (1 dof a sample). "
                          "The samples of a run are correlated (the scope's mismatch is constant "
                          "over a run), so only different runs give independent NEES terms, and "
-                         "no binomial interval is given for the 2-sd fraction. A method with "
+                         "the 2-sd fraction's 95 % interval (ci_low_runs, ci_high_runs) counts "
+                         "runs, not samples (conservative). A method with "
                          "no uncertainty (the paper's) shows empty cells."),
             pg.figure(figs["filter"], "filter coverage"), pg.table(filt)))
     if diag:
