@@ -87,7 +87,9 @@ def test_fixed_point_iterations_reach_the_tip_within_1e3_mm(model):
 
 
 def test_boxcar_windows_null_spindle_harmonics_and_cover_time(model):
-    p = E.model_params(model)                      # 5000 rpm: 12 ms windows
+    # the window mechanics alone: +-3 N of chatter around 2 N would imply a
+    # negative tip force, refused as implausible (tests/test_faults.py)
+    p = E.model_params(model)._replace(plausibility=None)   # 5000 rpm: 12 ms windows
     t = np.arange(600) / 1000.0
     f_s = 5000 / 60
     chatter = sum(np.sin(2 * np.pi * h * f_s * t + h) for h in (1, 2, 3))
@@ -101,7 +103,7 @@ def test_boxcar_windows_null_spindle_harmonics_and_cover_time(model):
     # a non-integer period (4,900 rpm: 12.24 samples): edge samples are split, so the
     # leakage (0.4 % of the amplitude) stays below the 1 % the spindle tolerance
     # already puts into R; whole-sample windows of 12 or 13 would leak up to ~8 %
-    p2 = E.model_params(model, spindle_rpm=4900.0)
+    p2 = E.model_params(model, spindle_rpm=4900.0)._replace(plausibility=None)
     chatter2 = np.sin(2 * np.pi * 4900 / 60 * t)
     prep2 = E.prepare_inputs(log._replace(fcell_n=2.0 + chatter2), p2)
     y2 = np.asarray(prep2.inputs.ys[0])[:, 0]

@@ -150,3 +150,136 @@ def test_campaign_missing_column_and_folder(tmp_path):
         io.read_campaign(root)
     with pytest.raises(EndostateInputError, match="campaign folder not found"):
         io.read_campaign(tmp_path / "nowhere")
+
+
+# --- spans, sizes and faults of issue 9 ---------------------------------------
+
+def _plausible_log(n=1500):
+    """n samples at 1 kHz, the scope free (no tip force) at 100 deg (model values)."""
+    t = np.arange(n) * 1e-3
+    delta = np.full(n, 5.77 * np.deg2rad(100.0))
+    fcell = 0.3531 * delta - 0.02672
+    rng = np.random.default_rng(0)
+    return pd.DataFrame({"t_s": t, "delta_mm": delta + 0.01 * rng.standard_normal(n),
+                         "fcell_n": fcell + 0.05 * rng.standard_normal(n)})
+
+
+def _cli_one_line(capsys, args, *needles):
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    for needle in needles:
+        assert re.search(needle, err), (needle, err)
+    return err
+
+
+@pytest.mark.parametrize("last_t", [1e6, 1e12])
+@pytest.mark.parametrize("method", ["ukf", "paper"])
+def test_log_spanning_far_in_time_stops_with_one_line(tmp_path, capsys, last_t, method):
+    df = _plausible_log()
+    df.loc[len(df) - 1, "t_s"] = last_t
+    path = io.write_table(df, tmp_path / "span.csv")
+    out = tmp_path / "out.csv"
+    _cli_one_line(capsys, ["filter", str(path), "--method", method, "--out", str(out)],
+                  r"span\.csv", r"row 1500, column 't_s'", r"above max_sample_interval_s 5 s")
+    assert not out.exists()
+
+
+def test_ten_million_row_logs_are_refused_before_reading_them(tmp_path, capsys):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    n = 10_000_000
+    csv = tmp_path / "big.csv"
+    with open(csv, "wb") as fh:                       # 60 MB of "0,0,0" rows
+        fh.write(b"t_s,delta_mm,fcell_n\n")
+        fh.write(b"0,0,0\n" * n)
+    _cli_one_line(capsys, ["filter", str(csv), "--out", str(tmp_path / "o.csv")],
+                  r"big\.csv: more than 1000000 rows")
+    parquet = tmp_path / "big.parquet"                # null columns: a tiny file
+    pq.write_table(pa.table({c: pa.nulls(n, pa.float64()) for c in io.LOG_REQUIRED}), parquet)
+    _cli_one_line(capsys, ["filter", str(parquet), "--out", str(tmp_path / "o.csv")],
+                  r"big\.parquet: 10000000 rows, above the limit of 1000000")
+
+
+def test_log_length_and_covariance_limits_hold_for_arrays_too(model, monkeypatch):
+    from endostate.estimate import endoscope as E
+
+    df = _plausible_log(100)
+    log = io.SensorLog(*(df[c].to_numpy() for c in io.LOG_REQUIRED),
+                       *(np.full(100, np.nan),) * 3)
+    monkeypatch.setattr(E, "MAX_LOG_SAMPLES", 99)
+    with pytest.raises(EndostateInputError, match=r"100 samples, above the limit of 99"):
+        E.prepare_inputs(log, E.model_params(model))
+    monkeypatch.setattr(E, "MAX_LOG_SAMPLES", 1000)
+    monkeypatch.setattr(E, "MAX_FILTER_BYTES", 100 * 16 * 16 * 8 * E.COV_ARRAYS - 1)
+    with pytest.raises(EndostateInputError, match=r"state of 16 \(n_links 10\).*MAX_FILTER_BYTES"):
+        E.prepare_inputs(log, E.model_params(model))
+
+
+def test_window_arrays_grow_with_samples_not_time_span(model):
+    """2,000 samples at 1 kHz with 1,000 gaps of 4.9 s (each under
+    max_sample_interval_s): the log spans 4,900 s, 408,000 load-cell windows of
+    12 ms. Windows were arrays over the span (about 3 MB each, a dozen of
+    them); now they are indexed by the samples' windows (at most 2 per sample)."""
+    import tracemalloc
+
+    from endostate.estimate import endoscope as E
+
+    n = 2000
+    dt = np.full(n - 1, 1e-3)
+    dt[1::2] = 4.9
+    t = np.r_[0.0, np.cumsum(dt)]
+    df = _plausible_log(n)
+    log = io.SensorLog(t, df["delta_mm"].to_numpy(), df["fcell_n"].to_numpy(),
+                       *(np.full(n, np.nan),) * 3)
+    tracemalloc.start()
+    prep = E.prepare_inputs(log, E.model_params(model))
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert t[-1] > 4800 and prep.windows <= 2 * n
+    assert peak < 3e6, peak
+    assert np.sum(prep.flags & E.HEALTH_TIME_GAP) > 0
+
+
+def test_integer_column_beyond_float64_precision_is_refused(tmp_path, capsys):
+    df = _plausible_log(100)
+    delta = np.full(100, 9, dtype=np.uint64)
+    delta[41] = np.uint64(2 ** 63 + 12345)        # a raw counter, not mm
+    df["delta_mm"] = delta
+    path = io.write_table(df, tmp_path / "ints.parquet")
+    with pytest.raises(EndostateInputError, match=r"row 42, column 'delta_mm': integer"):
+        io.read_log(path)
+    out = tmp_path / "out.csv"
+    _cli_one_line(capsys, ["filter", str(path), "--method", "paper", "--out", str(out)],
+                  r"ints\.parquet", r"row 42, column 'delta_mm'", r"2\*\*53")
+    assert not out.exists()
+    df["delta_mm"] = np.full(100, 9, dtype=np.int64)  # exact integers are fine
+    io.read_log(io.write_table(df, tmp_path / "ok.parquet"))
+
+
+@pytest.mark.parametrize("column,counter", [("delta_mm", "lvdt_bridged"),
+                                            ("fcell_n", "fcell_refused")])
+def test_single_1e12_sample_at_row_701_is_screened_and_the_rest_is_fine(
+        tmp_path, capsys, column, counter):
+    df = _plausible_log()
+    df.loc[700, column] = 1e12
+    path = io.write_table(df, tmp_path / "spike.csv")
+    for method in ("ukf", "paper"):
+        out = tmp_path / f"out_{method}.csv"
+        assert main(["filter", str(path), "--method", method, "--out", str(out)]) == 0
+        summary = capsys.readouterr().out
+        assert f"{counter}=1" in summary, summary
+        res = pd.read_csv(out)
+        assert len(res) == 1500
+        others = res.drop(index=700)
+        if method == "paper":      # the paper's method has no sds (NaN columns)
+            others = others.loc[:, [c for c in res.columns if not c.endswith("_sd")]]
+        assert np.all(np.isfinite(others.to_numpy()))
+        assert np.all(np.abs(others["tip_theta_deg"] - 100.0) < 3.0)
+        assert np.all(np.abs(others["force_n"]) < 0.3)
+        if method == "paper":      # no state to bridge: the screened row is empty
+            assert np.isnan(res.loc[700, "force_n"])
+        else:
+            assert np.all(np.isfinite(res.loc[700].to_numpy()))
+            assert np.all(res["force_n_sd"] > 0)

@@ -2,6 +2,7 @@
 
 import re
 import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -30,17 +31,20 @@ def test_top_level_models_file_is_the_shipped_one():
 
 def _variant(tmp_path, old, new):
     text = default_model_path().read_text()
-    assert old in text, old
+    olds, news = (old, new) if isinstance(old, tuple) else ((old,), (new,))
+    for o, n in zip(olds, news):
+        assert o in text, o
+        text = text.replace(o, n, 1)
     path = tmp_path / "bad.toml"
-    path.write_text(text.replace(old, new, 1))
+    path.write_text(text)
     return path
 
 
 BAD = [
     ("link_length_mm = { value = 8.20", "link_length_mm = { value = -8.20",
-     r"bad\.toml: key 'endoscope\.link_length_mm': expected a positive value"),
+     r"bad\.toml: key 'endoscope\.link_length_mm': expected a value in \(0, 100\], got -8\.2"),
     ("n_links = { value = 10", "n_links = { value = 1",
-     r"key 'endoscope\.n_links': expected at least 2"),
+     r"key 'endoscope\.n_links': expected a value in \[2, 50\], got 1"),
     ("force_gain = { value = 2.788", "force_gain = { value = \"big\"",
      r"key 'endoscope\.force_gain': expected a number"),
     ("n_links = { value = 10", "n_links = { value = 10.5",
@@ -87,3 +91,77 @@ def test_model_loads_from_any_folder(tmp_path, monkeypatch):
     copy = tmp_path / "copy.toml"
     shutil.copy(default_model_path(), copy)
     assert load_model(copy).fingerprint == load_model().fingerprint
+
+
+# --- bounds of every parameter (issue 9: values that made every output NaN) ---
+
+BOUNDS = [
+    ("sigma_kappa = { value = 0.0", "sigma_kappa = { value = -1000",
+     r"key 'filter\.sigma_kappa': expected a value in \[-50, 50\], got -1000"),
+    ("sigma_alpha = { value = 1.0", "sigma_alpha = { value = 1e300",
+     r"key 'filter\.sigma_alpha': expected a value in \[0\.1, 3\], got 1e\+300"),
+    ("sigma_kappa = { value = 0.0", "sigma_kappa = { value = -16.0",
+     r"key 'filter\.sigma_kappa': expected n \+ kappa > 0 for the filter's state size n = 16"),
+    (("sigma_alpha = { value = 1.0", "force_gain_rel_sd = { value = 0.0242"),
+     ("sigma_alpha = { value = 2.0", "force_gain_rel_sd = { value = 0.15"),
+     r"key 'filter\.force_gain_rel_sd': expected below 1 / sqrt\(n \+ lambda\) = 0\.125"),
+    ("n_links = { value = 10", "n_links = { value = 100000",
+     r"key 'endoscope\.n_links': expected a value in \[2, 50\], got 100000"),
+    ("camera_gate_prob = { value = 0.999", "camera_gate_prob = { value = 1.0",
+     r"key 'filter\.camera_gate_prob': expected a value in \[0\.9, 1\)"),
+    ("loadcell_gate_reopen_windows = { value = 8", "loadcell_gate_reopen_windows = { value = 0",
+     r"key 'filter\.loadcell_gate_reopen_windows': expected a value in \[1, 10000\]"),
+    ("lvdt_max_mm = { value = 30.0", "lvdt_max_mm = { value = -40.0",
+     r"key 'plausibility\.lvdt_max_mm': expected above plausibility\.lvdt_min_mm"),
+    ("lvdt_sd_mm = { value = 0.01", "lvdt_sd_mm = { value = 10.0",
+     r"key 'filter\.lvdt_sd_mm': expected a value in \(0, 1\]"),
+]
+
+
+@pytest.mark.parametrize("old,new,message", BOUNDS)
+def test_out_of_bounds_parameter_is_one_line_naming_key_and_range(tmp_path, old, new, message):
+    with pytest.raises(EndostateInputError) as info:
+        load_model(_variant(tmp_path, old, new))
+    text = str(info.value)
+    assert "\n" not in text and re.search(message, text), text
+
+
+def test_every_parameter_has_bounds_and_the_shipped_values_lie_inside():
+    from endostate.params import SCHEMA, Bounds
+
+    doc = tomllib.loads(default_model_path().read_text())
+    for section, spec in SCHEMA.items():
+        for key, (_, _, check) in spec.items():
+            assert isinstance(check, Bounds), f"{section}.{key} has no range"
+            value = doc[section][key]["value"]
+            for v in (value if isinstance(value, list) else [value]):
+                assert check.holds(float(v)), (section, key, v, check.text())
+
+
+def test_state_size_constant_matches_the_filter():
+    from endostate.estimate.endoscope import N_EXTRA
+    from endostate.params import FILTER_EXTRA_STATES
+
+    assert N_EXTRA == FILTER_EXTRA_STATES
+
+
+@pytest.mark.parametrize("old,new,key", [
+    ("sigma_kappa = { value = 0.0", "sigma_kappa = { value = -1000", "filter.sigma_kappa"),
+    ("sigma_alpha = { value = 1.0", "sigma_alpha = { value = 1e300", "filter.sigma_alpha"),
+    ("n_links = { value = 10", "n_links = { value = 100000", "endoscope.n_links"),
+])
+def test_bad_model_file_cli_exit_2_one_line(tmp_path, capsys, old, new, key):
+    from endostate.cli import main
+    from endostate.io import SensorLog, write_log
+
+    n = 100
+    t = np.arange(n) / 1000.0
+    log = tmp_path / "log.csv"
+    write_log(SensorLog(t, np.full(n, 9.0), np.full(n, 3.2), *(np.full(n, np.nan),) * 3), log)
+    out = tmp_path / "out.csv"
+    assert main(["filter", str(log), "--model", str(_variant(tmp_path, old, new)),
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "bad.toml" in err and f"key '{key}'" in err, err
+    assert not out.exists()

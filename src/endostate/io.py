@@ -31,6 +31,12 @@ RUNS_NUMERIC = ("spindle_rpm", "tool_diameter_mm", "grind_start_s", "grind_end_s
 RUNS_OPTIONAL = ("mass_before_g", "mass_after_g")  # may be empty: runs still to predict
 
 TABLE_SUFFIXES = (".csv", ".parquet")
+#: Most samples (rows) a sensor log may have: about 17 minutes at 1 kHz, 30
+#: runs of DESIGN 6's 35 s. Checked before the file is read whole (CSV: at
+#: most this many rows plus one are parsed; Parquet: from its metadata).
+MAX_LOG_SAMPLES = 1_000_000
+#: Integers above this in magnitude do not survive the conversion to float64.
+MAX_EXACT_INT = 2 ** 53
 
 
 class SensorLog(NamedTuple):
@@ -145,8 +151,11 @@ def write_log(log: SensorLog, path: str | Path, camera: bool = True) -> Path:
 
 # --- reading -----------------------------------------------------------------
 
-def read_table(path: str | Path) -> pd.DataFrame:
-    """Read a CSV or Parquet table; a missing, unreadable or empty file is one clear error."""
+def read_table(path: str | Path, max_rows: int | None = None) -> pd.DataFrame:
+    """Read a CSV or Parquet table; a missing, unreadable or empty file is one clear error.
+
+    max_rows: refuse a table with more data rows, before reading it whole.
+    """
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in TABLE_SUFFIXES:
@@ -158,16 +167,34 @@ def read_table(path: str | Path) -> pd.DataFrame:
         raise EndostateInputError(path, "empty file (expected a header row and data)")
     try:
         if suffix == ".csv":
-            df = pd.read_csv(path, skipinitialspace=True)
+            df = pd.read_csv(path, skipinitialspace=True,
+                             nrows=None if max_rows is None else max_rows + 1)
         else:
+            if max_rows is not None:
+                import pyarrow.parquet as pq
+
+                rows = pq.ParquetFile(path).metadata.num_rows
+                if rows > max_rows:
+                    raise _TooLong(rows)
             df = pd.read_parquet(path)
+    except _TooLong as exc:
+        raise EndostateInputError(path, f"{exc.rows} rows, above the limit of {max_rows} "
+                                        "(split the log)") from None
     except pd.errors.EmptyDataError:
         raise EndostateInputError(path, "empty file (expected a header row and data)") from None
     except Exception as exc:  # parser errors of either format
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise EndostateInputError(path, f"cannot parse as {suffix[1:]} ({msg})") from None
     df.columns = [str(c).strip() for c in df.columns]
+    if max_rows is not None and len(df) > max_rows:
+        raise EndostateInputError(path, f"more than {max_rows} rows, above the limit "
+                                        "(split the log)")
     return df
+
+
+class _TooLong(Exception):
+    def __init__(self, rows: int):
+        self.rows = rows
 
 
 def _row_label(df: pd.DataFrame, index: int) -> str:
@@ -181,6 +208,20 @@ def numeric_column(df: pd.DataFrame, column: str, path: Path | str,
     raw = df[column]
     if pd.api.types.is_bool_dtype(raw):
         raise EndostateInputError(path, f"column '{column}': expected numbers, got booleans")
+    if pd.api.types.is_integer_dtype(raw):
+        ints = raw.to_numpy()
+        if np.issubdtype(ints.dtype, np.unsignedinteger):
+            over = ints > MAX_EXACT_INT
+        elif np.issubdtype(ints.dtype, np.signedinteger):
+            over = (ints > MAX_EXACT_INT) | (ints < -MAX_EXACT_INT)
+        else:  # nullable integers (pd.NA): compare as floats
+            ints = raw.to_numpy(dtype=np.float64, na_value=np.nan)
+            over = np.abs(np.nan_to_num(ints)) > MAX_EXACT_INT
+        if over.any():
+            i = int(np.flatnonzero(over)[0])
+            raise EndostateInputError(
+                path, f"{_row_label(df, i)}, column '{column}': integer {ints[i]} does not fit "
+                      f"a float64 exactly (|v| > 2**53; expected a number in the column's unit)")
     if pd.api.types.is_numeric_dtype(raw):
         values = raw.to_numpy(dtype=float)
     else:
@@ -216,10 +257,11 @@ def read_log(path: str | Path) -> SensorLog:
     """Read and validate a sensor log (DESIGN 7).
 
     Required columns t_s (strictly increasing), delta_mm, fcell_n, no NaN;
-    optional camera columns (NaN or empty where there is no fix).
+    optional camera columns (NaN or empty where there is no fix). At most
+    MAX_LOG_SAMPLES rows; integer columns must fit a float64 exactly.
     """
     path = Path(path)
-    df = read_table(path)
+    df = read_table(path, max_rows=MAX_LOG_SAMPLES)
     if len(df) == 0:
         raise EndostateInputError(path, "no data rows (expected at least 2 samples)")
     require_columns(df, LOG_REQUIRED, path)

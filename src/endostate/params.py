@@ -3,9 +3,11 @@
 A model file (TOML) holds every parameter of DESIGN sections 3-5, each as an
 inline table ``{ value = ..., unit = "...", source = "..." }``. The loader
 checks every key against :data:`SCHEMA`: a missing key, an unknown key, a wrong
-type, a unit other than the expected one, or a value out of range (a negative
-length, ``n_links < 2``) raises :class:`~endostate.errors.EndostateInputError`
-with one line naming the file and the key.
+type, a unit other than the expected one, or a value out of its plausible range
+(:class:`Bounds`: a negative length, ``n_links`` above :data:`MAX_LINKS`, a
+sigma-point constant that makes the unscented transform degenerate) raises
+:class:`~endostate.errors.EndostateInputError` with one line naming the file,
+the key and the range.
 
 The parameter groups come back as ``NamedTuple`` pytrees of JAX arrays, ready
 for ``jit``/``vmap``/``grad``; only shapes carry static information (the number
@@ -26,6 +28,13 @@ import numpy as np
 from endostate.errors import EndostateInputError
 
 DEFAULT_MODEL_NAME = "pentax_es3801.toml"
+#: Most links a model file may have: the filter's state has n_links + 6
+#: elements, its memory grows with their square per sample and its time with
+#: their cube (a real bending section has about 10).
+MAX_LINKS = 50
+#: Elements of the filter's state besides the N joint compliances
+#: (estimate/endoscope.py N_EXTRA; a test keeps the two equal).
+FILTER_EXTRA_STATES = 6
 
 
 class EndoscopeParams(NamedTuple):
@@ -54,7 +63,9 @@ class FilterParams(NamedTuple):
 
     Sensor noise: lvdt_sd_mm, loadcell_sd_n, camera_pos_sd_mm,
     camera_angle_sd_deg; camera_gate_prob: chi-square level of the camera's
-    innovation gate. Process: the tip force follows the knob, f' = f + beta
+    innovation gate; loadcell_gate_prob: that of the load cell's window
+    updates, reopened after loadcell_gate_reopen_windows consecutive refused
+    windows (estimate/endoscope.py). Process: the tip force follows the knob, f' = f + beta
     d(delta), beta (N/mm) with prior knob_force_mean/sd_n_per_mm and walk
     knob_force_walk_n_per_mm_sqrt_s, and wanders with intensity^2
     force_walk_n_per_sqrt_s^2 + (force_walk_rel_per_sqrt_s F)^2;
@@ -92,6 +103,36 @@ class FilterParams(NamedTuple):
     sigma_alpha: Any
     sigma_beta: Any
     sigma_kappa: Any
+    loadcell_gate_prob: Any
+    loadcell_gate_reopen_windows: Any
+
+
+class PlausibilityParams(NamedTuple):
+    """Plausible range of each sensor channel and of the sample interval
+    (host-side floats, DESIGN 10). A sample outside is treated as missing and
+    flagged (estimate/endoscope.py); a log with more than max_refused_share
+    of a channel's samples refused, or a step between samples above
+    max_sample_interval_s, is refused as a whole.
+
+    lvdt_min_mm, lvdt_max_mm: LVDT travel. fcell_min_n, fcell_max_n: load-cell
+    range. fcell_min_tip_force_n: least tip force a load-cell reading may imply,
+    (F_cell - a1 delta - a0) / G (a contact cannot pull). camera_x_min_mm ..
+    camera_theta_max_deg: camera workspace.
+    """
+
+    lvdt_min_mm: float
+    lvdt_max_mm: float
+    fcell_min_n: float
+    fcell_max_n: float
+    fcell_min_tip_force_n: float
+    camera_x_min_mm: float
+    camera_x_max_mm: float
+    camera_y_min_mm: float
+    camera_y_max_mm: float
+    camera_theta_min_deg: float
+    camera_theta_max_deg: float
+    max_sample_interval_s: float
+    max_refused_share: float
 
 
 class RemovalParams(NamedTuple):
@@ -130,61 +171,105 @@ class Model(NamedTuple):
     filter: FilterParams
     removal: RemovalParams
     max_force_n: float
+    plausibility: Any = None  #: PlausibilityParams
 
 
 # --- schema -----------------------------------------------------------------
+
+
+class Bounds(NamedTuple):
+    """Plausible range of a parameter: lo..hi, each end closed unless *_open."""
+
+    lo: float
+    hi: float
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def holds(self, v: float) -> bool:
+        above = v > self.lo if self.lo_open else v >= self.lo
+        below = v < self.hi if self.hi_open else v <= self.hi
+        return above and below
+
+    def text(self) -> str:
+        return f"{'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+
+
+def _b(lo: float, hi: float, brackets: str = "[]") -> Bounds:
+    return Bounds(float(lo), float(hi), brackets[0] == "(", brackets[1] == ")")
+
+
+POS = "(]"  # a positive quantity with an upper bound
 # key -> (kind, unit, check); kinds: int, float, floats (list of numbers),
-# float_or_floats. checks: "pos" (> 0), "nonneg" (>= 0), "any", "prob" (0, 1),
-# "ge2" (>= 2).
-SCHEMA: dict[str, dict[str, tuple[str, str, str]]] = {
+# float_or_floats. checks: a Bounds (every value in it), or the older strings
+# "pos" (> 0), "nonneg" (>= 0), "any", "prob" (0, 1), "ge2" (>= 2).
+# The bounds are plausibility limits (a value outside is a typo or a unit
+# slip, or makes the filter degenerate), far wider than any real scope's.
+SCHEMA: dict[str, dict[str, tuple[str, str, Any]]] = {
     "endoscope": {
-        "n_links": ("int", "1", "ge2"),
-        "link_length_mm": ("float", "mm", "pos"),
-        "ring_radius_mm": ("float", "mm", "pos"),
-        "joint_stiffness_nmm_per_rad": ("float_or_floats", "N*mm/rad", "pos"),
-        "intrinsic_slope_n_per_mm": ("float", "N/mm", "any"),
-        "intrinsic_offset_n": ("float", "N", "any"),
-        "force_gain": ("float", "1", "pos"),
-        "max_force_n": ("float", "N", "pos"),
+        "n_links": ("int", "1", _b(2, MAX_LINKS)),
+        "link_length_mm": ("float", "mm", _b(0, 100, POS)),
+        "ring_radius_mm": ("float", "mm", _b(0, 50, POS)),
+        "joint_stiffness_nmm_per_rad": ("float_or_floats", "N*mm/rad", _b(0, 1e6, POS)),
+        "intrinsic_slope_n_per_mm": ("float", "N/mm", _b(-100, 100)),
+        "intrinsic_offset_n": ("float", "N", _b(-100, 100)),
+        "force_gain": ("float", "1", _b(0, 100, POS)),
+        "max_force_n": ("float", "N", _b(0, 100, POS)),
     },
     "filter": {
-        "lvdt_sd_mm": ("float", "mm", "pos"),
-        "loadcell_sd_n": ("float", "N", "pos"),
-        "camera_pos_sd_mm": ("float", "mm", "pos"),
-        "camera_angle_sd_deg": ("float", "deg", "pos"),
-        "camera_gate_prob": ("float", "1", "prob"),
-        "force_walk_n_per_sqrt_s": ("float", "N/s^0.5", "pos"),
-        "force_walk_rel_per_sqrt_s": ("float", "1/s^0.5", "nonneg"),
-        "knob_force_mean_n_per_mm": ("float", "N/mm", "any"),
-        "knob_force_sd_n_per_mm": ("float", "N/mm", "pos"),
-        "knob_force_walk_n_per_mm_sqrt_s": ("float", "N/(mm*s^0.5)", "nonneg"),
-        "slack_walk_mm_per_sqrt_s": ("float", "mm/s^0.5", "pos"),
-        "initial_slack_sd_mm": ("float", "mm", "pos"),
-        "initial_force_sd_n": ("float", "N", "pos"),
-        "creep_mean_mm_per_n_s": ("float", "mm/(N*s)", "nonneg"),
-        "creep_sd_mm_per_n_s": ("float", "mm/(N*s)", "pos"),
-        "intrinsic_slope_rel_sd": ("float", "1", "pos"),
-        "force_gain_rel_sd": ("float", "1", "pos"),
-        "stiffness_common_log_sd": ("float", "1", "pos"),
-        "stiffness_joint_log_sd": ("float", "1", "pos"),
-        "chatter_amplitude_n_per_n": ("float", "N/N", "nonneg"),
-        "spindle_tolerance_frac": ("float", "1", "nonneg"),
-        "sigma_alpha": ("float", "1", "pos"),
-        "sigma_beta": ("float", "1", "nonneg"),
-        "sigma_kappa": ("float", "1", "any"),
+        "lvdt_sd_mm": ("float", "mm", _b(0, 1, POS)),
+        "loadcell_sd_n": ("float", "N", _b(0, 10, POS)),
+        "camera_pos_sd_mm": ("float", "mm", _b(0, 50, POS)),
+        "camera_angle_sd_deg": ("float", "deg", _b(0, 45, POS)),
+        "camera_gate_prob": ("float", "1", _b(0.9, 1, "[)")),
+        "force_walk_n_per_sqrt_s": ("float", "N/s^0.5", _b(0, 10, POS)),
+        "force_walk_rel_per_sqrt_s": ("float", "1/s^0.5", _b(0, 2)),
+        "knob_force_mean_n_per_mm": ("float", "N/mm", _b(-20, 20)),
+        "knob_force_sd_n_per_mm": ("float", "N/mm", _b(0, 20, POS)),
+        "knob_force_walk_n_per_mm_sqrt_s": ("float", "N/(mm*s^0.5)", _b(0, 20)),
+        "slack_walk_mm_per_sqrt_s": ("float", "mm/s^0.5", _b(0, 1, POS)),
+        "initial_slack_sd_mm": ("float", "mm", _b(0, 10, POS)),
+        "initial_force_sd_n": ("float", "N", _b(0, 10, POS)),
+        "creep_mean_mm_per_n_s": ("float", "mm/(N*s)", _b(0, 0.1)),
+        "creep_sd_mm_per_n_s": ("float", "mm/(N*s)", _b(0, 0.1, POS)),
+        "intrinsic_slope_rel_sd": ("float", "1", _b(0, 0.5, POS)),
+        "force_gain_rel_sd": ("float", "1", _b(0, 0.2, POS)),
+        "stiffness_common_log_sd": ("float", "1", _b(0, 1, POS)),
+        "stiffness_joint_log_sd": ("float", "1", _b(0, 1, POS)),
+        "chatter_amplitude_n_per_n": ("float", "N/N", _b(0, 5)),
+        "spindle_tolerance_frac": ("float", "1", _b(0, 0.5)),
+        "sigma_alpha": ("float", "1", _b(0.1, 3)),
+        "sigma_beta": ("float", "1", _b(0, 10)),
+        "sigma_kappa": ("float", "1", _b(-50, 50)),
+        "loadcell_gate_prob": ("float", "1", _b(0.9, 1, "[)")),
+        "loadcell_gate_reopen_windows": ("int", "1", _b(1, 10000)),
     },
     "removal": {
-        "spindle_rpm": ("float", "rpm", "pos"),
-        "tool_diameter_mm": ("float", "mm", "pos"),
-        "mu_amplitude": ("float", "1", "pos"),
-        "mu_phase_rad": ("float", "rad", "any"),
-        "n_harmonics": ("int", "1", "pos"),
-        "band_halfwidth_hz": ("float", "Hz", "pos"),
-        "chatter_lambda": ("floats", "1", "nonneg"),
-        "transmission_alpha_w": ("floats", "W/deg^i", "nonneg"),
-        "transmission_beta_deg": ("floats", "deg", "any"),
-        "kappa_mg_per_j": ("float", "mg/J", "pos"),
-        "scale_resolution_g": ("float", "g", "pos"),
+        "spindle_rpm": ("float", "rpm", _b(60, 1e6)),
+        "tool_diameter_mm": ("float", "mm", _b(0, 100, POS)),
+        "mu_amplitude": ("float", "1", _b(0, 10, POS)),
+        "mu_phase_rad": ("float", "rad", _b(-7, 7)),
+        "n_harmonics": ("int", "1", _b(1, 20)),
+        "band_halfwidth_hz": ("float", "Hz", _b(0, 1000, POS)),
+        "chatter_lambda": ("floats", "1", _b(0, 1e4)),
+        "transmission_alpha_w": ("floats", "W/deg^i", _b(0, 1e3)),
+        "transmission_beta_deg": ("floats", "deg", _b(-360, 360)),
+        "kappa_mg_per_j": ("float", "mg/J", _b(0, 1e3, POS)),
+        "scale_resolution_g": ("float", "g", _b(0, 1, POS)),
+    },
+    "plausibility": {
+        "lvdt_min_mm": ("float", "mm", _b(-1e3, 1e3)),
+        "lvdt_max_mm": ("float", "mm", _b(-1e3, 1e3)),
+        "fcell_min_n": ("float", "N", _b(-1e4, 1e4)),
+        "fcell_max_n": ("float", "N", _b(-1e4, 1e4)),
+        "fcell_min_tip_force_n": ("float", "N", _b(-1e3, 0)),
+        "camera_x_min_mm": ("float", "mm", _b(-1e4, 1e4)),
+        "camera_x_max_mm": ("float", "mm", _b(-1e4, 1e4)),
+        "camera_y_min_mm": ("float", "mm", _b(-1e4, 1e4)),
+        "camera_y_max_mm": ("float", "mm", _b(-1e4, 1e4)),
+        "camera_theta_min_deg": ("float", "deg", _b(-1e4, 1e4)),
+        "camera_theta_max_deg": ("float", "deg", _b(-1e4, 1e4)),
+        "max_sample_interval_s": ("float", "s", _b(0, 3600, POS)),
+        "max_refused_share": ("float", "1", _b(0, 1)),
     },
 }
 _SECTIONS_ALLOWED = {"meta"} | set(SCHEMA)
@@ -199,7 +284,7 @@ def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def _check_value(where: str, key: str, kind: str, check: str, value: Any) -> Any:
+def _check_value(where: str, key: str, kind: str, check: Any, value: Any) -> Any:
     def fail(what: str) -> None:
         raise EndostateInputError(where, f"key '{key}': {what}")
 
@@ -224,6 +309,10 @@ def _check_value(where: str, key: str, kind: str, check: str, value: Any) -> Any
     for v in values:
         if not np.isfinite(v):
             fail(f"expected a finite number, got {v!r}")
+        if isinstance(check, Bounds):
+            if not check.holds(v):
+                fail(f"expected a value in {check.text()}, got {v!r}")
+            continue
         if check == "pos" and not v > 0:
             fail(f"expected a positive value, got {v!r}")
         if check == "nonneg" and not v >= 0:
@@ -233,6 +322,32 @@ def _check_value(where: str, key: str, kind: str, check: str, value: Any) -> Any
         if check == "ge2" and not v >= 2:
             fail(f"expected at least 2, got {v!r}")
     return value
+
+
+def _check_cross(where: str, n_links: int, f: dict, p: dict) -> None:
+    """Checks that tie keys together: the sigma points of the filter's state
+    (n = n_links + FILTER_EXTRA_STATES) and the plausibility ranges' order."""
+    n = n_links + FILTER_EXTRA_STATES
+    kappa, alpha = float(f["sigma_kappa"]), float(f["sigma_alpha"])
+    if not n + kappa > 0:
+        raise EndostateInputError(
+            where, f"key 'filter.sigma_kappa': expected n + kappa > 0 for the filter's state "
+                   f"size n = {n} (n_links + {FILTER_EXTRA_STATES}), i.e. kappa in "
+                   f"({-n}, 50], got {kappa!r}")
+    spread = alpha * np.sqrt(n + kappa)      # sqrt(n + lambda): sigma points at this many sd
+    gain_sd = float(f["force_gain_rel_sd"])
+    if not spread * gain_sd < 1.0:
+        raise EndostateInputError(
+            where, f"key 'filter.force_gain_rel_sd': expected below 1 / sqrt(n + lambda) = "
+                   f"{1.0 / spread:.4g} (sigma_alpha {alpha:g}, sigma_kappa {kappa:g}, n = {n}: "
+                   f"the gain error's sigma points must stay above -100 %), got {gain_sd!r}")
+    for lo, hi in (("lvdt_min_mm", "lvdt_max_mm"), ("fcell_min_n", "fcell_max_n"),
+                   ("camera_x_min_mm", "camera_x_max_mm"), ("camera_y_min_mm", "camera_y_max_mm"),
+                   ("camera_theta_min_deg", "camera_theta_max_deg")):
+        if not float(p[lo]) < float(p[hi]):
+            raise EndostateInputError(
+                where, f"key 'plausibility.{hi}': expected above plausibility.{lo} "
+                       f"({p[lo]!r}), got {p[hi]!r}")
 
 
 def _read_toml(path: Path) -> tuple[dict, bytes]:
@@ -305,6 +420,8 @@ def load_model(path: str | Path | None = None) -> Model:
         if len(r[key]) != 2:
             raise EndostateInputError(where, f"key 'removal.{key}': expected 2 numbers (i = 1, 2)")
 
+    _check_cross(where, n, f, values["plausibility"])
+
     from endostate.physics.mechanics import uniform_psi
 
     endoscope = EndoscopeParams(
@@ -329,6 +446,7 @@ def load_model(path: str | Path | None = None) -> Model:
         kappa_mg_per_j=jnp.asarray(float(r["kappa_mg_per_j"])),
         scale_resolution_g=jnp.asarray(float(r["scale_resolution_g"])),
     )
+    plaus = PlausibilityParams(**{key: float(v) for key, v in values["plausibility"].items()})
     meta = doc.get("meta", {})
     name = meta.get("name", path.stem) if isinstance(meta, dict) else path.stem
     return Model(
@@ -339,4 +457,5 @@ def load_model(path: str | Path | None = None) -> Model:
         filter=filt,
         removal=removal,
         max_force_n=float(e["max_force_n"]),
+        plausibility=plaus,
     )

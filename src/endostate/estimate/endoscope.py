@@ -83,7 +83,13 @@ Sensors:
   (q_f^2 the walk intensity of f: a random walk's window mean differs from
   its end value with that variance). NaN F_cell samples are left out; a window with none is masked
   (no update) and flagged HEALTH_EMPTY_WINDOW; a window short of a full period
-  is flagged HEALTH_PARTIAL_WINDOW.
+  is flagged HEALTH_PARTIAL_WINDOW. Innovation gate at ``loadcell_gate_prob``
+  (chi-square, 1 dof), so a reading inside the plausible range but far from
+  the belief cannot move the state; it reopens after
+  ``loadcell_gate_reopen_windows`` consecutive refused windows (the core's
+  ``gate_reopen``) and stays open until a window passes, so a real force
+  step is followed about 0.1 s late. Windows refused / applied reopened are
+  counted (windows_gated, windows_reopened).
 * Camera: h = (tip_x_mm, tip_y_mm, tip_theta_deg) of the self-consistent
   chain; R = diag(camera sds^2) + the LVDT term; innovation gate at
   ``camera_gate_prob`` (chi-square, dof = observed elements). Accepted and
@@ -97,6 +103,34 @@ stiffness), against tip sds of 0.1 mm and more (measured during development;
 tests/test_endoscope.py checks 1e-3 mm over that range). 60 iterations would
 quadruple the output transform.
 
+Implausible samples (DESIGN 10; ranges in the model file's [plausibility],
+:class:`~endostate.params.PlausibilityParams`), screened on the host before
+the windows are built:
+
+* LVDT outside its travel: the input is bridged, linearly interpolated in
+  time from the nearest valid samples, flagged HEALTH_LVDT_BRIDGED. The
+  knob smoothing then sees the bridge, not the spike. A bridged delta is
+  not measured, so nothing that needs delta is measured there either: the
+  sample's F_cell is left out of its window (the window becomes partial and
+  its R grows) and its camera fix is dropped. The output transform at a
+  bridged sample still uses the LVDT's noise only: its stated sds leave out
+  the bridge's interpolation error (zero while the knob is locked, where
+  delta is constant).
+* F_cell outside the load-cell range, or implying a tip force
+  (F_cell - a1 delta - a0) / G below ``fcell_min_tip_force_n`` (a contact
+  cannot pull: a load cell reading 0 N): left out like NaN, flagged
+  HEALTH_FCELL_REFUSED.
+* A camera fix with an element outside the workspace: dropped, flagged
+  HEALTH_CAMERA_REFUSED.
+* A channel with more than ``max_refused_share`` of its samples refused, a
+  step between samples above ``max_sample_interval_s``, more than
+  :data:`~endostate.io.MAX_LOG_SAMPLES` samples, or covariance storage above
+  :data:`MAX_FILTER_BYTES`: EndostateInputError before any allocation.
+
+Not detectable from the log alone: an LVDT stuck while the knob is locked
+reads what the locked knob would (the same constant), and a load-cell spike
+inside the gate is indistinguishable from noise.
+
 Time and gaps: the filter steps sample by sample with dt = t_k - t_(k-1)
 (dt_0 = 0: the prior is the belief at the first sample); process noise grows
 with dt. A step longer than GAP_FACTOR times the median dt is flagged
@@ -104,7 +138,8 @@ HEALTH_TIME_GAP.
 
 Health flags per sample (int32 bits): the core's HEALTH_* (1..64, see
 :mod:`endostate.estimate.ukf`) and this module's HEALTH_TIME_GAP,
-HEALTH_FCELL_MISSING, HEALTH_EMPTY_WINDOW, HEALTH_PARTIAL_WINDOW.
+HEALTH_FCELL_MISSING, HEALTH_EMPTY_WINDOW, HEALTH_PARTIAL_WINDOW,
+HEALTH_LVDT_BRIDGED, HEALTH_FCELL_REFUSED, HEALTH_CAMERA_REFUSED.
 
 Everything here is pure JAX over :class:`EndoscopeModelParams` (a NamedTuple
 pytree), except the host-side log preparation (:func:`prepare_inputs`, numpy)
@@ -124,7 +159,7 @@ from scipy.signal import savgol_filter
 
 from endostate.errors import EndostateInputError
 from endostate.estimate import ukf as U
-from endostate.io import SensorLog
+from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.params import EndoscopeParams, FilterParams, Model
 from endostate.physics.kinematics import tip_pose
 from endostate.physics.mechanics import forced_joints, total_angle_rad
@@ -132,11 +167,12 @@ from endostate.physics.mechanics import forced_joints, total_angle_rad
 __all__ = [
     "FIXED_POINT_ITERATIONS", "GAP_FACTOR", "KNOB_WINDOW_PERIODS", "I_FORCE", "I_SLACK", "I_CREEP", "I_EPS_A1",
     "I_EPS_G", "I_BETA", "I_C", "HEALTH_TIME_GAP", "HEALTH_FCELL_MISSING", "HEALTH_EMPTY_WINDOW",
-    "HEALTH_PARTIAL_WINDOW", "EndoscopeModelParams", "StepInputs", "StateSpace",
+    "HEALTH_PARTIAL_WINDOW", "HEALTH_LVDT_BRIDGED", "HEALTH_FCELL_REFUSED",
+    "HEALTH_CAMERA_REFUSED", "MAX_FILTER_BYTES", "EndoscopeModelParams", "StepInputs", "StateSpace",
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "loadcell_h", "loadcell_R",
     "camera_h", "camera_R", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "moments_over_time", "smoothed_delta_mm", "filter_arrays", "filter_batch", "describe_flags", "check_stride",
+    "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "filter_arrays", "filter_batch", "describe_flags", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: measured).
@@ -161,17 +197,30 @@ HEALTH_TIME_GAP = 1 << 8        # dt > GAP_FACTOR median dt before this sample
 HEALTH_FCELL_MISSING = 1 << 9   # this sample's F_cell is NaN: left out of its window
 HEALTH_EMPTY_WINDOW = 1 << 10   # a load-cell window with no finite F_cell ends here: no update
 HEALTH_PARTIAL_WINDOW = 1 << 11  # a window covering less than a full period ends here
+HEALTH_LVDT_BRIDGED = 1 << 12    # delta outside its travel: interpolated from valid neighbours
+HEALTH_FCELL_REFUSED = 1 << 13   # F_cell outside its plausible range: left out
+HEALTH_CAMERA_REFUSED = 1 << 14  # camera fix outside the workspace: left out
 _FLAG_NAMES = {HEALTH_TIME_GAP: "time_gap", HEALTH_FCELL_MISSING: "fcell_missing",
-               HEALTH_EMPTY_WINDOW: "empty_window", HEALTH_PARTIAL_WINDOW: "partial_window"}
+               HEALTH_EMPTY_WINDOW: "empty_window", HEALTH_PARTIAL_WINDOW: "partial_window",
+               HEALTH_LVDT_BRIDGED: "lvdt_bridged", HEALTH_FCELL_REFUSED: "fcell_refused",
+               HEALTH_CAMERA_REFUSED: "camera_refused"}
+#: Most bytes of state covariances a filter call may store: T x n^2 x 8 bytes
+#: x COV_ARRAYS (filtered; with the smoother also predicted and smoothed, and
+#: the output transform's copies). Checked before any allocation.
+MAX_FILTER_BYTES = 8 * 2 ** 30
+COV_ARRAYS = 6
 
 
 class EndoscopeModelParams(NamedTuple):
     """Everything the model functions read: the scope (DESIGN 3), the filter's
-    noise and priors (FilterParams) and the load-cell window T_w (s)."""
+    noise and priors (FilterParams), the load-cell window T_w (s) and the
+    plausible sensor ranges (PlausibilityParams, host side; None: no screening
+    of implausible samples)."""
 
     endoscope: EndoscopeParams
     filter: FilterParams
     window_s: Any
+    plausibility: Any = None
 
 
 class StepInputs(NamedTuple):
@@ -208,13 +257,17 @@ class StateSpace(NamedTuple):
 class PreparedLog(NamedTuple):
     """A log made ready for the filter (host side). inputs: UKFInputs with
     u = StepInputs, ys = (load cell (T, 1), camera (T, 3)); flags (T,) int32
-    (this module's bits); windows (int), empty_windows (int)."""
+    (this module's bits); windows (int), empty_windows (int); lvdt_bridged,
+    fcell_refused, camera_refused: samples screened out (module doc)."""
 
     t_s: np.ndarray
     inputs: U.UKFInputs
     flags: np.ndarray
     windows: int
     empty_windows: int
+    lvdt_bridged: int = 0
+    fcell_refused: int = 0
+    camera_refused: int = 0
 
 
 class EndoscopeMoments(NamedTuple):
@@ -241,7 +294,10 @@ class EndoscopeEstimate(NamedTuple):
     smoother_health: (T,) int32 or None. loadcell_status, camera_status: (T,)
     int8 SENSOR_* codes. camera_nis: (T,). fixes_used / fixes_rejected: camera
     fixes applied / refused by the gate; fixes_failed: numerically failed.
-    windows / windows_used / windows_empty: load-cell windows.
+    windows / windows_used / windows_empty: load-cell windows;
+    windows_gated / windows_reopened: refused by the load cell's gate /
+    applied outside it after it reopened. lvdt_bridged, fcell_refused,
+    camera_refused: implausible samples screened out (module doc).
     """
 
     t_s: np.ndarray
@@ -262,6 +318,11 @@ class EndoscopeEstimate(NamedTuple):
     windows_empty: int
     window_s: float
     n_links: int
+    windows_gated: int = 0
+    windows_reopened: int = 0
+    lvdt_bridged: int = 0
+    fcell_refused: int = 0
+    camera_refused: int = 0
 
     def columns(self, smoothed: bool = False) -> tuple[dict, dict]:
         """(means, sds) dicts keyed by DESIGN 7 column name, at output_index."""
@@ -292,7 +353,8 @@ def model_params(model: Model, spindle_rpm: float | None = None) -> EndoscopeMod
     if not np.isfinite(rpm) or rpm <= 0:
         raise EndostateInputError("--spindle-rpm", f"expected a positive speed in rpm, got {rpm}")
     return EndoscopeModelParams(endoscope=model.endoscope, filter=model.filter,
-                                window_s=jnp.asarray(60.0 / rpm))
+                                window_s=jnp.asarray(60.0 / rpm),
+                                plausibility=model.plausibility)
 
 
 def state_names(n_links: int) -> tuple[str, ...]:
@@ -426,9 +488,10 @@ PROCESS = U.ProcessModel(process_f, process_Q)
 
 
 @functools.lru_cache(maxsize=None)
-def _measurements(gate_prob: float) -> tuple:
-    # one object per gate level, so the core's jit (static models) compiles once
-    return (U.MeasurementModel(loadcell_h, loadcell_R, None),
+def _measurements(gate_prob: float, loadcell_gate: tuple = (None, None)) -> tuple:
+    # one object per gate setting, so the core's jit (static models) compiles once;
+    # loadcell_gate: (gate_prob, gate_reopen) of the load cell
+    return (U.MeasurementModel(loadcell_h, loadcell_R, *loadcell_gate),
             U.MeasurementModel(camera_h, camera_R, gate_prob))
 
 
@@ -436,10 +499,16 @@ def _gate(params: EndoscopeModelParams) -> float:
     return float(params.filter.camera_gate_prob)
 
 
+def _loadcell_gate(params: EndoscopeModelParams) -> tuple:
+    f = params.filter
+    return (float(f.loadcell_gate_prob), int(round(float(f.loadcell_gate_reopen_windows))))
+
+
 def state_space(params: EndoscopeModelParams) -> StateSpace:
     """The model for :func:`endostate.estimate.ukf.ukf_filter` (sensors: load cell, camera)."""
     m0, P0 = initial_belief(params)
-    return StateSpace(PROCESS, _measurements(_gate(params)), m0, P0, sigma_point_params(params))
+    return StateSpace(PROCESS, _measurements(_gate(params), _loadcell_gate(params)), m0, P0,
+                      sigma_point_params(params))
 
 
 # ---------------------------------------------------------------------------
@@ -455,6 +524,9 @@ def _check_log(log: SensorLog, where: str) -> tuple[np.ndarray, ...]:
     n = t.shape[0]
     if t.ndim != 1 or n < 2:
         raise EndostateInputError(where, f"expected at least 2 samples, got {n}")
+    if n > MAX_LOG_SAMPLES:
+        raise EndostateInputError(where, f"{n} samples, above the limit of {MAX_LOG_SAMPLES} "
+                                         "(endostate.io.MAX_LOG_SAMPLES): split the log")
     for name, a in (("delta_mm", d), ("fcell_n", fc)):
         if a.shape != (n,):
             raise EndostateInputError(where, f"column '{name}' has {a.shape} values, t_s {n}")
@@ -475,6 +547,91 @@ def _check_log(log: SensorLog, where: str) -> tuple[np.ndarray, ...]:
     return t, d, fc, cam
 
 
+def _check_size(n_samples: int, n_links: int, where: str) -> None:
+    n = n_links + N_EXTRA
+    need = float(n_samples) * n * n * 8 * COV_ARRAYS
+    if need > MAX_FILTER_BYTES:
+        raise EndostateInputError(
+            where, f"{n_samples} samples with a state of {n} (n_links {n_links}) need about "
+                   f"{need / 2 ** 30:.3g} GiB of covariances, above the limit of "
+                   f"{MAX_FILTER_BYTES / 2 ** 30:g} GiB (MAX_FILTER_BYTES): split the log")
+
+
+def _refuse_share(where: str, column: str, bad: np.ndarray, of: int, what: str,
+                  limit: float) -> None:
+    count = int(bad.sum())
+    if of > 0 and count / of > limit:
+        row = int(np.flatnonzero(bad)[0]) + 1
+        raise EndostateInputError(
+            where, f"column '{column}': {count} of {of} samples ({count / of:.1%}) {what} "
+                   f"(first at row {row}), above the max_refused_share {limit:g}: wrong units "
+                   "or columns?")
+
+
+def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
+            params: EndoscopeModelParams, where: str):
+    """Implausible samples (module doc): returns (delta bridged, F_cell, camera
+    with refused entries NaN, flags (T,) int32, (bridged, fcell refused,
+    camera refused)). Raises for a step above max_sample_interval_s or a
+    channel with more than max_refused_share refused."""
+    n = t.shape[0]
+    flags = np.zeros(n, np.int32)
+    p = params.plausibility
+    if p is None:
+        return d, fc, cam, flags, (0, 0, 0)
+    dts = np.diff(t)
+    if np.any(dts > p.max_sample_interval_s):
+        i = int(np.flatnonzero(dts > p.max_sample_interval_s)[0]) + 1
+        raise EndostateInputError(
+            where, f"row {i + 1}, column 't_s': step of {dts[i - 1]:.6g} s after "
+                   f"{t[i - 1]:.6g} s, above max_sample_interval_s {p.max_sample_interval_s:g} s "
+                   "(a log is one run)")
+    bad_d = ~((d >= p.lvdt_min_mm) & (d <= p.lvdt_max_mm))
+    lvdt_range = f"outside the LVDT travel [{p.lvdt_min_mm:g}, {p.lvdt_max_mm:g}] mm"
+    if bad_d.all():
+        raise EndostateInputError(where, f"column 'delta_mm': every sample {lvdt_range}")
+    _refuse_share(where, "delta_mm", bad_d, n, lvdt_range, p.max_refused_share)
+    if bad_d.any():
+        good = ~bad_d
+        d = d.copy()
+        d[bad_d] = np.interp(t[bad_d], t[good], d[good])
+        flags[bad_d] |= HEALTH_LVDT_BRIDGED
+    e = params.endoscope
+    finite = np.isfinite(fc)
+    implied = (fc - (float(e.intrinsic_slope_n_per_mm) * d + float(e.intrinsic_offset_n))
+               ) / float(e.force_gain)
+    with np.errstate(invalid="ignore"):
+        bad_fc = finite & ~((fc >= p.fcell_min_n) & (fc <= p.fcell_max_n)
+                            & (implied >= p.fcell_min_tip_force_n))
+    _refuse_share(where, "fcell_n", bad_fc, int(finite.sum()),
+                  f"outside the load-cell range [{p.fcell_min_n:g}, {p.fcell_max_n:g}] N or "
+                  f"implying a tip force below {p.fcell_min_tip_force_n:g} N", p.max_refused_share)
+    fc = np.where(bad_fc | bad_d, np.nan, fc)
+    flags[bad_fc] |= HEALTH_FCELL_REFUSED
+    lo = np.array([p.camera_x_min_mm, p.camera_y_min_mm, p.camera_theta_min_deg])
+    hi = np.array([p.camera_x_max_mm, p.camera_y_max_mm, p.camera_theta_max_deg])
+    present = np.any(np.isfinite(cam), axis=1)
+    with np.errstate(invalid="ignore"):
+        bad_cam = np.any(np.isfinite(cam) & ((cam < lo) | (cam > hi)), axis=1)
+    _refuse_share(where, "cam_x_mm", bad_cam, int(present.sum()),
+                  "of the camera fixes outside the workspace", p.max_refused_share)
+    cam = np.where((bad_cam | bad_d)[:, None], np.nan, cam)
+    flags[bad_cam] |= HEALTH_CAMERA_REFUSED
+    return d, fc, cam, flags, (int(bad_d.sum()), int(bad_fc.sum()), int(bad_cam.sum()))
+
+
+def screen_log(log: SensorLog, params: EndoscopeModelParams, where: str = "log"):
+    """A log's implausible samples screened out (module doc), host side.
+
+    Returns (delta_mm (T,) bridged, fcell_n (T,) NaN where refused or bridged,
+    flags (T,) int32, counts {"lvdt_bridged", "fcell_refused",
+    "camera_refused"}). Raises EndostateInputError as :func:`prepare_inputs`.
+    """
+    t, d, fc, cam = _check_log(log, where)
+    d, fc, _, flags, c = _screen(t, d, fc, cam, params, where)
+    return d, fc, flags, dict(zip(("lvdt_bridged", "fcell_refused", "camera_refused"), c))
+
+
 def smoothed_delta_mm(delta_mm: np.ndarray, m: int) -> np.ndarray:
     """delta~: local quadratic (Savitzky-Golay) fit of delta over samples k-m..k+m,
     (T,) mm (host side). A moving average would be biased by delta'' m^2 dt^2 / 6
@@ -493,21 +650,25 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     """Time steps, load-cell windows, camera fixes and flags of one log (module doc).
 
     Raises EndostateInputError for a log the filter cannot take (fewer than 2
-    samples, time not increasing, non-finite delta, a spindle period shorter
-    than two samples).
+    samples or more than MAX_LOG_SAMPLES, covariances above MAX_FILTER_BYTES,
+    time not increasing, non-finite delta, a spindle period shorter than two
+    samples, implausible samples beyond the model's limits: module doc).
+    Every array is sized by the number of samples, none by the time span.
     """
     t, delta, fcell, cam = _check_log(log, where)
     n = t.shape[0]
+    _check_size(n, _n_links(params), where)
     dts = np.diff(t)
     d = float(np.median(dts))
     win = float(params.window_s)
     if win < 2.0 * d:
         raise EndostateInputError(where, f"spindle period {win * 1e3:.3g} ms is shorter than two "
                                          f"samples ({d * 1e3:.3g} ms): cannot average a period")
-    flags = np.zeros(n, np.int32)
+    missing = ~np.isfinite(fcell)
+    delta, fcell, cam, flags, refused = _screen(t, delta, fcell, cam, params, where)
     flags[1:][dts > GAP_FACTOR * d] |= HEALTH_TIME_GAP
     finite = np.isfinite(fcell)
-    flags[~finite] |= HEALTH_FCELL_MISSING
+    flags[missing] |= HEALTH_FCELL_MISSING
 
     # each sample stands for [a, b], at most one nominal dt long, centred on it
     half_prev = 0.5 * np.minimum(np.r_[d, dts], d)
@@ -523,7 +684,11 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     sliver = 1e-9 * d
     wa = np.where(wa > sliver, wa, 0.0)
     wb = np.where(wb > sliver, wb, 0.0)
-    n_win = int(max(ja.max(), jb.max())) + 1
+    # window numbers -> indices of the windows that hold a sample (at most 2n,
+    # whatever the time span)
+    win_ids, inverse = np.unique(np.r_[ja, jb], return_inverse=True)
+    ja, jb = inverse[:n], inverse[n:]
+    n_win = win_ids.shape[0]
     idx = np.arange(n)
 
     def acc(vals_a, vals_b):
@@ -570,7 +735,8 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     inputs = U.UKFInputs(jnp.asarray(dt), u, (jnp.asarray(y_lc), jnp.asarray(cam)),
                          (jnp.asarray(np.isfinite(y_lc)), jnp.asarray(np.isfinite(cam))))
     return PreparedLog(t_s=t, inputs=inputs, flags=flags, windows=int(present.sum()),
-                       empty_windows=int(empty.sum()))
+                       empty_windows=int(empty.sum()), lvdt_bridged=refused[0],
+                       fcell_refused=refused[1], camera_refused=refused[2])
 
 
 # ---------------------------------------------------------------------------
@@ -651,10 +817,11 @@ def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: Endosc
 
 def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: bool = False,
                   full_cov: bool = False, gate_prob: float = 0.999,
-                  output_stride: int = 1) -> dict:
+                  output_stride: int = 1, loadcell_gate: tuple = (None, None)) -> dict:
     """Filter (and smooth) one prepared log and derive the outputs. Pure JAX:
-    jit it with smooth, full_cov, gate_prob and output_stride static; vmap or
-    lax.map it over logs.
+    jit it with smooth, full_cov, gate_prob (the camera's), output_stride and
+    loadcell_gate ((gate_prob, reopen windows) of the load cell) static; vmap
+    or lax.map it over logs.
 
     Outputs (EndoscopeMoments) are derived at samples 0, s, 2s, ... (s =
     output_stride). Returns a dict: filtered, smoothed (or None),
@@ -663,7 +830,7 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
     """
     m0, P0 = initial_belief(params)
     sp = sigma_point_params(params)
-    out = U.ukf_filter(PROCESS, _measurements(gate_prob), m0, P0, inputs, params, sp,
+    out = U.ukf_filter(PROCESS, _measurements(gate_prob, loadcell_gate), m0, P0, inputs, params, sp,
                        store_predicted=smooth)
     sel = slice(None, None, output_stride)
     delta = inputs.u.delta_mm[sel]
@@ -686,7 +853,7 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
     return res
 
 
-_STATIC = ("smooth", "full_cov", "gate_prob", "output_stride")
+_STATIC = ("smooth", "full_cov", "gate_prob", "output_stride", "loadcell_gate")
 _estimate_jit = jax.jit(estimate_core, static_argnames=_STATIC)
 
 
@@ -712,7 +879,9 @@ def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams,
         fixes_failed=int(np.sum(cam == U.SENSOR_FAILED)),
         windows=prep.windows, windows_used=int(np.sum(lc == U.SENSOR_USED)),
         windows_empty=prep.empty_windows, window_s=float(params.window_s),
-        n_links=_n_links(params))
+        n_links=_n_links(params), windows_gated=int(np.sum(lc == U.SENSOR_GATED)),
+        windows_reopened=int(np.sum(lc == U.SENSOR_REOPENED)), lvdt_bridged=prep.lvdt_bridged,
+        fcell_refused=prep.fcell_refused, camera_refused=prep.camera_refused)
 
 
 def filter_arrays(log: SensorLog, model: Model, smooth: bool = False,
@@ -731,7 +900,8 @@ def filter_arrays(log: SensorLog, model: Model, smooth: bool = False,
     prep = prepare_inputs(log, params, where)
     stride = check_stride(output_stride)
     res = _estimate_jit(prep.inputs, params, smooth=smooth, full_cov=full_cov,
-                        gate_prob=_gate(params), output_stride=stride)
+                        gate_prob=_gate(params), output_stride=stride,
+                        loadcell_gate=_loadcell_gate(params))
     return _to_estimate(res, prep, params, stride)
 
 
@@ -772,11 +942,13 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
     stride = check_stride(output_stride)
     if batching == "loop":
         return [_to_estimate(_estimate_jit(p.inputs, params, smooth=smooth, full_cov=full_cov,
-                                           gate_prob=gate, output_stride=stride), p, params,
+                                           gate_prob=gate, output_stride=stride,
+                                           loadcell_gate=_loadcell_gate(params)), p, params,
                              stride) for p in preps]
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p.inputs for p in preps])
     res = _batch_jit(stacked, params, smooth=smooth, full_cov=full_cov, gate_prob=gate,
-                     output_stride=stride, batching=batching)
+                     output_stride=stride, batching=batching,
+                     loadcell_gate=_loadcell_gate(params))
     out = []
     for i, p in enumerate(preps):
         ri = jax.tree_util.tree_map(lambda a: a[i], res)
@@ -785,9 +957,11 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
 
 
 @functools.partial(jax.jit, static_argnames=_STATIC + ("batching",))
-def _batch_jit(stacked, params, smooth, full_cov, gate_prob, output_stride, batching):
+def _batch_jit(stacked, params, smooth, full_cov, gate_prob, output_stride, batching,
+               loadcell_gate=(None, None)):
     def one(inp):
-        return estimate_core(inp, params, smooth, full_cov, gate_prob, output_stride)
+        return estimate_core(inp, params, smooth, full_cov, gate_prob, output_stride,
+                             loadcell_gate)
 
     if batching == "vmap":
         return jax.vmap(one)(stacked)
@@ -807,7 +981,8 @@ def describe_flags(flags: int) -> list[str]:
 def _flag_counts(health: np.ndarray) -> dict:
     health = np.asarray(health)
     core = [U.HEALTH_JITTER, U.HEALTH_EIG_CLIP, U.HEALTH_NAN_MEASUREMENT, U.HEALTH_GATE_REJECTED,
-            U.HEALTH_PREDICT_FAILED, U.HEALTH_UPDATE_FAILED, U.HEALTH_BAD_INPUT]
+            U.HEALTH_PREDICT_FAILED, U.HEALTH_UPDATE_FAILED, U.HEALTH_BAD_INPUT,
+            U.HEALTH_GATE_REOPENED]
     bits = {**{b: U.describe_health(b)[0] for b in core}, **_FLAG_NAMES}
     out = {}
     for bit, name in bits.items():

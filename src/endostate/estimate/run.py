@@ -59,29 +59,40 @@ def estimate_table(t_s: np.ndarray, means: dict[str, np.ndarray],
     return pd.DataFrame(data, columns=output_columns(n_links))
 
 
-def _paper_table(log: SensorLog, model: Model) -> pd.DataFrame:
+def _paper_table(log: SensorLog, model: Model, where: str = "log") -> tuple[pd.DataFrame, dict]:
+    """The paper's estimate as a DESIGN 7 table, and the screened-sample counts.
+
+    Implausible samples are screened as for the UKF (estimate/endoscope.py):
+    their rows are NaN (the paper's estimator has no state to bridge them).
+    """
+    from endostate.estimate.endoscope import model_params, screen_log
     from endostate.estimate.paper import paper_estimate
 
-    est = paper_estimate(log.delta_mm, log.fcell_n, model.endoscope)
+    delta, fcell, _, counts = screen_log(log, model_params(model), where)
+    est = paper_estimate(delta, fcell, model.endoscope)
     q = np.asarray(est.q_rad)
     tip = np.asarray(est.tip)
     means = {"force_n": np.asarray(est.force_n), "slack_mm": np.zeros(log.n_samples),
              "tip_x_mm": tip[:, 0], "tip_y_mm": tip[:, 1],
              "tip_theta_deg": np.rad2deg(tip[:, 2])}
     means.update({f"q{i + 1}_rad": q[:, i] for i in range(q.shape[1])})
-    return estimate_table(log.t_s, means, {}, q.shape[1])
+    means["slack_mm"] = np.where(np.isfinite(means["force_n"]), 0.0, np.nan)
+    return estimate_table(log.t_s, means, {}, q.shape[1]), counts
 
 
 def _ukf(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
-         full_cov: bool, output_stride: int = 1):
+         full_cov: bool, output_stride: int = 1, where: str = "log"):
     from endostate.estimate.endoscope import filter_arrays
 
     est = filter_arrays(log, model, smooth=smooth, spindle_rpm=spindle_rpm, full_cov=full_cov,
-                        output_stride=output_stride)
+                        output_stride=output_stride, where=where)
     means, sds = est.columns(smoothed=smooth)
     table = estimate_table(log.t_s[est.output_index], means, sds, est.n_links)
     summary = {"method": "ukf", "smoothed": bool(smooth), "samples": log.n_samples,
                "fixes_used": est.fixes_used, "fixes_rejected": est.fixes_rejected,
+               "lvdt_bridged": est.lvdt_bridged, "fcell_refused": est.fcell_refused,
+               "camera_refused": est.camera_refused, "windows_gated": est.windows_gated,
+               "windows_reopened": est.windows_reopened,
                "loglik": float(est.log_likelihood)}
     summary.update({f"health_{k}": v for k, v in est.health_counts().items()})
     return table, summary, est
@@ -89,17 +100,19 @@ def _ukf(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
 
 def filter_log(log: SensorLog, model: Model, method: str = "ukf", smooth: bool = False,
                spindle_rpm: float | None = None, full_cov: bool = False,
-               output_stride: int = 1) -> FilterResult:
+               output_stride: int = 1, where: str = "log") -> FilterResult:
     """Estimate pose, force and slack for every sample of a log.
 
     method: "ukf" (default) or "paper" (the baseline; its _sd columns are NaN,
-    it has no smoother). smooth: the unscented RTS smoother's estimates instead
+    it has no smoother; its rows are NaN at implausible samples). smooth: the
+    unscented RTS smoother's estimates instead
     of the filtered ones. spindle_rpm: spindle speed for the load-cell boxcar
     (default: the model's). full_cov: keep the full covariances in
     ``result.estimate`` (for :func:`write_netcdf`). output_stride: a row at
     every output_stride-th sample only (the filter still uses every sample;
     the UKF's output transform is most of its cost, so campaign-level work
-    such as run features uses a stride).
+    such as run features uses a stride). where: the log's name in error
+    messages.
     """
     if method not in METHODS:
         raise EndostateInputError("--method", f"unknown method '{method}' "
@@ -110,12 +123,13 @@ def filter_log(log: SensorLog, model: Model, method: str = "ukf", smooth: bool =
         if smooth:
             raise EndostateInputError("--smooth", "the paper's method has no smoother "
                                                   "(use --method ukf)")
-        table = _paper_table(log, model).iloc[::_stride(output_stride)].reset_index(drop=True)
+        table, counts = _paper_table(log, model, where)
+        table = table.iloc[::_stride(output_stride)].reset_index(drop=True)
         summary = {"method": method, "smoothed": False, "samples": log.n_samples,
-                   "fixes_used": 0, "fixes_rejected": 0, "loglik": float("nan")}
+                   "fixes_used": 0, "fixes_rejected": 0, **counts, "loglik": float("nan")}
     else:
         table, summary, estimate = _ukf(log, model, smooth, spindle_rpm, full_cov,
-                                        _stride(output_stride))
+                                        _stride(output_stride), where)
     summary["seconds"] = time.perf_counter() - start
     return FilterResult(table=table, summary=summary, estimate=estimate)
 
@@ -160,9 +174,10 @@ def estimate_dataset(estimate, model: Model, smoothed: bool):
                "fixes_used": int(estimate.fixes_used),
                "fixes_rejected": int(estimate.fixes_rejected),
                "window_s": float(estimate.window_s),
-               "health_bits": "ukf core 1..64 (endostate.estimate.ukf.HEALTH_*), "
+               "health_bits": "ukf core 1..128 (endostate.estimate.ukf.HEALTH_*), "
                               "256 time_gap, 512 fcell_missing, 1024 empty_window, "
-                              "2048 partial_window"})
+                              "2048 partial_window, 4096 lvdt_bridged, 8192 fcell_refused, "
+                              "16384 camera_refused"})
     return ds
 
 
@@ -192,7 +207,7 @@ def filter_file(log_path: str | Path, model_path: str | Path | None = None,
     model = load_model(model_path)
     log = read_log(log_path)
     result = filter_log(log, model, method=method, smooth=smooth, spindle_rpm=spindle_rpm,
-                        full_cov=netcdf_path is not None)
+                        full_cov=netcdf_path is not None, where=str(log_path))
     out = Path(out_path) if out_path is not None else log_path.with_name(
         f"{log_path.stem}_filtered.csv")
     write_table(result.table, out)

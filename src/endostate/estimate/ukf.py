@@ -43,7 +43,12 @@ Innovation gate (optional, per sensor): the normalised innovation squared of
 the observed elements, NIS = v' S^-1 v, is compared to the chi-square quantile
 at ``gate_prob`` with dof = number of observed elements; a sensor that fails
 is not used in that step (no update, no log-likelihood term) and is reported
-as ``SENSOR_GATED``.
+as ``SENSOR_GATED``. With ``gate_reopen = K`` the gate reopens after K
+consecutive refusals of that sensor: its updates are then applied whatever
+their NIS (``SENSOR_REOPENED``, ``HEALTH_GATE_REOPENED``) until one passes the
+gate again, so a real, lasting change is followed after K refused updates
+while a shorter fault cannot move the state (steps without an observation
+leave the count as it is).
 
 Numerical-safety policy (every step, no Python branching on data):
 
@@ -114,10 +119,12 @@ __all__ = [
     "HEALTH_PREDICT_FAILED",
     "HEALTH_UPDATE_FAILED",
     "HEALTH_BAD_INPUT",
+    "HEALTH_GATE_REOPENED",
     "SENSOR_MISSING",
     "SENSOR_USED",
     "SENSOR_GATED",
     "SENSOR_FAILED",
+    "SENSOR_REOPENED",
 ]
 
 # Health bit flags (int32, OR-ed over a step).
@@ -128,11 +135,12 @@ HEALTH_GATE_REJECTED = 8    # a sensor failed its innovation gate
 HEALTH_PREDICT_FAILED = 16  # predict was non-finite: previous posterior kept
 HEALTH_UPDATE_FAILED = 32   # an update was non-finite: its prior kept
 HEALTH_BAD_INPUT = 64       # dt or an input u was not finite
+HEALTH_GATE_REOPENED = 128  # an update outside its gate applied: the gate had reopened
 _HEALTH_NAMES = {
     HEALTH_JITTER: "jitter", HEALTH_EIG_CLIP: "eig_clip",
     HEALTH_NAN_MEASUREMENT: "nan_measurement", HEALTH_GATE_REJECTED: "gate_rejected",
     HEALTH_PREDICT_FAILED: "predict_failed", HEALTH_UPDATE_FAILED: "update_failed",
-    HEALTH_BAD_INPUT: "bad_input",
+    HEALTH_BAD_INPUT: "bad_input", HEALTH_GATE_REOPENED: "gate_reopened",
 }
 
 # Per-sensor status codes (int8).
@@ -140,6 +148,7 @@ SENSOR_MISSING = 0  # no observed element this step
 SENSOR_USED = 1     # update applied
 SENSOR_GATED = 2    # rejected by the innovation gate
 SENSOR_FAILED = 3   # update non-finite (e.g. S not positive definite): skipped
+SENSOR_REOPENED = 4  # outside the gate but applied: the gate had reopened (gate_reopen)
 
 JITTER_REL = 1e-9      # relative diagonal jitter of the first fallback
 EIG_FLOOR_REL = 1e-10  # eigenvalue floor of the second fallback, relative to max|w|
@@ -174,11 +183,14 @@ class MeasurementModel(NamedTuple):
 
     gate_prob: None (no gate) or a Python float in (0, 1), the chi-square
     probability below which the NIS of the observed elements must lie.
+    gate_reopen: None (the gate never reopens) or a Python int K >= 1: after
+    K consecutive refusals the gate is open until an update passes it again.
     """
 
     h: Callable
     R: Callable
     gate_prob: Optional[float] = None
+    gate_reopen: Optional[int] = None
 
 
 class UKFInputs(NamedTuple):
@@ -378,11 +390,14 @@ def _chi2_table(gate_prob: Optional[float], m: int) -> Optional[np.ndarray]:
 
 def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
                measurement: MeasurementModel, params: Any = None,
-               sigma_params: SigmaPointParams = SigmaPointParams()) -> UpdateResult:
+               sigma_params: SigmaPointParams = SigmaPointParams(),
+               gate_open: Any = False) -> UpdateResult:
     """Update N(mean, cov) with one sensor's measurement y (m,).
 
     mask: (m,) bool, True = present (None: all present); non-finite y elements
     are missing too. Sigma points are generated afresh from (mean, cov).
+    gate_open: () bool, apply the update even outside the gate
+    (``SENSOR_REOPENED``; the filter sets it from ``gate_reopen``).
     """
     y = jnp.asarray(y)
     m_dim = y.shape[-1]
@@ -418,10 +433,15 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
         new_cov = _sym(cov_used - W.T @ W)
         passed = jnp.bool_(True) if table is None else nis <= jnp.asarray(table)[n_obs]
         ok = _all_finite(new_mean, new_cov, loglik)
-        apply = passed & ok
+        reopened = ~passed & jnp.asarray(gate_open, bool)
+        apply = (passed | reopened) & ok
         status = jnp.where(~ok, SENSOR_FAILED,
-                           jnp.where(passed, SENSOR_USED, SENSOR_GATED)).astype(jnp.int8)
+                           jnp.where(passed, SENSOR_USED,
+                                     jnp.where(reopened, SENSOR_REOPENED, SENSOR_GATED))
+                           ).astype(jnp.int8)
         health = health | jnp.where(status == SENSOR_GATED, HEALTH_GATE_REJECTED, 0).astype(jnp.int32)
+        health = health | jnp.where(status == SENSOR_REOPENED, HEALTH_GATE_REOPENED,
+                                    0).astype(jnp.int32)
         health = health | jnp.where(status == SENSOR_FAILED, HEALTH_UPDATE_FAILED, 0).astype(jnp.int32)
         return (jnp.where(apply, new_mean, mean), jnp.where(apply, new_cov, cov),
                 jnp.where(apply, loglik, 0.0), jnp.where(ok, nis, 0.0), status, health)
@@ -458,6 +478,10 @@ def _check_models(process, measurements, inputs):
                                              and 0.0 < mm.gate_prob < 1.0):
             raise ValueError(f"measurements[{i}].gate_prob must be None or a Python "
                              f"float in (0, 1), got {mm.gate_prob!r}")
+        if mm.gate_reopen is not None and not (type(mm.gate_reopen) is int
+                                               and mm.gate_reopen >= 1):
+            raise ValueError(f"measurements[{i}].gate_reopen must be None or a Python "
+                             f"int >= 1, got {mm.gate_reopen!r}")
     ys = tuple(inputs.ys)
     if len(ys) != len(measurements):
         raise ValueError(f"inputs.ys has {len(ys)} arrays but there are "
@@ -497,27 +521,38 @@ def ukf_filter(process: ProcessModel, measurements: Sequence[MeasurementModel],
 def _ukf_filter(process, measurements, init_mean, init_cov, inputs, params,
                 sigma_params, store_predicted, unroll):
     def step(carry, xs):
-        mean, cov = carry
+        mean, cov, refused = carry
         dt, u, ys, masks = xs
         mean, cov, health = ukf_predict(mean, cov, u, dt, process, params, sigma_params)
         pm, pc = mean, cov
         ll = jnp.zeros((), mean.dtype)
         stats = []
-        for mm, y, mk in zip(measurements, ys, masks):
-            r = ukf_update(mean, cov, y, mk, u, mm, params, sigma_params)
+        new_refused = []
+        for i, (mm, y, mk) in enumerate(zip(measurements, ys, masks)):
+            gate_open = (False if mm.gate_reopen is None
+                         else refused[i] >= mm.gate_reopen)
+            r = ukf_update(mean, cov, y, mk, u, mm, params, sigma_params, gate_open)
             mean, cov = r.mean, r.cov
             ll = ll + r.log_likelihood
             health = health | r.health
             stats.append((r.status, r.nis, r.n_observed))
+            # consecutive refusals: +1 when refused or applied while reopened,
+            # reset when an update passes, kept when nothing was observed
+            new_refused.append(jnp.where(r.status == SENSOR_USED, 0,
+                                         jnp.where((r.status == SENSOR_GATED)
+                                                   | (r.status == SENSOR_REOPENED),
+                                                   refused[i] + 1, refused[i])))
+        refused = jnp.stack(new_refused).astype(jnp.int32) if new_refused else refused
         status = jnp.stack([s[0] for s in stats]) if stats else jnp.zeros(0, jnp.int8)
         nis = jnp.stack([s[1] for s in stats]) if stats else jnp.zeros(0)
         nobs = jnp.stack([s[2] for s in stats]) if stats else jnp.zeros(0, jnp.int32)
         out = (mean, cov, (pm, pc) if store_predicted else None, ll, health, status, nis, nobs)
-        return (mean, cov), out
+        return (mean, cov, refused), out
 
     xs = (jnp.asarray(inputs.dt, jnp.float64), inputs.u, inputs.ys, inputs.masks)
+    refused0 = jnp.zeros(len(measurements), jnp.int32)
     _, (fm, fc, pred, lls, health, status, nis, nobs) = lax.scan(
-        step, (init_mean, _sym(init_cov)), xs, unroll=unroll)
+        step, (init_mean, _sym(init_cov), refused0), xs, unroll=unroll)
     pm, pc = pred if store_predicted else (None, None)
     return UKFOutput(fm, fc, pm, pc, jnp.sum(lls), lls, health, status, nis, nobs)
 
