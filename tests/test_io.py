@@ -283,3 +283,15 @@ def test_single_1e12_sample_at_row_701_is_screened_and_the_rest_is_fine(
         else:
             assert np.all(np.isfinite(res.loc[700].to_numpy()))
             assert np.all(res["force_n_sd"] > 0)
+
+
+def test_spectrum_resampling_grid_grows_with_samples_not_time_span():
+    from endostate.calibrate import features
+
+    t = np.r_[np.arange(1000) * 1e-3, 2.0 + np.arange(1000) * 1e-3]   # one 1 s gap
+    x = np.ones_like(t)
+    grid, _, resampled = features._uniform(t, x)
+    assert resampled and grid.shape[0] <= 2 * t.shape[0]
+    t2 = np.r_[t, 100.0 + np.arange(10) * 1e-3]                       # 96 s more
+    with pytest.raises(EndostateInputError, match=r"run 3: the log's gaps would need"):
+        features._uniform(t2, np.ones_like(t2), where="run 3")

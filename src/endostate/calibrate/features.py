@@ -63,6 +63,8 @@ CACHE_FILE = "features.parquet"
 #: Relative deviation of a time step from the median above which the log is
 #: resampled onto a uniform grid before the spectrum.
 UNIFORM_TOLERANCE = 1e-3
+#: Most points per sample of the uniform grid a log with gaps is resampled on.
+MAX_GRID_PER_SAMPLE = 2
 
 KEY_COLUMNS = ("run_id", "log_sha256", "model_fingerprint", "method", "feature_version",
                "grind_start_s", "grind_end_s", "spindle_rpm", "tool_diameter_mm")
@@ -114,12 +116,22 @@ def weighted_quantiles(values: np.ndarray, weights: np.ndarray, n_points: int) -
     return np.interp(probs, cdf, v)
 
 
-def _uniform(t_s: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+def _uniform(t_s: np.ndarray, x: np.ndarray, where: str = "log"
+             ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """x resampled on a uniform grid at the median step (unless already
+    uniform). The grid is capped at MAX_GRID_PER_SAMPLE points per sample, so
+    its memory follows the samples, not the time span."""
     dt = np.diff(t_s)
     med = float(np.median(dt))
     if np.max(np.abs(dt / med - 1.0)) <= UNIFORM_TOLERANCE:
         return t_s, x, False
-    grid = t_s[0] + med * np.arange(int(np.floor((t_s[-1] - t_s[0]) / med)) + 1)
+    points = int(np.floor((t_s[-1] - t_s[0]) / med)) + 1
+    if points > MAX_GRID_PER_SAMPLE * t_s.shape[0]:
+        raise EndostateInputError(where, f"the log's gaps would need a uniform grid of {points} "
+                                         f"points for its {t_s.shape[0]} samples (more than "
+                                         f"{MAX_GRID_PER_SAMPLE} per sample): cannot take the "
+                                         "chatter spectrum")
+    grid = t_s[0] + med * np.arange(points)
     return grid, np.interp(grid, t_s, x), True
 
 
@@ -159,7 +171,8 @@ def run_features(log: SensorLog, table: pd.DataFrame, run: Mapping, model: Model
         raise EndostateInputError(where, f"grinding window [{a:g}, {b:g}] s lies outside "
                                          f"the log's time range [{t[0]:g}, {t[-1]:g}] s")
     rpm, dia = float(run["spindle_rpm"]), float(run["tool_diameter_mm"])
-    tl, fl, resampled = _uniform(np.asarray(log.t_s, float), np.asarray(log.fcell_n, float))
+    tl, fl, resampled = _uniform(np.asarray(log.t_s, float), np.asarray(log.fcell_n, float),
+                                 where)
     fs = 1.0 / float(np.median(np.diff(tl)))
     nperseg = rm.welch_nperseg(fs)
     if b - a < nperseg / fs or tl.shape[0] < nperseg:
