@@ -122,7 +122,8 @@ the windows are built:
   HEALTH_FCELL_REFUSED.
 * A camera fix with an element outside the workspace: dropped, flagged
   HEALTH_CAMERA_REFUSED.
-* A channel with more than ``max_refused_share`` of its samples refused, a
+* A channel with more than ``max_refused_share`` of its present samples
+  refused (and at least :data:`MIN_REFUSED_TO_STOP` of them), a
   step between samples above ``max_sample_interval_s``, more than
   :data:`~endostate.io.MAX_LOG_SAMPLES` samples, or covariance storage above
   :data:`MAX_FILTER_BYTES`: EndostateInputError before any allocation.
@@ -209,6 +210,9 @@ _FLAG_NAMES = {HEALTH_TIME_GAP: "time_gap", HEALTH_FCELL_MISSING: "fcell_missing
 #: the output transform's copies). Checked before any allocation.
 MAX_FILTER_BYTES = 8 * 2 ** 30
 COV_ARRAYS = 6
+#: A channel stops the log (max_refused_share) only with at least this many
+#: refused samples: one bad fix of three is a fault, not a wrong file.
+MIN_REFUSED_TO_STOP = 10
 
 
 class EndoscopeModelParams(NamedTuple):
@@ -560,7 +564,7 @@ def _check_size(n_samples: int, n_links: int, where: str) -> None:
 def _refuse_share(where: str, column: str, bad: np.ndarray, of: int, what: str,
                   limit: float) -> None:
     count = int(bad.sum())
-    if of > 0 and count / of > limit:
+    if count >= MIN_REFUSED_TO_STOP and count / of > limit:
         row = int(np.flatnonzero(bad)[0]) + 1
         raise EndostateInputError(
             where, f"column '{column}': {count} of {of} samples ({count / of:.1%}) {what} "
