@@ -269,3 +269,46 @@ def test_log_with_too_many_refused_samples_stops_with_one_line():
         E.filter_arrays(sim.log._replace(fcell_n=fc), model)
     text = str(info.value)
     assert "\n" not in text and "column 'fcell_n'" in text and "max_refused_share" in text
+
+
+def _locked_log(n=240):
+    from endostate.io import SensorLog
+
+    t = np.arange(n) / 1000.0
+    delta = np.full(n, 5.77 * np.deg2rad(100.0)) + 1e-3 * np.arange(n)   # a slow ramp
+    fcell = 0.3531 * delta - 0.02672 + 2.788 * 1.0                       # 1 N of tip force
+    cam = np.full((n, 3), np.nan)
+    cam[[30, 90, 150]] = [40.0, 60.0, 100.0]
+    return SensorLog(t, delta, fcell, cam[:, 0], cam[:, 1], cam[:, 2])
+
+
+def test_bridged_lvdt_is_interpolated_and_takes_its_samples_measurements_out():
+    model, _ = _run()
+    log = _locked_log()
+    d = log.delta_mm.copy()
+    d[100:103] = 1e12
+    d[90] = -1e12                                  # under a camera fix
+    prep = E.prepare_inputs(log._replace(delta_mm=d), E.model_params(model))
+    u = prep.inputs.u
+    np.testing.assert_allclose(np.asarray(u.delta_mm), log.delta_mm, atol=1e-12)  # linear: exact
+    assert prep.lvdt_bridged == 4
+    assert np.all(prep.flags[[90, 100, 101, 102]] & E.HEALTH_LVDT_BRIDGED)
+    assert not np.isfinite(np.asarray(prep.inputs.ys[1])[90]).any()          # fix dropped
+    assert np.all(np.abs(np.asarray(u.knob_step_mm)[1:] - 1e-3) < 1e-9)    # smoothing unharmed
+    ends = np.flatnonzero(np.isfinite(np.asarray(prep.inputs.ys[0])[:, 0]))
+    hit = ends[(ends >= 100)][0]                   # the window holding 100..102 is partial
+    assert prep.flags[hit] & E.HEALTH_PARTIAL_WINDOW
+    assert np.asarray(u.win_coverage)[hit] < 1.0
+
+
+def test_one_bad_fix_of_three_is_refused_not_the_log():
+    model, _ = _run()
+    log = _locked_log()
+    cx = log.cam_x_mm.copy()
+    cx[150] = 1e12
+    prep = E.prepare_inputs(log._replace(cam_x_mm=cx), E.model_params(model))
+    assert prep.camera_refused == 1 and prep.flags[150] & E.HEALTH_CAMERA_REFUSED
+    assert np.isfinite(np.asarray(prep.inputs.ys[1])[[30, 90]]).all()
+    zero = log._replace(fcell_n=np.zeros(240))     # the load cell at 0 N throughout
+    with pytest.raises(EndostateInputError, match=r"240 of 240 samples .* tip force below -0\.5"):
+        E.prepare_inputs(zero, E.model_params(model))
