@@ -205,11 +205,14 @@ _FLAG_NAMES = {HEALTH_TIME_GAP: "time_gap", HEALTH_FCELL_MISSING: "fcell_missing
                HEALTH_EMPTY_WINDOW: "empty_window", HEALTH_PARTIAL_WINDOW: "partial_window",
                HEALTH_LVDT_BRIDGED: "lvdt_bridged", HEALTH_FCELL_REFUSED: "fcell_refused",
                HEALTH_CAMERA_REFUSED: "camera_refused"}
-#: Most bytes of state covariances a filter call may store: T x n^2 x 8 bytes
-#: x COV_ARRAYS (filtered; with the smoother also predicted and smoothed, and
-#: the output transform's copies). Checked before any allocation.
+#: Most memory a filter call may take, estimated as T x n^2 x 8 bytes x
+#: COV_ARRAYS (the (T, n, n) covariances: filtered; with the smoother also
+#: predicted and smoothed, and the output transform's copies). Measured with
+#: the smoother at n = 16 (benchmarks/bench_memory.py, BENCHMARKS.md): 6.6
+#: such arrays per sample at output stride 1, 5.2 at stride 10; 8 covers
+#: both. Checked before any allocation.
 MAX_FILTER_BYTES = 8 * 2 ** 30
-COV_ARRAYS = 6
+COV_ARRAYS = 8
 #: A channel stops the log (max_refused_share) only with at least this many
 #: refused samples: one bad fix of three is a fault, not a wrong file.
 MIN_REFUSED_TO_STOP = 10
