@@ -208,9 +208,9 @@ _FLAG_NAMES = {HEALTH_TIME_GAP: "time_gap", HEALTH_FCELL_MISSING: "fcell_missing
 #: Most memory a filter call may take, estimated as T x n^2 x 8 bytes x
 #: COV_ARRAYS (the (T, n, n) covariances: filtered; with the smoother also
 #: predicted and smoothed, and the output transform's copies). Measured with
-#: the smoother at n = 16 (benchmarks/bench_memory.py, BENCHMARKS.md): 6.6
-#: such arrays per sample at output stride 1, 5.2 at stride 10; 8 covers
-#: both. Checked before any allocation.
+#: the smoother at n = 16 and output stride 1 (benchmarks/bench_memory.py,
+#: 10,000-50,000 samples, BENCHMARKS.md): 6.4 such arrays per sample; 8 is
+#: 25 % above. Checked before any allocation.
 MAX_FILTER_BYTES = 8 * 2 ** 30
 COV_ARRAYS = 8
 #: A channel stops the log (max_refused_share) only with at least this many
