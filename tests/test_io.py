@@ -212,8 +212,8 @@ def test_log_length_and_covariance_limits_hold_for_arrays_too(model, monkeypatch
     with pytest.raises(EndostateInputError, match=r"100 samples, above the limit of 99"):
         E.prepare_inputs(log, E.model_params(model))
     monkeypatch.setattr(E, "MAX_LOG_SAMPLES", 1000)
-    monkeypatch.setattr(E, "MAX_FILTER_BYTES", 100 * 16 * 16 * 8 * E.COV_ARRAYS - 1)
-    with pytest.raises(EndostateInputError, match=r"state of 16 \(n_links 10\).*MAX_FILTER_BYTES"):
+    monkeypatch.setattr(E, "MAX_FILTER_BYTES", 100 * 18 * 18 * 8 * E.COV_ARRAYS - 1)
+    with pytest.raises(EndostateInputError, match=r"state of 18 \(n_links 10\).*MAX_FILTER_BYTES"):
         E.prepare_inputs(log, E.model_params(model))
 
 
