@@ -2,12 +2,16 @@
 
 Bad input (EndostateInputError) prints one line to stderr and exits with 2;
 no traceback. Every command is also a Python function (named in its help).
+SIGTERM (like Ctrl-C) stops a command with its temporary files removed: the
+handler is installed by :func:`main` only and restored when it returns.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from endostate.errors import EndostateInputError
@@ -38,7 +42,7 @@ def _cmd_filter(args: argparse.Namespace) -> None:
 def _cmd_calibrate(args: argparse.Namespace) -> None:
     from endostate.calibrate.fit import calibrate_campaign
 
-    result = calibrate_campaign(args.campaign, model_path=args.model, out=args.out,
+    result = calibrate_campaign(_campaign(args), model_path=args.model, out=args.out,
                                 chains=args.chains, draws=args.draws, warmup=args.warmup,
                                 seed=args.seed, method=args.method, progress=not args.quiet)
     print(result.format(with_warnings=False))
@@ -50,18 +54,21 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 def _cmd_predict(args: argparse.Namespace) -> None:
     from endostate.calibrate.predict import predict_campaign
 
-    table = predict_campaign(args.campaign, args.posterior, out=args.out, model_path=args.model,
+    table = predict_campaign(_campaign(args), args.posterior, out=args.out, model_path=args.model,
                              seed=args.seed)
     import pandas as pd
 
     with pd.option_context("display.width", 200, "display.max_columns", 50):
         print(table.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
+    for run_id, flag in zip(table["run_id"], table.get("flag", [])):
+        if flag:
+            print(f"WARNING: run {run_id}: {flag}", file=sys.stderr)
 
 
 def _cmd_report(args: argparse.Namespace) -> None:
     from endostate.report import build_report
 
-    path = build_report(args.campaign, posterior=args.posterior, out=args.out,
+    path = build_report(_campaign(args), posterior=args.posterior, out=args.out,
                         model_path=args.model, method=args.method, progress=not args.quiet)
     print(f"report: {path}")
 
@@ -79,6 +86,12 @@ def _cmd_demo(args: argparse.Namespace) -> None:
 
     summary = run_demo(out=args.out, quick=args.quick, seed=args.seed, progress=not args.quiet)
     print(summary if isinstance(summary, str) else getattr(summary, "text", _one_line(summary)))
+
+
+def _campaign(args: argparse.Namespace):
+    from endostate.io import read_campaign
+
+    return read_campaign(args.campaign, logs_outside=args.logs_outside)
 
 
 def _one_line(summary) -> str:
@@ -103,6 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="State estimation and calibrated removal for endoscopic grinding.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     model_help = "model file (default: the shipped models/pentax_es3801.toml)"
+    outside_help = ("read logs that runs.csv names outside the campaign folder (absolute "
+                    "paths, ../, symlinks out); refused by default")
 
     s = sub.add_parser("simulate", help="write a synthetic campaign "
                                         "(endostate.world.simulate_campaign)")
@@ -144,6 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--method", default=METHODS[0], choices=METHODS,
                    help="estimator behind the run features")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.add_argument("--logs-outside", action="store_true", help=outside_help)
     c.set_defaults(func=_cmd_calibrate)
 
     r = sub.add_parser("predict", help="predict removed mass with intervals "
@@ -154,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prediction table (default: CAMPAIGN/predictions.csv)")
     r.add_argument("--model", type=Path, default=None, help=model_help)
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--logs-outside", action="store_true", help=outside_help)
     r.set_defaults(func=_cmd_predict)
 
     g = sub.add_parser("report", help="HTML report of a campaign (endostate.report.build_report)")
@@ -163,6 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--model", type=Path, default=None, help=model_help)
     g.add_argument("--method", default=METHODS[0], choices=METHODS)
     g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.add_argument("--logs-outside", action="store_true", help=outside_help)
     g.set_defaults(func=_cmd_report)
 
     v = sub.add_parser("coverage", help="simulation-based calibration "
@@ -188,17 +206,38 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Terminated(BaseException):
+    """Raised by main's SIGTERM handler: unwinds like Ctrl-C, cleaning temporaries."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from endostate.io import cleanup_temporaries
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         args.func(args)
     except EndostateInputError as exc:
         print(f"endostate {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        cleanup_temporaries()
         print(f"endostate {args.command}: interrupted", file=sys.stderr)
         return 130
+    except _Terminated:
+        cleanup_temporaries()
+        print(f"endostate {args.command}: terminated", file=sys.stderr)
+        return 143
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return 0
 
 

@@ -188,7 +188,7 @@ def filter_campaign(camp, model, method: str, progress: bool = False):
     rows, views = [], []
     for i in tqdm(range(len(runs)), desc="filter", unit="run", disable=not progress):
         row = runs.iloc[i]
-        log = read_log(camp.root / str(row["log"]))
+        log = read_log(camp.log_path(str(row["run_id"])))
         result, codes = filter_run(log, model, method)
         feats = run_features(log, result.table, row, model,
                              where=f"{camp.root / 'runs.csv'}: row {i + 1}, run "

@@ -11,10 +11,16 @@ is never lost or half-overwritten.
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
+import re
+import shutil
+import struct
 import tempfile
+import warnings
 from pathlib import Path
-from typing import Iterator, NamedTuple, Sequence
+from typing import Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import pandas as pd
@@ -31,6 +37,39 @@ RUNS_NUMERIC = ("spindle_rpm", "tool_diameter_mm", "grind_start_s", "grind_end_s
 RUNS_OPTIONAL = ("mass_before_g", "mass_after_g")  # may be empty: runs still to predict
 
 TABLE_SUFFIXES = (".csv", ".parquet")
+
+# Trust boundaries (DESIGN 10), stated in README.md ("Trust and limits").
+#: Run ids and batch names: letters, digits and ``._-``, starting with a letter
+#: or digit, at most MAX_NAME_CHARS characters.
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*\Z")
+MAX_NAME_CHARS = 64
+#: A log reference in runs.csv, and one component of any path read.
+MAX_PATH_CHARS = 1024
+MAX_FILENAME_BYTES = 255
+MIB = 1 << 20
+#: Size caps, checked (file size from the file system) before a byte is read.
+MAX_LOG_BYTES = 512 * MIB
+MAX_RUNS_BYTES = 16 * MIB
+MAX_RUNS = 10_000
+MAX_CAMPAIGN_BYTES = 64 * 1024 * MIB
+MAX_CACHE_BYTES = 256 * MIB
+MAX_POSTERIOR_BYTES = 2048 * MIB
+#: Rows of a Parquet table (read from its footer before the data).
+MAX_TABLE_ROWS = 50_000_000
+
+#: Plausible runs.csv values: (low, high) with low exclusive for masses.
+RUNS_RANGES = {"spindle_rpm": (100.0, 100_000.0), "tool_diameter_mm": (0.1, 50.0),
+               "mass_before_g": (0.0, 10_000.0), "mass_after_g": (0.0, 10_000.0)}
+RUNS_UNITS = {"spindle_rpm": "rpm", "tool_diameter_mm": "mm", "mass_before_g": "g",
+              "mass_after_g": "g"}
+
+#: Cells of a CSV text column starting with one of these are read as formulas
+#: by spreadsheets; they are written with a leading apostrophe.
+FORMULA_PREFIXES = ("=", "+", "-", "@", "\t", "\r")
+
+TEMP_MARK = ".~endostate-"
+_TEMP_NAME = re.compile(r"\.~endostate-(\d+)-(.*)\.[A-Za-z0-9_]+\.(tmp.*|stage|old)\Z")
+_LIVE: set[Path] = set()  # this process's temporary files and staging folders
 
 
 class SensorLog(NamedTuple):
@@ -63,12 +102,14 @@ class Campaign(NamedTuple):
 
     root: Path
     runs: pd.DataFrame
+    logs_outside: bool = False
 
     def log_path(self, run_id: str) -> Path:
         row = self.runs.loc[self.runs["run_id"] == run_id]
         if row.empty:
             raise EndostateInputError(self.root / "runs.csv", f"no run with run_id '{run_id}'")
-        return self.root / str(row["log"].iloc[0])
+        return campaign_log_path(self.root, str(row["log"].iloc[0]), self.root / "runs.csv",
+                                 self.logs_outside)
 
     @property
     def weighed(self) -> pd.DataFrame:
@@ -91,13 +132,19 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
     On any exception the temporary file is removed and ``path`` is untouched.
     The suffix is kept so writers that look at it (Parquet, NetCDF) still work.
+    The temporary name carries this process's id: temporary files of killed
+    processes are swept from the folder first (:func:`sweep_stale`).
     """
-    path = Path(path)
+    path = check_path_text(path)
+    if path.is_dir():
+        raise EndostateInputError(path, "is a folder; expected a file path to write")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".tmp{path.suffix}",
+    sweep_stale(path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path.name), suffix=f".tmp{path.suffix}",
                                dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    _LIVE.add(tmp_path)
     try:
         yield tmp_path
         os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; use the usual mode
@@ -106,6 +153,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
         raise
+    finally:
+        _LIVE.discard(tmp_path)
 
 
 def write_text(text: str, path: str | Path) -> Path:
@@ -116,7 +165,11 @@ def write_text(text: str, path: str | Path) -> Path:
 
 
 def write_table(df: pd.DataFrame, path: str | Path) -> Path:
-    """Write a table atomically as CSV or Parquet (chosen by the suffix)."""
+    """Write a table atomically as CSV or Parquet (chosen by the suffix).
+
+    In a CSV, text cells that a spreadsheet would run as a formula (starting
+    with ``= + - @``) get a leading apostrophe (:func:`csv_safe`).
+    """
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in TABLE_SUFFIXES:
@@ -124,7 +177,7 @@ def write_table(df: pd.DataFrame, path: str | Path) -> Path:
                                         f"(expected one of {', '.join(TABLE_SUFFIXES)})")
     with atomic_path(path) as tmp:
         if suffix == ".csv":
-            df.to_csv(tmp, index=False)
+            csv_safe(df).to_csv(tmp, index=False)
         else:
             df.to_parquet(tmp, index=False)
     return path
@@ -145,24 +198,32 @@ def write_log(log: SensorLog, path: str | Path, camera: bool = True) -> Path:
 
 # --- reading -----------------------------------------------------------------
 
-def read_table(path: str | Path) -> pd.DataFrame:
-    """Read a CSV or Parquet table; a missing, unreadable or empty file is one clear error."""
-    path = Path(path)
+def read_table(path: str | Path, max_bytes: int = MAX_LOG_BYTES) -> pd.DataFrame:
+    """Read a CSV or Parquet table; a missing, unreadable, oversized (``max_bytes``,
+    checked before reading; Parquet also MAX_TABLE_ROWS) or empty file is one clear error."""
+    path = check_path_text(path)
     suffix = path.suffix.lower()
     if suffix not in TABLE_SUFFIXES:
         raise EndostateInputError(path, f"unknown table format '{suffix}' "
                                         f"(expected one of {', '.join(TABLE_SUFFIXES)})")
-    if not path.is_file():
-        raise EndostateInputError(path, "file not found")
-    if path.stat().st_size == 0:
+    size = check_input_file(path, max_bytes)
+    if size == 0:
         raise EndostateInputError(path, "empty file (expected a header row and data)")
     try:
         if suffix == ".csv":
             df = pd.read_csv(path, skipinitialspace=True)
         else:
+            import pyarrow.parquet as pq
+
+            rows = pq.read_metadata(path).num_rows
+            if rows > MAX_TABLE_ROWS:
+                raise EndostateInputError(path, f"{rows} rows, above the cap of "
+                                                f"{MAX_TABLE_ROWS}")
             df = pd.read_parquet(path)
     except pd.errors.EmptyDataError:
         raise EndostateInputError(path, "empty file (expected a header row and data)") from None
+    except EndostateInputError:
+        raise
     except Exception as exc:  # parser errors of either format
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise EndostateInputError(path, f"cannot parse as {suffix[1:]} ({msg})") from None
@@ -238,20 +299,25 @@ def read_log(path: str | Path) -> SensorLog:
     return SensorLog(**cols)
 
 
-def read_campaign(folder: str | Path) -> Campaign:
-    """Read and validate a campaign folder's ``runs.csv`` (DESIGN 7).
+def read_campaign(folder: str | Path, logs_outside: bool = False) -> Campaign:
+    """Read and validate a campaign folder's ``runs.csv`` (DESIGN 7, 10).
 
-    Checks columns, numbers, unique run ids, that every log exists, that both
-    weighings are given or neither, that mass_after_g <= mass_before_g, and
-    that the grinding window is ordered.
+    Checks columns, numbers, unique run ids, safe run ids and batch names
+    (:func:`check_name`), plausible rpm, tool diameter and masses
+    (:data:`RUNS_RANGES`), that every log lies inside the folder (symlinks
+    resolved; ``logs_outside`` allows others, :func:`campaign_log_path`) and is
+    a file under the size cap, that both weighings are given or neither, that
+    mass_after_g <= mass_before_g, and that the grinding window is ordered.
     """
-    root = Path(folder)
+    root = check_path_text(folder)
     if not root.is_dir():
         raise EndostateInputError(root, "campaign folder not found")
     path = root / "runs.csv"
-    df = read_table(path)
+    df = read_table(path, max_bytes=MAX_RUNS_BYTES)
     if len(df) == 0:
         raise EndostateInputError(path, "no runs (expected at least one data row)")
+    if len(df) > MAX_RUNS:
+        raise EndostateInputError(path, f"{len(df)} runs, above the cap of {MAX_RUNS}")
     require_columns(df, RUNS_COLUMNS, path)
     out = pd.DataFrame({
         "run_id": df["run_id"].astype("string").str.strip(),
@@ -263,6 +329,9 @@ def read_campaign(folder: str | Path) -> Campaign:
         if missing.any():
             i = int(np.flatnonzero(missing.to_numpy())[0])
             raise EndostateInputError(path, f"{_row_label(df, i)}, column '{c}': missing value")
+    for c in ("run_id", "batch"):
+        for i, value in enumerate(out[c]):
+            check_name(value, path, f"{_row_label(df, i)}, column '{c}':")
     dup = out["run_id"].duplicated()
     if dup.any():
         i = int(np.flatnonzero(dup.to_numpy())[0])
@@ -270,12 +339,12 @@ def read_campaign(folder: str | Path) -> Campaign:
                                         f"duplicate run id '{out['run_id'].iloc[i]}'")
     for c in RUNS_NUMERIC:
         out[c] = numeric_column(df, c, path, allow_nan=c in RUNS_OPTIONAL)
+        if c in RUNS_RANGES:
+            check_plausible(out[c].to_numpy(float), c, path, df)
+    total = 0
     for i in range(len(out)):
         row = out.iloc[i]
         where = _row_label(df, i)
-        if not (row["spindle_rpm"] > 0 and row["tool_diameter_mm"] > 0):
-            raise EndostateInputError(path, f"{where}: spindle_rpm and tool_diameter_mm "
-                                            "must be positive")
         if not row["grind_end_s"] > row["grind_start_s"]:
             raise EndostateInputError(path, f"{where}: grind_end_s ({row['grind_end_s']}) "
                                             f"must be after grind_start_s ({row['grind_start_s']})")
@@ -287,13 +356,428 @@ def read_campaign(folder: str | Path) -> Campaign:
             raise EndostateInputError(
                 path, f"{where}, run '{row['run_id']}': mass_after_g ({after}) is above "
                       f"mass_before_g ({before}); grinding only removes material")
-        log = root / str(row["log"])
-        if not log.is_file():
+        run = f"{path}: {where}, run '{row['run_id']}'"
+        log = campaign_log_path(root, str(row["log"]), run, logs_outside)
+        try:
+            is_dir, is_file = log.is_dir(), log.is_file()
+        except OSError as exc:
+            raise EndostateInputError(run, f"log file '{row['log']}': {exc.strerror}") from None
+        if is_dir:
+            raise EndostateInputError(run, f"log '{row['log']}' is a folder, expected a file")
+        if not is_file:
             raise EndostateInputError(path, f"{where}, run '{row['run_id']}': log file "
                                             f"'{row['log']}' not found")
-    return Campaign(root=root, runs=out)
+        size = log.stat().st_size
+        if size > MAX_LOG_BYTES:
+            raise EndostateInputError(run, f"log '{row['log']}' of {_mib(size)} is above the "
+                                           f"cap of {_mib(MAX_LOG_BYTES)}")
+        total += size
+    if total > MAX_CAMPAIGN_BYTES:
+        raise EndostateInputError(path, f"logs of {_mib(total)} in all, above the campaign cap "
+                                        f"of {_mib(MAX_CAMPAIGN_BYTES)}")
+    return Campaign(root=root, runs=out, logs_outside=bool(logs_outside))
 
 
 def write_campaign_runs(runs: pd.DataFrame, folder: str | Path) -> Path:
     """Write a campaign's ``runs.csv`` (columns in DESIGN 7 order) atomically."""
     return write_table(runs.loc[:, list(RUNS_COLUMNS)], Path(folder) / "runs.csv")
+
+
+# --- trust boundaries (DESIGN 10) ---------------------------------------------
+#
+# What a campaign may reference, the size caps and what is validated are
+# stated in README.md ("Trust and limits"); the numbers are these constants.
+
+def _mib(n: float) -> str:
+    return f"{n / MIB:.4g} MiB"
+
+
+def check_name(value: str, where: str | Path, what: str) -> str:
+    """``value`` if it is a safe name (SAFE_NAME, at most MAX_NAME_CHARS), else one line."""
+    text = str(value)
+    if len(text) > MAX_NAME_CHARS or not SAFE_NAME.match(text):
+        shown = text if len(text) <= 40 else text[:40] + "..."
+        raise EndostateInputError(where, f"{what} {shown!r} is not a safe name (letters, "
+                                         f"digits and . _ - only, starting with a letter or "
+                                         f"digit, at most {MAX_NAME_CHARS} characters)")
+    return text
+
+
+def check_path_text(path: str | Path, where: str | Path | None = None) -> Path:
+    """Refuse a path too long for the file system (or holding NUL) with one line."""
+    text = str(path)
+    where = path if where is None else where
+    if "\x00" in text:
+        raise EndostateInputError(where, "path holds a NUL character")
+    if len(text) > MAX_PATH_CHARS:
+        raise EndostateInputError(where, f"path of {len(text)} characters (at most "
+                                         f"{MAX_PATH_CHARS})")
+    for part in Path(text).parts:
+        if len(os.fsencode(part)) > MAX_FILENAME_BYTES:
+            raise EndostateInputError(where, f"a file name of {len(os.fsencode(part))} bytes "
+                                             f"(at most {MAX_FILENAME_BYTES})")
+    return Path(text)
+
+
+def check_input_file(path: str | Path, max_bytes: int, what: str = "file") -> int:
+    """Check that ``path`` is a readable regular file of at most ``max_bytes``; its size."""
+    path = check_path_text(path)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise EndostateInputError(path, f"{what} not found") from None
+    except OSError as exc:
+        raise EndostateInputError(path, f"cannot read {what} ({exc.strerror})") from None
+    import stat as _stat
+
+    if _stat.S_ISDIR(st.st_mode):
+        raise EndostateInputError(path, f"is a folder, expected a {what}")
+    if not _stat.S_ISREG(st.st_mode):
+        raise EndostateInputError(path, f"is not a regular file, expected a {what}")
+    if st.st_size > max_bytes:
+        raise EndostateInputError(path, f"{what} of {_mib(st.st_size)} is above the cap of "
+                                        f"{_mib(max_bytes)}")
+    return int(st.st_size)
+
+
+def campaign_log_path(root: Path, log: str, where: str | Path,
+                      logs_outside: bool = False) -> Path:
+    """The file a runs.csv ``log`` entry names, checked to lie inside the campaign.
+
+    The path is relative to the campaign folder; symlinks are resolved before
+    the check, so a link out of the folder is refused like ``../``. With
+    ``logs_outside`` (``--logs-outside``) absolute paths and paths out of the
+    folder are accepted. Returns ``root / log``.
+    """
+    rel = check_path_text(log, where)
+    full = root / rel
+    if not logs_outside:
+        if rel.is_absolute():
+            raise EndostateInputError(where, f"log '{log}' is an absolute path; a campaign's "
+                                             "logs lie inside its folder (--logs-outside "
+                                             "allows others)")
+        try:
+            inside = full.resolve().is_relative_to(root.resolve())
+        except (OSError, RuntimeError) as exc:  # a symlink loop
+            raise EndostateInputError(where, f"log '{log}' cannot be resolved "
+                                             f"({getattr(exc, 'strerror', None) or exc})") from None
+        if not inside:
+            raise EndostateInputError(where, f"log '{log}' leads outside the campaign folder "
+                                             "(symlinks resolved); --logs-outside allows it")
+    return full
+
+
+def check_plausible(values: np.ndarray, column: str, path: Path | str, df: pd.DataFrame) -> None:
+    """Refuse runs.csv values outside :data:`RUNS_RANGES` (NaN passes), naming the row."""
+    lo, hi = RUNS_RANGES[column]
+    unit = RUNS_UNITS[column]
+    low_ok = values > lo if column.startswith("mass") else values >= lo
+    bad = ~np.isnan(values) & ~(low_ok & (values <= hi))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        rng = f"({lo:g}, {hi:g}]" if column.startswith("mass") else f"[{lo:g}, {hi:g}]"
+        raise EndostateInputError(path, f"{_row_label(df, i)}, column '{column}': "
+                                        f"{values[i]:.6g} {unit} is outside the plausible "
+                                        f"range {rng} {unit}")
+
+
+def csv_safe(df: pd.DataFrame) -> pd.DataFrame:
+    """A copy with text cells starting with ``= + - @`` (tab, CR) prefixed by ``'``."""
+    out = df
+    for c in df.columns:
+        col = df[c]
+        if col.dtype != object and not pd.api.types.is_string_dtype(col):
+            continue
+        mask = col.map(lambda v: isinstance(v, str) and v.startswith(FORMULA_PREFIXES))
+        mask = mask.fillna(False).astype(bool).to_numpy()
+        if mask.any():
+            if out is df:
+                out = df.copy()
+            out[c] = out[c].astype(object)
+            out.loc[mask, c] = "'" + col[mask].astype(str)
+    return out
+
+
+# --- temporary files, staging folders, stale ones ------------------------------
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _temp_prefix(name: str) -> str:
+    return f"{TEMP_MARK}{os.getpid()}-{name[:100]}."
+
+
+def sweep_stale(folder: str | Path) -> list[Path]:
+    """Remove temporary files and staging folders that a killed endostate left in ``folder``.
+
+    An entry is stale when the process named in it is gone (or is this process
+    and the entry is not one of its live ones). A staging "old" folder whose
+    campaign folder is missing (killed between the two renames of a swap) is
+    renamed back and a warning says so. Returns the entries removed or restored.
+    """
+    folder = Path(folder)
+    done = []
+    try:
+        entries = [e for e in os.scandir(folder) if e.name.startswith(TEMP_MARK)]
+    except OSError:
+        return done
+    me = os.getpid()
+    for e in entries:
+        m = _TEMP_NAME.match(e.name)
+        if m is None:
+            continue
+        pid, target, kind = int(m.group(1)), m.group(2), m.group(3)
+        path = folder / e.name
+        if path in _LIVE or (pid != me and _pid_alive(pid)):
+            continue
+        with contextlib.suppress(OSError):
+            if kind == "old" and not (folder / target).exists():
+                os.rename(path, folder / target)
+                warnings.warn(f"{folder / target}: restored from an interrupted "
+                              "replacement", stacklevel=2)
+            elif e.is_dir(follow_symlinks=False):
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+            done.append(path)
+    return done
+
+
+def cleanup_temporaries() -> None:
+    """Remove every temporary file and staging folder this process has open.
+
+    For a signal handler of the command line (SIGTERM); library code cleans
+    its own on every exception.
+    """
+    for path in list(_LIVE):
+        with contextlib.suppress(OSError):
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+        _LIVE.discard(path)
+
+
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+@contextlib.contextmanager
+def staged_folder(folder: str | Path) -> Iterator[Path]:
+    """Yield an empty staging folder beside ``folder``; on success it becomes ``folder``.
+
+    Whatever the caller writes goes into the stage. On success the top-level
+    entries of an existing ``folder`` that the stage does not hold are carried
+    over (hard links where possible), then the old folder is renamed aside,
+    the stage renamed into place and the old one removed: ``folder`` is always
+    either all old or all new. On any exception the stage is removed and
+    ``folder`` is untouched. Stale stages of killed processes are swept first.
+    """
+    folder = Path(folder)
+    parent = folder.parent if str(folder.parent) else Path(".")
+    parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale(parent)
+    stage = Path(tempfile.mkdtemp(prefix=_temp_prefix(folder.name), suffix=".stage",
+                                  dir=parent))
+    _LIVE.add(stage)
+    old = None
+    try:
+        yield stage
+        if folder.is_dir():
+            for e in os.scandir(folder):
+                dst = stage / e.name
+                if dst.exists() or dst.is_symlink():
+                    continue
+                if e.is_dir(follow_symlinks=False):
+                    shutil.copytree(e.path, dst, symlinks=True, copy_function=_link_or_copy)
+                elif e.is_symlink():
+                    os.symlink(os.readlink(e.path), dst)
+                else:
+                    _link_or_copy(e.path, str(dst))
+            os.chmod(stage, 0o777 & ~_umask())
+            old = stage.with_suffix(".old")
+            _LIVE.add(old)
+            os.rename(folder, old)
+            os.rename(stage, folder)
+            _LIVE.discard(stage)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.chmod(stage, 0o777 & ~_umask())
+            os.rename(stage, folder)
+            _LIVE.discard(stage)
+    except BaseException:
+        if old is not None and old.is_dir() and not folder.exists():
+            os.rename(old, folder)
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    finally:
+        _LIVE.discard(stage)
+        if old is not None:
+            _LIVE.discard(old)
+
+
+# --- output paths, checked before any computation --------------------------------
+
+def check_output_file(path: str | Path, suffixes: Sequence[str] | None = None,
+                      what: str = "output file") -> Path:
+    """Refuse an output path that cannot be written (one line), before any work.
+
+    A folder at ``path``, a parent that is a file, an unwritable folder or a
+    suffix not in ``suffixes`` are errors; missing parents are fine (made later).
+    """
+    path = check_path_text(path)
+    if suffixes is not None and path.suffix.lower() not in suffixes:
+        raise EndostateInputError(path, f"unknown {what} format '{path.suffix}' (expected "
+                                        f"one of {', '.join(suffixes)})")
+    if path.is_dir():
+        raise EndostateInputError(path, f"is a folder; the {what} must be a file path")
+    _check_writable_folder(path.parent if str(path.parent) else Path("."), path, what)
+    return path
+
+
+def check_output_folder(path: str | Path, what: str = "output folder") -> Path:
+    """Refuse an output folder that is a file or cannot be made or written (one line)."""
+    path = check_path_text(path)
+    if path.exists() and not path.is_dir():
+        raise EndostateInputError(path, f"exists and is not a folder (the {what})")
+    _check_writable_folder(path, path, what)
+    return path
+
+
+def _check_writable_folder(folder: Path, where: Path, what: str) -> None:
+    probe = folder
+    while not probe.exists():
+        if probe.is_symlink():  # a dangling link
+            raise EndostateInputError(where, f"cannot write the {what}: '{probe}' is a "
+                                             "broken link")
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if not probe.is_dir():
+        raise EndostateInputError(where, f"cannot write the {what}: '{probe}' is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise EndostateInputError(where, f"cannot write the {what}: folder '{probe}' is not "
+                                         "writable")
+
+
+# --- content hashes (feature cache) ------------------------------------------------
+
+def row_digest(values: Sequence) -> str:
+    """sha256 of a row's values (numbers as float64, booleans, text), in order."""
+    h = hashlib.sha256()
+    for v in values:
+        if isinstance(v, (bool, np.bool_)):
+            h.update(b"b1" if v else b"b0")
+        elif isinstance(v, (int, float, np.integer, np.floating)):
+            h.update(b"f" + struct.pack("<d", float(v)))
+        else:
+            b = str(v).encode("utf-8", "surrogatepass")
+            h.update(b"s" + struct.pack("<q", len(b)) + b)
+    return h.hexdigest()
+
+
+def read_digested_rows(path: str | Path, columns: Sequence[str], digest_column: str,
+                       digested: Sequence[str], max_bytes: int = MAX_CACHE_BYTES
+                       ) -> tuple[list[dict], int]:
+    """Rows of a cache table whose ``digest_column`` matches :func:`row_digest` of their
+    ``digested`` values, as dicts of ``columns``; and how many rows were refused.
+
+    A missing file gives no rows; an unreadable, oversized or foreign one gives
+    no rows and refuses nothing (a broken cache is rebuilt, never trusted).
+    """
+    path = Path(path)
+    if not path.is_file():
+        return [], 0
+    try:
+        df = read_table(path, max_bytes=max_bytes)
+    except EndostateInputError:
+        return [], 0
+    need = list(dict.fromkeys(list(columns) + list(digested) + [digest_column]))
+    if not set(need) <= set(df.columns):
+        return [], 0
+    good, bad = [], 0
+    for rec in df[need].to_dict("records"):
+        if rec[digest_column] == row_digest([rec[c] for c in digested]):
+            good.append({c: rec[c] for c in columns})
+        else:
+            bad += 1
+    return good, bad
+
+
+# --- posterior files ------------------------------------------------------------------
+
+def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
+    """An ArviZ InferenceData NetCDF, loaded into memory (a corrupted chunk is found here).
+
+    One line for a missing, oversized or unreadable file.
+    """
+    path = Path(path)
+    check_input_file(path, max_bytes, "posterior file")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import arviz as az
+        try:
+            idata = az.from_netcdf(str(path), engine="h5netcdf")
+            for group in idata.groups():
+                idata[group].load()
+        except Exception as exc:  # any unreadable file or chunk
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise EndostateInputError(path, f"not a readable posterior NetCDF "
+                                            f"({msg[:200]})") from None
+    return idata
+
+
+def json_attr(attrs: Mapping, key: str, path: str | Path):
+    """A JSON-valued attribute, decoded; one line if it is missing or not JSON."""
+    if key not in attrs:
+        raise EndostateInputError(path, f"attribute '{key}' missing")
+    raw = attrs[key]
+    if not isinstance(raw, str):
+        raise EndostateInputError(path, f"attribute '{key}': expected JSON text, got "
+                                        f"{type(raw).__name__}")
+    try:
+        return json.loads(raw)
+    except (ValueError, RecursionError) as exc:
+        raise EndostateInputError(path, f"attribute '{key}': not valid JSON "
+                                        f"({str(exc).splitlines()[0][:120]})") from None
+
+
+def check_posterior_variables(post, path: str | Path, shapes: Mapping[str, tuple],
+                              positive: Sequence[str] = ()) -> None:
+    """Check posterior variables: present, dims (chain, draw, ...) of the given
+    trailing ``shapes``, numeric and finite (every data variable), and > 0 where
+    named in ``positive``. One line naming the first problem."""
+    for name, shape in shapes.items():
+        if name not in post:
+            raise EndostateInputError(path, f"posterior lacks variable '{name}'")
+        var = post[name]
+        dims = tuple(var.dims)
+        if dims[:2] != ("chain", "draw") or tuple(var.shape[2:]) != tuple(shape):
+            raise EndostateInputError(path, f"posterior variable '{name}': dims {dims} shape "
+                                            f"{tuple(var.shape)}, expected (chain, draw) "
+                                            f"then {tuple(shape)}")
+    if post.sizes.get("chain", 0) < 1 or post.sizes.get("draw", 0) < 1:
+        raise EndostateInputError(path, "posterior holds no draws")
+    for name in post.data_vars:
+        values = np.asarray(post[name].values)
+        if not (np.issubdtype(values.dtype, np.number) or values.dtype == bool):
+            raise EndostateInputError(path, f"posterior variable '{name}': expected numbers, "
+                                            f"got {values.dtype}")
+        if np.issubdtype(values.dtype, np.number) and not np.all(np.isfinite(values)):
+            n = int(np.sum(~np.isfinite(values)))
+            raise EndostateInputError(path, f"posterior variable '{name}': {n} non-finite "
+                                            "value(s) (NaN or infinity)")
+    for name in positive:
+        if name in post and not np.all(np.asarray(post[name].values) > 0):
+            raise EndostateInputError(path, f"posterior variable '{name}': expected positive "
+                                            "values")

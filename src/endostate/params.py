@@ -235,8 +235,17 @@ def _check_value(where: str, key: str, kind: str, check: str, value: Any) -> Any
     return value
 
 
+#: A model file is a few kB; anything above this is refused before reading.
+MAX_MODEL_BYTES = 1 << 20
+
+
 def _read_toml(path: Path) -> tuple[dict, bytes]:
     try:
+        if path.is_dir():
+            raise EndostateInputError(path, "is a folder, expected a model file (TOML)")
+        if path.is_file() and path.stat().st_size > MAX_MODEL_BYTES:
+            raise EndostateInputError(path, f"model file of {path.stat().st_size} bytes is "
+                                            f"above the cap of {MAX_MODEL_BYTES}")
         text = path.read_bytes()
     except FileNotFoundError:
         raise EndostateInputError(path, "model file not found") from None

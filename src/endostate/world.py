@@ -54,7 +54,8 @@ import pandas as pd
 from scipy.signal import lfilter
 
 from endostate.errors import EndostateInputError
-from endostate.io import SensorLog, write_campaign_runs, write_log, write_table, write_text
+from endostate.io import (SensorLog, staged_folder, write_campaign_runs, write_log, write_table,
+                          write_text)
 from endostate.params import EndoscopeParams, Model, load_model
 from endostate.physics import removal as rm
 from endostate.physics.kinematics import tip_pose
@@ -627,10 +628,12 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
                       progress: bool = True) -> CampaignSummary:
     """Simulate a campaign and write it as DESIGN 7 says (``endostate simulate``).
 
-    outdir: a new or empty folder, or an existing campaign (one with runs.csv),
-    whose files are then replaced one by one, atomically (files of a bigger
-    earlier campaign that the new runs.csv does not name are left as they are).
-    Any other non-empty folder is refused. model_path: model file (or a loaded
+    outdir: a new or empty folder, or an existing campaign (one with runs.csv).
+    Everything is written into a staging folder beside it, which replaces it
+    only when complete (:func:`endostate.io.staged_folder`): runs.csv, logs/
+    and truth/ are the new campaign's, other entries of an existing campaign
+    (README, cache, ...) are kept; an interrupted run leaves the old campaign
+    as it was. Any other non-empty folder is refused. model_path: model file (or a loaded
     Model; default the shipped one): the world's scope is drawn around it.
     camera=False writes logs without camera columns (no fixes at all; the rest
     of the data are the same as with the camera). removal_truth: fixed true
@@ -658,33 +661,35 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
 
     from tqdm.auto import tqdm
 
-    rows, truth_rows = [], []
-    for i in tqdm(range(n_runs), desc="simulate", unit="run", disable=not progress):
-        run_id, batch = f"r{i + 1:0{width}d}", f"b{batches[i] + 1}"
-        sim = simulate_run(np.random.default_rng(_child(seed, 2, i)), world,
-                           int(batches[i]), config)
-        log_rel = f"logs/{run_id}.{log_format}"
-        write_log(sim.log, outdir / log_rel, camera=camera)
-        write_table(truth_frame(sim), outdir / "truth" / f"{run_id}.{log_format}")
-        rows.append({"run_id": run_id, "batch": batch, "log": log_rel,
-                     "spindle_rpm": config.spindle_rpm,
-                     "tool_diameter_mm": config.tool_diameter_mm,
-                     "grind_start_s": sim.protocol.grind_start_s,
-                     "grind_end_s": sim.protocol.grind_end_s,
-                     "mass_before_g": sim.mass_before_g, "mass_after_g": sim.mass_after_g})
-        truth_rows.append(_truth_row(run_id, batch, sim))
+    # into a staging folder swapped in whole at the end: never a mix of two campaigns
+    with staged_folder(outdir) as stage:
+        rows, truth_rows = [], []
+        for i in tqdm(range(n_runs), desc="simulate", unit="run", disable=not progress):
+            run_id, batch = f"r{i + 1:0{width}d}", f"b{batches[i] + 1}"
+            sim = simulate_run(np.random.default_rng(_child(seed, 2, i)), world,
+                               int(batches[i]), config)
+            log_rel = f"logs/{run_id}.{log_format}"
+            write_log(sim.log, stage / log_rel, camera=camera)
+            write_table(truth_frame(sim), stage / "truth" / f"{run_id}.{log_format}")
+            rows.append({"run_id": run_id, "batch": batch, "log": log_rel,
+                         "spindle_rpm": config.spindle_rpm,
+                         "tool_diameter_mm": config.tool_diameter_mm,
+                         "grind_start_s": sim.protocol.grind_start_s,
+                         "grind_end_s": sim.protocol.grind_end_s,
+                         "mass_before_g": sim.mass_before_g, "mass_after_g": sim.mass_after_g})
+            truth_rows.append(_truth_row(run_id, batch, sim))
 
-    rem = world.removal.to_json_dict()
-    rem["kappa_batch_mg_per_j"] = {f"b{b + 1}": v for b, v in
-                                   enumerate(rem["kappa_batch_mg_per_j"])}
-    rem.update(mu_amplitude=world.mu_amplitude, mu_phase_rad=world.mu_phase_rad)
-    write_text(json.dumps(rem, indent=2) + "\n", outdir / "truth" / "removal_params.json")
-    endo = _endoscope_json(world.endoscope)
-    endo.update(seed=int(seed), model=model.name, model_fingerprint=model.fingerprint,
-                camera=bool(camera), config=config._asdict())
-    write_text(json.dumps(endo, indent=2) + "\n", outdir / "truth" / "endoscope.json")
-    write_table(pd.DataFrame(truth_rows), outdir / "truth" / "runs_truth.csv")
-    write_campaign_runs(pd.DataFrame(rows), outdir)
+        rem = world.removal.to_json_dict()
+        rem["kappa_batch_mg_per_j"] = {f"b{b + 1}": v for b, v in
+                                       enumerate(rem["kappa_batch_mg_per_j"])}
+        rem.update(mu_amplitude=world.mu_amplitude, mu_phase_rad=world.mu_phase_rad)
+        write_text(json.dumps(rem, indent=2) + "\n", stage / "truth" / "removal_params.json")
+        endo = _endoscope_json(world.endoscope)
+        endo.update(seed=int(seed), model=model.name, model_fingerprint=model.fingerprint,
+                    camera=bool(camera), config=config._asdict())
+        write_text(json.dumps(endo, indent=2) + "\n", stage / "truth" / "endoscope.json")
+        write_table(pd.DataFrame(truth_rows), stage / "truth" / "runs_truth.csv")
+        write_campaign_runs(pd.DataFrame(rows), stage)
     masses = np.array([r["mass_true_mg"] for r in truth_rows])
     return CampaignSummary(outdir=str(outdir), runs=int(n_runs), batches=int(n_batches),
                            seed=int(seed), camera=bool(camera),

@@ -35,6 +35,10 @@ hierarchical model needs (a row of :data:`FEATURE_COLUMNS`):
 ``CAMPAIGN/.endostate_cache/features.parquet``, keyed by the log file's sha256,
 the model fingerprint, the filter method, the run's window, rpm and diameter,
 and :data:`FEATURE_VERSION`; a changed log or model recomputes that run only.
+Each cached row carries ``values_sha256``, a content hash of its values
+(:func:`endostate.io.row_digest`); a row whose values no longer match it (an
+edited or damaged cache) is recomputed, never used. The hash guards against
+accidents, not against someone who rewrites the hash too.
 """
 
 from __future__ import annotations
@@ -50,7 +54,8 @@ import numpy as np
 import pandas as pd
 
 from endostate.errors import EndostateInputError
-from endostate.io import Campaign, SensorLog, read_log, write_table
+from endostate.io import (Campaign, SensorLog, read_digested_rows, read_log, row_digest,
+                          write_table)
 from endostate.params import Model
 from endostate.physics import removal as rm
 
@@ -60,6 +65,7 @@ FEATURE_VERSION = 4
 N_THETA_POINTS = 32
 CACHE_DIR = ".endostate_cache"
 CACHE_FILE = "features.parquet"
+DIGEST_COLUMN = "values_sha256"
 #: Relative deviation of a time step from the median above which the log is
 #: resampled onto a uniform grid before the spectrum.
 UNIFORM_TOLERANCE = 1e-3
@@ -216,13 +222,16 @@ def _cache_path(campaign: Campaign) -> Path:
     return campaign.root / CACHE_DIR / CACHE_FILE
 
 
-def _read_cache(path: Path) -> pd.DataFrame | None:
-    if not path.is_file():
-        return None
-    try:
-        return pd.read_parquet(path)
-    except Exception:  # a broken cache is rebuilt, never trusted
-        return None
+def _digested(cols: list[str]) -> list[str]:
+    # the batch is taken from runs.csv on every read, never from the cache
+    return [c for c in cols if c != "batch"]
+
+
+def _with_digests(store: pd.DataFrame, cols: list[str]) -> pd.DataFrame:
+    names = _digested(cols)
+    store = store.copy()
+    store[DIGEST_COLUMN] = [row_digest(rec) for rec in store[names].itertuples(index=False)]
+    return store
 
 
 def _key(run: Mapping, sha: str, model: Model, method: str) -> tuple:
@@ -249,12 +258,13 @@ def campaign_features(campaign: Campaign, model: Model, method: str = "ukf",
                       "estimator, without filter uncertainty", stacklevel=2)
     cols = feature_columns(model.removal.n_harmonics)
     path = _cache_path(campaign)
-    cached = _read_cache(path) if cache else None
     index: dict[tuple, dict] = {}
-    if cached is not None and set(cols) <= set(cached.columns):
-        for rec in cached[cols].to_dict("records"):
+    refused = 0
+    if cache:
+        cached, refused = read_digested_rows(path, cols, DIGEST_COLUMN, _digested(cols))
+        for rec in cached:
             index[tuple(rec[c] for c in KEY_COLUMNS)] = rec
-    rows, changed = [], False
+    rows, changed = [], refused > 0
     runs = campaign.runs
     iterator = range(len(runs))
     if progress:
@@ -262,7 +272,7 @@ def campaign_features(campaign: Campaign, model: Model, method: str = "ukf",
         iterator = tqdm(iterator, desc="run features", unit="run")
     for i in iterator:
         run = runs.iloc[i]
-        log_path = campaign.root / str(run["log"])
+        log_path = campaign.log_path(str(run["run_id"]))
         if not log_path.is_file():
             raise EndostateInputError(campaign.root / "runs.csv",
                                       f"row {i + 1}, run '{run['run_id']}': log file "
@@ -291,7 +301,7 @@ def campaign_features(campaign: Campaign, model: Model, method: str = "ukf",
         keep = [r for k, r in index.items() if k not in current and r["method"] != used
                 and str(r["run_id"]) in run_ids
                 and r["model_fingerprint"] == model.fingerprint]
-        store = pd.DataFrame(rows + keep, columns=cols)
+        store = _with_digests(pd.DataFrame(rows + keep, columns=cols), cols)
         try:
             write_table(store, path)
         except OSError as exc:  # a read-only campaign: features still returned

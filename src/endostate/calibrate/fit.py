@@ -31,7 +31,7 @@ from endostate.calibrate.features import FEATURE_VERSION, N_THETA_POINTS, campai
 from endostate.calibrate.model import (ModelConfig, ModelData, Priors, default_config,
                                        model_data, removal_model)
 from endostate.errors import EndostateInputError
-from endostate.io import Campaign, atomic_path, read_campaign
+from endostate.io import Campaign, atomic_path, check_output_file, read_campaign
 from endostate.params import Model, load_model
 
 #: Version of the posterior file layout; predict refuses any other.
@@ -112,11 +112,18 @@ def diagnostics_table(idata) -> pd.DataFrame:
             continue
         pick = lambda ds: np.asarray(ds[name].values).reshape(-1)[varies]  # noqa: E731
         rows.append({"variable": name, "size": int(varies.sum()),
-                     "r_hat_max": float(np.nanmax(pick(rhat))),
-                     "ess_bulk_min": float(np.nanmin(pick(bulk))),
-                     "ess_tail_min": float(np.nanmin(pick(tail)))})
+                     "r_hat_max": _nan_extreme(np.nanmax, pick(rhat)),
+                     "ess_bulk_min": _nan_extreme(np.nanmin, pick(bulk)),
+                     "ess_tail_min": _nan_extreme(np.nanmin, pick(tail))})
     return pd.DataFrame(rows, columns=["variable", "size", "r_hat_max", "ess_bulk_min",
                                        "ess_tail_min"])
+
+
+def _nan_extreme(fn, values: np.ndarray) -> float:
+    """fn (nanmax, nanmin) of the finite values, NaN when there is none (one chain
+    gives no R-hat) without numpy's All-NaN warning."""
+    values = np.asarray(values, float)
+    return float(fn(values)) if np.isfinite(values).any() else float("nan")
 
 
 def diagnostic_warnings(table: pd.DataFrame, divergences: int, bfmi: np.ndarray,
@@ -410,6 +417,8 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
         if isinstance(value, bool) or int(value) != value or value < low:
             raise EndostateInputError(name, f"expected a whole number >= {low}, got {value!r}")
     camp = _coerce_campaign(campaign)
+    path = Path(out) if out is not None else camp.root / "posterior.nc"
+    check_output_file(path, what="posterior file")
     if camp.weighed.empty:
         raise EndostateInputError(camp.root / "runs.csv",
                                   "no weighed run (calibration needs at least one run with "
@@ -432,7 +441,6 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
     if method_used != method:
         notes.insert(0, f"filter method '{method}' unavailable: features from the paper's "
                         "estimator, energies without filter uncertainty")
-    path = Path(out) if out is not None else camp.root / "posterior.nc"
     write_posterior(idata, path)
     result = CalibrationResult(
         idata=idata, path=path, diagnostics=table, divergences=div, bfmi=bfmi,

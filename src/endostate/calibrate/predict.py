@@ -27,51 +27,122 @@ from endostate.calibrate.fit import POSTERIOR_FORMAT, _coerce_campaign, _import_
 from endostate.calibrate.model import (ModelConfig, draw_from_samples, model_data,
                                        predict_draws, summarize_draws)
 from endostate.errors import EndostateInputError
-from endostate.io import Campaign, write_table
+from endostate.io import (Campaign, check_name, check_output_file, check_posterior_variables,
+                          json_attr, read_inference_data, write_table)
 from endostate.params import load_model
 
 PREDICTION_COLUMNS = ["run_id"] + [f"{p}mass_{s}_mg" for p in ("", "expected_")
                                    for s in ("mean", "sd", "q05", "q50", "q95")]
+#: The table endostate predict writes: PREDICTION_COLUMNS and ``flag``
+#: (:func:`flag_predictions`: empty, or why a run's prediction is implausible).
+OUTPUT_COLUMNS = PREDICTION_COLUMNS + ["flag"]
 _SAMPLE_VARS = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
                 "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
 
 
-def read_posterior(path: str | Path, model_fingerprint: str | None = None):
-    """Open a posterior NetCDF and check its format (and model fingerprint, if given).
+def read_posterior(path: str | Path, model_fingerprint: str | None = None,
+                   n_harmonics: int | None = None):
+    """Open a posterior NetCDF and validate it: the one place posteriors are checked.
 
-    Returns (idata, attrs). Raises EndostateInputError (one line) for a missing or
-    unreadable file, another posterior format, or another model.
+    Checks (one line each, EndostateInputError): the file (missing, over
+    :data:`endostate.io.MAX_POSTERIOR_BYTES`, unreadable or with a damaged
+    chunk: everything is loaded here), the format and feature version, the
+    attributes (``batch_names``: a JSON list of unique safe names; ``config``:
+    a JSON object of :class:`ModelConfig`'s fields and types, agreeing with the
+    batch names and, if given, ``n_harmonics``; ``method``: a safe name), the
+    model fingerprint (if given), the sampled variables with their shapes, and
+    that every posterior value is finite (kappa and the spreads positive);
+    ``sample_stats`` must hold ``diverging``. Returns (idata, attrs).
     """
-    az = _import_arviz()
     path = Path(path)
-    if not path.is_file():
+    if not path.exists() and not path.is_symlink():
         raise EndostateInputError(path, "posterior file not found (run endostate calibrate)")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            idata = az.from_netcdf(str(path), engine="h5netcdf")
-        attrs = dict(idata.posterior.attrs)
-    except Exception as exc:  # any unreadable file
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise EndostateInputError(path, f"not a readable posterior NetCDF ({msg})") from None
+    idata = read_inference_data(path)
+    if "posterior" not in idata.groups():
+        raise EndostateInputError(path, "no posterior group (not a posterior of endostate "
+                                        "calibrate)")
+    attrs = dict(idata.posterior.attrs)
     fmt = attrs.get("posterior_format")
     if fmt != POSTERIOR_FORMAT:
-        raise EndostateInputError(path, f"posterior format {fmt!r}, expected "
+        raise EndostateInputError(path, f"posterior format {str(fmt)[:60]!r}, expected "
                                         f"'{POSTERIOR_FORMAT}' (recalibrate with this "
                                         "version of endostate)")
-    if int(attrs.get("feature_version", -1)) != FEATURE_VERSION:
-        raise EndostateInputError(path, f"run-feature version {attrs.get('feature_version')}, "
-                                        f"expected {FEATURE_VERSION} (recalibrate)")
-    missing = [v for v in _SAMPLE_VARS if v not in idata.posterior]
-    if missing:
-        raise EndostateInputError(path, f"posterior lacks variable(s) {', '.join(missing)}")
+    try:
+        version = int(attrs.get("feature_version", -1))
+    except (TypeError, ValueError, OverflowError):
+        version = None
+    if version != FEATURE_VERSION:
+        raise EndostateInputError(path, f"run-feature version "
+                                        f"{str(attrs.get('feature_version'))[:40]}, expected "
+                                        f"{FEATURE_VERSION} (recalibrate)")
     if model_fingerprint is not None and attrs.get("model_fingerprint") != model_fingerprint:
         raise EndostateInputError(
             path, f"calibrated with another model file (fingerprint "
                   f"{str(attrs.get('model_fingerprint'))[:12]}..., model "
-                  f"'{attrs.get('model_name')}'), not the one given "
+                  f"'{str(attrs.get('model_name'))[:60]}'), not the one given "
                   f"({model_fingerprint[:12]}...); recalibrate or pass that --model")
+    names = json_attr(attrs, "batch_names", path)
+    if not (isinstance(names, list) and names and all(isinstance(b, str) for b in names)):
+        raise EndostateInputError(path, "attribute 'batch_names': expected a non-empty JSON "
+                                        "list of names")
+    for b in names:
+        check_name(b, path, "attribute 'batch_names':")
+    if len(set(names)) != len(names):
+        raise EndostateInputError(path, "attribute 'batch_names': names repeat")
+    config = json_attr(attrs, "config", path)
+    fields = ModelConfig._fields
+    if not isinstance(config, dict) or set(config) != set(fields):
+        raise EndostateInputError(path, f"attribute 'config': expected a JSON object with "
+                                        f"the keys {', '.join(fields)}")
+    for k, v in config.items():
+        want_int = k in ("n_batches", "n_harmonics")
+        ok = (isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 1000) if want_int \
+            else isinstance(v, bool)
+        if not ok:
+            raise EndostateInputError(path, f"attribute 'config': '{k}' = {str(v)[:40]}, "
+                                            f"expected {'a whole number 1-1000' if want_int else 'true or false'}")
+    if config["n_batches"] != len(names):
+        raise EndostateInputError(path, f"attribute 'config': n_batches {config['n_batches']} "
+                                        f"but {len(names)} batch names")
+    if n_harmonics is not None and config["n_harmonics"] != n_harmonics:
+        raise EndostateInputError(path, f"attribute 'config': n_harmonics "
+                                        f"{config['n_harmonics']}, the model file has "
+                                        f"{n_harmonics}")
+    if "method" in attrs:
+        check_name(str(attrs["method"]), path, "attribute 'method':")
+    nb, nh = config["n_batches"], config["n_harmonics"]
+    shapes = {"kappa_pop_mg_per_j": (), "batch_sd_log_kappa": (), "log_kappa_batch": (nb,),
+              "chatter_lambda": (nh,), "transmission_alpha_w": (2,),
+              "transmission_beta_deg": (2,), "sigma_run": ()}
+    check_posterior_variables(idata.posterior, path, shapes,
+                              positive=("kappa_pop_mg_per_j", "sigma_run"))
+    stats = idata.sample_stats if "sample_stats" in idata.groups() else None
+    if stats is None or "diverging" not in stats or \
+            tuple(stats["diverging"].shape) != tuple(idata.posterior["sigma_run"].shape):
+        raise EndostateInputError(path, "sample_stats group lacks 'diverging' of shape "
+                                        "(chain, draw)")
     return idata, attrs
+
+
+def flag_predictions(table: pd.DataFrame, features: pd.DataFrame) -> pd.Series:
+    """Per run, "" or why the prediction is implausible: a median removed mass above
+    the coupon's own mass (mass_before_g, where the run was weighed)."""
+    coupon_mg = features["mass_before_g"].to_numpy(float) * 1000.0 \
+        if "mass_before_g" in features else np.full(len(table), np.nan)
+    above = np.isfinite(coupon_mg) & (table["mass_q50_mg"].to_numpy(float) > coupon_mg)
+    return pd.Series(np.where(above, "median above the coupon's mass", ""), index=table.index,
+                     dtype=object)
+
+
+def check_finite_predictions(table: pd.DataFrame, where: str | Path) -> None:
+    """Refuse a prediction table with a non-finite number (one line naming the run)."""
+    values = table[PREDICTION_COLUMNS[1:]].to_numpy(float)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise EndostateInputError(where, f"run '{table['run_id'].iloc[i]}': non-finite "
+                                         f"{PREDICTION_COLUMNS[1 + j]} (check its features "
+                                         "and the posterior)")
 
 
 def predict_features(features: pd.DataFrame, idata, attrs: dict, scale_resolution_g: float,
@@ -99,17 +170,23 @@ def predict_campaign(campaign: Campaign | str | Path, posterior_path: str | Path
                      seed: int = 0, progress: bool = False) -> pd.DataFrame:
     """Predict removed mass for every run of a campaign; write the table atomically.
 
-    out: CSV or Parquet (default CAMPAIGN/predictions.csv). model_path must be
-    the model file the posterior was calibrated with (default: the shipped one).
-    seed fixes the predictive draws (the result is deterministic).
+    out: CSV or Parquet (default CAMPAIGN/predictions.csv), checked before any
+    work. model_path must be the model file the posterior was calibrated with
+    (default: the shipped one). seed fixes the predictive draws (the result is
+    deterministic). The table has :data:`OUTPUT_COLUMNS`: a ``flag`` names runs
+    whose median prediction is above the coupon's mass; a non-finite
+    prediction is refused (EndostateInputError).
     """
     camp = _coerce_campaign(campaign)
+    path = Path(out) if out is not None else camp.root / "predictions.csv"
+    check_output_file(path, (".csv", ".parquet"), "prediction table")
     model = load_model(model_path)
-    idata, attrs = read_posterior(posterior_path, model.fingerprint)
+    idata, attrs = read_posterior(posterior_path, model.fingerprint, model.removal.n_harmonics)
     features = campaign_features(camp, model, method=str(attrs.get("method", "paper")),
                                  progress=progress)
     table = predict_features(features, idata, attrs,
                              float(model.removal.scale_resolution_g), seed=seed)
-    path = Path(out) if out is not None else camp.root / "predictions.csv"
+    check_finite_predictions(table, posterior_path)
+    table["flag"] = flag_predictions(table, camp.runs)
     write_table(table, path)
     return table

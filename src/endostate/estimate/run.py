@@ -18,7 +18,8 @@ import numpy as np
 import pandas as pd
 
 from endostate.errors import EndostateInputError
-from endostate.io import SensorLog, atomic_path, read_log, write_table
+from endostate.io import (TABLE_SUFFIXES, SensorLog, atomic_path, check_output_file,
+                          check_path_text, read_log, write_table)
 from endostate.params import Model, load_model
 
 METHODS = ("ukf", "paper")  #: the first is the default
@@ -189,12 +190,16 @@ def filter_file(log_path: str | Path, model_path: str | Path | None = None,
     if netcdf_path is not None and method != "ukf":
         raise EndostateInputError("--netcdf", f"method '{method}' has no covariances "
                                               "(use --method ukf)")
+    check_path_text(log_path)
+    out = Path(out_path) if out_path is not None else log_path.with_name(
+        f"{log_path.stem}_filtered.csv")
+    check_output_file(out, TABLE_SUFFIXES, "filter output")  # before any work
+    if netcdf_path is not None:
+        check_output_file(netcdf_path, what="NetCDF output")
     model = load_model(model_path)
     log = read_log(log_path)
     result = filter_log(log, model, method=method, smooth=smooth, spindle_rpm=spindle_rpm,
                         full_cov=netcdf_path is not None)
-    out = Path(out_path) if out_path is not None else log_path.with_name(
-        f"{log_path.stem}_filtered.csv")
     write_table(result.table, out)
     result.summary["out"] = str(out)
     if netcdf_path is not None:

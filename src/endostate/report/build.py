@@ -35,7 +35,8 @@ import numpy as np
 import pandas as pd
 
 from endostate.errors import EndostateInputError
-from endostate.io import Campaign, read_campaign, read_log, read_table, write_table, write_text
+from endostate.io import (Campaign, check_output_file, check_output_folder, read_campaign,
+                          read_log, read_table, write_table, write_text)
 from endostate.params import load_model
 from endostate.report import figures as fg
 from endostate.report import page as pg
@@ -123,7 +124,8 @@ def view_of(camp: Campaign, i: int, log, result, method: str,
     truth = None
     for suffix in (".parquet", ".csv"):
         path = camp.root / "truth" / f"{run_id}{suffix}"
-        if path.is_file():
+        # run ids are safe names; a truth file linked out of the campaign is not read
+        if path.is_file() and path.resolve().is_relative_to(camp.root.resolve()):
             try:
                 rows = np.searchsorted(np.asarray(log.t_s), table["t_s"].to_numpy())
                 truth = read_table(path).iloc[rows[idx]].reset_index(drop=True)
@@ -148,7 +150,7 @@ def view_of(camp: Campaign, i: int, log, result, method: str,
 def run_view(camp: Campaign, i: int, model, method: str) -> RunView:
     """Filter run i of the campaign (smoothed where the method can) and keep what the
     figures need."""
-    log = read_log(camp.root / str(camp.runs.iloc[i]["log"]))
+    log = read_log(camp.log_path(str(camp.runs.iloc[i]["run_id"])))
     result, codes = filter_run(log, model, method)
     return view_of(camp, i, log, result, method, codes)
 
@@ -262,16 +264,20 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
     from endostate.calibrate.features import campaign_features
     from endostate.calibrate.fit import (_import_arviz, diagnostic_warnings,
                                          diagnostics_table)
-    from endostate.calibrate.predict import PREDICTION_COLUMNS, read_posterior
+    from endostate.calibrate.predict import (PREDICTION_COLUMNS, check_finite_predictions,
+                                             flag_predictions, read_posterior)
     from endostate.calibrate.model import summarize_draws
     from endostate.estimate.run import METHODS
 
     t0 = time.perf_counter()
     camp = _coerce(campaign)
     out = Path(out) if out is not None else Path("reports") / camp.root.resolve().name
+    check_output_folder(out, "report folder")
+    for name in ("report.html", "predictions.csv", "summary.md"):
+        check_output_file(out / name, what="report file")
     model = load_model(model_path)
     post_path, calibrated_now = resolve_posterior(camp, posterior, model_path, method, progress)
-    idata, attrs = read_posterior(post_path, model.fingerprint)
+    idata, attrs = read_posterior(post_path, model.fingerprint, model.removal.n_harmonics)
     feat_method = str(attrs.get("method", "paper"))
     if features is None:
         features = campaign_features(camp, model, method=feat_method, progress=progress)
@@ -302,6 +308,8 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
     table.update(summarize_draws(pred.mass_mg, "mass_"))
     table.update(summarize_draws(pred.expected_mass_mg, "expected_mass_"))
     predictions = pd.DataFrame(table, columns=PREDICTION_COLUMNS)
+    check_finite_predictions(predictions, post_path)
+    predictions["flag"] = flag_predictions(predictions, camp.runs)
     calibrated_ids = set(str(x) for x in idata.constant_data["run"].values) \
         if "constant_data" in idata.groups() else set()
     measured = features["mass_obs_mg"].to_numpy(float)
@@ -535,8 +543,10 @@ def _pct(x: float) -> str:
 
 
 def _summary_md(camp, post_path, stats, found, predictions, runs, diag, div, page) -> str:
-    lines = [f"# endostate report: {camp.root.resolve().name}", "",
-             f"Full page: `{page.name}` (self-contained HTML). Posterior: `{post_path}`.", "",
+    esc = pg.md_escape
+    lines = [f"# endostate report: {esc(camp.root.resolve().name)}", "",
+             f"Full page: {esc(page.name)} (self-contained HTML). Posterior: "
+             f"{esc(post_path)}.", "",
              f"- runs: {stats['runs']}, weighed: {stats['weighed']}, in the calibration: "
              f"{stats['calibrated_on']}, weighed but held out: {stats['held_out_weighed']}",
              f"- median prediction MAPE: calibration runs {_pct(stats['mape_calibrated'])}, "
@@ -548,7 +558,8 @@ def _summary_md(camp, post_path, stats, found, predictions, runs, diag, div, pag
              f"- divergences: {div}; max R-hat {diag['r_hat_max'].max():.4f}; min bulk ESS "
              f"{diag['ess_bulk_min'].min():.0f}; min tail ESS {diag['ess_tail_min'].min():.0f}",
              "", "## What to trust", ""]
-    lines += [f"- {'WARNING' if f.warning else 'ok'} ({f.kind}): {f.text}" for f in found]
+    lines += [f"- {'WARNING' if f.warning else 'ok'} ({esc(f.kind)}): {esc(f.text)}"
+              for f in found]
     lines += ["", "## Predictions (mg)", "",
               pg.markdown_table(runs[["run_id", "batch", "in_calibration", "measured_mg",
                                       "mass_q05_mg", "mass_q50_mg", "mass_q95_mg", "pit"]]), ""]

@@ -46,6 +46,12 @@ def _thin(n: int, max_points: int = MAX_POINTS) -> np.ndarray:
     return np.arange(0, n, max(1, int(np.ceil(n / max_points))))
 
 
+def _plain(text: object) -> str:
+    """Text shown literally by matplotlib: ``$`` escaped, so no mathtext is parsed
+    (per text; the global rcParams are left alone)."""
+    return str(text).replace("$", r"\$")
+
+
 def _band(ax, t, mean, sd, color, label_=None, k: float = 2.0):
     ax.plot(t, mean, color=color, lw=0.9, label=label_)
     if sd is not None and np.any(np.isfinite(sd)):
@@ -79,7 +85,7 @@ def run_grid_figure(traces: Sequence[RunTrace], ylabel: str, ncols: int = 6) -> 
             if tr.truth is not None:
                 ax.plot(tr.t_s[i], tr.truth[i], color="k", lw=0.6, ls="--")
             _band(ax, tr.t_s[i], tr.mean[i], tr.sd[i], "C0")
-            ax.set_title(f"{tr.run_id} ({tr.batch})", pad=2)
+            ax.set_title(_plain(f"{tr.run_id} ({tr.batch})"), pad=2)
         for ax in axes.flat[n:]:
             ax.set_visible(False)
         for ax in axes[-1]:
@@ -134,8 +140,8 @@ def run_detail_figure(run_id: str, table: pd.DataFrame, camera_t_s: np.ndarray,
                 pad = max(0.5, 0.15 * (hi - lo))
                 ax.set_ylim(lo - pad, hi + pad)  # gross camera outliers may lie off the plot
             ax.set_ylabel(ylab)
-        axes[0].set_title(f"run {run_id}: filtered state with 2-sd bands "
-                          "(grey: grinding window)")
+        axes[0].set_title(_plain(f"run {run_id}: filtered state with 2-sd bands "
+                                 "(grey: grinding window)"))
         axes[-1].set_xlabel("t (s)")
         handles = {}
         for ax in axes:
@@ -171,7 +177,7 @@ def energy_figure(run_ids: Sequence[str], parts: Mapping[str, np.ndarray],
         ax.errorbar(x + 0.18, use, yerr=np.abs(useful_interval - use), fmt="none",
                     ecolor="darkgreen", elinewidth=0.8, capsize=2,
                     label="useful E_s, 90 % interval")
-        ax.set_xticks(x, run_ids, rotation=90)
+        ax.set_xticks(x, [_plain(r) for r in run_ids], rotation=90)
         ax.set_ylabel("energy over the grinding window (J)")
         ax.legend(ncol=5, loc="upper center", bbox_to_anchor=(0.5, 1.18), frameon=False)
         fig.tight_layout(pad=0.4)
@@ -201,7 +207,7 @@ def mass_figure(df: pd.DataFrame) -> bytes:
                                   ss["mass_q95_mg"] - ss["mass_q50_mg"]])
                 ax.errorbar(ss["measured_mg"], ss["mass_q50_mg"], yerr=yerr, fmt="o", ms=4,
                             color=c, mfc=marker_face, elinewidth=0.8, capsize=2,
-                            label=f"{b}, {'in calibration' if cal else 'held out'}")
+                            label=_plain(f"{b}, {'in calibration' if cal else 'held out'}"))
         if "paper_mass_mg" in d:
             ax.plot(d["measured_mg"], d["paper_mass_mg"], "x", color="0.35", ms=4,
                     label="paper's model (Table 3)")
@@ -238,7 +244,7 @@ def marginals_figure(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndar
             if q.size:
                 ax.hist(q, bins=bins, density=True, color="0.7", alpha=0.8, label="prior")
             ax.hist(p, bins=bins, density=True, color="C0", alpha=0.7, label="posterior")
-            ax.set_title(label(name), pad=2)
+            ax.set_title(_plain(label(name)), pad=2)
             ax.set_yticks([])
         for ax in axes.flat[len(names):]:
             ax.set_visible(False)
@@ -272,9 +278,9 @@ def pairs_figure(post: Mapping[str, np.ndarray], max_points: int = 800) -> bytes
                             fontsize=8 + 4 * abs(r),
                             color="C3" if abs(r) > 0.8 else "k", transform=ax.transAxes)
                 if j == 0:
-                    ax.set_ylabel(_short(a), rotation=0, ha="right", va="center")
+                    ax.set_ylabel(_plain(_short(a)), rotation=0, ha="right", va="center")
                 if i == k - 1:
-                    ax.set_xlabel(_short(b), rotation=45, ha="right")
+                    ax.set_xlabel(_plain(_short(b)), rotation=45, ha="right")
         fig.subplots_adjust(wspace=0.05, hspace=0.05)
     return png_bytes(fig)
 
@@ -303,7 +309,7 @@ def rank_histograms_figure(ranks: Mapping[str, np.ndarray], n_draws: int, bins: 
             ax.axhline(m / bins, color="0.5", lw=0.7)
             ax.hist(np.clip(u, 0, 1 - 1e-12), bins=np.linspace(0, 1, bins + 1), color="C0",
                     alpha=0.85)
-            ax.set_title(label(name), pad=2)
+            ax.set_title(_plain(label(name)), pad=2)
             ax.set_xticks([0, 0.5, 1])
         for ax in axes.flat[len(items):]:
             ax.set_visible(False)

@@ -38,6 +38,24 @@ def esc(text: object) -> str:
     return html.escape(str(text), quote=True)
 
 
+_MD_SPECIAL = set("\\`*_{}[]()#+-.!|~<>&")
+
+
+def md_escape(text: object) -> str:
+    """Text for Markdown as literal characters: every Markdown punctuation mark
+    backslash-escaped, ``< > &`` as HTML entities (no raw HTML, links or code
+    spans reach a Markdown viewer), line breaks as spaces."""
+    out = []
+    for ch in " ".join(str(text).splitlines()):
+        if ch in "<>&":
+            out.append(html.escape(ch))
+        elif ch in _MD_SPECIAL:
+            out.append("\\" + ch)
+        else:
+            out.append(ch)
+    return "".join(out)
+
+
 def paragraph(text: str, raw: bool = False, cls: str | None = None) -> str:
     """A paragraph; ``raw`` keeps HTML markup in ``text`` (default: escaped)."""
     body = text if raw else esc(text)
@@ -75,11 +93,16 @@ def table(df: pd.DataFrame, digits: int = 4, caption: str | None = None) -> str:
 
 
 def markdown_table(df: pd.DataFrame, digits: int = 4) -> str:
-    """The same table as GitHub Markdown."""
-    cols = [str(c) for c in df.columns]
+    """The same table as GitHub Markdown (text cells through :func:`md_escape`)."""
+    cols = [md_escape(c) for c in df.columns]
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(" --- " for _ in cols) + "|"]
+
+    def cell(v):
+        text = _fmt(v, digits)
+        return md_escape(text) if isinstance(v, str) else text.replace("|", "\\|")
+
     for rec in df.itertuples(index=False):
-        lines.append("| " + " | ".join(_fmt(v, digits).replace("|", "\\|") for v in rec) + " |")
+        lines.append("| " + " | ".join(cell(v) for v in rec) + " |")
     return "\n".join(lines)
 
 
