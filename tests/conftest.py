@@ -9,3 +9,34 @@ from endostate.params import load_model
 @pytest.fixture(scope="session")
 def model():
     return load_model()
+
+
+# Hypothesis profiles of the fuzz tests (tests/test_fuzz.py): "ci" (default) runs
+# each test's stated number of examples in a fixed order (derandomize: the same
+# cases on every run, no example database); "fuzz-long" runs 40 times as many,
+# e.g. pytest tests/test_fuzz.py --hypothesis-profile=fuzz-long (BENCHMARKS.md).
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+_FUZZ = dict(derandomize=True, database=None, deadline=None, print_blob=True,
+             suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
+                                    HealthCheck.function_scoped_fixture])
+settings.register_profile("ci", max_examples=100, **_FUZZ)
+settings.register_profile("fuzz-long", max_examples=4000, **_FUZZ)
+settings.load_profile("ci")
+
+
+@pytest.fixture(scope="session")
+def trust_base(tmp_path_factory):
+    """A tiny simulated campaign with its paper-method features cached, a posterior
+    for it made without NUTS, and its prediction table (test_trust, test_fuzz)."""
+    import numpy as np
+
+    from endostate.calibrate.predict import predict_campaign
+    from trust_support import make_tiny_campaign, posterior_dataset, write_posterior
+
+    top = tmp_path_factory.mktemp("trust")
+    root = make_tiny_campaign(top / "camp")
+    post = write_posterior(posterior_dataset(), top / "posterior.nc")
+    table = predict_campaign(root, post, out=top / "pred.csv")
+    assert np.isfinite(table.drop(columns=["run_id", "flag"]).to_numpy(float)).all()
+    return root, post, table

@@ -28,15 +28,9 @@ from trust_support import (assert_one_line_error, copy_campaign, make_tiny_campa
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 
 
-@pytest.fixture(scope="module")
-def base(tmp_path_factory):
-    """A tiny campaign with its paper-method features cached, and a posterior for it."""
-    top = tmp_path_factory.mktemp("trust")
-    root = make_tiny_campaign(top / "camp")
-    post = write_posterior(posterior_dataset(), top / "posterior.nc")
-    table = predict_campaign(root, post, out=top / "pred.csv")
-    assert np.isfinite(table.drop(columns=["run_id", "flag"]).to_numpy(float)).all()
-    return root, post, table
+@pytest.fixture()
+def base(trust_base):
+    return trust_base
 
 
 def _edit_runs(root: Path, fn) -> None:

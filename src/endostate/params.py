@@ -206,6 +206,8 @@ def _check_value(where: str, key: str, kind: str, check: str, value: Any) -> Any
     if kind == "int":
         if not isinstance(value, int) or isinstance(value, bool):
             fail(f"expected an integer, got {value!r}")
+        if value > MAX_MODEL_COUNT:  # counts size arrays: refuse before allocating
+            fail(f"expected at most {MAX_MODEL_COUNT}, got {value}")
         values = [value]
     elif kind == "float":
         if not _is_number(value):
@@ -237,6 +239,8 @@ def _check_value(where: str, key: str, kind: str, check: str, value: Any) -> Any
 
 #: A model file is a few kB; anything above this is refused before reading.
 MAX_MODEL_BYTES = 1 << 20
+#: Integer keys are counts (links, harmonics) that size arrays.
+MAX_MODEL_COUNT = 1000
 
 
 def _read_toml(path: Path) -> tuple[dict, bytes]:
