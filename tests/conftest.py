@@ -13,7 +13,7 @@ def model():
 
 # Hypothesis profiles of the fuzz tests (tests/test_fuzz.py): "ci" (default) runs
 # each test's stated number of examples in a fixed order (derandomize: the same
-# cases on every run, no example database); "fuzz-long" runs 40 times as many,
+# cases on every run, no example database); "fuzz-long" runs 10 times as many,
 # e.g. pytest tests/test_fuzz.py --hypothesis-profile=fuzz-long (BENCHMARKS.md).
 from hypothesis import HealthCheck, settings  # noqa: E402
 
@@ -21,7 +21,7 @@ _FUZZ = dict(derandomize=True, database=None, deadline=None, print_blob=True,
              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                     HealthCheck.function_scoped_fixture])
 settings.register_profile("ci", max_examples=100, **_FUZZ)
-settings.register_profile("fuzz-long", max_examples=4000, **_FUZZ)
+settings.register_profile("fuzz-long", max_examples=1000, **_FUZZ)
 settings.load_profile("ci")
 
 

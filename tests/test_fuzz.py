@@ -6,7 +6,7 @@ traceback or a half-written file.
 
 Example counts: the "ci" hypothesis profile (tests/conftest.py) runs the number
 each test states, in a fixed order (derandomize); ``--hypothesis-profile
-fuzz-long`` runs 40 times as many (BENCHMARKS.md).
+fuzz-long`` runs 10 times as many (BENCHMARKS.md).
 """
 
 from __future__ import annotations

@@ -415,3 +415,18 @@ def test_one_chain_diagnostics_without_all_nan_warning():
     assert np.isfinite(table["ess_bulk_min"]).all()
     notes = diagnostic_warnings(table, 0, np.ones(1), 1)
     assert any("one chain" in n for n in notes)
+
+
+@pytest.mark.slow
+def test_one_chain_calibrate_without_runtime_warning(base, tmp_path, capsys):
+    root0, _, _ = base
+    root = copy_campaign(root0, tmp_path / "camp")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        rc, out, err = run_cli(["calibrate", root, "--chains", "1", "--draws", "20",
+                                "--warmup", "20", "--method", "paper", "--quiet",
+                                "--out", tmp_path / "p.nc"], capsys)
+    assert rc == 0, err
+    assert "RuntimeWarning" not in err and "All-NaN" not in err
+    assert "WARNING: one chain: R-hat cannot check convergence" in err
+    assert (tmp_path / "p.nc").is_file()
