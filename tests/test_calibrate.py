@@ -23,7 +23,7 @@ from endostate.calibrate import features as feat
 from endostate.calibrate.fit import calibrate_campaign, fit_features
 from endostate.calibrate.model import (Priors, default_config, draw_from_samples, energies,
                                        model_data, predict_draws, removal_model)
-from endostate.calibrate.predict import PREDICTION_COLUMNS, predict_campaign, read_posterior
+from endostate.calibrate.predict import OUTPUT_COLUMNS, predict_campaign, read_posterior
 from endostate.calibrate.synthetic import draw_removal_truth, simulate_features
 from endostate.errors import EndostateInputError
 from endostate.params import load_model
@@ -360,10 +360,11 @@ def test_predict_every_run(calibrated, tiny_campaign, tmp_path):
     _, post = calibrated
     out = tmp_path / "pred.csv"
     table = predict_campaign(tiny_campaign, post, out=out)
-    assert list(table.columns) == PREDICTION_COLUMNS
+    assert list(table.columns) == OUTPUT_COLUMNS
+    assert (table["flag"] == "").all()
     assert list(table["run_id"]) == [f"r0{i}" for i in range(1, 7)]
     back = pd.read_csv(out)
-    assert list(back.columns) == PREDICTION_COLUMNS and len(back) == 6
+    assert list(back.columns) == OUTPUT_COLUMNS and len(back) == 6
     for p in ("mass_", "expected_mass_"):
         assert np.all(table[f"{p}q05_mg"] <= table[f"{p}q50_mg"])
         assert np.all(table[f"{p}q50_mg"] <= table[f"{p}q95_mg"])

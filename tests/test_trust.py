@@ -114,6 +114,16 @@ def test_log_name_too_long_and_log_that_is_a_folder(base, tmp_path, capsys):
     assert_one_line_error(rc, err, "is a folder")
 
 
+def test_line_breaks_and_escapes_in_a_value_stay_on_one_line(base, tmp_path, capsys):
+    root0, post, _ = base
+    root = copy_campaign(root0, tmp_path / "camp")
+    _edit_runs(root, _set(0, "log", "logs/a\nb\x1b[31m.csv"))
+    rc, _, err = run_cli(["predict", root, "--posterior", post, "--out", tmp_path / "p.csv"],
+                         capsys)
+    assert_one_line_error(rc, err, "row 1", "logs/a\\nb\\x1b[31m.csv", "not found")
+    assert "\x1b" not in err
+
+
 # --- 2. writes that cannot leave a mixed campaign ---------------------------------
 
 def _tree(root: Path) -> dict:
@@ -144,7 +154,7 @@ def _wait_for_logs(parent: Path, proc: subprocess.Popen, n: int, timeout_s: floa
     raise AssertionError("no staged logs appeared")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM, signal.SIGINT])
 def test_simulate_killed_over_a_campaign_leaves_the_old_one(base, tmp_path, sig):
     root0, _, _ = base
     camp = copy_campaign(root0, tmp_path / "camp", cache=False)
@@ -156,9 +166,10 @@ def test_simulate_killed_over_a_campaign_leaves_the_old_one(base, tmp_path, sig)
     _, err = proc.communicate(timeout=60)
     assert _tree(camp) == before  # the old campaign, whole and unmixed
     io.read_campaign(camp)
-    if sig == signal.SIGTERM:
-        assert proc.returncode == 143, err
-        assert err.decode().strip().splitlines() == ["endostate simulate: terminated"]
+    if sig != signal.SIGKILL:
+        code, word = (143, "terminated") if sig == signal.SIGTERM else (130, "interrupted")
+        assert proc.returncode == code, err
+        assert err.decode().strip().splitlines() == [f"endostate simulate: {word}"]
         no_temporaries(tmp_path)
     else:
         assert list(tmp_path.glob(io.TEMP_MARK + "*"))  # a stale stage of the killed process
@@ -181,13 +192,9 @@ def test_stale_temporary_file_of_a_dead_process_is_swept(tmp_path):
     stale = tmp_path / f"{io.TEMP_MARK}{dead.pid}-t.csv.abcd1234.tmp.csv"
     stale.write_text("half")
     mine = tmp_path / f"{io.TEMP_MARK}{os.getpid()}-t.csv.live0001.tmp.csv"
-    mine.write_text("being written")
-    io._LIVE.add(mine)
-    try:
-        io.write_table(pd.DataFrame({"a": [1.0]}), tmp_path / "t.csv")
-    finally:
-        io._LIVE.discard(mine)
-    assert not stale.exists() and mine.exists()  # a live one of this process is kept
+    mine.write_text("being written")  # e.g. by another thread of this process
+    io.write_table(pd.DataFrame({"a": [1.0]}), tmp_path / "t.csv")
+    assert not stale.exists() and mine.exists()
     assert (tmp_path / "t.csv").read_text() == "a\n1.0\n"
 
 

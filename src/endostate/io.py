@@ -6,6 +6,12 @@ the file, the row or column, and what was expected. Every file endostate writes
 goes through :func:`atomic_path`: it is written beside its destination under a
 temporary name and renamed into place only when complete, so an existing file
 is never lost or half-overwritten.
+
+The trust boundaries of DESIGN 10 are here too: safe names, campaign log paths
+that stay inside the campaign, size caps checked before reading, plausible
+runs.csv values, staging folders, stale temporary files, output paths checked
+before any work, row digests of caches and the checks behind
+:func:`endostate.calibrate.predict.read_posterior`.
 """
 
 from __future__ import annotations
@@ -459,8 +465,8 @@ def campaign_log_path(root: Path, log: str, where: str | Path,
         try:
             inside = full.resolve().is_relative_to(root.resolve())
         except (OSError, RuntimeError) as exc:  # a symlink loop
-            raise EndostateInputError(where, f"log '{log}' cannot be resolved "
-                                             f"({getattr(exc, 'strerror', None) or exc})") from None
+            why = getattr(exc, "strerror", None) or exc
+            raise EndostateInputError(where, f"log '{log}' cannot be resolved ({why})") from None
         if not inside:
             raise EndostateInputError(where, f"log '{log}' leads outside the campaign folder "
                                              "(symlinks resolved); --logs-outside allows it")
@@ -505,7 +511,7 @@ def _pid_alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
+    except (PermissionError, OverflowError, ValueError):  # another user's, or no pid
         return True
     return True
 
@@ -517,10 +523,10 @@ def _temp_prefix(name: str) -> str:
 def sweep_stale(folder: str | Path) -> list[Path]:
     """Remove temporary files and staging folders that a killed endostate left in ``folder``.
 
-    An entry is stale when the process named in it is gone (or is this process
-    and the entry is not one of its live ones). A staging "old" folder whose
-    campaign folder is missing (killed between the two renames of a swap) is
-    renamed back and a warning says so. Returns the entries removed or restored.
+    An entry is stale when the process named in it is gone. A staging "old"
+    folder whose campaign folder is missing (killed between the two renames of
+    a swap) is renamed back and a warning says so. Returns the entries removed
+    or restored.
     """
     folder = Path(folder)
     done = []
@@ -535,7 +541,7 @@ def sweep_stale(folder: str | Path) -> list[Path]:
             continue
         pid, target, kind = int(m.group(1)), m.group(2), m.group(3)
         path = folder / e.name
-        if path in _LIVE or (pid != me and _pid_alive(pid)):
+        if pid == me or _pid_alive(pid):  # this process's own are never swept (threads)
             continue
         with contextlib.suppress(OSError):
             if kind == "old" and not (folder / target).exists():

@@ -99,8 +99,9 @@ def read_posterior(path: str | Path, model_fingerprint: str | None = None,
         ok = (isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 1000) if want_int \
             else isinstance(v, bool)
         if not ok:
+            expected = "a whole number 1-1000" if want_int else "true or false"
             raise EndostateInputError(path, f"attribute 'config': '{k}' = {str(v)[:40]}, "
-                                            f"expected {'a whole number 1-1000' if want_int else 'true or false'}")
+                                            f"expected {expected}")
     if config["n_batches"] != len(names):
         raise EndostateInputError(path, f"attribute 'config': n_batches {config['n_batches']} "
                                         f"but {len(names)} batch names")
