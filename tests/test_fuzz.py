@@ -53,7 +53,8 @@ def accepted() -> None:
 
 NASTY_TEXT = ["", " ", "nan", "NaN", "inf", "-inf", "1e309", "-1e309", "1e-320", "0x10",
               "1,5", "True", "false", " 3 ", "\x00", "\u00e9", "\ufeff1", "$\\x$", "<b>",
-              "=1+2", "@x", "-", "+", "..", "../x", "/etc/passwd", "a" * 300, "9" * 400]
+              "=1+2", "@x", "-", "+", "..", "../x", "/etc/passwd", "a" * 300, "9" * 400,
+              "0\x0c0", "1\u20282", "r\n1", "\x1b[31m"]
 CELL = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True),
     st.floats(min_value=-1e-300, max_value=1e-300),

@@ -391,10 +391,15 @@ def test_huge_sparse_files_are_refused_before_reading(base, tmp_path, capsys):
     with open(big, "wb") as fh:
         fh.write(b"t_s,delta_mm,fcell_n\n")
         fh.truncate(2 << 30)  # 2 GiB, sparse: no disk used
+    import resource
+
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
     rc, _, err = run_cli(["filter", big, "--method", "paper", "--out", tmp_path / "f.csv"],
                          capsys)
     assert_one_line_error(rc, err, "2048 MiB is above the cap of 512 MiB")
+    grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - peak_kib
+    assert grown_kib < 200 * 1024, grown_kib  # the 2 GiB were never read
     root = copy_campaign(root0, tmp_path / "camp")
     os.replace(big, root / "logs" / "big.csv")
     _edit_runs(root, _set(0, "log", "logs/big.csv"))
