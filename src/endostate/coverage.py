@@ -71,7 +71,7 @@ import numpy as np
 import pandas as pd
 
 from endostate.errors import EndostateInputError
-from endostate.io import write_text
+from endostate.io import check_output_folder, write_text
 
 LEVELS = (0.5, 0.8, 0.9, 0.95)
 FILTER_QUANTITIES = ("force_n", "tip_x_mm", "tip_y_mm", "tip_theta_deg", "slack_mm")
@@ -527,7 +527,7 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     if sbc.rank_draws > sbc.chains * sbc.draws:
         raise EndostateInputError("coverage", f"rank_draws ({sbc.rank_draws}) exceeds chains x "
                                               f"draws ({sbc.chains * sbc.draws})")
-    out = Path(out)
+    out = check_output_folder(out, "coverage folder")  # before any work
     if method is not None:
         filter_config = filter_config._replace(method=method)
     if filter_config.method not in METHODS:

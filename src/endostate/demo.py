@@ -108,7 +108,9 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     from endostate.world import WorldConfig, simulate_campaign
 
     cfg = QUICK if quick else FULL
-    out = Path(out)
+    from endostate.io import check_output_folder
+
+    out = check_output_folder(out, "demo folder")  # before any work
     camp_dir = out / "campaign"
     seconds: dict[str, float] = {}
     t_all = time.perf_counter()
