@@ -112,7 +112,7 @@ def test_report_predictions_match_predict(reported):
     assert list(mine.columns) == list(theirs.columns)
     assert (mine["run_id"].astype(str) == theirs["run_id"].astype(str)).all()
     num = [c for c in mine.columns if c not in ("run_id", "flag")]
-    assert (mine["flag"].fillna("") == theirs["flag"]).all()
+    assert (mine["flag"].astype("string").fillna("") == theirs["flag"]).all()
     np.testing.assert_allclose(mine[num].to_numpy(), theirs[num].to_numpy(), rtol=1e-9)
     summary = (out / "summary.md").read_text()
     assert "## What to trust" in summary and "## Predictions (mg)" in summary

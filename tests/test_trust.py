@@ -302,20 +302,20 @@ def test_bad_posterior_is_one_line(base, tmp_path, capsys, case):
 
 
 def test_posterior_with_a_corrupted_chunk_is_one_line(base, tmp_path, capsys):
+    import h5py
+
     root, post, _ = base
+    with h5py.File(post, "r") as f:  # where the compressed data of one variable lie
+        info = f["posterior/log_kappa_batch"].id.get_chunk_info(0)
     data = bytearray(post.read_bytes())
-    # overwrite the middle of the file (data chunks and their B-tree) with garbage
-    mid = len(data) // 2
-    data[mid:mid + 4096] = np.random.default_rng(0).integers(0, 256, 4096, np.uint8).tobytes()
+    data[info.byte_offset:info.byte_offset + info.size] = b"\xff" * info.size
     bad = tmp_path / "corrupt.nc"
     bad.write_bytes(bytes(data))
+    import arviz as az
+    az.from_netcdf(str(bad), engine="h5netcdf")  # opens: only reading the chunk fails
     rc, _, err = run_cli(["predict", root, "--posterior", bad, "--out", tmp_path / "p.csv"],
                          capsys)
-    assert rc == 2 or rc == 0, err
-    if rc == 0:  # the garbage missed every variable: the result must still be finite
-        assert np.isfinite(pd.read_csv(tmp_path / "p.csv")["mass_q50_mg"]).all()
-    else:
-        assert_one_line_error(rc, err, str(bad))
+    assert_one_line_error(rc, err, str(bad), "not a readable posterior", "read")
     truncated = tmp_path / "truncated.nc"
     truncated.write_bytes(bytes(data[: len(data) // 3]))
     rc, _, err = run_cli(["predict", root, "--posterior", truncated, "--out",
