@@ -444,3 +444,20 @@ def test_one_chain_calibrate_without_runtime_warning(base, tmp_path, capsys):
     assert "RuntimeWarning" not in err and "All-NaN" not in err
     assert "WARNING: one chain: R-hat cannot check convergence" in err
     assert (tmp_path / "p.nc").is_file()
+
+
+def test_damaged_posterior_header_gives_one_line_in_a_real_process(base, tmp_path):
+    """h5netcdf's failed File prints "Exception ignored" when collected; the command
+    still shows one line (checked in a separate process: that is where it prints)."""
+    root, post, _ = base
+    data = bytearray(post.read_bytes())
+    data[100:120] = b"\x00" * 20  # the root group's object header
+    bad = tmp_path / "bad.nc"
+    bad.write_bytes(bytes(data))
+    env = dict(os.environ, PYTHONPATH=SRC, MPLBACKEND="Agg")
+    proc = subprocess.run([sys.executable, "-m", "endostate", "predict", str(root),
+                           "--posterior", str(bad), "--out", str(tmp_path / "p.csv")],
+                          env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "not a readable posterior" in proc.stderr

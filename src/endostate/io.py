@@ -727,19 +727,39 @@ def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
 
     One line for a missing, oversized or unreadable file.
     """
+    import gc
+    import sys
+
     path = Path(path)
     check_input_file(path, max_bytes, "posterior file")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import arviz as az
-        try:
-            idata = az.from_netcdf(str(path), engine="h5netcdf")
-            for group in idata.groups():
-                idata[group].load()
-        except Exception as exc:  # any unreadable file or chunk
-            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise EndostateInputError(path, f"not a readable posterior NetCDF "
-                                            f"({msg[:200]})") from None
+    failure = None
+    # h5netcdf's File, when its opening fails, prints "Exception ignored in
+    # File.close" (a traceback) when it is collected: that message alone is
+    # silenced, only while the failed file is let go here
+    hook = sys.unraisablehook
+
+    def quiet(unraisable):
+        if not str(getattr(unraisable.object, "__module__", "")).startswith("h5netcdf"):
+            hook(unraisable)
+
+    sys.unraisablehook = quiet
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            import arviz as az
+            try:
+                idata = az.from_netcdf(str(path), engine="h5netcdf")
+                for group in idata.groups():
+                    idata[group].load()
+            except Exception as exc:  # any unreadable file or chunk
+                text = str(exc).strip()
+                failure = text.splitlines()[0] if text else type(exc).__name__
+        if failure is not None:
+            gc.collect()
+    finally:
+        sys.unraisablehook = hook
+    if failure is not None:
+        raise EndostateInputError(path, f"not a readable posterior NetCDF ({failure[:200]})")
     return idata
 
 
