@@ -108,7 +108,9 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     from endostate.world import WorldConfig, simulate_campaign
 
     cfg = QUICK if quick else FULL
-    out = Path(out)
+    from endostate.io import check_output_folder
+
+    out = check_output_folder(out, "demo folder")  # before any work
     camp_dir = out / "campaign"
     seconds: dict[str, float] = {}
     t_all = time.perf_counter()
@@ -188,7 +190,7 @@ def filter_campaign(camp, model, method: str, progress: bool = False):
     rows, views = [], []
     for i in tqdm(range(len(runs)), desc="filter", unit="run", disable=not progress):
         row = runs.iloc[i]
-        log = read_log(camp.root / str(row["log"]))
+        log = read_log(camp.log_path(str(row["run_id"])))
         result, codes = filter_run(log, model, method)
         feats = run_features(log, result.table, row, model,
                              where=f"{camp.root / 'runs.csv'}: row {i + 1}, run "

@@ -298,6 +298,8 @@ def _check_value(where: str, key: str, kind: str, check: Any, value: Any) -> Any
     if kind == "int":
         if not isinstance(value, int) or isinstance(value, bool):
             fail(f"expected an integer, got {value!r}")
+        if value > MAX_MODEL_COUNT:  # counts size arrays: refuse before allocating
+            fail(f"expected at most {MAX_MODEL_COUNT}, got {value}")
         values = [value]
     elif kind == "float":
         if not _is_number(value):
@@ -331,6 +333,12 @@ def _check_value(where: str, key: str, kind: str, check: Any, value: Any) -> Any
     return value
 
 
+#: A model file is a few kB; anything above this is refused before reading.
+MAX_MODEL_BYTES = 1 << 20
+#: Integer keys are counts (links, harmonics) that size arrays.
+MAX_MODEL_COUNT = 1000
+
+
 def _check_cross(where: str, n_links: int, f: dict, p: dict) -> None:
     """Checks that tie keys together: the sigma points of the filter's state
     (n = n_links + FILTER_EXTRA_STATES) and the plausibility ranges' order."""
@@ -359,6 +367,11 @@ def _check_cross(where: str, n_links: int, f: dict, p: dict) -> None:
 
 def _read_toml(path: Path) -> tuple[dict, bytes]:
     try:
+        if path.is_dir():
+            raise EndostateInputError(path, "is a folder, expected a model file (TOML)")
+        if path.is_file() and path.stat().st_size > MAX_MODEL_BYTES:
+            raise EndostateInputError(path, f"model file of {path.stat().st_size} bytes is "
+                                            f"above the cap of {MAX_MODEL_BYTES}")
         text = path.read_bytes()
     except FileNotFoundError:
         raise EndostateInputError(path, "model file not found") from None
