@@ -22,8 +22,9 @@ compile = first call minus the best call):
    covariance; a log's covariances are dropped once its scan is done), by
    --batching (default "threads": one jitted program on a thread pool, one
    thread per CPU, the fastest on a CPU; --compare adds lax.map, vmap or a
-   Python loop); then ``filter_batch`` (lax.map) with the DESIGN 7 outputs at
-   every CAMPAIGN_STRIDE-th sample; peak resident memory of the process.
+   Python loop); then ``filter_batch`` with the DESIGN 7 outputs at every
+   CAMPAIGN_STRIDE-th sample, by the same batchings; peak resident memory of
+   the process.
 
 The last line reads ``speedup_vs_filterpy=X batch27_s=Y``: X = endostate's
 filter steps/s (item 1, scan) over filterpy's, Y = seconds for the batch with
@@ -198,15 +199,21 @@ def main(argv=None) -> None:
         print(f"    peak resident memory so far {peak_rss_gb():.2f} GB", flush=True)
     from endostate.estimate.run import CAMPAIGN_STRIDE
 
-    c, t = timed(lambda: [e.filtered.mean for e in E.filter_batch(
-        logs, model, batching="map", output_stride=CAMPAIGN_STRIDE)], 1)
-    row(f"endostate filter_batch x{args.batch} map, outputs every {CAMPAIGN_STRIDE}th sample",
-        args.batch * n, t, c)
+    fb_s = {}
+    for mode in modes:
+        c, t = timed(lambda: [e.filtered.mean for e in E.filter_batch(
+            logs, model, batching=mode, output_stride=CAMPAIGN_STRIDE)], 1)
+        fb_s[mode] = t
+        row(f"endostate filter_batch x{args.batch} {mode}, outputs every {CAMPAIGN_STRIDE}th sample",
+            args.batch * n, t, c)
+        print(f"    peak resident memory so far {peak_rss_gb():.2f} GB", flush=True)
 
     print(f"\nendostate / filterpy (full model scan): {ours_sps / fp_sps:.1f}x; "
           f"endostate / dynamax (reduced problem): {ours_red_sps / dyn_sps:.2f}x")
     print(f"batch of {args.batch} logs, batching={args.batching}: {batch_s[args.batching]:.2f} s "
           f"after compile; peak resident memory {peak_rss_gb():.2f} GB")
+    print(f"filter_batch of {args.batch} logs (outputs every {CAMPAIGN_STRIDE}th sample): "
+          + ", ".join(f"{m} {fb_s[m]:.2f} s" for m in modes))
     print(f"speedup_vs_filterpy={ours_sps / fp_sps:.1f} batch{args.batch}_s="
           f"{batch_s[args.batching]:.2f}")
 

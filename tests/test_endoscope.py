@@ -267,11 +267,11 @@ def test_cross_check_filterpy_1200_steps(model, camera):
 # Batches, smoother, outputs
 
 
-def test_batch_map_and_vmap_equal_single_logs(model):
+def test_batchings_equal_single_logs(model):
     sims = [_sim(s, 0.02)[1] for s in (6, 7)]
     logs = [s.log for s in sims]
     singles = [E.filter_arrays(log, model, smooth=True) for log in logs]
-    for batching in ("map", "vmap"):
+    for batching in E.BATCHINGS:
         batch = E.filter_batch(logs, model, smooth=True, batching=batching)
         for a, b in zip(singles, batch):
             np.testing.assert_allclose(b.smoothed.mean, a.smoothed.mean, rtol=1e-9, atol=1e-12)

@@ -244,27 +244,77 @@ def test_gate_dof_counts_observed_elements():
     assert list(np.asarray(out.n_observed[:, 0])) == [3, 1]
 
 
-def test_cholesky_fallback_jitter_and_eig_clip():
+def test_cholesky_repair_jitter_and_modified_cholesky():
     n = 3
     proc = U.ProcessModel(lambda x, u, dt, p: x, lambda x, u, dt, p: 0.0 * jnp.eye(n))
     meas = (U.MeasurementModel(lambda x, u, p: x[:1], lambda x, u, p: jnp.eye(1)),)
     inp = U.UKFInputs(jnp.zeros(2), None, (jnp.ones((2, 1)),))
     v = np.array([1.0, 2.0, 3.0])
     singular = np.outer(v, v)                     # PSD, rank 1: Cholesky fails, jitter fixes
-    indefinite = np.diag([1.0, 2.0, -0.5])        # not PSD: jitter fails, clip fixes
-    for P0, flag in ((singular, U.HEALTH_JITTER), (indefinite, U.HEALTH_EIG_CLIP)):
+    indefinite = np.diag([1.0, 2.0, -0.5])        # not PSD: jitter fails, pivots raised
+    for P0, flag in ((singular, U.HEALTH_JITTER), (indefinite, U.HEALTH_MODIFIED_CHOLESKY)):
         assert not np.all(np.isfinite(np.asarray(jnp.linalg.cholesky(jnp.asarray(P0)))))
+        assert not np.all(np.isfinite(np.asarray(U.cholesky_lower(jnp.asarray(P0)))))
         out = U.ukf_filter(proc, meas, jnp.zeros(n), P0, inp)
         h0 = int(out.health[0])
-        assert h0 & flag, U.describe_health(h0)
+        assert h0 & flag and not h0 & (U.HEALTH_JITTER | U.HEALTH_MODIFIED_CHOLESKY) & ~flag, \
+            U.describe_health(h0)
         assert not h0 & (U.HEALTH_PREDICT_FAILED | U.HEALTH_UPDATE_FAILED)
         for a in (out.filtered_means, out.filtered_covs, out.predicted_covs, out.log_likelihoods):
             assert np.all(np.isfinite(np.asarray(a)))
         ev = np.linalg.eigvalsh(np.asarray(out.predicted_covs[0]))
         assert ev.min() >= -1e-12 * ev.max()
-    root, used, h = U.safe_sqrt(jnp.asarray(indefinite))
-    np.testing.assert_allclose(root @ root.T, used, atol=1e-12)
-    np.testing.assert_allclose(used, np.diag([1.0, 2.0, 2e-10]), atol=1e-12)
+        # the repair adds a non-negative diagonal only: no variance is lost
+        root, used, h = U.safe_sqrt(jnp.asarray(P0))
+        root, used = np.asarray(root), np.asarray(used)
+        assert int(h) == flag
+        np.testing.assert_allclose(root @ root.T, used, atol=1e-12)
+        added = used - P0
+        np.testing.assert_allclose(added, np.diag(np.diag(added)), atol=1e-15)
+        assert np.all(np.diag(added) >= 0)
+        assert np.linalg.eigvalsh(used).min() > 0
+    # jitter: 1e-9 |P_jj| on the diagonal, nothing more
+    _, used, _ = U.safe_sqrt(jnp.asarray(singular))
+    np.testing.assert_allclose(np.asarray(used), singular + 1e-9 * np.diag(v ** 2), rtol=0, atol=1e-15)
+    # GMW on a diagonal: the negative pivot's magnitude, the others untouched (+ jitter)
+    _, used, _ = U.safe_sqrt(jnp.asarray(indefinite))
+    np.testing.assert_allclose(np.asarray(used), np.diag([1.0, 2.0, 0.5]), rtol=2e-9)
+
+
+def test_plain_jnp_linear_algebra_matches_lapack():
+    rng = np.random.default_rng(3)
+    for n in (1, 3, 16):
+        M = rng.normal(size=(n, n))
+        P = M @ M.T / n + 0.05 * np.eye(n)
+        L = np.asarray(U.cholesky_lower(jnp.asarray(P)))
+        np.testing.assert_allclose(L, np.linalg.cholesky(P), rtol=1e-10, atol=1e-13)
+        B = rng.normal(size=(n, 4))
+        np.testing.assert_allclose(np.asarray(U.solve_lower(jnp.asarray(L), jnp.asarray(B))),
+                                   np.linalg.solve(L, B), rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(np.asarray(U.solve_lower_t(jnp.asarray(L), jnp.asarray(B[:, 0]))),
+                                   np.linalg.solve(L.T, B[:, 0]), rtol=1e-9, atol=1e-11)
+        np.testing.assert_allclose(np.asarray(U.cho_solve_lower(jnp.asarray(L), jnp.asarray(B))),
+                                   np.linalg.solve(P, B), rtol=1e-8, atol=1e-10)
+    # a well-conditioned indefinite matrix with off-diagonal terms: a finite root of P + E,
+    # E a non-negative diagonal, bounded by GMW's rule (no blow-up of the later pivots)
+    A = np.array([[1.0, 0.9, 0.0], [0.9, 1.0, 0.9], [0.0, 0.9, 1.0]])   # eigenvalues 1 +- 1.27, 1
+    root, used, h = U.safe_sqrt(jnp.asarray(A))
+    assert int(h) == U.HEALTH_MODIFIED_CHOLESKY
+    added = np.diag(np.asarray(used) - A)
+    assert np.all(added >= 0) and added.max() < 5.0
+    np.testing.assert_allclose(np.asarray(root) @ np.asarray(root).T, np.asarray(used), atol=1e-12)
+
+
+def test_linear_algebra_has_no_lapack_call():
+    # the filter, smoother and unscented transform lower to no custom call (LAPACK kernels
+    # fan out into XLA's intra-op pool under vmap and can hang two threads; ukf.py doc)
+    inputs = lin_log(6)
+    lowered = jax.jit(jax.vmap(lambda P: U.safe_sqrt(P)[0])).lower(jnp.tile(LIN_P0, (8, 1, 1)))
+    assert "custom_call" not in lowered.as_text()
+    lowered = U._ukf_filter.lower(LIN_PROCESS, tuple(LIN_MEAS), LIN_M0, LIN_P0,
+                                  U.UKFInputs(inputs.dt, inputs.u, inputs.ys, (None,) * len(inputs.ys)),
+                                  None, U.SigmaPointParams(), True, 1)
+    assert "custom_call" not in lowered.as_text()
 
 
 def test_nonfinite_inputs_keep_estimate_and_flag():

@@ -114,6 +114,7 @@ and the friendly wrappers :func:`filter_arrays` and :func:`filter_batch`.
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any, NamedTuple, Optional, Sequence
 
 import jax
@@ -136,7 +137,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "loadcell_h", "loadcell_R",
     "camera_h", "camera_R", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "moments_over_time", "smoothed_delta_mm", "filter_arrays", "filter_batch", "describe_flags", "check_stride",
+    "estimate_core", "moments_over_time", "smoothed_delta_mm", "filter_arrays", "filter_batch", "BATCHINGS", "describe_flags", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: measured).
@@ -145,11 +146,9 @@ FIXED_POINT_ITERATIONS = 15
 GAP_FACTOR = 2.5
 #: Smoothed LVDT delta~: local quadratic fit over +- this many spindle periods.
 KNOB_WINDOW_PERIODS = 2.0
-#: Samples per chunk of the output transform (bounds its memory). With 512 the
-#: program (about 14,000 chains per vmapped batch) stalled for good in 3 of 4
-#: processes on this 2-core CPU (jax 0.10.2; not with
-#: XLA_FLAGS=--xla_cpu_multi_thread_eigen=false); 32-256 ran 12 of 12 calls at
-#: the same speed.
+#: Samples per chunk of the output transform: it bounds the transform's
+#: working memory (about 27 sigma points x 15 fixed-point iterations of the
+#: chain per sample) and sets the vmap width; chunks run one after another.
 OUTPUT_CHUNK = 64
 
 # state layout
@@ -610,7 +609,8 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     if not full_cov:
         return out_mean, out_var, None
     Pzg = ((pts - zm).T * wc) @ dG
-    cov_bg = cov[I_SLACK, idx] @ jnp.linalg.solve(Pzz, Pzg)      # (1 + 3 + N,)
+    root, _, _ = U.safe_sqrt(Pzz)     # the points' root (the same ops: XLA computes it once)
+    cov_bg = cov[I_SLACK, idx] @ U.cho_solve_lower(root, Pzg)    # (1 + 3 + N,)
     order = np.r_[0, np.arange(1, 4 + n_links)]
     full = jnp.zeros((5 + n_links, 5 + n_links))
     gi = np.r_[0, np.arange(2, 5 + n_links)]                     # g's rows in the output
@@ -630,8 +630,7 @@ def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: Endosc
         return output_moments(m, P, d, params, full_cov)
 
     # Chunks of OUTPUT_CHUNK samples, padded with copies of the last sample (a
-    # scan over vmapped chunks, no remainder pass: lax.map's batch_size, which
-    # runs the remainder beside the scan, stalled XLA CPU here).
+    # scan over vmapped chunks, no remainder pass).
     T = means.shape[0]
     chunk = min(OUTPUT_CHUNK, T)
     n_chunks = -(-T // chunk)
@@ -743,23 +742,29 @@ def check_stride(output_stride) -> int:
     return int(output_stride)
 
 
+#: filter_batch's batchings; the first is the default (the fastest on a CPU,
+#: benchmarks/bench_filter.py).
+BATCHINGS = ("threads", "map", "vmap", "loop")
+
+
 def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
                  spindle_rpm: float | None = None, full_cov: bool = False,
-                 batching: str = "map", output_stride: int = 1) -> list[EndoscopeEstimate]:
+                 batching: str = "threads", output_stride: int = 1,
+                 workers: int | None = None) -> list[EndoscopeEstimate]:
     """Filter many logs of equal length with one compiled program.
 
-    batching: "map" (lax.map over logs in one call; on a CPU faster than
-    "vmap" and than "loop"), "vmap" (for accelerators; on a CPU it also
-    evaluates the camera model at every step, because lax.cond becomes a
-    select under vmap) or "loop" (a Python loop of jitted single-log calls).
-    Measured in benchmarks/bench_filter.py (BENCHMARKS.md). Not offered:
-    threads. Two of these programs running at once in one process (two
-    Python threads) stalled for good on XLA CPU (jax 0.10.2: every thread
-    idle, the callers waiting on results), although the filter's scan alone
-    runs on threads (the benchmark's batch does that).
+    batching: "threads" (single-log calls of the jitted program on a pool of
+    ``workers`` threads, default one per CPU; the fastest on a CPU), "map"
+    (lax.map over logs in one call), "vmap" (for accelerators; on a CPU it
+    also evaluates the camera model at every step, because lax.cond becomes a
+    select under vmap) or "loop" (a Python loop of single-log calls).
+    Measured in benchmarks/bench_filter.py (BENCHMARKS.md). Every batching
+    is safe from many threads at once: the filter and the output transform
+    call no LAPACK kernel (:mod:`endostate.estimate.ukf`, "Linear algebra").
     """
-    if batching not in ("map", "vmap", "loop"):
-        raise ValueError(f"batching must be 'map', 'vmap' or 'loop', got {batching!r}")
+    if batching not in BATCHINGS:
+        raise ValueError(f"batching must be one of {', '.join(map(repr, BATCHINGS))}, "
+                         f"got {batching!r}")
     params = model_params(model, spindle_rpm)
     preps = [prepare_inputs(log, params, where=f"logs[{i}]") for i, log in enumerate(logs)]
     if not preps:
@@ -770,10 +775,19 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
                                           f"{sorted(lengths)} samples")
     gate = _gate(params)
     stride = check_stride(output_stride)
+
+    def single(p):
+        return _to_estimate(_estimate_jit(p.inputs, params, smooth=smooth, full_cov=full_cov,
+                                          gate_prob=gate, output_stride=stride), p, params, stride)
+
     if batching == "loop":
-        return [_to_estimate(_estimate_jit(p.inputs, params, smooth=smooth, full_cov=full_cov,
-                                           gate_prob=gate, output_stride=stride), p, params,
-                             stride) for p in preps]
+        return [single(p) for p in preps]
+    if batching == "threads":
+        from concurrent.futures import ThreadPoolExecutor
+
+        n = max(1, min(len(preps), int(workers) if workers else (os.cpu_count() or 1)))
+        with ThreadPoolExecutor(n, thread_name_prefix="filter_batch") as pool:
+            return list(pool.map(single, preps))
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p.inputs for p in preps])
     res = _batch_jit(stacked, params, smooth=smooth, full_cov=full_cov, gate_prob=gate,
                      output_stride=stride, batching=batching)
@@ -806,7 +820,7 @@ def describe_flags(flags: int) -> list[str]:
 
 def _flag_counts(health: np.ndarray) -> dict:
     health = np.asarray(health)
-    core = [U.HEALTH_JITTER, U.HEALTH_EIG_CLIP, U.HEALTH_NAN_MEASUREMENT, U.HEALTH_GATE_REJECTED,
+    core = [U.HEALTH_JITTER, U.HEALTH_MODIFIED_CHOLESKY, U.HEALTH_NAN_MEASUREMENT, U.HEALTH_GATE_REJECTED,
             U.HEALTH_PREDICT_FAILED, U.HEALTH_UPDATE_FAILED, U.HEALTH_BAD_INPUT]
     bits = {**{b: U.describe_health(b)[0] for b in core}, **_FLAG_NAMES}
     out = {}

@@ -50,15 +50,19 @@ Numerical-safety policy (every step, no Python branching on data):
 * covariances are symmetrised, (P + P') / 2, after every predict, update and
   smoothing step;
 * the square root for sigma points is the Cholesky factor of P; if it is not
-  finite, P + JITTER_REL * diag(d) is tried, with d = |diag P| floored at
-  1e-6 max|diag P| (scale-free, so mixed units are fine) -> flag
-  ``HEALTH_JITTER``; if that fails too, the eigenvalues of P are clipped to
-  EIG_FLOOR_REL * max|eigenvalue| and the root is V sqrt(w) -> flag
-  ``HEALTH_EIG_CLIP``. The repaired P is the one the step uses. The chain is a
-  ``lax.cond`` on ``isfinite(cholesky(P))``: on one log only the Cholesky runs
-  in the normal case; under ``vmap`` JAX evaluates both branches (select). It
-  repairs a covariance that rounding made indefinite; it does not make a bad
-  model good (a flag set on many steps means the model or its noise is wrong);
+  finite, P + JITTER_REL * diag(d) is factored instead, with d = |diag P|
+  floored at 1e-6 max|diag P| (scale-free, so mixed units are fine), by a
+  modified Cholesky (Gill, Murray and Wright) of D^-1/2 (P + jitter) D^-1/2,
+  D = diag(d): where the jitter is enough it is the plain factor -> flag
+  ``HEALTH_JITTER``; where it is not, each pivot that is too small (below
+  PIVOT_FLOOR_REL, or too small for the column below it) is raised -> flag
+  ``HEALTH_MODIFIED_CHOLESKY``. The repaired P is the one the step uses; it
+  is P plus a non-negative diagonal, so a repair only ever adds variance. The
+  chain is a ``lax.cond`` on ``isfinite(cholesky(P))``: on one log only the
+  Cholesky runs in the normal case; under ``vmap`` JAX evaluates both
+  branches (select). It repairs a covariance that rounding made indefinite;
+  it does not make a bad model good (a flag set on many steps means the model
+  or its noise is wrong);
 * a measurement element marked present but not finite is treated as missing
   -> ``HEALTH_NAN_MEASUREMENT``; a non-finite dt or input -> ``HEALTH_BAD_INPUT``;
 * a gate rejection -> ``HEALTH_GATE_REJECTED``;
@@ -68,14 +72,25 @@ Numerical-safety policy (every step, no Python branching on data):
   ``HEALTH_UPDATE_FAILED`` (sensor status ``SENSOR_FAILED``). The filter thus
   never returns NaN silently: every fallback sets a bit in ``health``.
 
-Speed: one ``lax.scan`` over the log, no host sync inside; Cholesky and
-triangular solves only (no inverse); a sensor with no observed element in a step
-is skipped by a ``lax.cond`` (on one log its sigma points and solves are not
-computed; under ``vmap`` both branches run). ``ukf_filter`` is jitted with the
-model callables as static arguments: build the models once and reuse them, or
-every new lambda compiles anew. On a CPU a loop of single-log calls was faster
-than ``vmap`` over logs in our measurements (small batched LAPACK calls); keep
-``vmap`` for accelerators.
+Linear algebra: Cholesky factors and triangular solves (no inverse, no
+eigendecomposition) written in plain jnp ops (:func:`cholesky_lower`,
+:func:`solve_lower`, :func:`cho_solve_lower`; n static steps each), not
+LAPACK calls. jaxlib's CPU LAPACK kernels split a batch of matrices (a vmap)
+into tasks on XLA's intra-op thread pool and block the pool thread they run
+on until those tasks finish; two programs doing that at once (two Python
+threads) can occupy every pool thread with waiting and hang for good. Plain
+jnp ops compile into XLA's own loops and never wait on the pool, so every
+function here is safe under vmap and from many threads. Measured on one log
+(BENCHMARKS.md): the endoscope filter's scan about 15 % slower than with
+LAPACK, the output transform faster (it no longer runs an eigh per sample).
+
+Speed: one ``lax.scan`` over the log, no host sync inside; a sensor with no
+observed element in a step is skipped by a ``lax.cond`` (on one log its sigma
+points and solves are not computed; under ``vmap`` both branches run).
+``ukf_filter`` is jitted with the model callables as static arguments: build
+the models once and reuse them, or every new lambda compiles anew. On a CPU
+a loop of single-log calls was faster than ``vmap`` over logs in our
+measurements; keep ``vmap`` for accelerators.
 """
 
 from __future__ import annotations
@@ -88,7 +103,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
-from jax.scipy.linalg import cho_solve, solve_triangular
 
 __all__ = [
     "SigmaPointParams",
@@ -100,6 +114,10 @@ __all__ = [
     "SmootherOutput",
     "merwe_weights",
     "safe_sqrt",
+    "cholesky_lower",
+    "solve_lower",
+    "solve_lower_t",
+    "cho_solve_lower",
     "sigma_points",
     "unscented_transform",
     "ukf_predict",
@@ -108,7 +126,7 @@ __all__ = [
     "ukf_smoother",
     "describe_health",
     "HEALTH_JITTER",
-    "HEALTH_EIG_CLIP",
+    "HEALTH_MODIFIED_CHOLESKY",
     "HEALTH_NAN_MEASUREMENT",
     "HEALTH_GATE_REJECTED",
     "HEALTH_PREDICT_FAILED",
@@ -122,14 +140,14 @@ __all__ = [
 
 # Health bit flags (int32, OR-ed over a step).
 HEALTH_JITTER = 1           # Cholesky needed diagonal jitter
-HEALTH_EIG_CLIP = 2         # jitter was not enough: eigenvalues clipped
+HEALTH_MODIFIED_CHOLESKY = 2  # jitter was not enough: pivots raised (modified Cholesky)
 HEALTH_NAN_MEASUREMENT = 4  # a present-marked measurement element was not finite
 HEALTH_GATE_REJECTED = 8    # a sensor failed its innovation gate
 HEALTH_PREDICT_FAILED = 16  # predict was non-finite: previous posterior kept
 HEALTH_UPDATE_FAILED = 32   # an update was non-finite: its prior kept
 HEALTH_BAD_INPUT = 64       # dt or an input u was not finite
 _HEALTH_NAMES = {
-    HEALTH_JITTER: "jitter", HEALTH_EIG_CLIP: "eig_clip",
+    HEALTH_JITTER: "jitter", HEALTH_MODIFIED_CHOLESKY: "modified_cholesky",
     HEALTH_NAN_MEASUREMENT: "nan_measurement", HEALTH_GATE_REJECTED: "gate_rejected",
     HEALTH_PREDICT_FAILED: "predict_failed", HEALTH_UPDATE_FAILED: "update_failed",
     HEALTH_BAD_INPUT: "bad_input",
@@ -141,8 +159,8 @@ SENSOR_USED = 1     # update applied
 SENSOR_GATED = 2    # rejected by the innovation gate
 SENSOR_FAILED = 3   # update non-finite (e.g. S not positive definite): skipped
 
-JITTER_REL = 1e-9      # relative diagonal jitter of the first fallback
-EIG_FLOOR_REL = 1e-10  # eigenvalue floor of the second fallback, relative to max|w|
+JITTER_REL = 1e-9        # relative diagonal jitter of the repair
+PIVOT_FLOOR_REL = 1e-10  # smallest pivot of the modified Cholesky, relative to |P_jj|
 _TINY = 1e-300
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -269,38 +287,116 @@ def _all_finite(*xs) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
 
 
-def _chol(A: Array) -> Array:
-    """Lower Cholesky factor (NaN where A is not positive definite); A symmetric."""
-    return jnp.linalg.cholesky(A, symmetrize_input=False)
+def cholesky_lower(A: Array) -> Array:
+    """Lower Cholesky factor of a symmetric A (n, n) in plain jnp ops.
+
+    Column by column (n static steps, left-looking), no LAPACK call, so it is
+    safe at any vmap batch size and from any number of threads (module doc).
+    NaN where A is not positive definite (a pivot <= 0 or not finite).
+    """
+    n = A.shape[-1]
+    rows = jnp.arange(n)
+    cols = []
+    for j in range(n):
+        v = A[:, j]
+        if cols:
+            Lp = jnp.stack(cols, axis=1)
+            v = v - Lp @ Lp[j]
+        ljj = jnp.sqrt(jnp.where(v[j] > 0, v[j], jnp.nan))
+        cols.append(jnp.where(rows > j, v / ljj, jnp.where(rows == j, ljj, 0.0)))
+    return jnp.stack(cols, axis=1)
+
+
+def solve_lower(L: Array, B: Array) -> Array:
+    """X with L X = B: L (n, n) lower triangular, B (n,) or (n, k); plain jnp
+    forward substitution (no LAPACK call)."""
+    n = L.shape[-1]
+    B2 = B[:, None] if B.ndim == 1 else B
+    xs = []
+    for j in range(n):
+        r = B2[j]
+        if xs:
+            r = r - L[j, :j] @ jnp.stack(xs)
+        xs.append(r / L[j, j])
+    X = jnp.stack(xs)
+    return X[:, 0] if B.ndim == 1 else X
+
+
+def solve_lower_t(L: Array, B: Array) -> Array:
+    """X with L' X = B: L (n, n) lower triangular, B (n,) or (n, k); plain jnp
+    back substitution (no LAPACK call)."""
+    n = L.shape[-1]
+    B2 = B[:, None] if B.ndim == 1 else B
+    xs = [None] * n
+    for j in range(n - 1, -1, -1):
+        r = B2[j]
+        if j < n - 1:
+            r = r - L[j + 1:, j] @ jnp.stack(xs[j + 1:])
+        xs[j] = r / L[j, j]
+    X = jnp.stack(xs)
+    return X[:, 0] if B.ndim == 1 else X
+
+
+def cho_solve_lower(L: Array, B: Array) -> Array:
+    """X with (L L') X = B, L the lower Cholesky factor (n, n); B (n,) or (n, k)."""
+    return solve_lower_t(L, solve_lower(L, B))
+
+
+_chol = cholesky_lower
+
+
+def _modified_cholesky(C: Array):
+    """Gill-Murray-Wright modified Cholesky of a symmetric C (n, n) with a diagonal
+    of order 1: pivot j is raised to max(|d_j|, PIVOT_FLOOR_REL, theta_j^2 /
+    beta^2) (theta_j = max |column below the pivot|, beta^2 = max(max|C_jj|,
+    max|C_ij| / sqrt(n^2 - 1), eps)), so that L L' = C + diag(e), e >= 0.
+
+    Returns (L (n, n), e (n,)); e = 0 where the pivot was kept. Finite for a
+    finite C.
+    """
+    n = C.shape[-1]
+    rows = jnp.arange(n)
+    gamma = jnp.max(jnp.abs(jnp.diag(C)))
+    xi = jnp.max(jnp.where(jnp.eye(n, dtype=bool), 0.0, jnp.abs(C)))
+    beta2 = jnp.maximum(jnp.maximum(gamma, xi / math.sqrt(max(n * n - 1, 1))),
+                        jnp.finfo(C.dtype).eps)
+    def column(j, carry):
+        # a fori_loop (this is the rare path: small program, little compile time)
+        L, e = carry
+        v = C[:, j] - L @ L[j]            # L's columns >= j are still zero
+        theta = jnp.max(jnp.where(rows > j, jnp.abs(v), 0.0))
+        dj = jnp.maximum(jnp.maximum(jnp.abs(v[j]), PIVOT_FLOOR_REL), theta ** 2 / beta2)
+        ljj = jnp.sqrt(dj)
+        col = jnp.where(rows > j, v / ljj, jnp.where(rows == j, ljj, 0.0))
+        return L.at[:, j].set(col), e.at[j].set(dj - v[j])
+
+    return lax.fori_loop(0, n, column, (jnp.zeros_like(C), jnp.zeros(n, C.dtype)))
 
 
 def safe_sqrt(cov: Array):
-    """Square root of a covariance by the fallback chain of the module doc.
+    """Square root of a covariance by the repair chain of the module doc.
 
     cov: (n, n). Returns (root (n, n) with root root' = cov_used, cov_used
-    (n, n) symmetric, health int32 HEALTH_JITTER / HEALTH_EIG_CLIP / 0).
-    A non-finite cov gives a non-finite root (caught by the callers' guards).
+    (n, n) symmetric, health int32 HEALTH_JITTER / HEALTH_MODIFIED_CHOLESKY /
+    0). cov_used - cov is a non-negative diagonal (a repair only adds
+    variance). Plain jnp ops only (no LAPACK call). A non-finite cov gives a
+    non-finite root (caught by the callers' guards).
     """
     cov = _sym(cov)
-    n = cov.shape[-1]
-    eye = jnp.eye(n, dtype=cov.dtype)
-    L = _chol(cov)
+    L = cholesky_lower(cov)
 
-    def fallback(_):
-        # jitter first; eigenvalue clipping where jitter is not enough (rare path:
-        # both are computed, then selected, to keep one cond in the graph)
+    def repair(_):
+        # scale-free: work on C = D^-1/2 (cov + jitter) D^-1/2, D = floored |diag cov|
         d = jnp.abs(jnp.diag(cov))
         d = jnp.maximum(d, jnp.maximum(1e-6 * jnp.max(d), _TINY))
-        cj = cov + JITTER_REL * d * eye
-        Lj = _chol(cj)
-        w, V = jnp.linalg.eigh(cov)
-        w = jnp.maximum(w, EIG_FLOOR_REL * jnp.maximum(jnp.max(jnp.abs(w)), _TINY))
-        ok_j = _all_finite(Lj)
-        return (jnp.where(ok_j, Lj, V * jnp.sqrt(w)),
-                jnp.where(ok_j, cj, _sym((V * w) @ V.T)),
-                jnp.where(ok_j, HEALTH_JITTER, HEALTH_EIG_CLIP).astype(jnp.int32))
+        cj = cov + jnp.diag(JITTER_REL * d)
+        s = jnp.sqrt(d)
+        Lc, e = _modified_cholesky(cj / jnp.outer(s, s))
+        raised = jnp.any(e > 0)
+        return (s[:, None] * Lc, cj + jnp.diag(d * e),
+                jnp.where(raised, HEALTH_MODIFIED_CHOLESKY, HEALTH_JITTER).astype(jnp.int32))
 
-    return lax.cond(_all_finite(L), lambda _: (L, cov, jnp.int32(0)), fallback, None)
+    return lax.cond(_all_finite(L), lambda _: (L, cov, jnp.int32(0)), repair, None)
 
 
 def sigma_points(mean: Array, cov: Array,
@@ -410,7 +506,7 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
         v = jnp.where(obs, jnp.where(obs, y, 0.0) - y_hat, 0.0)
         Ls = _chol(S)
         # one triangular solve for Ls^-1 [Pxy' | v]
-        We = solve_triangular(Ls, jnp.concatenate([Pxy.T, v[:, None]], axis=1), lower=True)
+        We = solve_lower(Ls, jnp.concatenate([Pxy.T, v[:, None]], axis=1))
         W, e = We[:, :-1], We[:, -1]
         nis = e @ e
         loglik = -0.5 * (nis + 2.0 * jnp.sum(jnp.log(jnp.diag(Ls))) + n_obs * _LOG_2PI)
@@ -555,7 +651,7 @@ def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll):
         fbar = wm @ fx
         C = ((pts - m).T * wc) @ (fx - fbar)
         Lp = _chol(_sym(Pp))
-        G = cho_solve((Lp, True), C.T).T
+        G = cho_solve_lower(Lp, C.T).T
         ms = m + G @ (ms_next - mp)
         Ps = _sym(P + G @ (Ps_next - Pp) @ G.T)
         ok = _all_finite(ms, Ps)
