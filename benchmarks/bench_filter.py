@@ -3,7 +3,7 @@ the same model and the same simulated 34 s, 1 kHz log, then a batch of 27 logs.
 
     python benchmarks/bench_filter.py [--duration-scale 1.0] [--filterpy-steps 1000]
                                       [--batch 27] [--batching threads]
-                                      [--compare map loop vmap]
+                                      [--compare map loop vmap] [--batches-only]
 
 Measured in one run, steady state after compile (best of --reps calls;
 compile = first call minus the best call):
@@ -84,6 +84,8 @@ def main(argv=None) -> None:
                     help="also time these batchings of the scan (vmap is slow on a CPU)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batches-only", action="store_true",
+                    help="leave out filterpy and dynamax (items 2-3)")
     args = ap.parse_args(argv)
     print("$ python benchmarks/bench_filter.py " + shlex.join(sys.argv[1:] if argv is None else argv))
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
@@ -121,49 +123,51 @@ def main(argv=None) -> None:
     c, t = timed(lambda: E.filter_arrays(log, model, smooth=True).smoothed.mean, args.reps)
     row("endostate filter_arrays smooth=True", n, t, c)
 
-    # 2. filterpy, same model and data
-    from test_endoscope import _filterpy_run
+    fp_sps = dyn_sps = ours_red_sps = float("nan")
+    if not args.batches_only:
+        # 2. filterpy, same model and data
+        from test_endoscope import _filterpy_run
 
-    steps = min(args.filterpy_steps, n)
-    _filterpy_run(prep, params, 5)                       # compile the per-call jits
-    t0 = time.perf_counter()
-    _filterpy_run(prep, params, steps)
-    t = time.perf_counter() - t0
-    row(f"filterpy 2.0 UnscentedKalmanFilter (first {steps} steps)", steps, t)
-    fp_sps = steps / t
+        steps = min(args.filterpy_steps, n)
+        _filterpy_run(prep, params, 5)                       # compile the per-call jits
+        t0 = time.perf_counter()
+        _filterpy_run(prep, params, steps)
+        t = time.perf_counter() - t0
+        row(f"filterpy 2.0 UnscentedKalmanFilter (first {steps} steps)", steps, t)
+        fp_sps = steps / t
 
-    # 3. dynamax against endostate on the reduced problem
-    from dynamax.nonlinear_gaussian_ssm import (ParamsNLGSSM, UKFHyperParams,
-                                                unscented_kalman_filter)
+        # 3. dynamax against endostate on the reduced problem
+        from dynamax.nonlinear_gaussian_ssm import (ParamsNLGSSM, UKFHyperParams,
+                                                    unscented_kalman_filter)
 
-    dt_med = float(np.median(np.diff(log.t_s)))
-    u = prep.inputs.u
-    uarr = jnp.stack([jnp.asarray(prep.inputs.dt)] + list(u), axis=1)   # (T, 7)
-    unpack = lambda a: (E.StepInputs(*(a[i] for i in range(1, 7))), a[0])  # noqa: E731
-    Q = E.process_Q(ss.init_mean, E.StepInputs(*(x[0] for x in u)), dt_med, params)
-    R = E.loadcell_R(ss.init_mean, E.StepInputs(*(x[0] for x in u)), params)
-    fcell = jnp.asarray(np.nan_to_num(log.fcell_n))[:, None]
-    dparams = ParamsNLGSSM(
-        initial_mean=ss.init_mean, initial_covariance=ss.init_cov,
-        dynamics_function=lambda x, a: E.process_f(x, *unpack(a), params),
-        dynamics_covariance=Q,
-        emission_function=lambda x, a: E.loadcell_h(x, unpack(a)[0], params),
-        emission_covariance=R)
-    sp = ss.sigma_params
-    hyper = UKFHyperParams(float(sp.alpha), float(sp.beta), float(sp.kappa))
-    dyn = jax.jit(lambda y, a: unscented_kalman_filter(
-        dparams, y, hyper, a, output_fields=["filtered_means", "filtered_covariances"]))
-    c, t = timed(lambda: dyn(fcell, uarr), args.reps)
-    row("dynamax 1.0 UKF (reduced: load cell every sample, fixed Q)", n, t, c)
-    dyn_sps = n / t
-    reduced = U.MeasurementModel(lambda x, uu, p: E.loadcell_h(x, uu, p),
-                                 lambda x, uu, p: R, None)
-    red_proc = U.ProcessModel(E.process_f, lambda x, uu, dt, p: Q)
-    red_inp = U.UKFInputs(prep.inputs.dt, u, (fcell,), (jnp.ones((n, 1), bool),))
-    c, t = timed(lambda: U.ukf_filter(red_proc, (reduced,), ss.init_mean, ss.init_cov, red_inp,
-                                      params, sp, store_predicted=False), args.reps)
-    row("endostate scan (the same reduced problem)", n, t, c)
-    ours_red_sps = n / t
+        dt_med = float(np.median(np.diff(log.t_s)))
+        u = prep.inputs.u
+        uarr = jnp.stack([jnp.asarray(prep.inputs.dt)] + list(u), axis=1)   # (T, 7)
+        unpack = lambda a: (E.StepInputs(*(a[i] for i in range(1, 7))), a[0])  # noqa: E731
+        Q = E.process_Q(ss.init_mean, E.StepInputs(*(x[0] for x in u)), dt_med, params)
+        R = E.loadcell_R(ss.init_mean, E.StepInputs(*(x[0] for x in u)), params)
+        fcell = jnp.asarray(np.nan_to_num(log.fcell_n))[:, None]
+        dparams = ParamsNLGSSM(
+            initial_mean=ss.init_mean, initial_covariance=ss.init_cov,
+            dynamics_function=lambda x, a: E.process_f(x, *unpack(a), params),
+            dynamics_covariance=Q,
+            emission_function=lambda x, a: E.loadcell_h(x, unpack(a)[0], params),
+            emission_covariance=R)
+        sp = ss.sigma_params
+        hyper = UKFHyperParams(float(sp.alpha), float(sp.beta), float(sp.kappa))
+        dyn = jax.jit(lambda y, a: unscented_kalman_filter(
+            dparams, y, hyper, a, output_fields=["filtered_means", "filtered_covariances"]))
+        c, t = timed(lambda: dyn(fcell, uarr), args.reps)
+        row("dynamax 1.0 UKF (reduced: load cell every sample, fixed Q)", n, t, c)
+        dyn_sps = n / t
+        reduced = U.MeasurementModel(lambda x, uu, p: E.loadcell_h(x, uu, p),
+                                     lambda x, uu, p: R, None)
+        red_proc = U.ProcessModel(E.process_f, lambda x, uu, dt, p: Q)
+        red_inp = U.UKFInputs(prep.inputs.dt, u, (fcell,), (jnp.ones((n, 1), bool),))
+        c, t = timed(lambda: U.ukf_filter(red_proc, (reduced,), ss.init_mean, ss.init_cov, red_inp,
+                                          params, sp, store_predicted=False), args.reps)
+        row("endostate scan (the same reduced problem)", n, t, c)
+        ours_red_sps = n / t
 
     # 4. batch: the filter's scan over each log (every sample's state mean and
     # covariance), logs side by side; the covariances of a log are dropped once

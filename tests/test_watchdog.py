@@ -30,7 +30,7 @@ SRC = str(Path(__file__).resolve().parents[1] / "src")
 #: (every thread waiting); it is killed and the test fails. A slow (busy) machine
 #: does not trip this.
 IDLE_S, IDLE_CPU_S = 30.0, 0.05
-#: Hard wall-clock limit per test (a normal run takes 10-30 s on 2 idle cores).
+#: Hard wall-clock limit per test (a deadlock is caught by IDLE_S long before).
 LIMIT_S = 600.0
 
 CHILD = textwrap.dedent("""

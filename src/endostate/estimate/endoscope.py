@@ -742,22 +742,25 @@ def check_stride(output_stride) -> int:
     return int(output_stride)
 
 
-#: filter_batch's batchings; the first is the default (the fastest on a CPU,
-#: benchmarks/bench_filter.py).
-BATCHINGS = ("threads", "map", "vmap", "loop")
+#: filter_batch's batchings; the first is the default.
+BATCHINGS = ("map", "threads", "vmap", "loop")
 
 
 def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
                  spindle_rpm: float | None = None, full_cov: bool = False,
-                 batching: str = "threads", output_stride: int = 1,
+                 batching: str = "map", output_stride: int = 1,
                  workers: int | None = None) -> list[EndoscopeEstimate]:
     """Filter many logs of equal length with one compiled program.
 
-    batching: "threads" (single-log calls of the jitted program on a pool of
-    ``workers`` threads, default one per CPU; the fastest on a CPU), "map"
-    (lax.map over logs in one call), "vmap" (for accelerators; on a CPU it
-    also evaluates the camera model at every step, because lax.cond becomes a
-    select under vmap) or "loop" (a Python loop of single-log calls).
+    batching: "map" (lax.map over logs in one call), "threads" (single-log
+    calls of the jitted program on a pool of ``workers`` threads, default one
+    per CPU), "loop" (a Python loop of single-log calls) or "vmap" (for
+    accelerators; on a CPU it also evaluates the camera model at every step,
+    because lax.cond becomes a select under vmap, and was 7-11x slower). On
+    this 2-core CPU "map", "threads" and "loop" were within the noise of each
+    other with outputs (probably because XLA already spreads the output
+    transform's kernels over the cores); for the scan alone threads were the
+    fastest.
     Measured in benchmarks/bench_filter.py (BENCHMARKS.md). Every batching
     is safe from many threads at once: the filter and the output transform
     call no LAPACK kernel (:mod:`endostate.estimate.ukf`, "Linear algebra").
