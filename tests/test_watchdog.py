@@ -43,7 +43,7 @@ CHILD = textwrap.dedent("""
     from endostate.params import load_model
     from endostate.world import WorldConfig, draw_world, simulate_run
 
-    n_threads, calls, smooth, seed = (int(a) for a in sys.argv[1:5])
+    n_threads, calls, smooth, full_cov, seed = (int(a) for a in sys.argv[1:6])
     model = load_model()
     cfg = WorldConfig(duration_scale=0.05)
     world = draw_world(0, model, 1, cfg)
@@ -53,7 +53,7 @@ CHILD = textwrap.dedent("""
     def work(i):
         try:
             for _ in range(calls):
-                est = E.filter_arrays(logs[i], model, smooth=bool(smooth), full_cov=bool(smooth))
+                est = E.filter_arrays(logs[i], model, smooth=bool(smooth), full_cov=bool(full_cov))
                 m = est.smoothed if smooth else est.filtered
                 assert np.all(np.isfinite(m.mean)) and np.all(np.isfinite(m.sd))
                 done[i] += 1
@@ -72,11 +72,13 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def _start(n_threads: int, calls: int, smooth: bool, seed: int, out: Path) -> subprocess.Popen:
+def _start(n_threads: int, calls: int, smooth: bool, full_cov: bool, seed: int,
+           out: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with open(out, "w") as fh:      # a file, not a pipe: nothing to drain while waiting
         return subprocess.Popen([sys.executable, "-c", CHILD, str(n_threads), str(calls),
-                                 str(int(smooth)), str(seed)], env=env, stdout=fh,
+                                 str(int(smooth)), str(int(full_cov)), str(seed)], env=env,
+                                stdout=fh,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
 
 
@@ -125,16 +127,18 @@ def test_two_threads_filter_concurrently_without_hang(tmp_path):
     # 2 threads x 3 calls of the filtered output transform (1,750 samples: 28 vmapped
     # chunks a call, each run while the other thread's chunks run)
     outs = [tmp_path / "threads.txt"]
-    (out,) = _wait([_start(2, 3, False, 11, outs[0])], outs, "2 threads x 3 filter_arrays")
+    (out,) = _wait([_start(2, 3, False, False, 11, outs[0])], outs,
+                   "2 threads x 3 filter_arrays")
     assert "calls 6 errors []" in out, out
 
 
 def test_processes_with_threads_filter_concurrently_without_hang(tmp_path):
-    # 2 processes at once, each 2 threads x 2 smoothed calls with full covariances
-    # (the output transform's solve, the smoother, twice the chunks)
+    # 2 processes at once, each 2 threads x 2 calls with full covariances (the
+    # output transform's regression solve too); the smoother's program is checked
+    # statically below (compiling it in each child would double this test's time)
     outs = [tmp_path / f"proc{s}.txt" for s in (21, 31)]
-    texts = _wait([_start(2, 2, True, s, o) for s, o in zip((21, 31), outs)], outs,
-                  "2 processes x 2 threads x 2 smoothed filter_arrays")
+    texts = _wait([_start(2, 2, False, True, s, o) for s, o in zip((21, 31), outs)], outs,
+                  "2 processes x 2 threads x 2 filter_arrays(full_cov=True)")
     for out in texts:
         assert "calls 4 errors []" in out, out
 
