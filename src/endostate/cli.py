@@ -16,10 +16,26 @@ from endostate.errors import EndostateInputError
 def _cmd_simulate(args: argparse.Namespace) -> None:
     from endostate.world import simulate_campaign
 
+    if args.calibration_session:
+        from endostate.world import simulate_calibration_sessions
+
+        print(_one_line(simulate_calibration_sessions(args.outdir, seed=args.seed,
+                                                      model_path=args.model,
+                                                      camera=not args.no_camera)))
+        return
     summary = simulate_campaign(args.outdir, n_runs=args.runs, n_batches=args.batches,
                                 seed=args.seed, model_path=args.model,
                                 camera=not args.no_camera, progress=not args.quiet)
     print(summary if isinstance(summary, str) else _one_line(summary))
+
+
+def _cmd_calibrate_sensors(args: argparse.Namespace) -> None:
+    from endostate.estimate.sensors import calibrate_sensors
+
+    extra = {} if args.reference_sd_n is None else {"reference_sd_n": args.reference_sd_n}
+    result = calibrate_sensors(args.logs, args.reference_column, model_path=args.model,
+                               out=args.out, spindle_rpm=args.spindle_rpm, **extra)
+    print(result.format())
 
 
 def _cmd_filter(args: argparse.Namespace) -> None:
@@ -113,7 +129,29 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", type=Path, default=None, help=model_help)
     s.add_argument("--no-camera", action="store_true", help="write no camera fixes")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--calibration-session", action="store_true",
+                   help="write a sensor-calibration session of the seed's scope instead of a "
+                        "campaign: presses at several bends and forces against a reference "
+                        "column ref_force_n (endostate.world.simulate_calibration_sessions)")
     s.set_defaults(func=_cmd_simulate)
+
+    k = sub.add_parser("calibrate-sensors",
+                       help="fit the load cell's a1, a0, G against a reference tip force and "
+                            "write a scope-specific model file "
+                            "(endostate.estimate.sensors.calibrate_sensors)")
+    k.add_argument("logs", type=Path, nargs="+", metavar="LOG")
+    k.add_argument("--reference-column", required=True, metavar="COL",
+                   help="column of the reference tip force, N")
+    k.add_argument("--model", type=Path, default=None, help="base " + model_help)
+    k.add_argument("--out", type=Path, default=None,
+                   help="model file to write (default: calibrated_model.toml beside the first "
+                        "log)")
+    k.add_argument("--spindle-rpm", type=float, default=None,
+                   help="spindle speed for the one-period windows (default: the model's)")
+    k.add_argument("--reference-sd-n", type=float, default=None,
+                   help="the reference's noise per sample, N, for the residual check "
+                        "(default 0.01)")
+    k.set_defaults(func=_cmd_calibrate_sensors)
 
     f = sub.add_parser("filter", help="estimate pose, force and slack over a log "
                                       "(endostate.estimate.run.filter_file)")

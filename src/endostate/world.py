@@ -690,3 +690,251 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
                            seed=int(seed), camera=bool(camera),
                            mass_true_mg_mean=float(masses.mean()),
                            seconds=time.perf_counter() - start)
+
+
+# --- sensor-calibration session ---------------------------------------------------
+# (DESIGN 9 sensor calibration: the bench session whose logs
+# endostate.estimate.sensors fits.)
+
+#: Column of the reference tip force in a calibration-session log.
+REFERENCE_COLUMN = "ref_force_n"
+
+
+class CalibrationSessionConfig(NamedTuple):
+    """Protocol of a simulated sensor-calibration session (times in s).
+
+    The scope starts free at ``free_bend_deg`` (WorldConfig) and makes
+    ``presses`` presses against a reference dynamometer at the tip. One press:
+    the knob turns to the next bend (``bend_move_s``), rests there with no
+    contact (``rest_s``: the load cell reads a1 delta + a0 alone), the force
+    rises (``force_ramp_s``) to its preset, holds (``hold_s``, with the
+    world's slow force wander), falls back to 0 (``force_ramp_s``) and rests
+    again (``rest_s``). Bends and forces are stratified over their ranges
+    (one press per stratum, strata shuffled independently), so bend and force
+    are not correlated. After the last press the knob returns to the free
+    bend (``bend_move_s``) and the log ends ``rest_s`` later. The default
+    (12 presses) lasts 86.0 s.
+
+    reference_sd_n: the dynamometer's noise per sample (white). Assumed: a
+    Kistler 9272-class dynamometer (the paper's) resolves well below 0.01 N;
+    its gain is taken as exact. spindle_runs: False (default) for a bench
+    session with the spindle off (no chatter in the load cell); True runs the
+    spindle during every press (chatter as in a grinding run).
+    """
+
+    presses: int = 12
+    bend_deg: tuple = (95.0, 150.0)
+    force_n: tuple = (0.5, 5.0)
+    bend_move_s: float = 0.8
+    rest_s: float = 1.2
+    force_ramp_s: float = 0.6
+    hold_s: float = 2.5
+    reference_sd_n: float = 0.005
+    spindle_runs: bool = False
+
+    @property
+    def duration_s(self) -> float:
+        """Length of the session's log, s."""
+        cycle = self.bend_move_s + 2 * self.rest_s + 2 * self.force_ramp_s + self.hold_s
+        return self.rest_s + self.presses * cycle + self.bend_move_s + self.rest_s
+
+    def check(self) -> "CalibrationSessionConfig":
+        """Raise EndostateInputError for a session that cannot be run."""
+        if isinstance(self.presses, bool) or int(self.presses) != self.presses or self.presses < 1:
+            raise EndostateInputError("CalibrationSessionConfig", f"presses: expected a whole "
+                                                                  f"number >= 1, got {self.presses}")
+        times = (self.bend_move_s, self.rest_s, self.force_ramp_s, self.hold_s)
+        if not all(np.isfinite(x) and x > 0 for x in times):
+            raise EndostateInputError("CalibrationSessionConfig", "every phase duration must be "
+                                                                  "positive")
+        if not self.reference_sd_n >= 0:
+            raise EndostateInputError("CalibrationSessionConfig", "reference_sd_n must be >= 0")
+        return self
+
+
+class CalibrationSession(NamedTuple):
+    """A simulated calibration session: the log (the scope's sensors), the
+    reference force (T,) N, the truth (RunTruth: ``tip``, ``force_n``, ...),
+    the presses' bends (P,) deg and forces (P,) N, and the world's true a1
+    (N/mm), a0 (N), G."""
+
+    log: SensorLog
+    reference_force_n: np.ndarray
+    truth: RunTruth
+    press_bend_deg: np.ndarray
+    press_force_n: np.ndarray
+    spindle_rpm: float
+    max_residual_rad: float
+
+
+def _stratified(rng: np.random.Generator, lohi: tuple, n: int) -> np.ndarray:
+    lo, hi = lohi
+    return lo + (hi - lo) * (rng.permutation(n) + rng.uniform(size=n)) / n
+
+
+def simulate_calibration_session(seed: Any, world: World,
+                                 session: CalibrationSessionConfig = CalibrationSessionConfig(),
+                                 config: WorldConfig = WorldConfig()) -> CalibrationSession:
+    """Simulate a sensor-calibration session on ``world``'s true scope.
+
+    The scope's sensors (LVDT, load cell: F_cell = a1 delta + a0 + G F
+    (+ chatter) + noise with the world's a1, a0, G; camera) are as in
+    :func:`simulate_run`, at ``config``'s sample rate and noise levels; the
+    cable creeps and walks as in a run; the tip force F is the press profile
+    of ``session`` (see :class:`CalibrationSessionConfig`) with the world's
+    force wander. The reference reads F + N(0, reference_sd_n^2).
+    seed: int, SeedSequence or Generator.
+    """
+    session.check()
+    rng = _rng(seed)
+    endo = world.endoscope
+    fs = config.sample_rate_hz
+    n = int(round(session.duration_s * fs))
+    t = np.arange(n) / fs
+    dt = 1.0 / fs
+    r_ring = float(endo.ring_radius_mm)
+    p = session.presses
+    bends = _stratified(rng, session.bend_deg, p)
+    forces = _stratified(rng, session.force_n, p)
+
+    # piecewise profiles: bend (deg) and force fraction, raised-cosine moves
+    theta_free = np.deg2rad(config.free_bend_deg)
+    bend = np.full(n, config.free_bend_deg)
+    force = np.zeros(n)
+    pressing = np.zeros(n)
+    t0 = session.rest_s
+    prev = config.free_bend_deg
+    for b, f in zip(bends, forces):
+        bend += (b - prev) * np.asarray(raised_cosine(t, t0, session.bend_move_s))
+        prev = b
+        up = t0 + session.bend_move_s + session.rest_s
+        down = up + session.force_ramp_s + session.hold_s
+        pulse = (np.asarray(raised_cosine(t, up, session.force_ramp_s))
+                 * (1.0 - np.asarray(raised_cosine(t, down, session.force_ramp_s))))
+        force += f * pulse
+        pressing = np.maximum(pressing, ((t >= up) & (t <= down + session.force_ramp_s)))
+        t0 = down + session.force_ramp_s + session.rest_s
+    bend += (config.free_bend_deg - prev) * np.asarray(raised_cosine(t, t0, session.bend_move_s))
+    theta_cmd = np.deg2rad(bend)
+    wander = _ou(rng, n, dt, config.force_wander_frac, config.force_wander_tau_s)
+    force = np.clip(force * (1.0 + wander), 0.0, config.max_force_n)
+
+    initial_slack = float(rng.normal(0.0, config.initial_slack_sd_mm))
+    creep = float(_uniform(rng, config.creep_mm_per_n_s))
+    delta = r_ring * theta_cmd + initial_slack
+    tension = np.maximum(float(endo.intrinsic_slope_n_per_mm) * delta
+                         + float(endo.intrinsic_offset_n) + float(endo.force_gain) * force, 0.0)
+    walk = np.concatenate([[0.0], np.cumsum(rng.standard_normal(n - 1))]) \
+        * config.slack_walk_mm_per_sqrt_s * np.sqrt(dt)
+    slack = initial_slack + creep * _cumtrapz(t, tension) + walk
+    theta = (delta - slack) / r_ring
+
+    rpm = config.spindle_rpm * (1 + rng.uniform(-1, 1) * config.spindle_tolerance_frac)
+    share = np.array([1.0] + [float(_uniform(rng, r)) for r in config.chatter_harmonic_share])
+    chatter_args = _ChatterArgs(
+        spindle_hz=rpm / 60.0,
+        fundamental_n_per_n=float(_uniform(rng, config.chatter_fundamental_n_per_n)),
+        share=jnp.asarray(share), phase_rad=jnp.asarray(rng.uniform(0, 2 * np.pi, share.shape[0])),
+        max_force_n=config.max_force_n, free_bend_rad=theta_free,
+        max_bend_rad=np.deg2rad(config.bend_deg[1]), floor=config.chatter_share_floor)
+    spinning = pressing if session.spindle_runs else np.zeros(n)
+    q, tip, residual, amp, chatter, fcell_clean = (np.asarray(a) for a in _run_kernel(
+        jnp.asarray(t), jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(force),
+        jnp.asarray(spinning), chatter_args, endo))
+
+    delta_meas = delta + rng.normal(0.0, config.lvdt_sd_mm, n)
+    fcell_meas = fcell_clean + chatter + rng.normal(0.0, config.loadcell_sd_n, n)
+    cam, frame, outlier = _camera(rng, t, tip, config)
+    reference = force + rng.normal(0.0, session.reference_sd_n, n)
+    log = SensorLog(t_s=t, delta_mm=delta_meas, fcell_n=fcell_meas, cam_x_mm=cam[:, 0],
+                    cam_y_mm=cam[:, 1], cam_theta_deg=cam[:, 2])
+    truth = RunTruth(t_s=t, q_rad=q, force_n=force, slack_mm=slack, delta_mm=delta,
+                     theta_rad=theta, tip=tip, fcell_n=fcell_clean + chatter, chatter_n=chatter,
+                     amplitude_n=amp, camera_frame=frame, camera_outlier=outlier)
+    return CalibrationSession(log=log, reference_force_n=reference, truth=truth,
+                              press_bend_deg=bends, press_force_n=forces,
+                              spindle_rpm=float(rpm), max_residual_rad=float(residual))
+
+
+class CalibrationSessionSummary(NamedTuple):
+    """What :func:`simulate_calibration_sessions` wrote."""
+
+    outdir: str
+    sessions: int
+    seed: int
+    duration_s: float
+    reference_column: str
+    logs: tuple
+    seconds: float
+
+
+def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed: int = 0,
+                                  model_path: str | Path | Model | None = None,
+                                  camera: bool = True,
+                                  session: CalibrationSessionConfig = CalibrationSessionConfig(),
+                                  config: WorldConfig = WorldConfig(),
+                                  log_format: str = "parquet") -> CalibrationSessionSummary:
+    """Write sensor-calibration sessions of the world of ``seed``
+    (``endostate simulate OUTDIR --calibration-session``).
+
+    The world is the one :func:`simulate_campaign` draws for the same seed and
+    model (its scope: stream (0,)), so a session calibrates the scope of that
+    campaign; session i uses stream (3, i). Files: ``logs/calNN.parquet`` (the
+    DESIGN 7 columns and ``ref_force_n``), ``truth/calNN.parquet`` (as a
+    campaign's truth), ``truth/endoscope.json`` (the true scope: a1, a0, G, K)
+    and ``calibration_session.json`` (seed, model, protocol, presses). outdir:
+    a new or empty folder, or an earlier session folder (files replaced
+    atomically).
+    """
+    from endostate.io import log_frame
+
+    start = time.perf_counter()
+    outdir = Path(outdir)
+    if isinstance(n_sessions, bool) or int(n_sessions) != n_sessions or n_sessions < 1:
+        raise EndostateInputError("--runs", f"expected a positive whole number of sessions, "
+                                            f"got {n_sessions}")
+    if log_format not in LOG_FORMATS:
+        raise EndostateInputError("log_format", f"expected one of {', '.join(LOG_FORMATS)}, "
+                                                f"got '{log_format}'")
+    if outdir.exists() and not outdir.is_dir():
+        raise EndostateInputError(outdir, "exists and is not a folder")
+    if (outdir.is_dir() and any(outdir.iterdir())
+            and not (outdir / "calibration_session.json").is_file()):
+        raise EndostateInputError(outdir, "folder is not empty and is not a calibration session "
+                                          "(no calibration_session.json); give a new or empty "
+                                          "folder")
+    session.check()
+    config.check()
+    model = model_path if isinstance(model_path, Model) else load_model(model_path)
+    world = draw_world(seed, model, 1, config)
+    width = max(2, len(str(n_sessions)))
+    logs, presses = [], []
+    for i in range(int(n_sessions)):
+        sim = simulate_calibration_session(np.random.default_rng(_child(seed, 3, i)), world,
+                                           session, config)
+        name = f"cal{i + 1:0{width}d}"
+        frame = log_frame(sim.log, camera=camera)
+        frame[REFERENCE_COLUMN] = sim.reference_force_n
+        rel = f"logs/{name}.{log_format}"
+        write_table(frame, outdir / rel)
+        write_table(truth_frame(sim), outdir / "truth" / f"{name}.{log_format}")
+        logs.append(rel)
+        presses.append({"log": rel, "bend_deg": sim.press_bend_deg.tolist(),
+                        "force_n": sim.press_force_n.tolist(),
+                        "spindle_rpm_true": sim.spindle_rpm,
+                        "max_residual_rad": sim.max_residual_rad})
+    endo = _endoscope_json(world.endoscope)
+    endo.update(seed=int(seed), model=model.name, model_fingerprint=model.fingerprint,
+                camera=bool(camera), config=config._asdict())
+    write_text(json.dumps(endo, indent=2) + "\n", outdir / "truth" / "endoscope.json")
+    meta = {"seed": int(seed), "model": model.name, "model_fingerprint": model.fingerprint,
+            "reference_column": REFERENCE_COLUMN,
+            "reference_note": "dynamometer at the tip: white noise of reference_sd_n, gain exact "
+                              "(assumed)",
+            "duration_s": session.duration_s, "session": session._asdict(), "logs": logs,
+            "presses": presses}
+    write_text(json.dumps(meta, indent=2) + "\n", outdir / "calibration_session.json")
+    return CalibrationSessionSummary(outdir=str(outdir), sessions=int(n_sessions), seed=int(seed),
+                                     duration_s=float(session.duration_s),
+                                     reference_column=REFERENCE_COLUMN, logs=tuple(logs),
+                                     seconds=time.perf_counter() - start)

@@ -1,0 +1,475 @@
+"""Sensor-gain calibration of a scope against a reference tip force (DESIGN 3.5, 9).
+
+The load cell reads the cable tension (DESIGN 3.5)::
+
+    F_cell = a1 delta + a0 + G F + chatter + noise
+
+DESIGN 6 lets a scope's a1, a0 and G be off the model file's by up to 5 %; the
+filter carries the errors of a1 and G as states (eps_a1, eps_g of
+:mod:`endostate.estimate.endoscope`), but no sensor of the scope sees G: its
+error goes straight into the force. On a bench (the paper's Fig. 7 and its
+dynamometer), a reference load cell at the tip measures F; logs with that
+reference column give a1, a0 and G with their covariance.
+
+Fit (:func:`fit_cable_tension`, pure, numpy):
+
+* One-spindle-period window means (T_w = 60 / rpm s, the filter's load-cell
+  boxcar): a window of exactly one period nulls every spindle harmonic, so
+  chatter, if the spindle ran, is not taken for tension. Windows tile each
+  log's time from its first sample; a window is kept when its samples (with
+  finite delta, F_cell and reference) cover at least ``MIN_WINDOW_COVERAGE``
+  of a period.
+* Linear least squares of window-mean F_cell on (delta, 1, F_ref), each window
+  weighted by its sample count (variance of a mean of white noise). With a
+  flat prior this is the posterior mean; the covariance is the Newey-West
+  (Bartlett kernel, ``HAC_BANDWIDTH_S`` of lags) sandwich of the window
+  residuals, per log, so residuals correlated over time (chatter leaking
+  through a window when the spindle is off nominal, a slow model error)
+  widen the stated uncertainty instead of being counted as independent
+  information. For white residuals it is the usual s^2 (X'WX)^-1.
+* Errors in the regressors (LVDT noise in delta, the reference's noise in
+  F_ref) bias a slope by var(noise) / var(regressor) of the window means:
+  about 1e-6 for a session of presses 0.5-5 N at bends 95-150 deg, far below
+  the fit's own sd, and left out.
+* The joint-stiffness scale is not fitted: it would need the tip pose (camera
+  fixes), whose relation to the force goes through the unknown, creeping
+  slack; the model file keeps its stiffness and priors.
+
+Checks (each one line, :class:`~endostate.errors.EndostateInputError`): a log
+without the reference column; too short a session (less than
+``MIN_SESSION_S`` of usable windows); no presses (the reference spans less
+than ``MIN_FORCE_RANGE_N``: G is not identifiable); a single bend (delta spans
+less than ``MIN_DELTA_RANGE_MM``: a1 and a0 are not separable from G's
+offset); a reference that disagrees with the load cell (a log's residual rms
+more than ``MAX_RESIDUAL_RATIO`` times the noise the model file states, or a
+fitted a1 or G more than ``MAX_GAIN_OFFSET`` off the model file's: DESIGN 6
+allows 5 %, so the reference's units, sign or timing are wrong).
+
+:func:`calibrate_sensors` (``endostate calibrate-sensors``) reads the logs,
+fits, and writes a scope-specific model file: the base model file with
+``intrinsic_slope_n_per_mm``, ``intrinsic_offset_n`` and ``force_gain``
+replaced by the fit and the filter's priors ``intrinsic_slope_rel_sd`` and
+``force_gain_rel_sd`` narrowed to the fit's relative sds (floored at
+``PRIOR_REL_SD_FLOOR``), each with its unit and a source naming the logs by
+sha256 and the command. Every other key of the base file is carried over as
+it is.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+import shlex
+import tomllib
+from pathlib import Path
+from typing import Any, NamedTuple, Sequence
+
+import numpy as np
+
+from endostate.errors import EndostateInputError
+from endostate.io import SensorLog, atomic_path, numeric_column, read_log, read_table
+from endostate.params import SCHEMA, Model, default_model_path, load_model
+
+__all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE_RANGE_N",
+           "MIN_DELTA_RANGE_MM", "MAX_RESIDUAL_RATIO", "MAX_GAIN_OFFSET", "PRIOR_REL_SD_FLOOR",
+           "DEFAULT_REFERENCE_SD_N", "PARAMETERS", "WindowMeans", "TensionFit",
+           "SensorCalibration", "window_means", "fit_cable_tension", "calibrate_sensors",
+           "calibrated_model_text", "read_calibration_log"]
+
+#: A window is kept when its finite samples cover at least this share of a period.
+MIN_WINDOW_COVERAGE = 0.9
+#: Newey-West bandwidth, s: residual correlations up to this lag widen the sds.
+HAC_BANDWIDTH_S = 1.0
+#: Least usable session time, s (a few presses of a few seconds).
+MIN_SESSION_S = 10.0
+#: Least span of the reference's window means, N (below: "no presses").
+MIN_FORCE_RANGE_N = 0.5
+#: Least span of the LVDT's window means, mm (about 10 deg of bend).
+MIN_DELTA_RANGE_MM = 1.0
+#: A log whose residual rms exceeds this many times the stated noise disagrees.
+MAX_RESIDUAL_RATIO = 5.0
+#: A fitted a1 or G this far (relative) off the model file's is refused
+#: (DESIGN 6: a scope's gains are within 5 % of the model's).
+MAX_GAIN_OFFSET = 0.25
+#: Floor of the narrowed filter priors of eps_a1, eps_g (relative). Assumed: a
+#: scope's gains hold to about 0.1 % between its calibration and its use.
+PRIOR_REL_SD_FLOOR = 0.001
+#: Reference noise per sample assumed when none is given, N (a bench
+#: dynamometer; only used by the residual check).
+DEFAULT_REFERENCE_SD_N = 0.01
+#: Fitted parameters, in order: (model-file key, unit).
+PARAMETERS = (("intrinsic_slope_n_per_mm", "N/mm"), ("intrinsic_offset_n", "N"),
+              ("force_gain", "1"))
+
+
+class WindowMeans(NamedTuple):
+    """One-period window means of one log, (W,) each: delta_mm, fcell_n,
+    reference_n, count (samples in the window), t_end_s (last sample time)."""
+
+    delta_mm: np.ndarray
+    fcell_n: np.ndarray
+    reference_n: np.ndarray
+    count: np.ndarray
+    t_end_s: np.ndarray
+
+
+class TensionFit(NamedTuple):
+    """The fitted cable-tension relation.
+
+    mean: (3,) a1 (N/mm), a0 (N), G; cov: (3, 3) their covariance
+    (Newey-West); cov_white: (3, 3) the covariance if residuals were white.
+    residual_rms_n: (L,) rms window residual per log, N; expected_sd_n: (L,)
+    the rms window noise the stated noise levels give, N; windows: (L,)
+    windows used per log; duration_s: usable window time in all, s;
+    force_range_n, delta_range_mm: spans of the window means.
+    """
+
+    mean: np.ndarray
+    cov: np.ndarray
+    cov_white: np.ndarray
+    residual_rms_n: np.ndarray
+    expected_sd_n: np.ndarray
+    windows: np.ndarray
+    duration_s: float
+    force_range_n: float
+    delta_range_mm: float
+
+    @property
+    def sd(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.cov))
+
+
+class SensorCalibration(NamedTuple):
+    """What :func:`calibrate_sensors` did: the fit, the base model's a1, a0, G
+    (3,), the logs and their sha256, the model file written and its text."""
+
+    fit: TensionFit
+    base: np.ndarray
+    logs: tuple
+    sha256: tuple
+    reference_column: str
+    out: Path
+    text: str
+
+    def format(self) -> str:
+        """Fitted values with sds, a line each, and the residual check."""
+        lines = []
+        for (key, unit), v, sd, b in zip(PARAMETERS, self.fit.mean, self.fit.sd, self.base):
+            u = "" if unit == "1" else f" {unit}"
+            lines.append(f"{key} = {v:.6g} +- {sd:.2g}{u} (1 sd; model {b:.6g}, "
+                         f"{100 * (v / b - 1):+.2f} %)")
+        f = self.fit
+        lines.append(f"{int(f.windows.sum())} windows, {f.duration_s:.1f} s from "
+                     f"{len(self.logs)} log(s); residual rms per window "
+                     + ", ".join(f"{r:.3g}" for r in f.residual_rms_n)
+                     + " N (stated noise " + ", ".join(f"{e:.3g}" for e in f.expected_sd_n)
+                     + " N)")
+        lines.append(f"model file: {self.out}")
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------
+# Fit (pure)
+
+
+def window_means(t_s: np.ndarray, delta_mm: np.ndarray, fcell_n: np.ndarray,
+                 reference_n: np.ndarray, window_s: float) -> WindowMeans:
+    """One-period window means of one log (module doc). Inputs (T,); samples
+    with a non-finite delta, F_cell or reference are left out; windows
+    covering less than MIN_WINDOW_COVERAGE of a period are dropped."""
+    t = np.asarray(t_s, float)
+    ok = np.isfinite(delta_mm) & np.isfinite(fcell_n) & np.isfinite(reference_n) & np.isfinite(t)
+    empty = WindowMeans(*(np.zeros(0) for _ in range(5)))
+    if t.shape[0] < 2 or not ok.any():
+        return empty
+    dt = float(np.median(np.diff(t)))
+    j = np.floor((t - t[0]) / window_s + 1e-6).astype(np.int64)[ok]
+    n_win = int(j.max()) + 1
+    count = np.bincount(j, minlength=n_win).astype(float)
+
+    def mean(a):
+        return np.bincount(j, weights=np.asarray(a, float)[ok], minlength=n_win) / np.maximum(count, 1)
+
+    end = np.full(n_win, -np.inf)
+    np.maximum.at(end, j, t[ok])
+    keep = count * dt >= MIN_WINDOW_COVERAGE * window_s - 1e-9 * window_s
+    return WindowMeans(mean(delta_mm)[keep], mean(fcell_n)[keep], mean(reference_n)[keep],
+                       count[keep], end[keep])
+
+
+def _hac_meat(scores: np.ndarray, lags: int) -> np.ndarray:
+    """Newey-West sum over lags 0..lags (Bartlett weights) of score products, (p, p)."""
+    s = np.asarray(scores)
+    meat = s.T @ s
+    for lag in range(1, min(lags, s.shape[0] - 1) + 1):
+        g = s[lag:].T @ s[:-lag]
+        meat += (1.0 - lag / (lags + 1.0)) * (g + g.T)
+    return meat
+
+
+def fit_cable_tension(windows: Sequence[WindowMeans], window_s: float,
+                      noise_sd_n: Sequence[float] | float) -> TensionFit:
+    """Fit F_cell = a1 delta + a0 + G F_ref to window means of one or more logs.
+
+    windows: per log, from :func:`window_means`; window_s: their period, s;
+    noise_sd_n: per log (or one for all) the per-sample noise sd the fit's
+    residual check compares with, sqrt(loadcell_sd^2 + (a1 lvdt_sd)^2 +
+    (G reference_sd)^2), N. Weighted least squares (weights: window sample
+    counts), covariance by the per-log Newey-West sandwich (module doc).
+    Raises EndostateInputError("calibration logs", ...) when the windows do
+    not identify the fit (too short, no presses, a single bend).
+    """
+    where = "calibration logs"
+    noise = np.broadcast_to(np.asarray(noise_sd_n, float), (len(windows),))
+    counts = np.array([w.count.shape[0] for w in windows], int)
+    duration = float(counts.sum() * window_s)
+    if duration < MIN_SESSION_S:
+        raise EndostateInputError(where, f"too short a session: {duration:.3g} s of usable "
+                                         f"samples (expected at least {MIN_SESSION_S:g} s of "
+                                         f"presses at several bends and forces)")
+    d = np.concatenate([w.delta_mm for w in windows])
+    y = np.concatenate([w.fcell_n for w in windows])
+    r = np.concatenate([w.reference_n for w in windows])
+    c = np.concatenate([w.count for w in windows])
+    f_range = float(r.max() - r.min())
+    d_range = float(d.max() - d.min())
+    if f_range < MIN_FORCE_RANGE_N:
+        raise EndostateInputError(where, f"no presses: the reference force spans only "
+                                         f"{f_range:.3g} N (expected presses spanning at least "
+                                         f"{MIN_FORCE_RANGE_N:g} N), so G cannot be fitted")
+    if d_range < MIN_DELTA_RANGE_MM:
+        raise EndostateInputError(where, f"a single bend: delta spans only {d_range:.3g} mm "
+                                         f"(expected at least {MIN_DELTA_RANGE_MM:g} mm, presses "
+                                         f"at several bends), so a1 and a0 cannot be separated")
+    # centre the regressors for conditioning; map back at the end
+    d0, r0 = float(np.average(d, weights=c)), float(np.average(r, weights=c))
+    X = np.column_stack([d - d0, np.ones_like(d), r - r0])
+    A = (X.T * c) @ X
+    beta_c = np.linalg.solve(A, (X.T * c) @ y)
+    e = y - X @ beta_c
+    Ainv = np.linalg.inv(A)
+    lags = max(1, int(np.ceil(HAC_BANDWIDTH_S / window_s)))
+    meat = np.zeros((3, 3))
+    rms, expected = np.zeros(len(windows)), np.zeros(len(windows))
+    start = 0
+    for i, n_i in enumerate(counts):
+        sl = slice(start, start + n_i)
+        start += n_i
+        meat += _hac_meat(X[sl] * (c[sl] * e[sl])[:, None], lags)
+        rms[i] = np.sqrt(np.mean(e[sl] ** 2)) if n_i else np.nan
+        expected[i] = noise[i] * np.sqrt(np.mean(1.0 / c[sl])) if n_i else np.nan
+    n, p = y.shape[0], 3
+    dof = n / max(n - p, 1)
+    cov_c = dof * Ainv @ meat @ Ainv
+    s2 = float(np.sum(c * e ** 2) / max(n - p, 1))
+    cov_w_c = s2 * Ainv
+    # back to (a1, a0, G): a0 = intercept - a1 d0 - G r0
+    M = np.array([[1.0, 0.0, 0.0], [-d0, 1.0, -r0], [0.0, 0.0, 1.0]])
+    mean = M @ beta_c
+    return TensionFit(mean=mean, cov=M @ cov_c @ M.T, cov_white=M @ cov_w_c @ M.T,
+                      residual_rms_n=rms, expected_sd_n=expected, windows=counts,
+                      duration_s=duration, force_range_n=f_range, delta_range_mm=d_range)
+
+
+def _check_agreement(fit: TensionFit, base: np.ndarray, names: Sequence[str],
+                     reference_column: str) -> None:
+    ratio = fit.residual_rms_n / fit.expected_sd_n
+    worst = int(np.nanargmax(ratio))
+    if ratio[worst] > MAX_RESIDUAL_RATIO:
+        raise EndostateInputError(
+            names[worst], f"reference column '{reference_column}' disagrees with the load cell: "
+                          f"residual rms {fit.residual_rms_n[worst]:.3g} N per window, "
+                          f"{ratio[worst]:.3g} times the stated noise "
+                          f"{fit.expected_sd_n[worst]:.3g} N (expected at most "
+                          f"{MAX_RESIDUAL_RATIO:g}; is it the same press, in N, in step?)")
+    for k in (0, 2):
+        rel = fit.mean[k] / base[k] - 1.0
+        if not abs(rel) <= MAX_GAIN_OFFSET:
+            key = PARAMETERS[k][0]
+            raise EndostateInputError(
+                "calibration logs", f"reference column '{reference_column}' disagrees with the "
+                                    f"load cell: fitted {key} = {fit.mean[k]:.4g} is "
+                                    f"{100 * rel:+.0f} % off the model's {base[k]:.4g} (expected "
+                                    f"within {100 * MAX_GAIN_OFFSET:.0f} %; check the reference's "
+                                    f"units, sign and timing)")
+
+
+# ---------------------------------------------------------------------------
+# Files
+
+
+def read_calibration_log(path: str | Path, reference_column: str) -> tuple[SensorLog, np.ndarray]:
+    """A sensor log (DESIGN 7, validated by :func:`endostate.io.read_log`) and
+    its reference column (T,) N (NaN allowed: left out)."""
+    path = Path(path)
+    log = read_log(path)
+    df = read_table(path)
+    if reference_column not in df.columns:
+        raise EndostateInputError(path, f"no reference column '{reference_column}' (the tip "
+                                        f"force of the reference load cell, N; columns: "
+                                        f"{', '.join(map(str, df.columns))})")
+    ref = numeric_column(df, reference_column, path, allow_nan=True)
+    if not np.isfinite(ref).any():
+        raise EndostateInputError(path, f"column '{reference_column}': no finite value")
+    return log, ref
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+
+
+def _toml_key(key: str) -> str:
+    return key if _BARE_KEY.match(key) else json.dumps(key)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if np.isnan(v):
+            return "nan"
+        if np.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _toml_dumps(doc: dict, header: str = "") -> str:
+    """TOML text of a parsed model file: top-level tables as [sections], their
+    entries one a line (nested tables inline); dates are not supported."""
+    lines = [f"# {h}" for h in header.splitlines()]
+    plain = {k: v for k, v in doc.items() if not isinstance(v, dict)}
+    lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in plain.items()]
+    for section, table in doc.items():
+        if not isinstance(table, dict):
+            continue
+        lines += ["", f"[{_toml_key(section)}]"]
+        lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
+                          floor: float = PRIOR_REL_SD_FLOOR) -> str:
+    """The base model file's text with the fitted a1, a0, G and narrowed
+    eps_a1, eps_g priors (module doc); every other key carried over.
+    source: the provenance appended to every replaced key's source."""
+    doc = tomllib.loads(base_text)
+    mean, sd = fit.mean, fit.sd
+    corr = fit.cov[0, 1] / (sd[0] * sd[1])
+    endo, filt = doc.setdefault("endoscope", {}), doc.setdefault("filter", {})
+    for k, (key, unit) in enumerate(PARAMETERS):
+        extra = f", corr(a1, a0) = {corr:.4f}" if k < 2 else ""
+        endo[key] = {"value": float(mean[k]), "unit": SCHEMA["endoscope"][key][1],
+                     "source": f"sensor calibration: {key} = {mean[k]:.6g} +- {sd[k]:.2g} {unit} "
+                               f"(1 sd, Newey-West{extra}); {source}"}
+    for key, k, what in (("intrinsic_slope_rel_sd", 0, "a1"), ("force_gain_rel_sd", 2, "G")):
+        rel = float(sd[k] / abs(mean[k]))
+        filt[key] = {"value": max(rel, floor), "unit": SCHEMA["filter"][key][1],
+                     "source": f"sensor calibration: relative sd of the fitted {what}, {rel:.3g}, "
+                               f"floored at {floor:g} (assumed: the gains hold to that between "
+                               f"calibration and use); {source}"}
+    meta = doc.setdefault("meta", {})
+    base_name = str(meta.get("name", "model"))
+    if not base_name.endswith("_calibrated"):
+        meta["name"] = f"{base_name}_calibrated"
+    header = ("endostate model file: a scope-specific copy of the base model with its sensor\n"
+              "gains (a1, a0, G) and their filter priors from `endostate calibrate-sensors`\n"
+              "(DESIGN 3.5, 9). Every other parameter is the base file's.")
+    return _toml_dumps(doc, header)
+
+
+def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
+                      model_path: str | Path | None = None, out: str | Path | None = None,
+                      spindle_rpm: float | None = None,
+                      reference_sd_n: float = DEFAULT_REFERENCE_SD_N,
+                      command: str | None = None) -> SensorCalibration:
+    """Fit a1, a0, G from calibration logs and write a scope-specific model file
+    (``endostate calibrate-sensors``).
+
+    log_paths: sensor logs (DESIGN 7) with a reference tip-force column
+    ``reference_column`` (N). model_path: base model file (default: the
+    shipped one). out: the model file to write (default
+    ``calibrated_model.toml`` beside the first log). spindle_rpm: for the
+    one-period windows (default: the model's). reference_sd_n: the
+    reference's noise per sample, N (residual check only). command: the
+    command line to name in the sources (default: rebuilt from the
+    arguments). The file is validated with :func:`endostate.params.load_model`
+    before it replaces ``out``. Raises EndostateInputError (one line).
+    """
+    paths = [Path(p) for p in log_paths]
+    if not paths:
+        raise EndostateInputError("calibrate-sensors", "expected at least one calibration log")
+    if not isinstance(reference_column, str) or not reference_column.strip():
+        raise EndostateInputError("--reference-column", "expected a column name")
+    if not (np.isfinite(reference_sd_n) and reference_sd_n >= 0):
+        raise EndostateInputError("--reference-sd-n", f"expected a noise sd >= 0 N, got "
+                                                      f"{reference_sd_n}")
+    base_path = Path(model_path) if model_path is not None else default_model_path()
+    model: Model = load_model(base_path)
+    rpm = float(model.removal.spindle_rpm) if spindle_rpm is None else float(spindle_rpm)
+    if not (np.isfinite(rpm) and rpm > 0):
+        raise EndostateInputError("--spindle-rpm", f"expected a positive speed in rpm, got {rpm}")
+    window_s = 60.0 / rpm
+    e, f = model.endoscope, model.filter
+    base = np.array([float(e.intrinsic_slope_n_per_mm), float(e.intrinsic_offset_n),
+                     float(e.force_gain)])
+    noise = float(np.sqrt(float(f.loadcell_sd_n) ** 2 + (base[0] * float(f.lvdt_sd_mm)) ** 2
+                          + (base[2] * reference_sd_n) ** 2))
+    wins, hashes = [], []
+    for p in paths:
+        log, ref = read_calibration_log(p, reference_column)
+        wins.append(window_means(log.t_s, log.delta_mm, log.fcell_n, ref, window_s))
+        hashes.append(_sha256(p))
+    fit = fit_cable_tension(wins, window_s, noise)
+    _check_agreement(fit, base, [str(p) for p in paths], reference_column)
+    for k, what in ((0, "a1"), (2, "G")):
+        prior = float(f.intrinsic_slope_rel_sd if k == 0 else f.force_gain_rel_sd)
+        rel = fit.sd[k] / abs(fit.mean[k])
+        if not rel <= 0.5 * prior:
+            raise EndostateInputError("calibration logs", f"the logs do not pin down {what}: "
+                                                          f"relative sd {rel:.3g} against the "
+                                                          f"model's prior {prior:.3g} (press "
+                                                          f"longer, at more bends and forces)")
+    out = Path(out) if out is not None else paths[0].with_name("calibrated_model.toml")
+    if command is None:
+        parts = ["endostate", "calibrate-sensors", *map(str, paths), "--reference-column",
+                 reference_column]
+        if model_path is not None:
+            parts += ["--model", str(model_path)]
+        if spindle_rpm is not None:
+            parts += ["--spindle-rpm", str(spindle_rpm)]
+        if reference_sd_n != DEFAULT_REFERENCE_SD_N:
+            parts += ["--reference-sd-n", str(reference_sd_n)]
+        parts += ["--out", str(out)]
+        command = shlex.join(parts)
+    logs_desc = "; ".join(f"{p.name} sha256 {h}" for p, h in zip(paths, hashes))
+    source = (f"fitted to {len(paths)} calibration log(s) against reference column "
+              f"'{reference_column}' ({logs_desc}); base model {base_path.name} sha256 "
+              f"{model.fingerprint}; command: {command}")
+    text = calibrated_model_text(base_path.read_text(encoding="utf-8"), fit, source)
+    with atomic_path(out) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+        try:
+            load_model(tmp)
+        except EndostateInputError as exc:
+            raise EndostateInputError(out, f"the calibrated model file does not validate "
+                                           f"({exc.what})") from None
+    return SensorCalibration(fit=fit, base=base, logs=tuple(str(p) for p in paths),
+                             sha256=tuple(hashes), reference_column=reference_column, out=out,
+                             text=text)
