@@ -24,6 +24,7 @@ the mean of z^2 (1 if the stated sds are right).
 
     python benchmarks/eval_sensor_calibration.py [--worlds 10] [--runs 2] [--gain-worlds 100]
                                                  [--stride 10] [--duration-scale 1.0]
+                                                 [--force-walk-rel X]
 """
 
 from __future__ import annotations
@@ -87,6 +88,9 @@ def main(argv=None) -> int:
                     help="extra worlds (sessions and fits only) for the gain-interval coverage")
     ap.add_argument("--stride", type=int, default=10)
     ap.add_argument("--duration-scale", type=float, default=1.0)
+    ap.add_argument("--force-walk-rel", type=float, default=None,
+                    help="sensitivity: force_walk_rel_per_sqrt_s of all three filters (default: "
+                         "the model file's)")
     args = ap.parse_args(argv)
     print("$ python benchmarks/eval_sensor_calibration.py " + shlex.join(sys.argv[1:]
                                                                            if argv is None
@@ -113,6 +117,10 @@ def main(argv=None) -> int:
                 continue
             models = {"default": model, "calibrated": calibrated,
                       "oracle": oracle_model(model, world)}
+            if args.force_walk_rel is not None:
+                walk = jnp.asarray(args.force_walk_rel)
+                models = {k: v._replace(filter=v.filter._replace(force_walk_rel_per_sqrt_s=walk))
+                          for k, v in models.items()}
             world_t = {cam: {m: np.zeros(5) for m in MODELS} for cam in (True, False)}
             for i in range(args.runs):
                 sim = simulate_run(np.random.default_rng(np.random.SeedSequence(w, spawn_key=(2, i))),

@@ -43,7 +43,9 @@ less than ``MIN_DELTA_RANGE_MM``: a1 and a0 are not separable from G's
 offset); a reference that disagrees with the load cell (a log's residual rms
 more than ``MAX_RESIDUAL_RATIO`` times the noise the model file states, or a
 fitted a1 or G more than ``MAX_GAIN_OFFSET`` off the model file's: DESIGN 6
-allows 5 %, so the reference's units, sign or timing are wrong).
+allows 5 %, so the reference's units, sign or timing are wrong). Each log that
+identifies the fit alone is checked alone first (so the log named is the one
+that disagrees), then the pooled fit.
 
 :func:`calibrate_sensors` (``endostate calibrate-sensors``) reads the logs,
 fits, and writes a scope-specific model file: the base model file with
@@ -283,12 +285,13 @@ def _check_agreement(fit: TensionFit, base: np.ndarray, names: Sequence[str],
                           f"{ratio[worst]:.3g} times the stated noise "
                           f"{fit.expected_sd_n[worst]:.3g} N (expected at most "
                           f"{MAX_RESIDUAL_RATIO:g}; is it the same press, in N, in step?)")
+    where = names[0] if len(names) == 1 else "calibration logs"
     for k in (0, 2):
         rel = fit.mean[k] / base[k] - 1.0
         if not abs(rel) <= MAX_GAIN_OFFSET:
             key = PARAMETERS[k][0]
             raise EndostateInputError(
-                "calibration logs", f"reference column '{reference_column}' disagrees with the "
+                where, f"reference column '{reference_column}' disagrees with the "
                                     f"load cell: fitted {key} = {fit.mean[k]:.4g} is "
                                     f"{100 * rel:+.0f} % off the model's {base[k]:.4g} (expected "
                                     f"within {100 * MAX_GAIN_OFFSET:.0f} %; check the reference's "
@@ -436,8 +439,17 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
         log, ref = read_calibration_log(p, reference_column)
         wins.append(window_means(log.t_s, log.delta_mm, log.fcell_n, ref, window_s))
         hashes.append(_sha256(p))
+    names = [str(p) for p in paths]
+    for w, name in zip(wins, names):
+        # a log that identifies the fit on its own is checked on its own first,
+        # so the log that disagrees is the one named
+        try:
+            own = fit_cable_tension([w], window_s, noise)
+        except EndostateInputError:
+            continue
+        _check_agreement(own, base, [name], reference_column)
     fit = fit_cable_tension(wins, window_s, noise)
-    _check_agreement(fit, base, [str(p) for p in paths], reference_column)
+    _check_agreement(fit, base, names, reference_column)
     for k, what in ((0, "a1"), (2, "G")):
         prior = float(f.intrinsic_slope_rel_sd if k == 0 else f.force_gain_rel_sd)
         rel = fit.sd[k] / abs(fit.mean[k])

@@ -1,0 +1,194 @@
+"""Sensor-gain calibration (DESIGN 9; endostate.estimate.sensors) on simulated sessions.
+
+Statistical checks use fixed seeds and a stated level: the fitted (a1, a0, G)
+must lie inside the 99.9 % chi-square ellipsoid (3 dof) of its stated
+covariance around the world's true values, so a correct fit fails with
+probability 1e-3 per session, had the seeds not been fixed.
+"""
+
+import tomllib
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats
+
+from endostate import cli
+from endostate.errors import EndostateInputError
+from endostate.estimate import sensors as S
+from endostate.estimate.endoscope import filter_arrays
+from endostate.params import SCHEMA, default_model_path, load_model
+from endostate.world import (REFERENCE_COLUMN, CalibrationSessionConfig, WorldConfig,
+                             draw_world, simulate_calibration_session,
+                             simulate_calibration_sessions, simulate_run)
+
+LEVEL = 1e-3
+SHORT = CalibrationSessionConfig(presses=4)   # 30.8 s
+SEED = 1                                       # world: a1 -4.0 %, G -4.7 % off the model
+REPLACED = {("endoscope", k) for k, _ in S.PARAMETERS} | {
+    ("filter", "intrinsic_slope_rel_sd"), ("filter", "force_gain_rel_sd")}
+
+
+def true_gains(world):
+    e = world.endoscope
+    return np.array([float(e.intrinsic_slope_n_per_mm), float(e.intrinsic_offset_n),
+                     float(e.force_gain)])
+
+
+def inside_ellipsoid(fit, truth) -> bool:
+    d = fit.mean - truth
+    return float(d @ np.linalg.solve(fit.cov, d)) < stats.chi2.ppf(1 - LEVEL, 3)
+
+
+@pytest.fixture(scope="module")
+def world(model):
+    return draw_world(SEED, model, 1)
+
+
+@pytest.fixture(scope="module")
+def session_dir(tmp_path_factory, model):
+    out = tmp_path_factory.mktemp("cal") / "s"
+    simulate_calibration_sessions(out, seed=SEED, model_path=model, session=SHORT)
+    return out
+
+
+@pytest.mark.parametrize("spindle", [False, True])
+def test_fit_recovers_true_gains_within_stated_uncertainty(model, world, spindle):
+    sim = simulate_calibration_session(np.random.default_rng(7), world,
+                                       SHORT._replace(spindle_runs=spindle))
+    w = S.window_means(sim.log.t_s, sim.log.delta_mm, sim.log.fcell_n, sim.reference_force_n,
+                       0.012)
+    fit = S.fit_cable_tension([w], 0.012, 0.05)
+    truth = true_gains(world)
+    assert inside_ellipsoid(fit, truth)
+    # and the calibration is informative: G to better than 0.1 %, a1 to 0.2 %
+    rel = fit.sd / np.abs(fit.mean)
+    assert rel[2] < 1e-3 and rel[0] < 2e-3
+    # the residuals are at the noise level of a one-period mean (12 samples)
+    assert fit.residual_rms_n[0] < 2 * 0.05 / np.sqrt(12)
+
+
+def test_session_protocol(world):
+    sim = simulate_calibration_session(np.random.default_rng(3), world, SHORT)
+    assert sim.log.n_samples == round(SHORT.duration_s * 1000)
+    assert SHORT.duration_s < 120 and CalibrationSessionConfig().duration_s <= 120
+    f = sim.truth.force_n
+    assert f.max() > 0.5 and np.mean(f == 0) > 0.3      # presses and rests
+    assert np.ptp(np.rad2deg(sim.truth.theta_rad)) > 20   # several bends
+    # spindle off by default: no chatter in the load cell
+    assert np.all(sim.truth.chatter_n == 0)
+    # bends and forces stratified over their ranges, one press per stratum
+    for values, (lo, hi) in ((sim.press_bend_deg, SHORT.bend_deg),
+                             (sim.press_force_n, SHORT.force_n)):
+        strata = np.floor((values - lo) / (hi - lo) * SHORT.presses)
+        assert sorted(strata) == list(range(SHORT.presses))
+
+
+def test_cli_writes_model_file_that_loads_and_names_its_source(session_dir, world, tmp_path,
+                                                               capsys):
+    log = session_dir / "logs" / "cal01.parquet"
+    out = tmp_path / "scope.toml"
+    rc = cli.main(["calibrate-sensors", str(log), "--reference-column", REFERENCE_COLUMN,
+                   "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "force_gain = " in printed and str(out) in printed
+    m = load_model(out)
+    fitted = true_gains(world._replace(endoscope=m.endoscope))
+    res = S.calibrate_sensors([log], REFERENCE_COLUMN, out=tmp_path / "again.toml")
+    np.testing.assert_allclose(fitted, res.fit.mean, rtol=1e-12)
+    assert inside_ellipsoid(res.fit, true_gains(world))
+    doc = tomllib.loads(out.read_text())
+    base = tomllib.loads(default_model_path().read_text())
+    digest = S._sha256(log)
+    for section, key in REPLACED:
+        entry = doc[section][key]
+        assert entry["unit"] == SCHEMA[section][key][1]
+        assert digest in entry["source"] and "calibrate-sensors" in entry["source"]
+    rel = res.fit.sd / np.abs(res.fit.mean)
+    assert float(m.filter.force_gain_rel_sd) == pytest.approx(max(rel[2], S.PRIOR_REL_SD_FLOOR))
+    assert float(m.filter.intrinsic_slope_rel_sd) < float(
+        load_model().filter.intrinsic_slope_rel_sd) / 10
+    # every other key of the base file is carried over unchanged
+    for section, table in base.items():
+        for key, entry in table.items():
+            if (section, key) in REPLACED or (section, key) == ("meta", "name"):
+                continue
+            assert doc[section][key] == entry, (section, key)
+
+
+def bad_log(session_dir, tmp_path, change):
+    df = pd.read_parquet(session_dir / "logs" / "cal01.parquet")
+    df = change(df)
+    path = tmp_path / "bad.csv"
+    df.to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda d: d.drop(columns=[REFERENCE_COLUMN]), "no reference column"),
+    (lambda d: d.assign(**{REFERENCE_COLUMN: 0.003 * np.sin(d["t_s"])}), "no presses"),
+    (lambda d: d.assign(**{REFERENCE_COLUMN: np.random.default_rng(0).permutation(
+        d[REFERENCE_COLUMN].to_numpy())}), "disagrees with the load cell"),
+    (lambda d: d.assign(**{REFERENCE_COLUMN: d[REFERENCE_COLUMN] / 9.80665}),
+     "disagrees with the load cell"),
+    (lambda d: d.assign(**{REFERENCE_COLUMN: np.roll(d[REFERENCE_COLUMN].to_numpy(), 300)}),
+     "disagrees with the load cell"),
+    (lambda d: d.iloc[:5000], "too short a session"),
+    (lambda d: d.assign(delta_mm=d["delta_mm"].iloc[0], fcell_n=d["fcell_n"]
+                        - 0.35 * (d["delta_mm"] - d["delta_mm"].iloc[0])), "a single bend"),
+], ids=["no-column", "no-presses", "shuffled", "kgf", "lagged", "short", "one-bend"])
+def test_bad_calibration_logs_stop_with_one_line(session_dir, tmp_path, capsys, change, words):
+    path = bad_log(session_dir, tmp_path, change)
+    out = tmp_path / "m.toml"
+    rc = cli.main(["calibrate-sensors", str(path), "--reference-column", REFERENCE_COLUMN,
+                   "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and not out.exists()
+    assert len(err.strip().splitlines()) == 1 and words in err
+
+
+def test_disagreeing_log_among_good_ones_is_named(session_dir, tmp_path):
+    good = session_dir / "logs" / "cal01.parquet"
+    bad = bad_log(session_dir, tmp_path,
+                  lambda d: d.assign(**{REFERENCE_COLUMN: 1.5 * d[REFERENCE_COLUMN]}))
+    with pytest.raises(EndostateInputError, match="bad.csv: reference column"):
+        S.calibrate_sensors([good, bad], REFERENCE_COLUMN, out=tmp_path / "m.toml")
+
+
+def test_filter_with_calibrated_model_runs_and_cuts_the_gain_error(session_dir, world,
+                                                                   tmp_path, model):
+    res = S.calibrate_sensors([session_dir / "logs" / "cal01.parquet"], REFERENCE_COLUMN,
+                              out=tmp_path / "scope.toml")
+    calibrated = load_model(res.out)
+    sim = simulate_run(np.random.default_rng(5), world, 0, WorldConfig(duration_scale=0.1))
+    nan = np.full(sim.log.n_samples, np.nan)
+    log = sim.log._replace(cam_x_mm=nan, cam_y_mm=nan, cam_theta_deg=nan)
+    rmse = {}
+    for name, mdl in (("default", model), ("calibrated", calibrated)):
+        est = filter_arrays(log, mdl, output_stride=10)
+        err = est.filtered.mean[:, 0] - sim.truth.force_n[est.output_index]
+        assert np.all(np.isfinite(est.filtered.mean)) and np.all(np.isfinite(est.filtered.sd))
+        grind = est.t_s[est.output_index] > sim.protocol.grind_start_s
+        rmse[name] = float(np.sqrt(np.mean(err[grind] ** 2)))
+    # this world's G is 4.7 % off: the default model's force is off by about that much
+    assert rmse["calibrated"] < 0.3 * rmse["default"]
+
+
+def test_cli_simulate_calibration_session(tmp_path, capsys):
+    out = tmp_path / "sess"
+    assert cli.main(["simulate", str(out), "--calibration-session", "--seed", "2"]) == 0
+    df = pd.read_parquet(out / "logs" / "cal01.parquet")
+    assert REFERENCE_COLUMN in df.columns and {"t_s", "delta_mm", "fcell_n"} <= set(df.columns)
+    assert df["t_s"].iloc[-1] <= 120
+    truth = pd.read_parquet(out / "truth" / "cal01.parquet")
+    assert "force_n" in truth.columns
+    err = df[REFERENCE_COLUMN].to_numpy() - truth["force_n"].to_numpy()
+    lo, hi = np.sqrt(stats.chi2.ppf([LEVEL / 2, 1 - LEVEL / 2], err.size) / err.size) * 0.005
+    assert lo < np.sqrt(np.mean(err ** 2)) < hi
+    assert (out / "truth" / "endoscope.json").is_file()
+    # a non-empty folder that is not a session is refused
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "x.txt").write_text("x")
+    capsys.readouterr()
+    assert cli.main(["simulate", str(tmp_path / "other"), "--calibration-session"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
