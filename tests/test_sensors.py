@@ -192,3 +192,18 @@ def test_cli_simulate_calibration_session(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main(["simulate", str(tmp_path / "other"), "--calibration-session"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_uninformative_session_is_refused(session_dir, tmp_path):
+    # a load cell 200 times noisier than the shipped one (and a model file that says
+    # so, so the residual check passes): G's relative sd is then a few per cent
+    text = default_model_path().read_text().replace(
+        'loadcell_sd_n = { value = 0.05,', 'loadcell_sd_n = { value = 10.0,')
+    noisy = tmp_path / "noisy.toml"
+    noisy.write_text(text)
+    assert float(load_model(noisy).filter.loadcell_sd_n) == 10.0
+    rng = np.random.default_rng(4)
+    path = bad_log(session_dir, tmp_path,
+                   lambda d: d.assign(fcell_n=d["fcell_n"] + rng.normal(0, 10.0, len(d))))
+    with pytest.raises(EndostateInputError, match="do not pin down"):
+        S.calibrate_sensors([path], REFERENCE_COLUMN, model_path=noisy, out=tmp_path / "m.toml")

@@ -132,7 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration-session", action="store_true",
                    help="write a sensor-calibration session of the seed's scope instead of a "
                         "campaign: presses at several bends and forces against a reference "
-                        "column ref_force_n (endostate.world.simulate_calibration_sessions)")
+                        "column ref_force_n; --runs and --batches are not used "
+                        "(endostate.world.simulate_calibration_sessions)")
     s.set_defaults(func=_cmd_simulate)
 
     k = sub.add_parser("calibrate-sensors",

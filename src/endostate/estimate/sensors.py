@@ -43,7 +43,8 @@ less than ``MIN_DELTA_RANGE_MM``: a1 and a0 are not separable from G's
 offset); a reference that disagrees with the load cell (a log's residual rms
 more than ``MAX_RESIDUAL_RATIO`` times the noise the model file states, or a
 fitted a1 or G more than ``MAX_GAIN_OFFSET`` off the model file's: DESIGN 6
-allows 5 %, so the reference's units, sign or timing are wrong). Each log that
+allows 5 %, so the reference's units, sign or timing are wrong); a fit whose
+relative sd of a1 or G exceeds ``MAX_FIT_REL_SD``. Each log that
 identifies the fit alone is checked alone first (so the log named is the one
 that disagrees), then the pooled fit.
 
@@ -74,7 +75,8 @@ from endostate.io import SensorLog, atomic_path, numeric_column, read_log, read_
 from endostate.params import SCHEMA, Model, default_model_path, load_model
 
 __all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE_RANGE_N",
-           "MIN_DELTA_RANGE_MM", "MAX_RESIDUAL_RATIO", "MAX_GAIN_OFFSET", "PRIOR_REL_SD_FLOOR",
+           "MIN_DELTA_RANGE_MM", "MAX_RESIDUAL_RATIO", "MAX_GAIN_OFFSET", "MAX_FIT_REL_SD",
+           "PRIOR_REL_SD_FLOOR",
            "DEFAULT_REFERENCE_SD_N", "PARAMETERS", "WindowMeans", "TensionFit",
            "SensorCalibration", "window_means", "fit_cable_tension", "calibrate_sensors",
            "calibrated_model_text", "read_calibration_log"]
@@ -94,6 +96,9 @@ MAX_RESIDUAL_RATIO = 5.0
 #: A fitted a1 or G this far (relative) off the model file's is refused
 #: (DESIGN 6: a scope's gains are within 5 % of the model's).
 MAX_GAIN_OFFSET = 0.25
+#: Largest relative sd of a fitted a1 or G that counts as a calibration (the
+#: uncalibrated filter prior is 0.024, DESIGN 6's +-5 %).
+MAX_FIT_REL_SD = 0.01
 #: Floor of the narrowed filter priors of eps_a1, eps_g (relative). Assumed: a
 #: scope's gains hold to about 0.1 % between its calibration and its use.
 PRIOR_REL_SD_FLOOR = 0.001
@@ -451,12 +456,11 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
     fit = fit_cable_tension(wins, window_s, noise)
     _check_agreement(fit, base, names, reference_column)
     for k, what in ((0, "a1"), (2, "G")):
-        prior = float(f.intrinsic_slope_rel_sd if k == 0 else f.force_gain_rel_sd)
         rel = fit.sd[k] / abs(fit.mean[k])
-        if not rel <= 0.5 * prior:
+        if not rel <= MAX_FIT_REL_SD:
             raise EndostateInputError("calibration logs", f"the logs do not pin down {what}: "
-                                                          f"relative sd {rel:.3g} against the "
-                                                          f"model's prior {prior:.3g} (press "
+                                                          f"relative sd {rel:.3g} (expected at "
+                                                          f"most {MAX_FIT_REL_SD:g}; press "
                                                           f"longer, at more bends and forces)")
     out = Path(out) if out is not None else paths[0].with_name("calibrated_model.toml")
     if command is None:
