@@ -26,7 +26,11 @@ Fit (:func:`fit_cable_tension`, pure, numpy):
   residuals, per log, so residuals correlated over time (chatter leaking
   through a window when the spindle is off nominal, a slow model error)
   widen the stated uncertainty instead of being counted as independent
-  information. For white residuals it is the usual s^2 (X'WX)^-1.
+  information. Each variance is kept at least at the white-noise one,
+  s^2 (X'WX)^-1 (a congruence D cov D, so the matrix stays positive
+  definite): with white residuals the sandwich only adds estimation noise and
+  a small downward bias (estimated residuals; measured: mean z^2 1.13 against
+  1.09 for the white covariance on 40 simulated sessions).
 * Errors in the regressors (LVDT noise in delta, the reference's noise in
   F_ref) bias a slope by var(noise) / var(regressor) of the window means:
   about 1e-6 for a session of presses 0.5-5 N at bends 95-150 deg, far below
@@ -125,7 +129,7 @@ class TensionFit(NamedTuple):
     """The fitted cable-tension relation.
 
     mean: (3,) a1 (N/mm), a0 (N), G; cov: (3, 3) their covariance
-    (Newey-West); cov_white: (3, 3) the covariance if residuals were white.
+    (Newey-West, each variance at least the white one); cov_white: (3, 3) the covariance if residuals were white.
     residual_rms_n: (L,) rms window residual per log, N; expected_sd_n: (L,)
     the rms window noise the stated noise levels give, N; windows: (L,)
     windows used per log; duration_s: usable window time in all, s;
@@ -268,9 +272,12 @@ def fit_cable_tension(windows: Sequence[WindowMeans], window_s: float,
         expected[i] = noise[i] * np.sqrt(np.mean(1.0 / c[sl])) if n_i else np.nan
     n, p = y.shape[0], 3
     dof = n / max(n - p, 1)
-    cov_c = dof * Ainv @ meat @ Ainv
+    cov_hac = dof * Ainv @ meat @ Ainv
     s2 = float(np.sum(c * e ** 2) / max(n - p, 1))
     cov_w_c = s2 * Ainv
+    # never below the white-noise variance: D cov_hac D, D = diag(max(1, white/hac)^0.5)
+    scale = np.sqrt(np.maximum(1.0, np.diag(cov_w_c) / np.diag(cov_hac)))
+    cov_c = cov_hac * np.outer(scale, scale)
     # back to (a1, a0, G): a0 = intercept - a1 d0 - G r0
     M = np.array([[1.0, 0.0, 0.0], [-d0, 1.0, -r0], [0.0, 0.0, 1.0]])
     mean = M @ beta_c
