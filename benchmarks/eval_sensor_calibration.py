@@ -154,7 +154,7 @@ def main(argv=None) -> int:
           f"outputs every {args.stride} samples; filter {t_filter:.0f} s, all "
           f"{time.perf_counter() - start:.0f} s")
     ok_all = True
-    for cam in (True, False):
+    for cam in ((True, False) if args.worlds else ()):
         print(f"\n== camera {'on' if cam else 'off'}")
         print(f"{'model':<11} {'force_rmse_n':>12} {'rms_force_n':>11} {'rmse_%':>7} "
               f"{'worst_world_%':>13} {'rms_sd_n':>9} {'2sd_cover':>9}")
