@@ -29,8 +29,7 @@ Fit (:func:`fit_cable_tension`, pure, numpy):
   information. Each variance is kept at least at the white-noise one,
   s^2 (X'WX)^-1 (a congruence D cov D, so the matrix stays positive
   definite): with white residuals the sandwich only adds estimation noise and
-  a small downward bias (estimated residuals; measured: mean z^2 1.13 against
-  1.09 for the white covariance on 40 simulated sessions).
+  a small downward bias (it is built from estimated residuals).
 * Errors in the regressors (LVDT noise in delta, the reference's noise in
   F_ref) bias a slope by var(noise) / var(regressor) of the window means:
   about 1e-6 for a session of presses 0.5-5 N at bends 95-150 deg, far below
