@@ -755,8 +755,9 @@ class CalibrationSessionConfig(NamedTuple):
 class CalibrationSession(NamedTuple):
     """A simulated calibration session: the log (the scope's sensors), the
     reference force (T,) N, the truth (RunTruth: ``tip``, ``force_n``, ...),
-    the presses' bends (P,) deg and forces (P,) N, and the world's true a1
-    (N/mm), a0 (N), G."""
+    the presses' bends (P,) deg and forces (P,) N, the true spindle rpm (used
+    only if the spindle runs) and the largest self-consistency residual, rad.
+    The true a1, a0, G are the world's (``world.endoscope``)."""
 
     log: SensorLog
     reference_force_n: np.ndarray
