@@ -1,6 +1,17 @@
-"""Shared fixtures. Importing endostate turns float64 on for every test."""
+"""Shared fixtures. Importing endostate turns float64 on for every test.
 
-import endostate  # noqa: F401
+The persistent JAX compilation cache that calibration turns on
+(``endostate.calibrate.fit.enable_compilation_cache``, ~/.cache/endostate/jax)
+stays off in tests, for this process and the CLI subprocesses it starts: a
+test must not read executables that other processes wrote (docs/decisions.md).
+Set ENDOSTATE_NO_JAX_CACHE=0 to use it anyway.
+"""
+
+import os
+
+os.environ.setdefault("ENDOSTATE_NO_JAX_CACHE", "1")
+
+import endostate  # noqa: F401,E402
 import pytest
 
 from endostate.params import load_model
