@@ -22,6 +22,16 @@ def model():
     return load_model()
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop jax's compiled programs after each test module, so one pytest process
+    does not hold every program the suite compiles (docs/decisions.md)."""
+    yield
+    import jax
+
+    jax.clear_caches()
+
+
 # Hypothesis profiles of the fuzz tests (tests/test_fuzz.py): "ci" (default) runs
 # each test's stated number of examples in a fixed order (derandomize: the same
 # cases on every run, no example database); "fuzz-long" runs 10 times as many,
