@@ -170,9 +170,21 @@ def test_fuzz_filter_command(capsys, case):
         out = Path(d) / "out" / "f.csv"
         rc, _, err = run_cli(["filter", path, "--method", "paper", "--out", out], capsys)
         if rc == 0:
+            # the paper's estimator has no state: a sample the plausibility
+            # screen refuses (estimate/endoscope.py screen_log) gets a NaN row;
+            # every other value is finite and nothing else is NaN
+            from endostate.estimate.endoscope import model_params, screen_log
+
             table = pd.read_csv(out)
-            means = [c for c in table.columns if not c.endswith("_sd")]
-            assert np.isfinite(table[means].to_numpy(float)).all()
+            means = [c for c in table.columns if not c.endswith("_sd") and c != "t_s"]
+            vals = table[means].to_numpy(float)
+            _, fcell, _, _ = screen_log(io.read_log(path), model_params(load_model()))
+            refused = ~np.isfinite(fcell)
+            assert np.isfinite(table["t_s"].to_numpy(float)).all()
+            assert np.isfinite(vals[~refused]).all()
+            assert np.isnan(vals[refused]).all()
+            if refused.any():
+                event("screened samples as NaN rows")
             accepted()
         else:
             assert_one_line_error(rc, err)
