@@ -1,7 +1,7 @@
 """Accuracy of the paper's estimator (the baseline) over a simulated campaign.
 
 Simulates a campaign (default 27 runs, 3 batches, seed 0) with
-endostate.world.simulate_campaign, reads every log back from disk, runs the
+endostate.sim.world.simulate_campaign, reads every log back from disk, runs the
 paper's estimator on it (endostate.estimate.run.filter_log, method "paper")
 and prints the RMSE against the world's truth of the tip position (Euclidean,
 mm), the tip angle (deg) and the tip force (N), pooled over all samples of all
@@ -28,7 +28,7 @@ import endostate  # noqa: F401  (float64)
 from endostate.estimate.run import filter_log
 from endostate.io import read_campaign, read_log, read_table
 from endostate.params import load_model
-from endostate.world import simulate_campaign
+from endostate.sim.world import simulate_campaign
 
 
 def rmse_table(campaign_dir: Path, model) -> pd.DataFrame:

@@ -52,7 +52,7 @@ from jax import lax
 from endostate.estimate import endoscope as E
 from endostate.estimate import ukf as U
 from endostate.params import load_model
-from endostate.world import WorldConfig, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, draw_world, simulate_run
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 

@@ -15,7 +15,7 @@ Arguments: LABEL (printed) and the world's duration scale (0.05: a 1.75 s log).
 import sys, time, numpy as np, endostate, jax
 from endostate.estimate import endoscope as E, ukf as U
 from endostate.params import load_model
-from endostate.world import WorldConfig, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, draw_world, simulate_run
 model = load_model(); cfg = WorldConfig(duration_scale=float(sys.argv[2]))
 log = simulate_run(0, draw_world(0, model, 1, cfg), 0, cfg).log
 params = E.model_params(model); prep = E.prepare_inputs(log, params); ss = E.state_space(params)

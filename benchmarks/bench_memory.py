@@ -2,7 +2,7 @@
 
     python benchmarks/bench_memory.py [--samples 5000 20000] [--smooth] [--stride 10]
 
-Each length runs in a fresh process (a synthetic log from ``endostate.world``,
+Each length runs in a fresh process (a synthetic log from ``endostate.sim.world``,
 world and run seed 0, camera on, the log cut to the length), which reports its
 peak resident memory (ru_maxrss) after ``filter_arrays`` (output stride
 --stride). The
@@ -23,7 +23,7 @@ import json, resource, sys
 import numpy as np
 import endostate
 from endostate.params import load_model
-from endostate.world import WorldConfig, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, draw_world, simulate_run
 from endostate.estimate import endoscope as E
 n, smooth, stride = int(sys.argv[1]), sys.argv[2] == "1", int(sys.argv[3])
 model = load_model()

@@ -1,6 +1,6 @@
 """Removal calibration on simulated campaigns: the paper's protocol and leave-one-batch-out.
 
-For each of N simulated campaigns (endostate.world.simulate_campaign, 27 runs in
+For each of N simulated campaigns (endostate.sim.world.simulate_campaign, 27 runs in
 3 batches by default, seeds SEED0, SEED0 + 1, ...):
 
 1. run features with the chosen filter (``--method paper|ukf``), cached beside
@@ -54,7 +54,7 @@ from endostate.calibrate.model import draw_from_samples, model_data, predict_dra
 from endostate.io import read_campaign, read_table
 from endostate.params import load_model
 from endostate.physics import removal as rm
-from endostate.world import simulate_campaign
+from endostate.sim.world import simulate_campaign
 
 PAPER_MAPE = 20.6
 SAMPLE_VARS = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",

@@ -44,7 +44,7 @@ import endostate  # noqa: F401  (float64)
 from endostate.estimate import endoscope as E
 from endostate.estimate.sensors import PRIOR_REL_SD_FLOOR, calibrate_sensors
 from endostate.params import load_model
-from endostate.world import (WorldConfig, draw_world, simulate_calibration_sessions,
+from endostate.sim.world import (WorldConfig, draw_world, simulate_calibration_sessions,
                              simulate_run)
 
 MODELS = ("default", "calibrated", "oracle")

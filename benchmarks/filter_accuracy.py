@@ -2,7 +2,7 @@
 
 For each seed, the runs of the campaign ``endostate simulate --seed S --runs R``
 would write (same world, same per-run random streams as
-endostate.world.simulate_campaign, simulated in memory with simulate_run), each
+endostate.sim.world.simulate_campaign, simulated in memory with simulate_run), each
 filtered twice: with the camera fixes and with the camera columns blanked (the
 same data otherwise). Reported, pooled over all runs and seeds:
 
@@ -40,7 +40,7 @@ import endostate  # noqa: F401  (float64)
 from endostate.estimate import endoscope as E
 from endostate.estimate.paper import paper_estimate
 from endostate.params import Model, load_model
-from endostate.world import WorldConfig, batch_assignment, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, batch_assignment, draw_world, simulate_run
 
 QUANTITIES = ("force_n", "slack_mm", "tip_x_mm", "tip_y_mm", "tip_theta_deg")
 METHODS = ("paper", "ukf_filtered", "ukf_smoothed")

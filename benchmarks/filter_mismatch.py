@@ -1,6 +1,6 @@
 """The endoscope UKF on mismatch worlds (issue 9 "done when", DESIGN 6 last bullet).
 
-For every mismatch scenario of ``endostate.world.MISMATCHES`` alone, for all of
+For every mismatch scenario of ``endostate.sim.world.MISMATCHES`` alone, for all of
 them together ("all") and for none ("none"), the first run of the campaign
 ``endostate simulate --seed S --mismatch NAME`` would write, for each seed S
 (one world each, full length unless --duration-scale says otherwise), filtered
@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import endostate  # noqa: F401,E402  (float64)
 from endostate.params import load_model  # noqa: E402
-from endostate.world import MISMATCHES, WorldConfig, with_mismatch  # noqa: E402
+from endostate.sim.world import MISMATCHES, WorldConfig, with_mismatch  # noqa: E402
 from filter_accuracy import QUANTITIES, _merge, campaign_runs, evaluate, nees_band  # noqa: E402
 
 TARGET = (0.90, 0.98)

@@ -1,7 +1,7 @@
 """Why short runs over-cover: stated sd against actual error, per state and per phase.
 
-The runs are the coverage study's filter replications (endostate.coverage,
-:func:`endostate.coverage.filter_replication`: replication i of study seed S
+The runs are the coverage study's filter replications (endostate.validation.coverage,
+:func:`endostate.validation.coverage.filter_replication`: replication i of study seed S
 draws its world and run from the same streams), simulated at each
 --scales duration scale, so the short runs (0.3) and the full-length runs
 (1.0) share worlds and protocol draws and differ only in their time base.
@@ -45,7 +45,7 @@ import numpy as np
 import endostate  # noqa: F401  (float64)
 from endostate.estimate import endoscope as E
 from endostate.params import load_model
-from endostate.world import WorldConfig, draw_protocol, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, draw_protocol, draw_world, simulate_run
 
 OUTPUTS = ("force_n", "slack_mm", "tip_x_mm", "tip_y_mm", "tip_theta_deg")
 PHASES = ("free", "ramp", "grind", "release", "after")

@@ -24,11 +24,11 @@ from endostate.calibrate.fit import calibrate_campaign, fit_features
 from endostate.calibrate.model import (Priors, default_config, draw_from_samples, energies,
                                        model_data, predict_draws, removal_model)
 from endostate.calibrate.predict import OUTPUT_COLUMNS, predict_campaign, read_posterior
-from endostate.calibrate.synthetic import draw_removal_truth, simulate_features
+from endostate.sim.features import draw_removal_truth, simulate_features
 from endostate.errors import EndostateInputError
 from endostate.params import load_model
 from endostate.physics import removal as rm
-from endostate.world import WorldConfig, simulate_campaign
+from endostate.sim.world import WorldConfig, simulate_campaign
 
 FS = 1000.0
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.stats import binomtest
 
-import endostate.coverage as cov
+import endostate.validation.coverage as cov
 from endostate.errors import EndostateInputError
 
 TINY = cov.SBCConfig(n_batches=2, runs_per_batch=3, heldout_per_batch=1, chains=1, warmup=80,

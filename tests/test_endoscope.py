@@ -24,7 +24,7 @@ from endostate.estimate import ukf as U
 from endostate.io import SensorLog, write_log
 from endostate.physics.mechanics import forced_joints
 from endostate.physics.kinematics import tip_pose
-from endostate.world import WorldConfig, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, draw_world, simulate_run
 
 
 @functools.lru_cache(maxsize=None)

@@ -1,7 +1,7 @@
 """Sensor faults: the filter runs on, stays finite, flags what it can detect and,
 after a stated settling time, is as accurate and as honest as on the clean log.
 
-One synthetic run (``endostate.world``, world seed 3, run seed 5, camera on,
+One synthetic run (``endostate.sim.world``, world seed 3, run seed 5, camera on,
 duration_scale 0.25: 8.75 s at 1 kHz, the knob locked from about 2 s to 8 s).
 Each fault is injected into a copy of its log while the knob is locked, at
 t_f = grind_start + 1 s; every log has the same length, so one compiled filter
@@ -48,7 +48,7 @@ from endostate.errors import EndostateInputError
 from endostate.estimate import endoscope as E
 from endostate.estimate import ukf as U
 from endostate.params import default_model_path, load_model
-from endostate.world import WorldConfig, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, draw_world, simulate_run
 
 SETTLE_S = 1.0       # settling time after a fault ends (s)
 MEAN_TOL_SD = 0.5    # |mean_fault - mean_clean| <= 0.5 clean sd after settling

@@ -30,7 +30,7 @@ from scipy.stats import binom, chi2
 import endostate  # noqa: F401  (float64)
 from endostate.estimate import endoscope as E
 from endostate.estimate.paper import paper_estimate
-from endostate.world import WorldConfig, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, draw_world, simulate_run
 
 RUNS = 14
 SCALE = 0.1

@@ -73,7 +73,7 @@ def check_images(page: _Page) -> None:
 @pytest.fixture(scope="module")
 def reported(tmp_path_factory):
     from endostate.calibrate.fit import calibrate_campaign
-    from endostate.world import WorldConfig, simulate_campaign
+    from endostate.sim.world import WorldConfig, simulate_campaign
 
     root = tmp_path_factory.mktemp("report")
     camp = root / "camp"

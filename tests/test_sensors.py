@@ -18,7 +18,7 @@ from endostate.errors import EndostateInputError
 from endostate.estimate import sensors as S
 from endostate.estimate.endoscope import filter_arrays
 from endostate.params import SCHEMA, default_model_path, load_model
-from endostate.world import (REFERENCE_COLUMN, CalibrationSessionConfig, WorldConfig,
+from endostate.sim.world import (REFERENCE_COLUMN, CalibrationSessionConfig, WorldConfig,
                              draw_world, simulate_calibration_session,
                              simulate_calibration_sessions, simulate_run)
 

@@ -174,7 +174,7 @@ def test_simulate_killed_over_a_campaign_leaves_the_old_one(base, tmp_path, sig)
     else:
         assert list(tmp_path.glob(io.TEMP_MARK + "*"))  # a stale stage of the killed process
         # the next write sweeps it; the new campaign replaces the old one whole
-        from endostate.world import simulate_campaign
+        from endostate.sim.world import simulate_campaign
         from trust_support import TINY
 
         simulate_campaign(camp, n_runs=3, n_batches=1, seed=7, config=TINY, progress=False)

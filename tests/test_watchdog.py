@@ -41,7 +41,7 @@ CHILD = textwrap.dedent("""
     import endostate, numpy as np
     from endostate.estimate import endoscope as E
     from endostate.params import load_model
-    from endostate.world import WorldConfig, draw_world, simulate_run
+    from endostate.sim.world import WorldConfig, draw_world, simulate_run
 
     n_threads, calls, smooth, full_cov, seed = (int(a) for a in sys.argv[1:6])
     model = load_model()
@@ -148,7 +148,7 @@ def test_filter_program_calls_no_lapack_kernel(model):
     # covariances) lowers to no custom call, so nothing in it can fan out into
     # XLA's intra-op pool and wait there (endostate.estimate.ukf, "Linear algebra")
     from endostate.estimate import endoscope as E
-    from endostate.world import WorldConfig, draw_world, simulate_run
+    from endostate.sim.world import WorldConfig, draw_world, simulate_run
 
     cfg = WorldConfig(duration_scale=0.01)
     log = simulate_run(5, draw_world(0, model, 1, cfg), 0, cfg).log

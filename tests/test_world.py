@@ -19,8 +19,8 @@ from endostate import io
 from endostate.errors import EndostateInputError
 from endostate.physics import kinematics as kin
 from endostate.physics import removal as rm
-from endostate import world as world_module
-from endostate.world import (MISMATCHES, RemovalTruth, WorldConfig, batch_assignment,
+from endostate.sim import world as world_module
+from endostate.sim.world import (MISMATCHES, RemovalTruth, WorldConfig, batch_assignment,
                              chatter_share, draw_endoscope, draw_removal_truth, draw_world,
                              mismatch_names, simulate_campaign, simulate_run, with_mismatch)
 

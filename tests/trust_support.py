@@ -17,7 +17,7 @@ from endostate.calibrate.model import ModelConfig
 from endostate.cli import main
 from endostate.io import TEMP_MARK
 from endostate.params import load_model
-from endostate.world import WorldConfig, simulate_campaign
+from endostate.sim.world import WorldConfig, simulate_campaign
 
 TINY = WorldConfig(duration_scale=0.1)
 

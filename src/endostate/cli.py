@@ -18,10 +18,10 @@ from endostate.errors import EndostateInputError
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
-    from endostate.world import simulate_campaign
+    from endostate.sim.world import simulate_campaign
 
     if args.calibration_session:
-        from endostate.world import simulate_calibration_sessions
+        from endostate.sim.world import simulate_calibration_sessions
 
         print(_one_line(simulate_calibration_sessions(args.outdir, seed=args.seed,
                                                       model_path=args.model,
@@ -91,7 +91,7 @@ def _cmd_report(args: argparse.Namespace) -> None:
 
 
 def _cmd_coverage(args: argparse.Namespace) -> None:
-    from endostate.coverage import run_coverage
+    from endostate.validation.coverage import run_coverage
 
     result = run_coverage(reps=args.reps, filter_reps=args.filter_reps, out=args.out,
                           scheduler=args.scheduler, seed=args.seed, progress=not args.quiet)
@@ -137,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "paths, ../, symlinks out); refused by default")
 
     s = sub.add_parser("simulate", help="write a synthetic campaign "
-                                        "(endostate.world.simulate_campaign)")
+                                        "(endostate.sim.world.simulate_campaign)")
     s.add_argument("outdir", type=Path)
     s.add_argument("--runs", type=int, default=27)
     s.add_argument("--batches", type=int, default=3)
@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", type=Path, default=None, help=model_help)
     s.add_argument("--no-camera", action="store_true", help="write no camera fixes")
     s.add_argument("--mismatch", default="", metavar="NAME[,NAME]",
-                   help="mismatch scenarios to turn on (endostate.world.MISMATCHES): "
+                   help="mismatch scenarios to turn on (endostate.sim.world.MISMATCHES): "
                         "stiffness_profile, joint_friction, camera_calibration, "
                         "loadcell_nonlinearity, force_drift, force_lever, camera_latency, "
                         "or all")
@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write a sensor-calibration session of the seed's scope instead of a "
                         "campaign: presses at several bends and forces against a reference "
                         "column ref_force_n; --runs and --batches are not used "
-                        "(endostate.world.simulate_calibration_sessions)")
+                        "(endostate.sim.world.simulate_calibration_sessions)")
     s.set_defaults(func=_cmd_simulate)
 
     k = sub.add_parser("calibrate-sensors",
@@ -229,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.set_defaults(func=_cmd_report)
 
     v = sub.add_parser("coverage", help="simulation-based calibration "
-                                        "(endostate.coverage.run_coverage)")
+                                        "(endostate.validation.coverage.run_coverage)")
     v.add_argument("--reps", type=int, default=100)
     v.add_argument("--filter-reps", type=int, default=200,
                    help="filter replications, full simulated logs, half with camera fixes "

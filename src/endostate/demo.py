@@ -2,7 +2,7 @@
 
 :func:`run_demo` follows the paper's protocol on a fresh synthetic campaign:
 
-1. simulate a campaign (27 runs in 3 batches of 9, :func:`endostate.world.simulate_campaign`)
+1. simulate a campaign (27 runs in 3 batches of 9, :func:`endostate.sim.world.simulate_campaign`)
    into ``OUT/campaign/`` (every run weighed, truth in ``truth/``);
 2. filter every log once (smoothed UKF) and reduce it to run features
    (:func:`endostate.calibrate.features.run_features`); the same filter output
@@ -105,7 +105,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     from endostate.io import read_campaign
     from endostate.params import load_model
     from endostate.report.build import build_report, predictive_draws
-    from endostate.world import WorldConfig, simulate_campaign
+    from endostate.sim.world import WorldConfig, simulate_campaign
 
     cfg = QUICK if quick else FULL
     from endostate.io import check_output_folder

@@ -2,7 +2,6 @@
 
 - :mod:`.features`: per-run inputs from the filter output and raw log, cached.
 - :mod:`.model`: the hierarchical model, its priors, and the predictive.
-- :mod:`.synthetic`: feature-level campaigns from the model's own generative process.
 - :mod:`.fit`: :func:`calibrate_campaign` (``endostate calibrate``).
 - :mod:`.predict`: :func:`predict_campaign` (``endostate predict``).
 """

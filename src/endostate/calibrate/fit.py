@@ -340,7 +340,7 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
     """NUTS on a features table's weighed rows; returns (InferenceData, config, batch names).
 
     features: rows with mass_obs_mg (NaN rows are ignored), as from
-    :func:`.features.campaign_features` or :func:`.synthetic.simulate_features`.
+    :func:`.features.campaign_features` or :func:`endostate.sim.features.simulate_features`.
     """
     enable_compilation_cache()
     az = _import_arviz()

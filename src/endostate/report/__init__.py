@@ -1,7 +1,6 @@
 """What a person reads (DESIGN 8 ``report/``): figures and self-contained HTML pages.
 
 - :mod:`.build`: :func:`build_report` (``endostate report``), the calibration report;
-- :mod:`.coverage_page`: the coverage study's page (``endostate coverage``);
 - :mod:`.figures`: the matplotlib figures, as compressed PNG bytes;
 - :mod:`.page`: sections, tables, embedded figures, the HTML and Markdown;
 - :mod:`.parameters`: the removal parameters by name from posterior or prior draws;

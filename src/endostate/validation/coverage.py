@@ -12,7 +12,7 @@ Removal model (simulation-based calibration, Talts et al. 2018), replication i:
    ``Predictive`` of :func:`endostate.calibrate.model.removal_model`, so the
    prior is exactly the one calibration uses);
 2. simulate a feature-level campaign with those parameters
-   (:func:`endostate.calibrate.synthetic.simulate_features`: the model's own
+   (:func:`endostate.sim.features.simulate_features`: the model's own
    generative process; ``runs_per_batch`` weighed runs plus
    ``heldout_per_batch`` held-out runs in each of ``n_batches`` batches);
 3. calibrate on the weighed runs with :func:`endostate.calibrate.fit.fit_features`
@@ -35,7 +35,7 @@ run of each replication gives independent trials (that row is the test); all
 held-out runs pooled are shown beside it (correlated within a replication).
 
 Filter (full simulated logs): ``filter_reps`` short runs of the synthetic world
-(:mod:`endostate.world`, ``duration_scale``), alternately with and without
+(:mod:`endostate.sim.world`, ``duration_scale``), alternately with and without
 camera fixes, through :func:`endostate.estimate.run.filter_log` with
 ``method`` (outputs at every ``output_stride``-th sample; the filter uses
 every sample). Per quantity (force, tip x, tip y, tip angle, slack): the fraction
@@ -232,7 +232,7 @@ def _key(state: int):
 
 def prior_truth(rng_key, features: pd.DataFrame, model, n_batches: int):
     """One draw of the removal parameters from the calibration's prior, as a
-    :class:`endostate.world.RemovalTruth` (batches b1..bB).
+    :class:`endostate.sim.world.RemovalTruth` (batches b1..bB).
 
     ``features`` only gives the model its shapes (the prior does not depend on
     the data).
@@ -240,7 +240,7 @@ def prior_truth(rng_key, features: pd.DataFrame, model, n_batches: int):
     from numpyro.infer import Predictive
 
     from endostate.calibrate.model import Priors, default_config, model_data, removal_model
-    from endostate.world import RemovalTruth
+    from endostate.sim.world import RemovalTruth
 
     names = [f"b{b + 1}" for b in range(n_batches)]
     data = model_data(features, names, model.removal.n_harmonics,
@@ -294,11 +294,14 @@ def code_version() -> str:
     import hashlib
 
     import endostate.calibrate as cal
+    import endostate.sim as sim
 
     h = hashlib.sha256()
-    root = Path(cal.__file__).parent
-    for name in ("model.py", "fit.py", "synthetic.py", "features.py"):
-        tree = ast.parse((root / name).read_text(encoding="utf-8"))
+    cal_root = Path(cal.__file__).parent
+    sources = [cal_root / "model.py", cal_root / "fit.py", Path(sim.__file__).parent / "features.py",
+               cal_root / "features.py"]
+    for path in sources:
+        tree = ast.parse(path.read_text(encoding="utf-8"))
         for node in ast.walk(tree):
             body = getattr(node, "body", None)
             if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef,
@@ -318,10 +321,10 @@ def sbc_replication(index: int, seed: int, config: SBCConfig = SBCConfig(),
 
     from endostate.calibrate.fit import diagnostics_table, fit_features
     from endostate.calibrate.model import draw_from_samples, model_data, predict_draws
-    from endostate.calibrate.synthetic import simulate_features
+    from endostate.sim.features import simulate_features
     from endostate.params import load_model
     from endostate.report.parameters import parameter_draws
-    from endostate.world import WorldConfig, draw_removal_truth
+    from endostate.sim.world import WorldConfig, draw_removal_truth
 
     t0 = time.perf_counter()
     model = load_model(model_path)
@@ -401,7 +404,7 @@ def filter_replication(index: int, seed: int, config: FilterCheckConfig = Filter
     """One filter replication: a short synthetic run, filtered, against its truth."""
     from endostate.estimate.run import METHODS, filter_log
     from endostate.params import load_model
-    from endostate.world import WorldConfig, draw_world, simulate_run, truth_frame
+    from endostate.sim.world import WorldConfig, draw_world, simulate_run, truth_frame
 
     t0 = time.perf_counter()
     model = load_model(model_path)
@@ -579,7 +582,7 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     sbc_recs = [done_sbc[i] for i in sorted(done_sbc) if i < reps]
     flt_recs = [done_flt[i] for i in sorted(done_flt) if i < filter_reps]
     tables = summarize(sbc_recs, flt_recs, sbc)
-    from endostate.report.coverage_page import write_coverage_page
+    from endostate.validation.page import write_coverage_page
 
     seconds = time.perf_counter() - t0
     page = write_coverage_page(out, tables, sbc_recs, flt_recs, sbc, filter_config,

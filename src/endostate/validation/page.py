@@ -1,4 +1,4 @@
-"""The coverage study's page: coverage.html, summary.md and figures/ (see :mod:`endostate.coverage`)."""
+"""The coverage study's page: coverage.html, summary.md and figures/ (see :mod:`endostate.validation.coverage`)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ def write_coverage_page(out: Path, tables: dict, sbc_recs: list[dict], flt_recs:
                         sbc, filter_config, failures: list[str] = (), seed: int = 0,
                         seconds: float = float("nan")) -> Path:
     """Write OUT/coverage.html (self-contained), OUT/summary.md and OUT/figures/*.png."""
-    from endostate.coverage import FILTER_2SD_BAND, LEVELS
+    from endostate.validation.coverage import FILTER_2SD_BAND, LEVELS
 
     out = Path(out)
     levels, params, ranks = tables["levels"], tables["parameters"], tables["ranks"]
@@ -140,7 +140,7 @@ def write_coverage_page(out: Path, tables: dict, sbc_recs: list[dict], flt_recs:
         _write_png(data, out / "figures" / f"{name}.png")
     html = pg.render("endostate: coverage study", f"{r} removal-model replications, "
                      f"{len(flt_recs)} filter replications; levels {', '.join(map(str, LEVELS))}",
-                     sections, footer="Made by endostate.coverage.run_coverage.")
+                     sections, footer="Made by endostate.validation.coverage.run_coverage.")
     page = out / "coverage.html"
     pg.write_page(html, page)
 

@@ -1,14 +1,14 @@
 """Feature-level synthetic campaigns: the removal model's own generative process.
 
-Fast stand-in for the full synthetic world (:mod:`endostate.world`) when only
+Fast stand-in for the full synthetic world (:mod:`endostate.sim.world`) when only
 the calibration is under test (parameter recovery, held-out coverage,
 simulation-based calibration in the coverage issue): it draws run features
 (window, angle history, force, chatter band powers, filter uncertainty) and
 removed masses exactly as :mod:`.model` assumes, with the readings rounded to
 the scale's resolution. No logs, no filter. The true parameters are the
-world's :class:`~endostate.world.RemovalTruth` (drawn by
-:func:`~endostate.world.draw_removal_truth` from DESIGN 6's ranges), and the
-protocol and chatter follow the world's :class:`~endostate.world.WorldConfig`.
+world's :class:`~endostate.sim.world.RemovalTruth` (drawn by
+:func:`~endostate.sim.world.draw_removal_truth` from DESIGN 6's ranges), and the
+protocol and chatter follow the world's :class:`~endostate.sim.world.WorldConfig`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import pandas as pd
 
 from endostate.calibrate.features import N_THETA_POINTS, band_columns, theta_columns
 from endostate.physics import removal as rm
-from endostate.world import RemovalTruth, WorldConfig, chatter_share, draw_removal_truth
+from endostate.sim.world import RemovalTruth, WorldConfig, chatter_share, draw_removal_truth
 
 __all__ = ["RemovalTruth", "draw_removal_truth", "simulate_features", "numpy_rng"]
 
@@ -48,7 +48,7 @@ def simulate_features(rng_key: Any, true_params: RemovalTruth, n_runs: int, n_ba
     contiguous blocks (named "b1".."bB", run ids "run001".."). Per run, as in
     the world: preset bend and force (harder at larger bends), window length,
     spindle rpm within tolerance, chatter fundamental c F and harmonic shares
-    falling with force and bend (:func:`~endostate.world.chatter_share`); a
+    falling with force and bend (:func:`~endostate.sim.world.chatter_share`); a
     slow angle drift of up to 0.5 deg over the window. The features are the
     truth seen through the filter's errors (force sd ``force_sd_n`` and angle
     sd ``theta_sd_deg``, each one common shift over the window, as
