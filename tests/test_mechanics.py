@@ -38,14 +38,6 @@ def test_joint_sum_equals_total_angle_for_any_force_and_psi(model, theta, force,
     assert float(jnp.sum(q)) == pytest.approx(theta, abs=1e-12)
 
 
-def test_uniform_psi_columns_sum_to_one():
-    psi = np.asarray(mech.uniform_psi(10))
-    np.testing.assert_allclose(np.diag(psi), 0.0)
-    np.testing.assert_allclose(psi.sum(axis=0), 1.0)
-    with pytest.raises(ValueError):
-        mech.uniform_psi(1)
-
-
 def test_free_chain_tip_approaches_arc_as_one_over_n():
     length_mm, theta = 82.0, np.deg2rad(120)
     arc = np.asarray(kin.arc_tip(theta, length_mm))

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from endostate.errors import EndostateInputError
-from endostate.params import default_model_path, load_model
+from endostate.params import default_model_path, load_model, uniform_psi
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -168,3 +168,11 @@ def test_bad_model_file_cli_exit_2_one_line(tmp_path, capsys, old, new, key):
     assert len(err.splitlines()) == 1 and "Traceback" not in err
     assert "bad.toml" in err and f"key '{key}'" in err, err
     assert not out.exists()
+
+
+def test_uniform_psi_columns_sum_to_one():
+    psi = np.asarray(uniform_psi(10))
+    np.testing.assert_allclose(np.diag(psi), 0.0)
+    np.testing.assert_allclose(psi.sum(axis=0), 1.0)
+    with pytest.raises(ValueError):
+        uniform_psi(1)

@@ -58,6 +58,16 @@ class EndoscopeParams(NamedTuple):
         return int(self.stiffness_nmm_per_rad.shape[0])
 
 
+def uniform_psi(n_links: int) -> jnp.ndarray:
+    """The paper's redistribution matrix: Psi_ij = 1/(N-1) off the diagonal, 0 on it. (N, N).
+
+    Every model file's Psi (DESIGN 3.4); the paper's estimator uses it too.
+    """
+    if n_links < 2:
+        raise ValueError(f"uniform_psi needs n_links >= 2, got {n_links}")
+    return (jnp.ones((n_links, n_links)) - jnp.eye(n_links)) / (n_links - 1)
+
+
 class FilterParams(NamedTuple):
     """Noise levels, priors and tuning of the unscented Kalman filter (DESIGN 4, 6).
 
@@ -437,8 +447,6 @@ def load_model(path: str | Path | None = None) -> Model:
             raise EndostateInputError(where, f"key 'removal.{key}': expected 2 numbers (i = 1, 2)")
 
     _check_cross(where, n, f, values["plausibility"])
-
-    from endostate.physics.mechanics import uniform_psi
 
     endoscope = EndoscopeParams(
         link_length_mm=jnp.asarray(float(e["link_length_mm"])),

@@ -14,10 +14,9 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from endostate.params import EndoscopeParams
+from endostate.params import EndoscopeParams, uniform_psi
 from endostate.physics.kinematics import tip_pose
-from endostate.physics.mechanics import (forced_joints, static_force_estimate_n,
-                                         total_angle_rad, uniform_psi)
+from endostate.physics.mechanics import forced_joints, static_force_estimate_n, total_angle_rad
 
 
 class PaperEstimate(NamedTuple):

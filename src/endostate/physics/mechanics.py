@@ -30,13 +30,6 @@ def cable_displacement_mm(theta_rad: Array, slack_mm: Array, ring_radius_mm: Arr
     return ring_radius_mm * theta_rad + slack_mm
 
 
-def uniform_psi(n_links: int) -> Array:
-    """The paper's redistribution matrix: Psi_ij = 1/(N-1) off the diagonal, 0 on it. (N, N)."""
-    if n_links < 2:
-        raise ValueError(f"uniform_psi needs n_links >= 2, got {n_links}")
-    return (jnp.ones((n_links, n_links)) - jnp.eye(n_links)) / (n_links - 1)
-
-
 def moment_arms_mm(q_rad: Array, link_length_mm: Array) -> Array:
     """Moment arm of each joint about the tip force, d_i = (E - p_(i-1)) . t (DESIGN 3.4).
 
