@@ -168,15 +168,11 @@ def test_features_cache_reuse_and_invalidation(tiny_campaign, tmp_path, model, m
     assert len(calls) == 13
 
 
-def test_missing_filter_method_falls_back_with_a_warning(tiny_campaign, tmp_path, model,
-                                                         monkeypatch):
-    from endostate.estimate import run as est
-
-    monkeypatch.setattr(est, "METHODS", ("paper",))
+def test_unknown_filter_method_is_refused_before_any_work(tiny_campaign, tmp_path, model):
     camp = io.read_campaign(_copy(tiny_campaign, tmp_path))
-    with pytest.warns(UserWarning, match="not available"):
-        f = feat.campaign_features(camp, model, method="ukf")
-    assert set(f["method"]) == {"paper"}
+    with pytest.raises(EndostateInputError, match="unknown method 'kalman'"):
+        feat.campaign_features(camp, model, method="kalman")
+    assert not (camp.root / feat.CACHE_DIR).exists()
 
 
 # --- the model at feature level ----------------------------------------------

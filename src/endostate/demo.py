@@ -4,9 +4,9 @@
 
 1. simulate a campaign (27 runs in 3 batches of 9, :func:`endostate.sim.world.simulate_campaign`)
    into ``OUT/campaign/`` (every run weighed, truth in ``truth/``);
-2. filter every log once (smoothed UKF) and reduce it to run features
-   (:func:`endostate.calibrate.features.run_features`); the same filter output
-   feeds the report's run figures;
+2. filter every log (smoothed UKF) and reduce it to run features
+   (:func:`endostate.calibrate.features.campaign_features`, cached in the
+   campaign's ``.endostate_cache/``);
 3. calibrate the removal model on the first batch only: the weighings of the
    other batches are hidden from the fit (the campaign's runs.csv is not
    changed) and written to ``OUT/posterior.nc``;
@@ -29,8 +29,14 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
-import pandas as pd
 
+from endostate.calibrate.features import campaign_features
+from endostate.calibrate.fit import fit_features, write_posterior
+from endostate.estimate.run import check_method
+from endostate.io import check_output_folder, read_campaign
+from endostate.params import load_model
+from endostate.report.build import build_report, predictive_draws
+from endostate.sim.world import WorldConfig, simulate_campaign
 
 
 class DemoSummary(NamedTuple):
@@ -97,27 +103,15 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
 
     out: folder for the campaign (``campaign/``), the posterior and the report;
     quick: the reduced CI mode; seed: the campaign's and the sampler's seed;
-    method: the filter ("ukf"; falls back to "paper", without uncertainty,
-    where the UKF is not available).
+    method: the filter (one of :data:`endostate.estimate.run.METHODS`; "paper"
+    states no uncertainty).
     """
-    from endostate.calibrate.fit import fit_features, write_posterior
-    from endostate.estimate.run import METHODS
-    from endostate.io import read_campaign
-    from endostate.params import load_model
-    from endostate.report.build import build_report, predictive_draws
-    from endostate.sim.world import WorldConfig, simulate_campaign
-
     cfg = QUICK if quick else FULL
-    from endostate.io import check_output_folder
-
-    out = check_output_folder(out, "demo folder")  # before any work
+    check_method(method)  # before any work
+    out = check_output_folder(out, "demo folder")
     camp_dir = out / "campaign"
     seconds: dict[str, float] = {}
     t_all = time.perf_counter()
-    used = method if method in METHODS else "paper"
-    if used != method:
-        _say(True, f"filter method '{method}' is not available (have {', '.join(METHODS)}); "
-                   "using 'paper' (no uncertainty from the filter)")
 
     t = time.perf_counter()
     _say(progress, f"[1/4] simulate {cfg.n_runs} runs in {cfg.n_batches} batches -> {camp_dir}")
@@ -127,10 +121,10 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     seconds["simulate"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    _say(progress, f"[2/4] filter every run ('{used}') and compute run features")
+    _say(progress, f"[2/4] filter every run ('{method}') and compute run features")
     camp = read_campaign(camp_dir)
     model = load_model(model_path)
-    features, views = filter_campaign(camp, model, used, progress)
+    features = campaign_features(camp, model, method=method, progress=progress)
     seconds["filter+features"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -142,7 +136,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
                    f"{cfg.chains} chains x {cfg.draws} draws")
     idata, _, _ = fit_features(masked, model, chains=cfg.chains, draws=cfg.draws,
                                warmup=cfg.warmup, seed=seed, progress=progress,
-                               attrs={"method": used, "campaign": str(camp.root),
+                               attrs={"method": method, "campaign": str(camp.root),
                                       "calibrated_on": f"batch {first}"})
     posterior = write_posterior(idata, out / "posterior.nc")
     seconds["calibrate"] = time.perf_counter() - t
@@ -150,8 +144,8 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     t = time.perf_counter()
     _say(progress, "[4/4] predict every run and write the report")
     page = build_report(camp, posterior=posterior, out=out, model_path=model_path,
-                        method=used, detail_runs=cfg.detail_runs, seed=seed,
-                        progress=progress, features=features, views=views)
+                        method=method, detail_runs=cfg.detail_runs, seed=seed,
+                        progress=progress, features=features)
     seconds["report"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t_all
 
@@ -167,40 +161,8 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
         runs=len(features), calibrated_on=int(fit_on.sum()), held_out=int(held.sum()),
         mape_held_out=_mape(np.median(d, axis=0), m), coverage50_held_out=_inside(d, m, 0.5),
         coverage90_held_out=_inside(d, m, 0.9), mape_paper_held_out=_mape(paper, m),
-        method=used, seconds=seconds)
+        method=method, seconds=seconds)
     return summary
-
-
-def filter_campaign(camp, model, method: str, progress: bool = False):
-    """Filter every run once: (features table, report views), in runs.csv order.
-
-    The features are :func:`endostate.calibrate.features.run_features` of each
-    run's (smoothed) filter output, with run_id, batch and mass_obs_mg, as
-    :func:`~endostate.calibrate.features.campaign_features` gives them (without
-    its cache: the demo filters each log once and hands the same output to the
-    report's figures).
-    """
-    from tqdm.auto import tqdm
-
-    from endostate.calibrate.features import run_features
-    from endostate.io import read_log
-    from endostate.report.build import filter_run, view_of
-
-    runs = camp.runs
-    rows, views = [], []
-    for i in tqdm(range(len(runs)), desc="filter", unit="run", disable=not progress):
-        row = runs.iloc[i]
-        log = read_log(camp.log_path(str(row["run_id"])))
-        result, codes = filter_run(log, model, method)
-        feats = run_features(log, result.table, row, model,
-                             where=f"{camp.root / 'runs.csv'}: row {i + 1}, run "
-                                   f"'{row['run_id']}'")
-        rows.append({"run_id": str(row["run_id"]), "batch": str(row["batch"]), **feats})
-        views.append(view_of(camp, i, log, result, method, codes))
-    features = pd.DataFrame(rows)
-    features["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"])
-                               * 1000.0).to_numpy()
-    return features, views
 
 
 def _mape(predicted: np.ndarray, measured: np.ndarray) -> float:

@@ -52,8 +52,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
 from endostate.errors import EndostateInputError
+from endostate.estimate import run as est
 from endostate.io import (Campaign, SensorLog, read_digested_rows, read_log, row_digest,
                           write_table)
 from endostate.params import Model
@@ -145,21 +147,12 @@ def filter_table(log: SensorLog, model: Model, method: str = "ukf") -> tuple[pd.
     """Filter output for features: smoothed where the method has a smoother, a row
     every CAMPAIGN_STRIDE-th sample (:data:`endostate.estimate.run.CAMPAIGN_STRIDE`).
 
-    Returns (table, method used). If ``method`` is not available in
-    :mod:`endostate.estimate.run`, falls back to "paper" with a warning (its _sd
-    columns are NaN: the energies then carry no filter uncertainty).
+    Returns (table, method). "paper" has no smoother and NaN _sd columns: its
+    energies carry no filter uncertainty. An unknown method: EndostateInputError.
     """
-    from endostate.estimate import run as est
-
-    used = method
-    if method not in est.METHODS:
-        warnings.warn(f"filter method '{method}' is not available (have "
-                      f"{', '.join(est.METHODS)}); run features use the paper's "
-                      "estimator, without filter uncertainty", stacklevel=2)
-        used = "paper"
-    smooth = used != "paper"
-    return est.filter_log(log, model, method=used, smooth=smooth,
-                          output_stride=est.CAMPAIGN_STRIDE).table, used
+    est.check_method(method)
+    return est.filter_log(log, model, method=method, smooth=method != "paper",
+                          output_stride=est.CAMPAIGN_STRIDE).table, method
 
 
 def run_features(log: SensorLog, table: pd.DataFrame, run: Mapping, model: Model,
@@ -262,13 +255,7 @@ def campaign_features(campaign: Campaign, model: Model, method: str = "ukf",
     window, rpm, diameter, feature version) matches; others are recomputed and
     the cache rewritten atomically.
     """
-    from endostate.estimate import run as est
-
-    used = method if method in est.METHODS else "paper"
-    if used != method:
-        warnings.warn(f"filter method '{method}' is not available (have "
-                      f"{', '.join(est.METHODS)}); run features use the paper's "
-                      "estimator, without filter uncertainty", stacklevel=2)
+    used = est.check_method(method)
     cols = feature_columns(model.removal.n_harmonics)
     path = _cache_path(campaign)
     index: dict[tuple, dict] = {}
@@ -281,7 +268,6 @@ def campaign_features(campaign: Campaign, model: Model, method: str = "ukf",
     runs = campaign.runs
     iterator = range(len(runs))
     if progress:
-        from tqdm.auto import tqdm
         iterator = tqdm(iterator, desc="run features", unit="run")
     for i in iterator:
         run = runs.iloc[i]

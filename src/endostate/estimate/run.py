@@ -16,8 +16,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pandas as pd
+import xarray as xr
 
 from endostate.errors import EndostateInputError
+from endostate.estimate.endoscope import (check_stride, filter_arrays, model_params,
+                                          output_names, screen_log, state_names)
+from endostate.estimate.paper import paper_estimate
 from endostate.io import (TABLE_SUFFIXES, SensorLog, atomic_path, check_output_file,
                           check_path_text, read_log, write_table)
 from endostate.params import Model, load_model
@@ -30,6 +34,14 @@ METHODS = ("ukf", "paper")  #: the first is the default
 #: grinding, so the energy integrals and angle quantiles of the run features
 #: do not need 1 kHz (a test compares stride 1 and 10).
 CAMPAIGN_STRIDE = 10
+
+
+def check_method(method: str) -> str:
+    """``method`` if it is one of :data:`METHODS`, else EndostateInputError (one line)."""
+    if method not in METHODS:
+        raise EndostateInputError("--method", f"unknown method '{method}' "
+                                              f"(expected one of {', '.join(METHODS)})")
+    return method
 
 
 class FilterResult(NamedTuple):
@@ -66,9 +78,6 @@ def _paper_table(log: SensorLog, model: Model, where: str = "log") -> tuple[pd.D
     Implausible samples are screened as for the UKF (estimate/endoscope.py):
     their rows are NaN (the paper's estimator has no state to bridge them).
     """
-    from endostate.estimate.endoscope import model_params, screen_log
-    from endostate.estimate.paper import paper_estimate
-
     delta, fcell, _, counts = screen_log(log, model_params(model), where)
     est = paper_estimate(delta, fcell, model.endoscope)
     q = np.asarray(est.q_rad)
@@ -83,8 +92,6 @@ def _paper_table(log: SensorLog, model: Model, where: str = "log") -> tuple[pd.D
 
 def _ukf(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
          full_cov: bool, output_stride: int = 1, where: str = "log"):
-    from endostate.estimate.endoscope import filter_arrays
-
     est = filter_arrays(log, model, smooth=smooth, spindle_rpm=spindle_rpm, full_cov=full_cov,
                         output_stride=output_stride, where=where)
     means, sds = est.columns(smoothed=smooth)
@@ -115,9 +122,7 @@ def filter_log(log: SensorLog, model: Model, method: str = "ukf", smooth: bool =
     such as run features uses a stride). where: the log's name in error
     messages.
     """
-    if method not in METHODS:
-        raise EndostateInputError("--method", f"unknown method '{method}' "
-                                              f"(expected one of {', '.join(METHODS)})")
+    check_method(method)
     start = time.perf_counter()
     estimate = None
     if method == "paper":
@@ -125,20 +130,14 @@ def filter_log(log: SensorLog, model: Model, method: str = "ukf", smooth: bool =
             raise EndostateInputError("--smooth", "the paper's method has no smoother "
                                                   "(use --method ukf)")
         table, counts = _paper_table(log, model, where)
-        table = table.iloc[::_stride(output_stride)].reset_index(drop=True)
+        table = table.iloc[::check_stride(output_stride)].reset_index(drop=True)
         summary = {"method": method, "smoothed": False, "samples": log.n_samples,
                    "fixes_used": 0, "fixes_rejected": 0, **counts, "loglik": float("nan")}
     else:
         table, summary, estimate = _ukf(log, model, smooth, spindle_rpm, full_cov,
-                                        _stride(output_stride), where)
+                                        check_stride(output_stride), where)
     summary["seconds"] = time.perf_counter() - start
     return FilterResult(table=table, summary=summary, estimate=estimate)
-
-
-def _stride(output_stride) -> int:
-    from endostate.estimate.endoscope import check_stride
-
-    return check_stride(output_stride)
 
 
 def estimate_dataset(estimate, model: Model, smoothed: bool):
@@ -150,10 +149,6 @@ def estimate_dataset(estimate, model: Model, smoothed: bool):
     model_fingerprint, smoothed, log_likelihood, fixes_used, fixes_rejected,
     window_s.
     """
-    import xarray as xr
-
-    from endostate.estimate.endoscope import output_names, state_names
-
     m = estimate.smoothed if smoothed else estimate.filtered
     if m is None or m.cov is None or m.state_cov is None:
         raise ValueError("the estimate has no full covariances: filter with full_cov=True")

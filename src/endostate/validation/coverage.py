@@ -48,11 +48,9 @@ covariances) at ``nees_per_run`` samples per run, at times drawn uniformly
 (a fixed stream per replication), against the chi-square 95 % band of a mean
 of that many chi2(1) values. Few samples per run because the errors within a
 run are not independent: the scope's mismatch (stiffness, gains, creep) is
-constant over a run, so only different runs give independent terms. Hence
-the default of 200 replications (100 a camera setting): with 20 a setting, a
-correct 2-sd fraction (0.954) of a quantity whose error is constant over a run
-reads 1.00 with probability 0.39, and a band of 0.90-0.98 holds it with
-probability 0.54 only; with 100, 0.94 (binomial).
+constant over a run, so only different runs give independent terms. Why 200
+filter replications by default: docs/decisions.md, "How many filter
+replications the coverage study needs".
 
 Parallelism: ``scheduler=None`` starts a ``distributed.LocalCluster`` of
 ``n_workers`` processes with one thread each (so JAX in each worker is separate
@@ -65,7 +63,9 @@ the other (tests, debugging).
 
 from __future__ import annotations
 
+import ast
 import functools
+import hashlib
 import json
 import logging
 import sys
@@ -75,16 +75,31 @@ import warnings
 from pathlib import Path
 from typing import Callable, NamedTuple, Sequence
 
+import jax
 import numpy as np
 import pandas as pd
+from numpyro.infer import Predictive
+from scipy.stats import beta, chi2
+from tqdm.auto import tqdm
 
+from endostate.calibrate import features as calibrate_features
+from endostate.calibrate import fit as calibrate_fit
+from endostate.calibrate import model as calibrate_model
+from endostate.calibrate.fit import diagnostics_table, fit_features
+from endostate.calibrate.model import (Priors, default_config, draw_from_samples, model_data,
+                                       predict_draws, removal_model)
 from endostate.errors import EndostateInputError
+from endostate.estimate.run import check_method, filter_log
 from endostate.io import check_output_folder, write_text
+from endostate.params import load_model
+from endostate.report.parameters import parameter_draws
+from endostate.sim import features as sim_features
+from endostate.sim.features import simulate_features
+from endostate.sim.world import (RemovalTruth, WorldConfig, draw_removal_truth, draw_world,
+                                 simulate_run, truth_frame)
+from endostate.validation.levels import FILTER_2SD_BAND, FILTER_QUANTITIES, LEVELS
+from endostate.validation.page import write_coverage_page
 
-LEVELS = (0.5, 0.8, 0.9, 0.95)
-FILTER_QUANTITIES = ("force_n", "tip_x_mm", "tip_y_mm", "tip_theta_deg", "slack_mm")
-#: Issue 3's tolerance for the 2-sd coverage of the filter.
-FILTER_2SD_BAND = (0.90, 0.98)
 #: Environment of LocalCluster workers: one thread for XLA each (2 workers on 2
 #: cores do not fight over threads).
 WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
@@ -92,10 +107,8 @@ WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallel
 
 
 class SBCConfig(NamedTuple):
-    """Settings of one removal-model replication (the defaults were measured on the 2-core
-    development machine; the notes of that measurement are not in the
-    repository). ``chain_method`` is NumPyro's ("vectorized" or
-    "sequential")."""
+    """Settings of one removal-model replication. ``chain_method`` is NumPyro's
+    ("vectorized" or "sequential")."""
 
     n_batches: int = 3
     runs_per_batch: int = 9
@@ -150,8 +163,6 @@ class CoverageResult(NamedTuple):
     @property
     def text(self) -> str:
         """What ``endostate coverage`` prints: the tables and the verdict."""
-        import pandas as pd
-
         with pd.option_context("display.width", 200, "display.max_columns", 30):
             parts = [f"coverage: {self.reps_done} removal-model replications "
                      f"({self.reps_failed} failed), {self.filter_done} filter replications, "
@@ -180,8 +191,6 @@ class CoverageResult(NamedTuple):
 
 def clopper_pearson(k: float, n: float, confidence: float = 0.95) -> tuple[float, float]:
     """Exact binomial interval for k successes in n trials (k may be fractional)."""
-    from scipy.stats import beta
-
     a = 1.0 - confidence
     lo = 0.0 if k <= 0 else float(beta.ppf(a / 2, k, n - k + 1))
     hi = 1.0 if k >= n else float(beta.ppf(1 - a / 2, k + 1, n - k))
@@ -194,8 +203,6 @@ def rank_uniformity(ranks: np.ndarray, n_draws: int, bins: int = 10) -> tuple[fl
     The n_draws + 1 rank values are split into ``bins`` groups of consecutive
     values; each group's expected count is proportional to how many values it has.
     """
-    from scipy.stats import chi2
-
     ranks = np.asarray(ranks, int)
     edges = np.linspace(0, n_draws + 1, bins + 1).round().astype(int)
     counts = np.array([np.sum((ranks >= lo) & (ranks < hi)) for lo, hi in zip(edges[:-1],
@@ -207,8 +214,6 @@ def rank_uniformity(ranks: np.ndarray, n_draws: int, bins: int = 10) -> tuple[fl
 
 def nees_band(n: int, confidence: float = 0.95) -> tuple[float, float]:
     """Band of the mean of n independent chi2(1) values (chi2(n)/n quantiles)."""
-    from scipy.stats import chi2
-
     a = 1.0 - confidence
     return float(chi2.ppf(a / 2, n) / n), float(chi2.ppf(1 - a / 2, n) / n)
 
@@ -225,8 +230,6 @@ def central_inside(draws: np.ndarray, truth: float, levels: Sequence[float] = LE
 # --- removal-model replication ------------------------------------------------------
 
 def _key(state: int):
-    import jax
-
     return jax.random.PRNGKey(int(state) % (2 ** 31))
 
 
@@ -237,11 +240,6 @@ def prior_truth(rng_key, features: pd.DataFrame, model, n_batches: int):
     ``features`` only gives the model its shapes (the prior does not depend on
     the data).
     """
-    from numpyro.infer import Predictive
-
-    from endostate.calibrate.model import Priors, default_config, model_data, removal_model
-    from endostate.sim.world import RemovalTruth
-
     names = [f"b{b + 1}" for b in range(n_batches)]
     data = model_data(features, names, model.removal.n_harmonics,
                       float(model.removal.scale_resolution_g))
@@ -283,25 +281,17 @@ def thinned(draws: np.ndarray, n: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """Fingerprint (12 hex) of the calibration's code (model, fit, synthetic, features),
-    stored with every replication so a study spanning code changes shows it.
+    """Fingerprint (12 hex) of the calibration's code (calibrate.model, calibrate.fit,
+    sim.features, calibrate.features), stored with every replication so a study
+    spanning code changes shows it.
 
     The sha256 of each module's syntax tree with docstrings left out (so edits of
-    comments and docstrings do not count), computed once per process, after the
-    calibration modules are imported (the code that process runs).
+    comments and docstrings do not count), computed once per process, of the
+    modules this process imported (the code it runs).
     """
-    import ast
-    import hashlib
-
-    import endostate.calibrate as cal
-    import endostate.sim as sim
-
     h = hashlib.sha256()
-    cal_root = Path(cal.__file__).parent
-    sources = [cal_root / "model.py", cal_root / "fit.py", Path(sim.__file__).parent / "features.py",
-               cal_root / "features.py"]
-    for path in sources:
-        tree = ast.parse(path.read_text(encoding="utf-8"))
+    for module in (calibrate_model, calibrate_fit, sim_features, calibrate_features):
+        tree = ast.parse(Path(module.__file__).read_text(encoding="utf-8"))
         for node in ast.walk(tree):
             body = getattr(node, "body", None)
             if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef,
@@ -317,15 +307,6 @@ def code_version() -> str:
 def sbc_replication(index: int, seed: int, config: SBCConfig = SBCConfig(),
                     model_path: str | None = None) -> dict:
     """One removal-model replication (module docstring, steps 1-4): a JSON-able dict."""
-    import jax
-
-    from endostate.calibrate.fit import diagnostics_table, fit_features
-    from endostate.calibrate.model import draw_from_samples, model_data, predict_draws
-    from endostate.sim.features import simulate_features
-    from endostate.params import load_model
-    from endostate.report.parameters import parameter_draws
-    from endostate.sim.world import WorldConfig, draw_removal_truth
-
     t0 = time.perf_counter()
     model = load_model(model_path)
     res_g = float(model.removal.scale_resolution_g)
@@ -378,7 +359,6 @@ def sbc_replication(index: int, seed: int, config: SBCConfig = SBCConfig(),
                        "truth_mg": float(m_true), "pit": float(np.mean(d < m_true)),
                        "median_mg": float(np.median(d)), "inside": central_inside(d, m_true)})
     div = int(np.asarray(idata.sample_stats["diverging"]).sum())
-    del jax
     return {"index": int(index), "seed": int(seed), "config": config._asdict(),
             "code_version": code_version(), "parameters": params, "heldout": masses,
             "diagnostics": {"r_hat_max": float(np.nanmax(diag["r_hat_max"]))
@@ -402,10 +382,6 @@ def _camera_for(index: int, mode: str) -> bool:
 def filter_replication(index: int, seed: int, config: FilterCheckConfig = FilterCheckConfig(),
                        model_path: str | None = None) -> dict:
     """One filter replication: a short synthetic run, filtered, against its truth."""
-    from endostate.estimate.run import METHODS, filter_log
-    from endostate.params import load_model
-    from endostate.sim.world import WorldConfig, draw_world, simulate_run, truth_frame
-
     t0 = time.perf_counter()
     model = load_model(model_path)
     camera = _camera_for(index, config.camera)
@@ -417,9 +393,6 @@ def filter_replication(index: int, seed: int, config: FilterCheckConfig = Filter
     if not camera:
         nan = np.full(log.n_samples, np.nan)
         log = log._replace(cam_x_mm=nan, cam_y_mm=nan, cam_theta_deg=nan)
-    if config.method not in METHODS:
-        raise EndostateInputError("method", f"unknown filter method '{config.method}' "
-                                            f"(have {', '.join(METHODS)})")
     smooth = config.smooth and config.method != "paper"
     stride = int(config.output_stride)
     result = filter_log(log, model, method=config.method, smooth=smooth, output_stride=stride)
@@ -482,8 +455,6 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], on_result: Callable[[str,
              scheduler: str | None, n_workers: int, progress: bool) -> None:
     """Run tasks (name, fn, args) through Dask (or in this process) and hand each
     result to ``on_result`` as it arrives."""
-    from tqdm.auto import tqdm
-
     if not tasks:
         return
     bar = tqdm(total=len(tasks), desc="coverage", unit="rep", disable=not progress)
@@ -493,6 +464,7 @@ def _execute(tasks: list[tuple[str, Callable, tuple]], on_result: Callable[[str,
                 on_result(name, _safe(fn, *args))
                 bar.update()
             return
+        # lazy: Dask's distributed (0.5 s to import) only where a cluster is used
         from distributed import Client, LocalCluster, as_completed
 
         cluster = None
@@ -534,11 +506,9 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     ``n_workers`` single-thread processes), a Dask scheduler address, or
     "synchronous" (in this process); seed: the study's seed (replication i
     always gets the same streams); method: the filter method of the filter part
-    (default ``filter_config.method``, "ukf"; falls back to "paper", which has
-    no uncertainty to check, when the UKF is not available).
+    (default ``filter_config.method``, "ukf"; one of
+    :data:`endostate.estimate.run.METHODS`, else EndostateInputError).
     """
-    from endostate.estimate.run import METHODS
-
     t0 = time.perf_counter()
     for name, value in (("--reps", reps), ("--filter-reps", filter_reps)):
         if isinstance(value, bool) or int(value) != value or value < 0:
@@ -549,10 +519,7 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     out = check_output_folder(out, "coverage folder")  # before any work
     if method is not None:
         filter_config = filter_config._replace(method=method)
-    if filter_config.method not in METHODS:
-        warnings.warn(f"filter method '{filter_config.method}' is not available (have "
-                      f"{', '.join(METHODS)}); the filter part uses 'paper'", stacklevel=2)
-        filter_config = filter_config._replace(method="paper")
+    check_method(filter_config.method)
     mp = None if model_path is None else str(model_path)
     sbc_cfg = json.loads(json.dumps(sbc._asdict()))
     flt_cfg = json.loads(json.dumps(filter_config._asdict()))
@@ -582,8 +549,6 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     sbc_recs = [done_sbc[i] for i in sorted(done_sbc) if i < reps]
     flt_recs = [done_flt[i] for i in sorted(done_flt) if i < filter_reps]
     tables = summarize(sbc_recs, flt_recs, sbc)
-    from endostate.validation.page import write_coverage_page
-
     seconds = time.perf_counter() - t0
     page = write_coverage_page(out, tables, sbc_recs, flt_recs, sbc, filter_config,
                                failures=failures, seed=seed, seconds=seconds)
