@@ -17,19 +17,23 @@ before any work, row digests of caches and the checks behind
 from __future__ import annotations
 
 import contextlib
+import gc
 import hashlib
 import json
 import os
 import re
+import secrets
 import shutil
+import stat
 import struct
-import tempfile
+import sys
 import warnings
 from pathlib import Path
 from typing import Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 
 from endostate.errors import EndostateInputError
 
@@ -132,10 +136,25 @@ class Campaign(NamedTuple):
 
 # --- writing -----------------------------------------------------------------
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
+def _unique(parent: Path, prefix: str, suffix: str, make) -> Path:
+    """Make a new entry ``parent/prefix<random>suffix`` with ``make(path)`` (which must
+    fail with FileExistsError if it exists) and return its path.
+
+    The entries are made with the usual modes (0o666 files, 0o777 folders) less the
+    process umask, applied by the system: the umask is never read or changed.
+    """
+    for _ in range(100):
+        path = parent / f"{prefix}{secrets.token_hex(6)}{suffix}"
+        try:
+            make(path)
+        except FileExistsError:
+            continue
+        return path
+    raise FileExistsError(f"{parent}: no free temporary name after 100 tries")
+
+
+def _new_file(path: Path) -> None:
+    os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
 
 
 @contextlib.contextmanager
@@ -152,14 +171,10 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         raise EndostateInputError(path, "is a folder; expected a file path to write")
     path.parent.mkdir(parents=True, exist_ok=True)
     sweep_stale(path.parent)
-    fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path.name), suffix=f".tmp{path.suffix}",
-                               dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = _unique(path.parent, _temp_prefix(path.name), f".tmp{path.suffix}", _new_file)
     _LIVE.add(tmp_path)
     try:
         yield tmp_path
-        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; use the usual mode
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -230,8 +245,6 @@ def read_table(path: str | Path, max_rows: int | None = None,
             df = pd.read_csv(path, skipinitialspace=True,
                              nrows=None if max_rows is None else max_rows + 1)
         else:
-            import pyarrow.parquet as pq
-
             rows = pq.read_metadata(path).num_rows
             if max_rows is not None and rows > max_rows:
                 raise _TooLong(rows)
@@ -473,11 +486,9 @@ def check_input_file(path: str | Path, max_bytes: int, what: str = "file") -> in
         raise EndostateInputError(path, f"{what} not found") from None
     except OSError as exc:
         raise EndostateInputError(path, f"cannot read {what} ({exc.strerror})") from None
-    import stat as _stat
-
-    if _stat.S_ISDIR(st.st_mode):
+    if stat.S_ISDIR(st.st_mode):
         raise EndostateInputError(path, f"is a folder, expected a {what}")
-    if not _stat.S_ISREG(st.st_mode):
+    if not stat.S_ISREG(st.st_mode):
         raise EndostateInputError(path, f"is not a regular file, expected a {what}")
     if st.st_size > max_bytes:
         raise EndostateInputError(path, f"{what} of {_mib(st.st_size)} is above the cap of "
@@ -632,8 +643,7 @@ def staged_folder(folder: str | Path) -> Iterator[Path]:
     parent = folder.parent if str(folder.parent) else Path(".")
     parent.mkdir(parents=True, exist_ok=True)
     sweep_stale(parent)
-    stage = Path(tempfile.mkdtemp(prefix=_temp_prefix(folder.name), suffix=".stage",
-                                  dir=parent))
+    stage = _unique(parent, _temp_prefix(folder.name), ".stage", os.mkdir)
     _LIVE.add(stage)
     old = None
     try:
@@ -649,7 +659,6 @@ def staged_folder(folder: str | Path) -> Iterator[Path]:
                     os.symlink(os.readlink(e.path), dst)
                 else:
                     _link_or_copy(e.path, str(dst))
-            os.chmod(stage, 0o777 & ~_umask())
             old = stage.with_suffix(".old")
             _LIVE.add(old)
             os.rename(folder, old)
@@ -657,7 +666,6 @@ def staged_folder(folder: str | Path) -> Iterator[Path]:
             _LIVE.discard(stage)
             shutil.rmtree(old, ignore_errors=True)
         else:
-            os.chmod(stage, 0o777 & ~_umask())
             os.rename(stage, folder)
             _LIVE.discard(stage)
     except BaseException:
@@ -766,9 +774,6 @@ def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
 
     One line for a missing, oversized or unreadable file.
     """
-    import gc
-    import sys
-
     path = Path(path)
     check_input_file(path, max_bytes, "posterior file")
     failure = None
@@ -785,7 +790,7 @@ def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            import arviz as az
+            import arviz as az  # lazy: ArviZ takes about 1.5 s to import, needed here only
             try:
                 idata = az.from_netcdf(str(path), engine="h5netcdf")
                 for group in idata.groups():
