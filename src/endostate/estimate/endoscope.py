@@ -44,37 +44,14 @@ the cable fixes the bend) and has no angle part (the cable fixes the tip
 angle whatever the shape). A constant camera calibration error is left out:
 it cannot be told from the tip pose in these logs (see docs/decisions.md).
 
-Departures from a first design (x = (F, b, creep, eps_a1,
-eps_g, c) with F a random walk), both for reasons measured on short runs:
-
-1. The walk is on f, not F. The load cell measures G (1 + eps_g) F; with the
-   walk on F, each change of the load cell is split between F and eps_g in the
-   ratio of their prior variances, so a force ramp faster than the walk allows
-   is partly "learned" as a gain error that stays for the rest of the run
-   (seen: eps_g driven to 5 prior sd, force 13 % low, 2-sd coverage of force
-   0.07). With the walk on f the load cell carries no information on eps_g,
-   as it should: eps_g is informed only by the camera (F = f / (1 + eps_g) in
-   the mechanics) and otherwise keeps its prior, which goes into the force sd.
-2. The force follows the knob (beta). The operator makes the contact force by
-   turning the knob and locks it for grinding (paper section 1.4), so the
-   force changes fast exactly when delta does. A plain random walk must be
-   either loose enough for the fastest ramp (then between two load-cell
-   updates the force's sd grows to several newtons, sigma points leave the
-   model's range and camera fixes during the ramp bias the slack; seen: F sd
-   2.2 N mid-ramp, slack 2.5 sd off afterwards) or tight (then ramps lag).
-
-Why not (q, F, b) at all: q is not free. Given the bend, the force and the
-scope's stiffness, the joint angles are the self-consistent equilibrium of
-DESIGN 3.4 (q = forced_joints(theta, F, K exp(-c), self_consistent=True),
-theta = (delta - b) / R_ring); a q state with process noise would let the
-shape wander off that equilibrium, and the quantities that really are unknown
-and persistent (stiffness, gains, creep; DESIGN 6) would show up as bias
-instead of uncertainty. With them as states the camera can learn them, and
-when there is no camera their prior spread goes into every stated sd. q and
-the tip pose (x, y, theta) are derived quantities: their means and
+The joint angles are not states: q = forced_joints(theta, F, K exp(-c),
+self_consistent=True), theta = (delta - b) / R_ring, the equilibrium of DESIGN
+3.4. q and the tip pose (x, y, theta) are derived quantities: their means and
 covariances come from the unscented transform of the state's Gaussian,
 vectorised over time after the filter's scan (:func:`output_moments`), not
-inside it.
+inside it. Why these states and not DESIGN 4's (q, F, b), why the walk is on
+f and why the force follows the knob: docs/decisions.md, "The endoscope
+filter's state".
 
 Sensors:
 
@@ -111,12 +88,11 @@ Sensors:
   rejected fixes are counted.
 
 Self-consistent arms: ``forced_joints(..., iterations=FIXED_POINT_ITERATIONS)``
-with 15 iterations; over F in [0, 7] N, bends 80-160 deg and stiffness down to
+with 15 iterations: over F in [0, 7] N, bends 80-160 deg and stiffness down to
 0.7 of the model's (+-15 % alternating, beyond the widest sigma point) the tip
-is then within 3e-4 mm of the 300-iteration solution (1e-7 mm at the model's
-stiffness), against tip sds of 0.1 mm and more (measured during development;
-tests/test_endoscope.py checks 1e-3 mm over that range). 60 iterations would
-quadruple the output transform.
+is within 1e-3 mm of the 300-iteration solution (tests/test_endoscope.py),
+against tip sds of 0.1 mm and more. The output transform's cost grows in
+proportion to the iterations.
 
 Implausible samples (DESIGN 10; ranges in the model file's [plausibility],
 :class:`~endostate.params.PlausibilityParams`), screened on the host before
@@ -166,6 +142,7 @@ from __future__ import annotations
 
 import functools
 import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple, Optional, Sequence
 
 import jax
@@ -189,10 +166,10 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "loadcell_h", "loadcell_R",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "filter_arrays", "filter_batch", "BATCHINGS", "describe_flags", "check_stride",
+    "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
-#: Fixed-point iterations of the self-consistent arms (module doc: measured).
+#: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
 FIXED_POINT_ITERATIONS = 15
 #: A step longer than this many median dt is flagged HEALTH_TIME_GAP.
 GAP_FACTOR = 2.5
@@ -1001,8 +978,6 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
     if batching == "loop":
         return [single(p) for p in preps]
     if batching == "threads":
-        from concurrent.futures import ThreadPoolExecutor
-
         n = max(1, min(len(preps), int(workers) if workers else (os.cpu_count() or 1)))
         with ThreadPoolExecutor(n, thread_name_prefix="filter_batch") as pool:
             return list(pool.map(single, preps))
@@ -1031,12 +1006,6 @@ def _batch_jit(stacked, params, smooth, full_cov, gate_prob, output_stride, batc
 
 # ---------------------------------------------------------------------------
 # Flags
-
-
-def describe_flags(flags: int) -> list[str]:
-    """Names of the health bits (core and module) set in one flag value."""
-    names = U.describe_health(int(flags) & 0xFF)
-    return names + [name for bit, name in _FLAG_NAMES.items() if int(flags) & bit]
 
 
 def _flag_counts(health: np.ndarray) -> dict:

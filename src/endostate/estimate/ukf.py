@@ -108,6 +108,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
+from scipy.stats import chi2
 
 __all__ = [
     "SigmaPointParams",
@@ -477,8 +478,6 @@ def ukf_predict(mean: Array, cov: Array, u: Any, dt: Array, process: ProcessMode
 def _chi2_table(gate_prob: Optional[float], m: int) -> Optional[np.ndarray]:
     if gate_prob is None:
         return None
-    from scipy.stats import chi2
-
     table = np.zeros(m + 1)
     table[1:] = chi2.ppf(float(gate_prob), np.arange(1, m + 1))
     return table

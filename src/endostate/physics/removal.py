@@ -244,6 +244,13 @@ def locate_fundamental_hz(freq_hz: Array, psd: Array, nominal_hz: Array,
 
 def _bands_and_floor(freq_hz: Array, psd: Array, fundamental_hz: Array, n_harmonics: int,
                      halfwidth_hz: Array, floor_outer_hz: float):
+    """Band powers P_h (N^2), h = 1..H, above the local noise floor, clipped at 0.
+
+    P_h = sum over bins with |f - h f_1| <= halfwidth of (PSD - floor_h) df, where
+    floor_h is the median PSD over halfwidth < |f - h f_1| <= floor_outer_hz.
+    psd: (..., K). Returns (P (..., H), floor (..., H) N^2/Hz, bins in each band (H,),
+    bins in each flank (H,), df Hz).
+    """
     df = freq_hz[1] - freq_hz[0]
     centres = fundamental_hz * jnp.arange(1, n_harmonics + 1)
     dist = jnp.abs(freq_hz[None, :] - centres[:, None])  # (H, K)
@@ -255,19 +262,6 @@ def _bands_and_floor(freq_hz: Array, psd: Array, fundamental_hz: Array, n_harmon
     n_band = jnp.sum(band, axis=-1)
     n_flank = jnp.sum(flank, axis=-1)
     return jnp.maximum(raw - floor * n_band * df, 0.0), floor, n_band, n_flank, df
-
-
-def harmonic_band_powers(freq_hz: Array, psd: Array, fundamental_hz: Array,
-                         n_harmonics: int, halfwidth_hz: Array,
-                         floor_outer_hz: float = FLOOR_OUTER_HZ) -> Array:
-    """Band powers P_h (N^2), h = 1..H, above the local noise floor, clipped at 0.
-
-    P_h = sum over bins with |f - h f_1| <= halfwidth of (PSD - floor_h) df, where
-    floor_h is the median PSD over halfwidth < |f - h f_1| <= floor_outer_hz.
-    psd: (..., K) -> (..., H).
-    """
-    return _bands_and_floor(freq_hz, psd, fundamental_hz, n_harmonics, halfwidth_hz,
-                            floor_outer_hz)[0]
 
 
 class ChatterBands(NamedTuple):

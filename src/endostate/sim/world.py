@@ -63,10 +63,11 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 from scipy.signal import lfilter
+from tqdm.auto import tqdm
 
 from endostate.errors import EndostateInputError
-from endostate.io import (SensorLog, staged_folder, write_campaign_runs, write_log, write_table,
-                          write_text)
+from endostate.io import (SensorLog, log_frame, staged_folder, write_campaign_runs, write_log,
+                          write_table, write_text)
 from endostate.params import EndoscopeParams, Model, load_model
 from endostate.physics import removal as rm
 from endostate.physics.kinematics import tip_pose
@@ -910,8 +911,6 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
     batches = batch_assignment(n_runs, n_batches)
     width = max(2, len(str(n_runs)))
 
-    from tqdm.auto import tqdm
-
     # into a staging folder swapped in whole at the end: never a mix of two campaigns
     with staged_folder(outdir) as stage:
         rows, truth_rows = [], []
@@ -1145,8 +1144,6 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
     a new or empty folder, or an earlier session folder (files replaced
     atomically).
     """
-    from endostate.io import log_frame
-
     start = time.perf_counter()
     outdir = Path(outdir)
     if isinstance(n_sessions, bool) or int(n_sessions) != n_sessions or n_sessions < 1:
