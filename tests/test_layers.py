@@ -80,7 +80,7 @@ def test_import_contracts_hold():
     ("calibrate/features.py", "\nimport endostate.sim.world  # noqa\n",
      "endostate.calibrate is not allowed to import endostate.sim"),
     # one of two independent parts importing the other
-    ("report/trust.py", "\n\ndef _wrong():\n    import endostate.sim.features  # noqa\n",
+    ("report/__init__.py", "\n\ndef _wrong():\n    import endostate.sim.features  # noqa\n",
      "endostate.report is not allowed to import endostate.sim"),
     # a circle inside one package
     ("validation/levels.py", "\n\ndef _wrong():\n    import endostate.validation.coverage  # noqa\n",
