@@ -11,8 +11,9 @@
    other batches are hidden from the fit (the campaign's runs.csv is not
    changed) and written to ``OUT/posterior.nc``;
 4. predict every run and build the report (:func:`endostate.report.build_report`,
-   ``OUT/report.html``, ``OUT/summary.md``, ``OUT/predictions.csv``): the runs of
-   the other batches are predicted as runs of batches the calibration never saw;
+   ``OUT/report.html``, ``OUT/summary.md``, ``OUT/predictions.csv``; it filters
+   each log again for the run figures): the runs of the other batches are
+   predicted as runs of batches the calibration never saw;
 5. compare the predictions of the held-out runs with their weighings: mean
    absolute percentage error of the median and the share inside the 50 % and 90 %
    predictive intervals, beside the paper's deterministic model.
@@ -142,7 +143,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     seconds["calibrate"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    _say(progress, "[4/4] predict every run and write the report")
+    _say(progress, "[4/4] predict every run, filter each run for its figures, write the report")
     page = build_report(camp, posterior=posterior, out=out, model_path=model_path,
                         method=method, detail_runs=cfg.detail_runs, seed=seed,
                         progress=progress, features=features)
