@@ -220,7 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("report", help="HTML report of a campaign (endostate.report.build_report)")
     g.add_argument("campaign", type=Path)
-    g.add_argument("--posterior", type=Path, default=None)
+    g.add_argument("--posterior", type=Path, default=None,
+                   help="posterior NetCDF (default: CAMPAIGN/posterior.nc, as `endostate "
+                        "calibrate` writes it; the report never calibrates: without a "
+                        "posterior it says so and exits 2)")
     g.add_argument("--out", type=Path, default=None, help="report folder (default: reports/NAME)")
     g.add_argument("--model", type=Path, default=None, help=model_help)
     g.add_argument("--method", default=METHODS[0], choices=METHODS)

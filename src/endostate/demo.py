@@ -104,7 +104,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     from endostate.estimate.run import METHODS
     from endostate.io import read_campaign
     from endostate.params import load_model
-    from endostate.report.build import build_report, predictive_draws
+    from endostate.report import build_report, mape, predictive_draws
     from endostate.sim.world import WorldConfig, simulate_campaign
 
     cfg = QUICK if quick else FULL
@@ -165,8 +165,8 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     summary = DemoSummary(
         out=str(out), report=str(page), campaign=str(camp_dir), posterior=str(posterior),
         runs=len(features), calibrated_on=int(fit_on.sum()), held_out=int(held.sum()),
-        mape_held_out=_mape(np.median(d, axis=0), m), coverage50_held_out=_inside(d, m, 0.5),
-        coverage90_held_out=_inside(d, m, 0.9), mape_paper_held_out=_mape(paper, m),
+        mape_held_out=mape(m, np.median(d, axis=0)), coverage50_held_out=_inside(d, m, 0.5),
+        coverage90_held_out=_inside(d, m, 0.9), mape_paper_held_out=mape(m, paper),
         method=used, seconds=seconds)
     return summary
 
@@ -184,7 +184,7 @@ def filter_campaign(camp, model, method: str, progress: bool = False):
 
     from endostate.calibrate.features import run_features
     from endostate.io import read_log
-    from endostate.report.build import filter_run, view_of
+    from endostate.report import filter_run, view_of
 
     runs = camp.runs
     rows, views = [], []
@@ -201,10 +201,6 @@ def filter_campaign(camp, model, method: str, progress: bool = False):
     features["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"])
                                * 1000.0).to_numpy()
     return features, views
-
-
-def _mape(predicted: np.ndarray, measured: np.ndarray) -> float:
-    return float(np.mean(np.abs(predicted - measured) / measured)) if len(measured) else np.nan
 
 
 def _inside(draws: np.ndarray, measured: np.ndarray, level: float) -> float:

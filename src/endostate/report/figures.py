@@ -1,8 +1,12 @@
-"""The report's figures (matplotlib, Agg backend), each returned as compressed PNG bytes.
+"""The report's figures, each returned as compressed PNG bytes.
 
 Every function takes plain arrays / DataFrames and returns ``bytes`` (a PNG,
 quantised to a 256-colour palette and optimised, at ``DPI``), so the pages stay
-a few MB at most. Nothing here reads files or knows about campaigns.
+a few MB at most. Nothing here reads files or knows about campaigns. Figures
+are made with matplotlib's object API (:class:`matplotlib.figure.Figure` on an
+Agg canvas): no pyplot, no backend switch, no figure registry to close; the
+style is applied per figure with :func:`matplotlib.rc_context` (restored on
+exit). Text from the data is shown literally (no mathtext).
 """
 
 from __future__ import annotations
@@ -11,30 +15,38 @@ import io
 from typing import Mapping, NamedTuple, Sequence
 
 import matplotlib
+import matplotlib.colors
+import matplotlib.ticker
+import numpy as np
+import pandas as pd
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from PIL import Image
+from scipy.stats import binom
 
-matplotlib.use("Agg")
-import matplotlib.ticker  # noqa: E402
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from endostate.report.parameters import analysis_scale, is_positive, label  # noqa: E402
+from endostate.report.parameters import analysis_scale, is_positive, label
 
 DPI = 85
 #: Most points drawn per time series (longer series are thinned evenly).
 MAX_POINTS = 1200
-BATCH_COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+#: One colour a batch (matplotlib's default colour cycle, tab10).
+BATCH_COLORS = [matplotlib.colors.to_hex(c) for c in matplotlib.colormaps["tab10"].colors]
 _STYLE = {"font.size": 8, "axes.titlesize": 8, "axes.labelsize": 8, "legend.fontsize": 7,
           "xtick.labelsize": 7, "ytick.labelsize": 7, "axes.grid": True, "grid.alpha": 0.3}
 
 
-def png_bytes(fig, dpi: int = DPI) -> bytes:
-    """Render a figure to a palette PNG (256 colours, optimised) and close it."""
-    from PIL import Image
+def new_figure(nrows: int = 1, ncols: int = 1, figsize: tuple = (6.4, 4.8), **subplots):
+    """A Figure on its own Agg canvas and its axes (as :meth:`Figure.subplots` returns
+    them); no pyplot state is touched."""
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(nrows, ncols, **subplots)
 
+
+def png_bytes(fig: Figure, dpi: int = DPI) -> bytes:
+    """Render a figure to a palette PNG (256 colours, optimised)."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
-    plt.close(fig)
     buf.seek(0)
     img = Image.open(buf).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
     out = io.BytesIO()
@@ -42,7 +54,8 @@ def png_bytes(fig, dpi: int = DPI) -> bytes:
     return out.getvalue()
 
 
-def _thin(n: int, max_points: int = MAX_POINTS) -> np.ndarray:
+def thin_index(n: int, max_points: int = MAX_POINTS) -> np.ndarray:
+    """Indices that thin a series of n points evenly to at most ``max_points``."""
     return np.arange(0, n, max(1, int(np.ceil(n / max_points))))
 
 
@@ -76,11 +89,11 @@ def run_grid_figure(traces: Sequence[RunTrace], ylabel: str, ncols: int = 6) -> 
     n = len(traces)
     ncols = min(ncols, n)
     nrows = int(np.ceil(n / ncols))
-    with plt.rc_context(_STYLE):
-        fig, axes = plt.subplots(nrows, ncols, figsize=(1.9 * ncols, 1.35 * nrows),
+    with matplotlib.rc_context(_STYLE):
+        fig, axes = new_figure(nrows, ncols, figsize=(1.9 * ncols, 1.35 * nrows),
                                  sharex=True, squeeze=False)
         for ax, tr in zip(axes.flat, traces):
-            i = _thin(len(tr.t_s))
+            i = thin_index(len(tr.t_s))
             ax.axvspan(*tr.window, color="0.9", lw=0)
             if tr.truth is not None:
                 ax.plot(tr.t_s[i], tr.truth[i], color="k", lw=0.6, ls="--")
@@ -111,9 +124,9 @@ def run_detail_figure(run_id: str, table: pd.DataFrame, camera_t_s: np.ndarray,
             ("tip_theta_deg", "tip angle (deg)", 2), ("force_n", "tip force (N)", None),
             ("slack_mm", "cable slack (mm)", None)]
     t = table["t_s"].to_numpy(float)
-    i = _thin(len(t))
-    with plt.rc_context(_STYLE):
-        fig, axes = plt.subplots(len(rows), 1, figsize=(8.5, 1.35 * len(rows)), sharex=True)
+    i = thin_index(len(t))
+    with matplotlib.rc_context(_STYLE):
+        fig, axes = new_figure(len(rows), 1, figsize=(8.5, 1.35 * len(rows)), sharex=True)
         for ax, (col, ylab, cam_col) in zip(axes, rows):
             ax.axvspan(*window, color="0.92", lw=0)
             if truth is not None and col in truth:
@@ -164,8 +177,8 @@ def energy_figure(run_ids: Sequence[str], parts: Mapping[str, np.ndarray],
     r = len(run_ids)
     x = np.arange(r)
     colors = ["C2", "C1", "C7"]
-    with plt.rc_context(_STYLE):
-        fig, ax = plt.subplots(figsize=(max(6.0, 0.3 * r + 2), 3.0))
+    with matplotlib.rc_context(_STYLE):
+        fig, ax = new_figure(figsize=(max(6.0, 0.3 * r + 2), 3.0))
         bottom = np.zeros(r)
         for (name, vals), c in zip(parts.items(), colors):
             ax.bar(x, vals, bottom=bottom, color=c, width=0.75, label=name)
@@ -192,8 +205,8 @@ def mass_figure(df: pd.DataFrame) -> bytes:
     """
     d = df.loc[np.isfinite(df["measured_mg"])]
     batches = list(dict.fromkeys(d["batch"].astype(str)))
-    with plt.rc_context(_STYLE):
-        fig, ax = plt.subplots(figsize=(4.6, 4.2))
+    with matplotlib.rc_context(_STYLE):
+        fig, ax = new_figure(figsize=(4.6, 4.2))
         top = float(np.nanmax(np.r_[d["measured_mg"], d["mass_q95_mg"], 1e-9])) * 1.08
         ax.plot([0, top], [0, top], color="0.5", lw=0.8, label="predicted = measured")
         for k, b in enumerate(batches):
@@ -226,8 +239,8 @@ def marginals_figure(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndar
     positive parameters)."""
     names = list(post)
     nrows = int(np.ceil(len(names) / ncols))
-    with plt.rc_context(_STYLE):
-        fig, axes = plt.subplots(nrows, ncols, figsize=(2.4 * ncols, 1.7 * nrows), squeeze=False)
+    with matplotlib.rc_context(_STYLE):
+        fig, axes = new_figure(nrows, ncols, figsize=(2.4 * ncols, 1.7 * nrows), squeeze=False)
         for ax, name in zip(axes.flat, names):
             p = np.asarray(post[name], float)
             q = np.asarray(prior.get(name, np.array([])), float)
@@ -261,8 +274,8 @@ def pairs_figure(post: Mapping[str, np.ndarray], max_points: int = 800) -> bytes
     vals = {n: analysis_scale(n, post[n]) for n in names}
     s = len(next(iter(vals.values())))
     idx = np.linspace(0, s - 1, min(s, max_points)).astype(int)
-    with plt.rc_context({**_STYLE, "axes.grid": False}):
-        fig, axes = plt.subplots(k, k, figsize=(1.15 * k, 1.15 * k))
+    with matplotlib.rc_context({**_STYLE, "axes.grid": False}):
+        fig, axes = new_figure(k, k, figsize=(1.15 * k, 1.15 * k))
         for i, a in enumerate(names):
             for j, b in enumerate(names):
                 ax = axes[i, j]
@@ -295,13 +308,11 @@ def rank_histograms_figure(ranks: Mapping[str, np.ndarray], n_draws: int, bins: 
                            pit: Mapping[str, np.ndarray] | None = None, ncols: int = 4) -> bytes:
     """SBC rank histograms (ranks 0..n_draws in ``bins`` bins) with the 99 % band of a
     bin count under uniformity; ``pit`` adds histograms of values in [0, 1]."""
-    from scipy.stats import binom
-
     items = [(n, np.asarray(r, float) / (n_draws + 1)) for n, r in ranks.items()]
     items += [(n, np.asarray(v, float)) for n, v in (pit or {}).items()]
     nrows = int(np.ceil(len(items) / ncols))
-    with plt.rc_context(_STYLE):
-        fig, axes = plt.subplots(nrows, ncols, figsize=(2.4 * ncols, 1.6 * nrows), squeeze=False)
+    with matplotlib.rc_context(_STYLE):
+        fig, axes = new_figure(nrows, ncols, figsize=(2.4 * ncols, 1.6 * nrows), squeeze=False)
         for ax, (name, u) in zip(axes.flat, items):
             m = len(u)
             lo, hi = binom.ppf([0.005, 0.995], m, 1.0 / bins)
@@ -319,8 +330,8 @@ def rank_histograms_figure(ranks: Mapping[str, np.ndarray], n_draws: int, bins: 
 
 def coverage_figure(levels: pd.DataFrame) -> bytes:
     """Empirical against nominal coverage with 95 % binomial intervals, per quantity."""
-    with plt.rc_context(_STYLE):
-        fig, ax = plt.subplots(figsize=(4.6, 3.8))
+    with matplotlib.rc_context(_STYLE):
+        fig, ax = new_figure(figsize=(4.6, 3.8))
         ax.plot([0.45, 1.0], [0.45, 1.0], color="0.5", lw=0.8, label="nominal")
         for k, (q, g) in enumerate(levels.groupby("quantity", sort=False)):
             off = (k - 1) * 0.006
@@ -342,8 +353,8 @@ def filter_coverage_figure(filt: pd.DataFrame, band: tuple = (0.90, 0.98)) -> by
     cams = list(dict.fromkeys(filt["camera"]))
     x = np.arange(len(quantities))
     w = 0.8 / max(len(cams), 1)
-    with plt.rc_context(_STYLE):
-        fig, ax = plt.subplots(figsize=(5.5, 2.8))
+    with matplotlib.rc_context(_STYLE):
+        fig, ax = new_figure(figsize=(5.5, 2.8))
         ax.axhspan(*band, color="0.88", lw=0, label=f"target {band[0]:.2f}-{band[1]:.2f}")
         ax.axhline(0.9545, color="0.4", lw=0.8, ls="--", label="Gaussian 2 sd (0.954)")
         for k, cam in enumerate(cams):

@@ -1,11 +1,29 @@
-"""A self-contained HTML page (and its Markdown summary) from sections and blocks.
+"""Self-contained HTML pages and their Markdown summaries, rendered by Jinja2 templates.
 
-A page is a list of :class:`Section`; each holds blocks, which are HTML
-fragments made here: :func:`paragraph`, :func:`bullets`, :func:`table`,
-:func:`figure` (a PNG embedded as base64, so the page needs no other file and
-opens offline). :func:`render` wraps them with a title, a table of contents and
-inline CSS; :func:`markdown_table` is the summary.md counterpart of
-:func:`table`. No I/O here except :func:`write_page` (atomic, via
+A page is a list of :class:`Section`: an anchor, a heading, the name of the
+section's template (in the package folder ``endostate/report/templates/``) and
+its data (a mapping; the template reads its keys as variables). The data hold
+numbers, strings, :class:`Table` and :class:`Figure` values; the templates hold
+all the prose. :func:`render_page` renders every section and wraps them in
+``page.html.j2`` (title, table of contents, inline CSS, figures embedded as
+base64 PNG: the page needs no other file and opens offline).
+:func:`render_markdown` renders a Markdown template (a ``summary.md``).
+
+Escaping, by default rather than by remembering a filter:
+
+- HTML templates autoescape every value (``< > & " '`` become entities);
+- Markdown templates pass every value through :func:`md_escape` (Markdown
+  punctuation backslash-escaped, ``< > &`` as entities, line breaks as spaces),
+  except numbers and :class:`MarkdownText` (what :func:`markdown_table` and the
+  number filters return);
+- both use ``StrictUndefined``: a name a template reads and its data lack is an
+  error, never an empty string.
+
+Filters for templates: ``fmt`` (a number to 4 significant digits, NaN blank),
+``num(spec)`` (a number through ``format``), ``pct`` (a fraction as "12.3 %",
+"n/a" when not finite), ``md`` (:func:`md_escape`), ``mdtable``
+(:func:`markdown_table`). Macros (``macros.html.j2``): ``table``, ``figure``,
+``bullets``. No I/O here except :func:`write_page` (atomic, via
 :mod:`endostate.io`).
 """
 
@@ -13,29 +31,89 @@ from __future__ import annotations
 
 import base64
 import html
+import numbers
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
+import jinja2
 import numpy as np
 import pandas as pd
+from markupsafe import Markup
 
 from endostate.io import write_text
 
+#: The package holding the templates (package data: ``templates/**/*.j2``).
+TEMPLATE_PACKAGE = "endostate.report"
+
+
+class MarkdownText(str):
+    """Text that is already Markdown or holds no markup (formatted numbers, tables
+    made by :func:`markdown_table`): Markdown templates show it as it is. HTML
+    templates still escape it."""
+
+
+class Table(NamedTuple):
+    """A table for a template: a DataFrame, shown with ``digits`` significant digits
+    (NaN blank), and an optional caption."""
+
+    frame: pd.DataFrame
+    caption: str | None = None
+    digits: int = 4
+
+    @property
+    def header(self) -> list[str]:
+        return [str(c) for c in self.frame.columns]
+
+    def cells(self) -> list[list[str]]:
+        """Every row's cells as text (:func:`fmt`)."""
+        return [[fmt(v, self.digits) for v in rec]
+                for rec in self.frame.itertuples(index=False)]
+
+
+class Figure(NamedTuple):
+    """An embedded figure: PNG bytes, the alt text and an optional caption."""
+
+    png: bytes
+    alt: str
+    caption: str | None = None
+
+    @property
+    def data_uri(self) -> str:
+        return "data:image/png;base64," + base64.b64encode(self.png).decode("ascii")
+
 
 class Section(NamedTuple):
-    """One section of a page: an anchor id, a heading, and HTML blocks."""
+    """One section of a page: anchor id, heading, template name (relative to the
+    templates folder) and the data the template reads."""
 
     anchor: str
     title: str
-    blocks: tuple
+    template: str
+    data: Mapping[str, Any]
 
 
-def section(anchor: str, title: str, *blocks: str) -> Section:
-    return Section(anchor=anchor, title=title, blocks=tuple(blocks))
+def fmt(value: object, digits: int = 4) -> str:
+    """A table cell: bools yes/no, integers as they are, floats to ``digits``
+    significant digits (NaN blank, infinities as inf), anything else as str."""
+    if isinstance(value, (bool, np.bool_)):
+        return MarkdownText("yes" if value else "no")
+    if isinstance(value, (int, np.integer)):
+        return MarkdownText(str(int(value)))
+    if isinstance(value, (float, np.floating)):
+        if not np.isfinite(value):
+            return MarkdownText("" if np.isnan(value) else str(value))
+        return MarkdownText(f"{value:.{digits}g}")
+    return str(value)
 
 
-def esc(text: object) -> str:
-    return html.escape(str(text), quote=True)
+def pct(x: float) -> str:
+    """A fraction as a percentage with one decimal ("12.3 %"), "n/a" if not finite."""
+    return MarkdownText("n/a" if not np.isfinite(x) else f"{100 * x:.1f} %")
+
+
+def num(x: float, spec: str) -> str:
+    """A number through ``format(x, spec)`` (e.g. ``{{ x|num('.3f') }}``)."""
+    return MarkdownText(format(x, spec))
 
 
 _MD_SPECIAL = set("\\`*_{}[]()#+-.!|~<>&")
@@ -53,95 +131,67 @@ def md_escape(text: object) -> str:
             out.append("\\" + ch)
         else:
             out.append(ch)
-    return "".join(out)
+    return MarkdownText("".join(out))
 
 
-def paragraph(text: str, raw: bool = False, cls: str | None = None) -> str:
-    """A paragraph; ``raw`` keeps HTML markup in ``text`` (default: escaped)."""
-    body = text if raw else esc(text)
-    attr = f' class="{esc(cls)}"' if cls else ""
-    return f"<p{attr}>{body}</p>"
-
-
-def bullets(items: Sequence[str], raw: bool = False, cls: str | None = None) -> str:
-    attr = f' class="{esc(cls)}"' if cls else ""
-    lis = "".join(f"<li>{item if raw else esc(item)}</li>" for item in items)
-    return f"<ul{attr}>{lis}</ul>"
-
-
-def _fmt(value: object, digits: int) -> str:
-    if isinstance(value, (bool, np.bool_)):
-        return "yes" if value else "no"
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    if isinstance(value, (float, np.floating)):
-        if not np.isfinite(value):
-            return "" if np.isnan(value) else str(value)
-        return f"{value:.{digits}g}"
-    return str(value)
-
-
-def table(df: pd.DataFrame, digits: int = 4, caption: str | None = None) -> str:
-    """An HTML table of a DataFrame (numbers to ``digits`` significant digits, NaN blank)."""
-    head = "".join(f"<th>{esc(c)}</th>" for c in df.columns)
-    rows = []
-    for rec in df.itertuples(index=False):
-        rows.append("<tr>" + "".join(f"<td>{esc(_fmt(v, digits))}</td>" for v in rec) + "</tr>")
-    cap = f"<caption>{esc(caption)}</caption>" if caption else ""
-    return (f'<div class="tablewrap"><table>{cap}<thead><tr>{head}</tr></thead>'
-            f"<tbody>{''.join(rows)}</tbody></table></div>")
-
-
-def markdown_table(df: pd.DataFrame, digits: int = 4) -> str:
-    """The same table as GitHub Markdown (text cells through :func:`md_escape`)."""
+def markdown_table(df: pd.DataFrame | Table, digits: int = 4) -> str:
+    """A table as GitHub Markdown (text cells through :func:`md_escape`)."""
+    if isinstance(df, Table):
+        df, digits = df.frame, df.digits
     cols = [md_escape(c) for c in df.columns]
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(" --- " for _ in cols) + "|"]
 
     def cell(v):
-        text = _fmt(v, digits)
+        text = fmt(v, digits)
         return md_escape(text) if isinstance(v, str) else text.replace("|", "\\|")
 
     for rec in df.itertuples(index=False):
         lines.append("| " + " | ".join(cell(v) for v in rec) + " |")
-    return "\n".join(lines)
+    return MarkdownText("\n".join(lines))
 
 
-def figure(png: bytes, alt: str, caption: str | None = None) -> str:
-    """An embedded PNG figure (base64 data URI) with an optional caption."""
-    data = base64.b64encode(png).decode("ascii")
-    cap = f"<figcaption>{esc(caption)}</figcaption>" if caption else ""
-    return (f'<figure><img alt="{esc(alt)}" src="data:image/png;base64,{data}"/>'
-            f"{cap}</figure>")
+def _md_finalize(value: object) -> object:
+    """Every ``{{ value }}`` of a Markdown template: numbers and MarkdownText as they
+    are, anything else escaped."""
+    if isinstance(value, MarkdownText):
+        return value
+    if isinstance(value, (numbers.Number, np.number)) and not isinstance(value, (bool, np.bool_)):
+        return str(value)
+    return md_escape(value)
 
 
-_CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Helvetica,Arial,sans-serif;max-width:1100px;
-margin:2em auto;padding:0 1em;color:#222;line-height:1.45}
-h1{font-size:1.7em;margin-bottom:.2em}h2{border-bottom:1px solid #ccc;padding-bottom:.2em;
-margin-top:2em}p.sub{color:#555;margin-top:0}nav ol{columns:2}
-figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
-figcaption{font-size:.9em;color:#444}
-.tablewrap{overflow-x:auto}table{border-collapse:collapse;font-size:.85em;margin:.6em 0}
-th,td{border:1px solid #ddd;padding:.2em .5em;text-align:right}th{background:#f4f4f4}
-td:first-child,th:first-child{text-align:left}caption{text-align:left;font-weight:600;
-padding:.3em 0}
-ul.flags li{margin:.3em 0}.warn{color:#a40000}.ok{color:#1a6b1a}
-.intro{background:#f7f7fb;border-left:4px solid #88a;padding:.5em 1em}
-footer{margin-top:3em;font-size:.8em;color:#666}
-"""
+def _environment(markdown: bool) -> jinja2.Environment:
+    env = jinja2.Environment(
+        loader=jinja2.PackageLoader(TEMPLATE_PACKAGE, "templates"),
+        autoescape=False if markdown else jinja2.select_autoescape(
+            enabled_extensions=("html.j2", "html"), default_for_string=True, default=True),
+        undefined=jinja2.StrictUndefined, finalize=_md_finalize if markdown else None,
+        trim_blocks=True, lstrip_blocks=True, keep_trailing_newline=True)
+    env.filters.update(fmt=fmt, pct=pct, num=num, md=md_escape, mdtable=markdown_table)
+    return env
 
 
-def render(title: str, subtitle: str, sections: Sequence[Section], footer: str = "") -> str:
+#: The two template environments (HTML: autoescape; Markdown: md_escape by default).
+HTML = _environment(markdown=False)
+MARKDOWN = _environment(markdown=True)
+
+
+def render_section(section: Section) -> Markup:
+    """A section's body (its template rendered with its data), as safe HTML."""
+    return Markup(HTML.get_template(section.template).render(**section.data))
+
+
+def render_page(title: str, subtitle: str, sections: Sequence[Section], footer: str = "") -> str:
     """The whole page as one HTML string (inline CSS, embedded figures, no external asset)."""
-    toc = "".join(f'<li><a href="#{esc(s.anchor)}">{esc(s.title)}</a></li>' for s in sections)
-    body = "".join(f'<section id="{esc(s.anchor)}"><h2>{esc(s.title)}</h2>'
-                   f"{''.join(s.blocks)}</section>" for s in sections)
-    foot = f"<footer>{esc(footer)}</footer>" if footer else ""
-    return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"/>'
-            f'<meta name="viewport" content="width=device-width, initial-scale=1"/>'
-            f"<title>{esc(title)}</title><style>{_CSS}</style></head><body>"
-            f"<h1>{esc(title)}</h1><p class=\"sub\">{esc(subtitle)}</p>"
-            f"<nav><ol>{toc}</ol></nav>{body}{foot}</body></html>\n")
+    bodies = [(s, render_section(s)) for s in sections]
+    return HTML.get_template("page.html.j2").render(title=title, subtitle=subtitle,
+                                                    sections=bodies, footer=footer)
+
+
+def render_markdown(template: str, **data: Any) -> str:
+    """A Markdown template rendered with ``data`` (values escaped unless Markdown),
+    ending in exactly one line break."""
+    return MARKDOWN.get_template(template).render(**data).rstrip("\n") + "\n"
 
 
 def write_page(text: str, path: str | Path) -> Path:

@@ -80,6 +80,7 @@ import pandas as pd
 
 from endostate.errors import EndostateInputError
 from endostate.io import check_output_folder, write_text
+from endostate.validation.page import write_coverage_page
 
 LEVELS = (0.5, 0.8, 0.9, 0.95)
 FILTER_QUANTITIES = ("force_n", "tip_x_mm", "tip_y_mm", "tip_theta_deg", "slack_mm")
@@ -582,11 +583,10 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     sbc_recs = [done_sbc[i] for i in sorted(done_sbc) if i < reps]
     flt_recs = [done_flt[i] for i in sorted(done_flt) if i < filter_reps]
     tables = summarize(sbc_recs, flt_recs, sbc)
-    from endostate.validation.page import write_coverage_page
-
     seconds = time.perf_counter() - t0
     page = write_coverage_page(out, tables, sbc_recs, flt_recs, sbc, filter_config,
-                               failures=failures, seed=seed, seconds=seconds)
+                               failures=failures, seed=seed, seconds=seconds, levels=LEVELS,
+                               filter_band=FILTER_2SD_BAND)
     levels = tables["levels"]
     tested = levels.loc[levels["test"]]
     passed = bool(len(tested) and tested["nominal_inside"].all())

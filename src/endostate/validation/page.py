@@ -1,15 +1,183 @@
-"""The coverage study's page: coverage.html, summary.md and figures/ (see :mod:`endostate.validation.coverage`)."""
+"""The coverage study's page: coverage.html, summary.md and figures/ (see :mod:`endostate.validation.coverage`).
+
+:func:`coverage_data` gathers the study's tables and counts into a
+:class:`CoverageData`; one function a section turns it into a
+:class:`~endostate.report.page.Section` (figures drawn there) whose template,
+``endostate/report/templates/coverage/<anchor>.html.j2``, holds the prose;
+:func:`coverage_sections` lists those that apply (a section without data is
+left out); :func:`write_coverage_page` writes the page, the summary
+(``coverage/summary.md.j2``) and the figures.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import pandas as pd
 
 from endostate.io import atomic_path, write_text
 from endostate.report import figures as fg
-from endostate.report import page as pg
+from endostate.report.page import (Figure, MarkdownText, Section, Table, render_markdown,
+                                   render_page, write_page)
+
+class CoverageData(NamedTuple):
+    """What the coverage page shows.
+
+    levels, parameters, ranks, filter: the tables of
+    :func:`endostate.validation.coverage.summarize` (possibly empty);
+    diagnostics: one row of sampler diagnostics over the replications (empty
+    dict: none); sbc_recs: the removal-model replications' records (ranks,
+    held-out PITs); reps, filter_reps: how many of each came back; failures:
+    one line a failed replication; sbc, filter_config: the study's settings;
+    levels_nominal: the nominal levels; filter_band: the 2-sd target band.
+    """
+
+    levels: pd.DataFrame
+    parameters: pd.DataFrame
+    ranks: pd.DataFrame
+    filter: pd.DataFrame
+    diagnostics: dict
+    sbc_recs: list
+    reps: int
+    filter_reps: int
+    failures: tuple[str, ...]
+    sbc: object
+    filter_config: object
+    seed: int
+    seconds: float
+    levels_nominal: tuple[float, ...]
+    filter_band: tuple[float, float]
+
+    @property
+    def tested(self) -> pd.DataFrame:
+        """The levels rows that are tests (not for information)."""
+        return self.levels.loc[self.levels["test"]] if len(self.levels) else self.levels
+
+    @property
+    def passed(self) -> bool:
+        """Every tested level's nominal coverage inside its 95 % binomial interval."""
+        t = self.tested
+        return bool(len(t) and t["nominal_inside"].all())
+
+
+def coverage_data(tables: dict, sbc_recs: list[dict], flt_recs: list[dict], sbc, filter_config,
+                  failures: Sequence[str], seed: int, seconds: float, levels: Sequence[float],
+                  filter_band: tuple[float, float]) -> CoverageData:
+    """The page's data from what :func:`endostate.validation.coverage.run_coverage` found."""
+    return CoverageData(levels=tables["levels"], parameters=tables["parameters"],
+                        ranks=tables["ranks"], filter=tables["filter"],
+                        diagnostics=dict(tables["diagnostics"] or {}), sbc_recs=list(sbc_recs),
+                        reps=len(sbc_recs), filter_reps=len(flt_recs), failures=tuple(failures),
+                        sbc=sbc, filter_config=filter_config, seed=seed, seconds=seconds,
+                        levels_nominal=tuple(levels), filter_band=tuple(filter_band))
+
+
+def verdict(d: CoverageData) -> str:
+    """The study's result in one sentence."""
+    if not len(d.tested):
+        return "no removal-model replications: no nominal level tested"
+    if d.passed:
+        return "every tested level's nominal coverage lies inside its 95 % binomial interval"
+    return ("NOT every tested level's nominal coverage lies inside its 95 % binomial interval "
+            "(see the table)")
+
+
+def overview_section(d: CoverageData) -> Section:
+    """What the page checks, the study's size and settings, and the result."""
+    return Section("overview", "What this page checks", "coverage/overview.html.j2", {
+        "reps": d.reps, "failed": sum(f.startswith("sbc") for f in d.failures),
+        "filter_reps": d.filter_reps, "seed": d.seed, "sbc": d.sbc, "verdict": verdict(d),
+        "seconds": d.seconds})
+
+
+def coverage_section(d: CoverageData) -> Section | None:
+    """Coverage of the central intervals against their nominal levels."""
+    if not len(d.levels):
+        return None
+    show = d.levels.copy()
+    show["test"] = np.where(show["test"], "test", "info")
+    return Section("coverage", "Coverage of central intervals", "coverage/coverage.html.j2", {
+        "figure": Figure(fg.coverage_figure(d.levels), "coverage against nominal level"),
+        "table": Table(show)})
+
+
+def ranks_section(d: CoverageData) -> Section | None:
+    """SBC rank histograms and their chi-square tests, with the held-out PIT."""
+    if not len(d.ranks):
+        return None
+    rank_arr = {n: np.array([rec["parameters"][n]["rank"] for rec in d.sbc_recs])
+                for n in d.ranks["parameter"]}
+    pit = {"held-out mass (first per rep, PIT)":
+           np.array([rec["heldout"][0]["pit"] for rec in d.sbc_recs if rec["heldout"]])}
+    png = fg.rank_histograms_figure(rank_arr, d.sbc.rank_draws, 10, pit)
+    return Section("ranks", "Rank uniformity (simulation-based calibration)",
+                   "coverage/ranks.html.j2", {
+                       "figure": Figure(png, "rank histograms"), "table": Table(d.ranks),
+                       "n_parameters": len(d.ranks), "expected_low": 0.05 * len(d.ranks),
+                       "n_low": int((d.ranks["p_value"] < 0.05).sum())})
+
+
+def per_parameter_section(d: CoverageData) -> Section | None:
+    """Coverage of each parameter on its own."""
+    if not len(d.ranks):
+        return None
+    return Section("per-parameter", "Coverage per parameter", "coverage/per_parameter.html.j2", {
+        "n_rows": len(d.parameters),
+        "table": Table(d.parameters.drop(columns=["test", "n_eff"]))})
+
+
+def filter_section(d: CoverageData) -> Section | None:
+    """The filter's 2-sd coverage and NEES on short synthetic runs."""
+    if not len(d.filter):
+        return None
+    fc = d.filter_config
+    return Section("filter", "Filter: 2-sd coverage and NEES", "coverage/filter.html.j2", {
+        "figure": Figure(fg.filter_coverage_figure(d.filter, d.filter_band), "filter coverage"),
+        "table": Table(d.filter), "duration_scale": fc.duration_scale, "method": fc.method,
+        "smoothed": bool(fc.smooth and fc.method != "paper"), "nees_per_run": fc.nees_per_run,
+        "band": d.filter_band})
+
+
+def diagnostics_section(d: CoverageData) -> Section | None:
+    """Sampler diagnostics over the replications (and a warning if code versions mix)."""
+    if not d.diagnostics:
+        return None
+    return Section("diagnostics", "Sampler diagnostics over the replications",
+                   "coverage/diagnostics.html.j2", {
+                       "table": Table(pd.DataFrame([d.diagnostics])),
+                       "mixed_versions": "," in str(d.diagnostics.get("code_versions", ""))})
+
+
+def failures_section(d: CoverageData) -> Section | None:
+    """One line a failed replication."""
+    if not d.failures:
+        return None
+    return Section("failures", "Failed replications", "coverage/failures.html.j2",
+                   {"failures": list(d.failures)})
+
+
+#: The page's sections in order (each: CoverageData -> Section, or None when it has no data).
+COVERAGE_SECTIONS = (overview_section, coverage_section, ranks_section, per_parameter_section,
+                     filter_section, diagnostics_section, failures_section)
+
+
+def coverage_sections(d: CoverageData) -> list[Section]:
+    """The sections that apply, in page order."""
+    return [s for s in (make(d) for make in COVERAGE_SECTIONS) if s is not None]
+
+
+def summary_markdown(d: CoverageData) -> str:
+    """summary.md of the study."""
+    return render_markdown(
+        "coverage/summary.md.j2", reps=d.reps, filter_reps=d.filter_reps, seed=d.seed,
+        verdict=MarkdownText(verdict(d)),  # made here: no markup
+        levels=Table(d.levels) if len(d.levels) else None,
+        ranks=Table(d.ranks) if len(d.ranks) else None,
+        filter=Table(d.filter) if len(d.filter) else None,
+        diagnostics=Table(pd.DataFrame([d.diagnostics])) if d.diagnostics else None,
+        failures=list(d.failures))
 
 
 def _write_png(data: bytes, path: Path) -> None:
@@ -18,145 +186,27 @@ def _write_png(data: bytes, path: Path) -> None:
 
 
 def write_coverage_page(out: Path, tables: dict, sbc_recs: list[dict], flt_recs: list[dict],
-                        sbc, filter_config, failures: list[str] = (), seed: int = 0,
-                        seconds: float = float("nan")) -> Path:
-    """Write OUT/coverage.html (self-contained), OUT/summary.md and OUT/figures/*.png."""
-    from endostate.validation.coverage import FILTER_2SD_BAND, LEVELS
+                        sbc, filter_config, failures: Sequence[str] = (), seed: int = 0,
+                        seconds: float = float("nan"), *, levels: Sequence[float],
+                        filter_band: tuple[float, float]) -> Path:
+    """Write OUT/coverage.html (self-contained), OUT/summary.md and OUT/figures/*.png.
 
+    levels, filter_band: the study's nominal levels and the filter's 2-sd target
+    band (:data:`endostate.validation.coverage.LEVELS`, ``FILTER_2SD_BAND``).
+    """
     out = Path(out)
-    levels, params, ranks = tables["levels"], tables["parameters"], tables["ranks"]
-    filt, diag = tables["filter"], tables["diagnostics"]
-    r = len(sbc_recs)
-    figs: dict[str, bytes] = {}
-    sections = []
-    tested = levels.loc[levels["test"]] if len(levels) else levels
-    passed = bool(len(tested) and tested["nominal_inside"].all())
-
-    verdict = ("every tested level's nominal coverage lies inside its 95 % binomial interval"
-               if passed else "NOT every tested level's nominal coverage lies inside its 95 % "
-                              "binomial interval (see the table)")
-    if not len(tested):
-        verdict = "no removal-model replications: no nominal level tested"
-    intro = [
-        pg.paragraph(
-            "This page checks whether the uncertainty endostate states is honest. For the "
-            "removal model it repeats, many times over, the whole calibration on a synthetic "
-            "campaign whose true parameters were drawn from the calibration's own prior "
-            "(simulation-based calibration): if the method is right, the truth falls inside a "
-            "90 % interval in 90 % of the repetitions, and the rank of the truth among the "
-            "posterior draws is uniform. For the filter it runs short synthetic grinding "
-            "logs and counts how often the truth lies within the stated 2-sd band.",
-            cls="intro"),
-        pg.bullets([f"removal-model replications: {r} (failed this run: "
-                    f"{sum(f.startswith('sbc') for f in failures)}); filter replications: "
-                    f"{len(flt_recs)}; study seed {seed}",
-                    f"per replication: {sbc.n_batches} batches x {sbc.runs_per_batch} weighed "
-                    f"runs + {sbc.heldout_per_batch} held-out run(s) per batch; NUTS "
-                    f"{sbc.chains} chains x {sbc.draws} draws after {sbc.warmup} warm-up; ranks "
-                    f"among {sbc.rank_draws} thinned draws",
-                    f"result: {verdict}",
-                    f"wall time of this call: {seconds:.0f} s"]),
-    ]
-    sections.append(pg.section("overview", "What this page checks", *intro))
-
-    if len(levels):
-        figs["coverage"] = fg.coverage_figure(levels)
-        show = levels.copy()
-        show["test"] = np.where(show["test"], "test", "info")
-        sections.append(pg.section(
-            "coverage", "Coverage of central intervals",
-            pg.paragraph("Each row: how often the truth fell inside the central interval of "
-                         "the stated level, with the 95 % Clopper-Pearson interval of that "
-                         "fraction. A calibrated method has the nominal level inside the "
-                         "interval. 'parameters (pooled)' averages over the parameters of a "
-                         "replication and counts each replication once (conservative: the "
-                         "parameters of one replication are correlated). 'held-out mass "
-                         "(first per rep)' takes one run that the calibration never saw per "
-                         "replication (independent trials); the pooled row uses all held-out "
-                         "runs (correlated within a replication: for information)."),
-            pg.figure(figs["coverage"], "coverage against nominal level"),
-            pg.table(show)))
-    if len(ranks):
-        rank_arr = {n: np.array([rec["parameters"][n]["rank"] for rec in sbc_recs])
-                    for n in ranks["parameter"]}
-        pit = {"held-out mass (first per rep, PIT)":
-               np.array([rec["heldout"][0]["pit"] for rec in sbc_recs if rec["heldout"]])}
-        figs["ranks"] = fg.rank_histograms_figure(rank_arr, sbc.rank_draws, 10, pit)
-        n_low = int((ranks["p_value"] < 0.05).sum())
-        sections.append(pg.section(
-            "ranks", "Rank uniformity (simulation-based calibration)",
-            pg.paragraph("Histogram of the rank of the true value among the thinned posterior "
-                         "draws, per parameter, in 10 bins; the grey band is where 99 % of bin "
-                         "counts fall when ranks are uniform. A U shape means intervals too "
-                         "narrow, a hump too wide, a slope a bias. The chi-square test (9 "
-                         "degrees of freedom) gives a p-value per parameter; with "
-                         f"{len(ranks)} parameters about {0.05 * len(ranks):.1f} p-values "
-                         f"below 0.05 are expected by chance alone (here {n_low}); the "
-                         "Bonferroni column corrects for the number of parameters. The last "
-                         "panel is the PIT of the held-out masses (uniform if calibrated)."),
-            pg.figure(figs["ranks"], "rank histograms"), pg.table(ranks)))
-        sections.append(pg.section(
-            "per-parameter", "Coverage per parameter",
-            pg.paragraph("The same coverage check for each parameter on its own (exact "
-                         "binomial: the replications are independent). With "
-                         f"{len(params)} rows, a few intervals missing their nominal level "
-                         "are expected by chance (about 5 %)."),
-            pg.table(params.drop(columns=["test", "n_eff"]))))
-    if len(filt):
-        figs["filter"] = fg.filter_coverage_figure(filt, FILTER_2SD_BAND)
-        sections.append(pg.section(
-            "filter", "Filter: 2-sd coverage and NEES",
-            pg.paragraph(f"Short synthetic runs (duration scale {filter_config.duration_scale}) "
-                         f"filtered with method '{filter_config.method}'"
-                         f"{' (smoothed)' if filter_config.smooth and filter_config.method != 'paper' else ''}"
-                         ": fraction of samples whose truth lies within 2 sd of the estimate "
-                         f"(target {FILTER_2SD_BAND[0]:.2f}-{FILTER_2SD_BAND[1]:.2f}), and the "
-                         "normalised estimation error squared averaged over "
-                         f"{filter_config.nees_per_run} sample(s) per run at uniformly drawn "
-                         "times, with the 95 % chi-square band of that mean (1 dof a sample). "
-                         "The samples of a run are correlated (the scope's mismatch is constant "
-                         "over a run), so only different runs give independent NEES terms, and "
-                         "the 2-sd fraction's 95 % interval (ci_low_runs, ci_high_runs) counts "
-                         "runs, not samples (conservative). A method with "
-                         "no uncertainty (the paper's) shows empty cells."),
-            pg.figure(figs["filter"], "filter coverage"), pg.table(filt)))
-    if diag:
-        sections.append(pg.section(
-            "diagnostics", "Sampler diagnostics over the replications",
-            pg.paragraph("Short chains are used in each replication (see above); R-hat and "
-                         "ESS are over all posterior variables of a replication. Divergent "
-                         "transitions would bias the posterior of the replication they occur "
-                         "in."),
-            pg.table(pd.DataFrame([diag])),
-            *([pg.paragraph("Warning: the replications were made with more than one version "
-                            "of the calibration code (code_versions); remove OUT/reps and "
-                            "rerun for a study of one version.", cls="warn")]
-              if "," in str(diag.get("code_versions", "")) else [])))
-    if failures:
-        sections.append(pg.section("failures", "Failed replications",
-                                   pg.bullets(list(failures))))
-
-    for name, data in figs.items():
-        _write_png(data, out / "figures" / f"{name}.png")
-    html = pg.render("endostate: coverage study", f"{r} removal-model replications, "
-                     f"{len(flt_recs)} filter replications; levels {', '.join(map(str, LEVELS))}",
-                     sections, footer="Made by endostate.validation.coverage.run_coverage.")
+    d = coverage_data(tables, sbc_recs, flt_recs, sbc, filter_config, failures, seed, seconds,
+                      levels, filter_band)
+    sections = coverage_sections(d)
+    for s in sections:
+        f = s.data.get("figure")
+        if f is not None:
+            _write_png(f.png, out / "figures" / f"{s.anchor}.png")
+    html = render_page("endostate: coverage study",
+                       f"{d.reps} removal-model replications, {d.filter_reps} filter "
+                       f"replications; levels {', '.join(map(str, d.levels_nominal))}",
+                       sections, footer="Made by endostate.validation.coverage.run_coverage.")
     page = out / "coverage.html"
-    pg.write_page(html, page)
-
-    md = ["# endostate coverage study", "",
-          f"{r} removal-model replications, {len(flt_recs)} filter replications, seed {seed}. "
-          f"Result: {verdict}.", "", "Page: `coverage.html`; figures in `figures/`.", ""]
-    if len(levels):
-        md += ["## Coverage per level (95 % Clopper-Pearson intervals)", "",
-               pg.markdown_table(levels), ""]
-    if len(ranks):
-        md += ["## Rank uniformity (chi-square, 10 bins)", "", pg.markdown_table(ranks), ""]
-    if len(filt):
-        md += ["## Filter", "", pg.markdown_table(filt), ""]
-    if diag:
-        md += ["## Diagnostics", "", pg.markdown_table(pd.DataFrame([diag])), ""]
-    if failures:
-        md += ["## Failed replications", ""] + [f"- {f}" for f in failures] + [""]
-    write_text("\n".join(md), out / "summary.md")
+    write_page(html, page)
+    write_text(summary_markdown(d), out / "summary.md")
     return page
