@@ -371,6 +371,23 @@ def test_figures_leave_the_backend_alone(tmp_path):
     assert res.stdout.strip() == "pdf"
 
 
+def test_templates_are_package_data():
+    """Every file of the templates folder is matched by pyproject's package-data globs
+    (so an installed copy has them; checked once with `setup.py build_py`)."""
+    import fnmatch
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    globs = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "package-data"]["endostate"]
+    pkg = root / "src" / "endostate"
+    files = [p.relative_to(pkg).as_posix() for p in (pkg / "report" / "templates").rglob("*")
+             if p.is_file() and "__pycache__" not in p.parts]
+    assert len(files) >= 10
+    for f in files:  # setuptools' * stops at a /
+        assert any(fnmatch.fnmatch(f, g) and f.count("/") == g.count("/") for g in globs), f
+
+
 def test_mape():
     measured = np.array([10.0, 20.0, np.nan, 0.0])
     predicted = np.array([11.0, 18.0, 5.0, 3.0])

@@ -26,14 +26,15 @@ Adding a section (for instance a monitored run) is one function and one template
                         "table": Table(table), "target_mg": target_mg})
 
     {# templates/report/monitor.html.j2 #}
-    {% from "macros.html.j2" import figure, table as show_table %}
+    {% from "macros.html.j2" import figure as show_figure, table as show_table %}
     <p>The removed mass so far against the target of {{ target_mg|num(".1f") }} mg ...</p>
-    {{ figure(figure) }}
+    {{ show_figure(figure) }}
     {{ show_table(table) }}
 
 then pass it to ``render_page`` with the others (or append it to the list a
 page builds). Template names are relative to ``templates/``; a key the
-template reads and the data lack is an error. Each section gets a test: the
+template reads and the data lack is an error; import the macros under names
+the data do not use (an imported name hides a data key of the same name). Each section gets a test: the
 section is on the page, with its key numbers from the data (tests/test_report.py).
 
 Modules:

@@ -15,6 +15,7 @@ from __future__ import annotations
 from typing import Mapping
 
 import numpy as np
+import pandas as pd
 
 #: Parameters that are positive by construction (shown and correlated in log).
 POSITIVE_PREFIXES = ("kappa", "batch_sd", "lambda", "alpha", "sigma")
@@ -85,10 +86,9 @@ def parameter_draws(group, batch_names: list[str] | None = None) -> dict[str, np
     return out
 
 
-def summary_table(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndarray] | None = None):
-    """Per parameter: posterior mean, sd, 5/50/95 % quantiles (and prior sd, sd ratio)."""
-    import pandas as pd
-
+def summary_table(post: Mapping[str, np.ndarray],
+                  prior: Mapping[str, np.ndarray] | None = None) -> pd.DataFrame:
+    """Per parameter: posterior mean, sd, 5/50/95 % quantiles (and prior 5/95 %, sd ratio)."""
     rows = []
     for name, d in post.items():
         q = np.quantile(d, [0.05, 0.5, 0.95])
