@@ -39,20 +39,9 @@ KNOWN_LAZY = {
     ("calibrate/fit.py", "numpyro.infer.hmc"), ("calibrate/fit.py", "numpyro.infer.util"),
     ("calibrate/fit.py", "math"), ("calibrate/fit.py", "tqdm.auto"),
     ("calibrate/fit.py", "arviz"),  # arviz may stay lazy, with the comment
-    # issue 10: owned by report, removed at merge
-    ("report/build.py", "endostate.calibrate.fit"), ("report/build.py", "endostate.estimate.run"),
-    ("report/build.py", "endostate.estimate"), ("report/build.py", "jax"),
-    ("report/build.py", "jax.numpy"), ("report/build.py", "endostate.calibrate.model"),
-    ("report/build.py", "tqdm.auto"), ("report/build.py", "endostate.calibrate.features"),
-    ("report/build.py", "endostate.calibrate.predict"),
-    ("report/figures.py", "PIL"), ("report/figures.py", "scipy.stats"),
-    ("report/parameters.py", "pandas"),
-    ("validation/page.py", "endostate.validation.coverage"),
 }
 #: Private names imported across packages, "file: module.name": removed at the merge.
 KNOWN_PRIVATE = {
-    # issue 10: owned by report (and core for fit's private names), removed at merge
-    "report/build.py: endostate.calibrate.fit._import_arviz",
 }
 
 

@@ -212,7 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
                  out=(None, "report folder (default: reports/NAME)"),
                  method="estimator of the run figures", quiet=True, outside=True)
     g.add_argument("campaign", type=Path)
-    g.add_argument("--posterior", type=Path, default=None)
+    g.add_argument("--posterior", type=Path, default=None,
+                   help="posterior NetCDF (default: CAMPAIGN/posterior.nc, as `endostate "
+                        "calibrate` writes it; the report never calibrates: without a "
+                        "posterior it says so and exits 2)")
 
     v = _command(sub, "coverage", _cmd_coverage,
                  "simulation-based calibration (endostate.validation.coverage.run_coverage)",

@@ -36,7 +36,7 @@ from endostate.calibrate.fit import fit_features, write_posterior
 from endostate.estimate.run import check_method
 from endostate.io import check_output_folder, read_campaign
 from endostate.params import load_model
-from endostate.report.build import build_report, predictive_draws
+from endostate.report import build_report, mape, predictive_draws
 from endostate.sim.world import WorldConfig, simulate_campaign
 
 
@@ -160,14 +160,10 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     summary = DemoSummary(
         out=str(out), report=str(page), campaign=str(camp_dir), posterior=str(posterior),
         runs=len(features), calibrated_on=int(fit_on.sum()), held_out=int(held.sum()),
-        mape_held_out=_mape(np.median(d, axis=0), m), coverage50_held_out=_inside(d, m, 0.5),
-        coverage90_held_out=_inside(d, m, 0.9), mape_paper_held_out=_mape(paper, m),
+        mape_held_out=mape(m, np.median(d, axis=0)), coverage50_held_out=_inside(d, m, 0.5),
+        coverage90_held_out=_inside(d, m, 0.9), mape_paper_held_out=mape(m, paper),
         method=method, seconds=seconds)
     return summary
-
-
-def _mape(predicted: np.ndarray, measured: np.ndarray) -> float:
-    return float(np.mean(np.abs(predicted - measured) / measured)) if len(measured) else np.nan
 
 
 def _inside(draws: np.ndarray, measured: np.ndarray, level: float) -> float:

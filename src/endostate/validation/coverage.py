@@ -551,7 +551,8 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     tables = summarize(sbc_recs, flt_recs, sbc)
     seconds = time.perf_counter() - t0
     page = write_coverage_page(out, tables, sbc_recs, flt_recs, sbc, filter_config,
-                               failures=failures, seed=seed, seconds=seconds)
+                               failures=failures, seed=seed, seconds=seconds, levels=LEVELS,
+                               filter_band=FILTER_2SD_BAND)
     levels = tables["levels"]
     tested = levels.loc[levels["test"]]
     passed = bool(len(tested) and tested["nominal_inside"].all())
