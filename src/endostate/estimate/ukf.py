@@ -128,6 +128,7 @@ __all__ = [
     "ukf_predict",
     "ukf_update",
     "ukf_filter",
+    "ukf_step",
     "ukf_smoother",
     "describe_health",
     "HEALTH_JITTER",
@@ -613,37 +614,54 @@ def ukf_filter(process: ProcessModel, measurements: Sequence[MeasurementModel],
                        SigmaPointParams(*sigma_params), store_predicted, unroll)
 
 
+def ukf_step(carry: tuple, xs: tuple, process: ProcessModel,
+             measurements: Sequence[MeasurementModel], params: Any = None,
+             sigma_params: SigmaPointParams = SigmaPointParams(),
+             store_predicted: bool = False) -> tuple:
+    """One step of :func:`ukf_filter` (its scan body), for streaming use.
+
+    carry: (mean (n,), cov (n, n), refused (S,) int32: consecutive gate
+    refusals per sensor; start from zeros). xs: (dt (), u, ys tuple of (m_i,),
+    masks tuple of (m_i,) bool). measurements: a tuple of MeasurementModel.
+    Returns (carry, (mean, cov, (pm, pc) or None, log_likelihood, health,
+    status (S,), nis (S,), n_observed (S,))). Scanning it over a log gives
+    exactly :func:`ukf_filter`.
+    """
+    mean, cov, refused = carry
+    dt, u, ys, masks = xs
+    mean, cov, health = ukf_predict(mean, cov, u, dt, process, params, sigma_params)
+    pm, pc = mean, cov
+    ll = jnp.zeros((), mean.dtype)
+    stats = []
+    new_refused = []
+    for i, (mm, y, mk) in enumerate(zip(measurements, ys, masks)):
+        gate_open = (False if mm.gate_reopen is None
+                     else refused[i] >= mm.gate_reopen)
+        r = ukf_update(mean, cov, y, mk, u, mm, params, sigma_params, gate_open)
+        mean, cov = r.mean, r.cov
+        ll = ll + r.log_likelihood
+        health = health | r.health
+        stats.append((r.status, r.nis, r.n_observed))
+        # consecutive refusals: +1 when refused or applied while reopened,
+        # reset when an update passes, kept when nothing was observed
+        new_refused.append(jnp.where(r.status == SENSOR_USED, 0,
+                                     jnp.where((r.status == SENSOR_GATED)
+                                               | (r.status == SENSOR_REOPENED),
+                                               refused[i] + 1, refused[i])))
+    refused = jnp.stack(new_refused).astype(jnp.int32) if new_refused else refused
+    status = jnp.stack([s[0] for s in stats]) if stats else jnp.zeros(0, jnp.int8)
+    nis = jnp.stack([s[1] for s in stats]) if stats else jnp.zeros(0)
+    nobs = jnp.stack([s[2] for s in stats]) if stats else jnp.zeros(0, jnp.int32)
+    out = (mean, cov, (pm, pc) if store_predicted else None, ll, health, status, nis, nobs)
+    return (mean, cov, refused), out
+
+
 @partial(jax.jit, static_argnums=(0, 1, 7, 8))
 def _ukf_filter(process, measurements, init_mean, init_cov, inputs, params,
                 sigma_params, store_predicted, unroll):
     def step(carry, xs):
-        mean, cov, refused = carry
-        dt, u, ys, masks = xs
-        mean, cov, health = ukf_predict(mean, cov, u, dt, process, params, sigma_params)
-        pm, pc = mean, cov
-        ll = jnp.zeros((), mean.dtype)
-        stats = []
-        new_refused = []
-        for i, (mm, y, mk) in enumerate(zip(measurements, ys, masks)):
-            gate_open = (False if mm.gate_reopen is None
-                         else refused[i] >= mm.gate_reopen)
-            r = ukf_update(mean, cov, y, mk, u, mm, params, sigma_params, gate_open)
-            mean, cov = r.mean, r.cov
-            ll = ll + r.log_likelihood
-            health = health | r.health
-            stats.append((r.status, r.nis, r.n_observed))
-            # consecutive refusals: +1 when refused or applied while reopened,
-            # reset when an update passes, kept when nothing was observed
-            new_refused.append(jnp.where(r.status == SENSOR_USED, 0,
-                                         jnp.where((r.status == SENSOR_GATED)
-                                                   | (r.status == SENSOR_REOPENED),
-                                                   refused[i] + 1, refused[i])))
-        refused = jnp.stack(new_refused).astype(jnp.int32) if new_refused else refused
-        status = jnp.stack([s[0] for s in stats]) if stats else jnp.zeros(0, jnp.int8)
-        nis = jnp.stack([s[1] for s in stats]) if stats else jnp.zeros(0)
-        nobs = jnp.stack([s[2] for s in stats]) if stats else jnp.zeros(0, jnp.int32)
-        out = (mean, cov, (pm, pc) if store_predicted else None, ll, health, status, nis, nobs)
-        return (mean, cov, refused), out
+        return ukf_step(carry, xs, process, measurements, params, sigma_params,
+                        store_predicted)
 
     xs = (jnp.asarray(inputs.dt, jnp.float64), inputs.u, inputs.ys, inputs.masks)
     refused0 = jnp.zeros(len(measurements), jnp.int32)

@@ -185,6 +185,21 @@ def _linear_detrend(frames: Array) -> Array:
     return frames - mean - slope * x
 
 
+def segment_periodograms(frames: Array, fs_hz: Array) -> Array:
+    """Welch's per-segment periodograms: each row linearly detrended, Hann
+    window (periodic), one-sided density (N^2/Hz). frames: (..., L) -> (..., L // 2 + 1)."""
+    nperseg = frames.shape[-1]
+    frames = _linear_detrend(frames)
+    window = 0.5 - 0.5 * jnp.cos(2.0 * jnp.pi * jnp.arange(nperseg) / nperseg)
+    spec = jnp.abs(jnp.fft.rfft(frames * window, axis=-1)) ** 2 / (fs_hz * jnp.sum(window ** 2))
+    # one-sided: double all bins but DC (and Nyquist for even nperseg)
+    k = spec.shape[-1]
+    double = jnp.ones(k).at[1:].set(2.0)
+    if nperseg % 2 == 0:
+        double = double.at[-1].set(1.0)
+    return spec * double
+
+
 @partial(jax.jit, static_argnames=("nperseg",))
 def welch_psd(t_s: Array, x: Array, start_s: Array, end_s: Array, nperseg: int) -> WelchPSD:
     """Welch PSD of ``x`` over the window [start_s, end_s].
@@ -203,16 +218,9 @@ def welch_psd(t_s: Array, x: Array, start_s: Array, end_s: Array, nperseg: int) 
     n_seg = (n - nperseg) // hop + 1
     starts = jnp.arange(n_seg) * hop
     idx = starts[:, None] + jnp.arange(nperseg)[None, :]
-    frames = _linear_detrend(x[idx])
-    window = 0.5 - 0.5 * jnp.cos(2.0 * jnp.pi * jnp.arange(nperseg) / nperseg)
     fs = sample_rate_hz(t_s)
-    spec = jnp.abs(jnp.fft.rfft(frames * window, axis=-1)) ** 2 / (fs * jnp.sum(window ** 2))
-    # one-sided: double all bins but DC (and Nyquist for even nperseg)
+    spec = segment_periodograms(x[idx], fs)
     k = spec.shape[-1]
-    double = jnp.ones(k).at[1:].set(2.0)
-    if nperseg % 2 == 0:
-        double = double.at[-1].set(1.0)
-    spec = spec * double
     used = (t_s[starts] >= start_s) & (t_s[starts + nperseg - 1] <= end_s)
     n_used = jnp.sum(used)
     psd = jnp.sum(jnp.where(used[:, None], spec, 0.0), axis=0) / jnp.where(
@@ -312,15 +320,23 @@ def chatter_band_powers(t_s: Array, fcell_n: Array, start_s: Array, end_s: Array
     a median of n_flank averaged bins, adds (pi/2) N^2 / (n n_flank) (n_band df)^2.
     """
     w = welch_psd(t_s, fcell_n, start_s, end_s, nperseg)
-    f1 = locate_fundamental_hz(w.freq_hz, w.psd, spindle_rpm / 60.0)
+    return bands_from_psd(w.freq_hz, w.psd, w.n_used, spindle_rpm, halfwidth_hz, n_harmonics)
+
+
+def bands_from_psd(freq_hz: Array, psd: Array, n_used: Array, spindle_rpm: Array,
+                   halfwidth_hz: Array, n_harmonics: int) -> ChatterBands:
+    """:func:`chatter_band_powers` from a Welch PSD (K,) that is the mean of
+    ``n_used`` segments (the fundamental, the bands, their floors and
+    standard errors; see there)."""
+    f1 = locate_fundamental_hz(freq_hz, psd, spindle_rpm / 60.0)
     bands, floor, n_band, n_flank, df = _bands_and_floor(
-        w.freq_hz, w.psd, f1, n_harmonics, halfwidth_hz, FLOOR_OUTER_HZ)
-    n = jnp.maximum(w.n_used, 1)
+        freq_hz, psd, f1, n_harmonics, halfwidth_hz, FLOOR_OUTER_HZ)
+    n = jnp.maximum(n_used, 1)
     var_seg = (2.0 * bands * floor * df + n_band * (floor * df) ** 2) * _HANN_ENBW_BINS
     var_floor = 0.5 * jnp.pi * floor ** 2 / (n * jnp.maximum(n_flank, 1)) * (n_band * df) ** 2
     se = jnp.sqrt(var_seg * _OVERLAP_VARIANCE_FACTOR / n + var_floor * _OVERLAP_VARIANCE_FACTOR)
     return ChatterBands(band_powers_n2=bands, band_powers_se_n2=se, noise_floor_n2_per_hz=floor,
-                        fundamental_hz=f1, n_segments=w.n_used)
+                        fundamental_hz=f1, n_segments=n_used)
 
 
 def welch_nperseg(fs_hz: float, segment_s: float = WELCH_SEGMENT_S) -> int:

@@ -1,0 +1,457 @@
+"""The streaming removal estimator: pure ``monitor_init`` / ``monitor_step`` (DESIGN 9).
+
+State (:class:`MonitorState`, a pytree of fixed shapes) and one step over a
+chunk of prepared samples (:class:`MonitorChunk`, padded to a fixed length with
+a ``valid`` mask, so one compiled program serves every chunk). Per sample,
+inside one ``lax.scan``:
+
+1. the UKF step (:func:`endostate.estimate.ukf.ukf_step` with the endoscope's
+   model, the scan body of the batch filter);
+2. at every ``stride``-th sample (the campaign stride of the run features,
+   :data:`endostate.estimate.run.CAMPAIGN_STRIDE`), the output transform
+   (:func:`endostate.estimate.endoscope.output_moments`) gives the force and
+   tip angle with their sds; the trapezoids of the run features' integrands
+   (mu F, |mu| sd_F, dmu/dgamma F, sd_theta) from the previous such sample are
+   added, clipped to the grinding window [grind_start, now] exactly as
+   :func:`endostate.physics.removal.window_integral` clips them (the
+   surface speed v is a constant factor, applied when the status is taken,
+   because it follows the located spindle fundamental);
+3. the tip angle's time weights go to a fixed histogram (:data:`THETA_GRID_DEG`,
+   :data:`THETA_BIN_DEG` bins), from which the K time-weighted angle quantiles
+   of the features are read: exact to within one bin (0.002 deg) where the
+   angle fills its range densely, as it does while grinding (a sample each
+   10 ms); angles outside the grid fall in its edge bins;
+4. the raw load cell goes to a ring buffer of one Welch segment; each
+   segment completed (hop nperseg / 2 from the log's first sample, as
+   :func:`endostate.physics.removal.welch_psd` frames it) gets its
+   periodogram (:func:`endostate.physics.removal.segment_periodograms`), added
+   to a running sum if it starts inside the window and holds no non-finite
+   load-cell sample and no step off the nominal one by more than
+   :data:`endostate.calibrate.features.UNIFORM_TOLERANCE` (the batch
+   features resample such a log instead; the monitor skips and counts those
+   segments).
+
+The status after a step (:class:`MonitorStatus`) turns the sums into one run's
+features (the same numbers :func:`endostate.calibrate.features.run_features`
+computes for the window [grind_start, t], t the last stride sample) and
+takes the removed mass through the one predictive
+(:func:`endostate.calibrate.model.predict_draws`) with a fixed key, so a
+posterior draw's mass rises smoothly with time; stop rule: the first status
+with P(mass >= target) >= confidence (latched in the state).
+
+Grinding start: ``grind_start_s`` given, or detected (:data:`CONTACT_FORCE_N`,
+:data:`CONTACT_STILL_MM`): the first stride sample where the filtered force is
+at least 0.3 N while the smoothed LVDT has moved less than 0.01 mm over the last
+50 ms (the operator locked the knob at its contact force, DESIGN 6 protocol).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array, lax
+
+from endostate.calibrate.features import N_THETA_POINTS, UNIFORM_TOLERANCE
+from endostate.calibrate.model import (ModelConfig, ModelData, RemovalDraw, predict_draws,
+                                       reading_sd_mg)
+from endostate.estimate import endoscope as E
+from endostate.estimate import ukf as U
+from endostate.estimate.run import CAMPAIGN_STRIDE
+from endostate.physics import removal as rm
+
+#: Contact rule: force at least this (N) ...
+CONTACT_FORCE_N = 0.3
+#: ... while the smoothed LVDT moved at most this (mm) ...
+CONTACT_STILL_MM = 0.01
+#: ... over this many stride samples (50 ms at 1 kHz, stride 10).
+CONTACT_STILL_OUTPUTS = 5
+#: Tip-angle histogram range (deg) and bin width (deg).
+THETA_GRID_DEG = (60.0, 200.0)
+THETA_BIN_DEG = 0.002
+#: Samples per compiled chunk.
+CHUNK_SAMPLES = 128
+
+
+@jax.tree_util.register_static
+class MonitorConfig(NamedTuple):
+    """Static settings (hashable): shapes and switches of the compiled program."""
+
+    model_config: ModelConfig
+    nperseg: int
+    stride: int = CAMPAIGN_STRIDE
+    n_points: int = N_THETA_POINTS
+    chunk: int = CHUNK_SAMPLES
+    measurements: tuple = ()
+    n_bins: int = int(round((THETA_GRID_DEG[1] - THETA_GRID_DEG[0]) / THETA_BIN_DEG))
+
+
+class MonitorParams(NamedTuple):
+    """Arrays of a monitored run: the endoscope model, the posterior draws (S
+    leading), the run's settings (rpm, tool diameter mm, nominal step s),
+    target (mg), confidence, batch index (-1: a batch the calibration never
+    saw), grind start (s; NaN: detect), the predictive's key."""
+
+    endo: E.EndoscopeModelParams
+    draw: RemovalDraw
+    batch_index: Array
+    target_mg: Array
+    confidence: Array
+    spindle_rpm: Array
+    tool_diameter_mm: Array
+    mu_amplitude: Array
+    mu_phase_rad: Array
+    band_halfwidth_hz: Array
+    dt_s: Array
+    reading_sd_mg: Array
+    grind_start_s: Array
+    rng_key: Array
+
+
+class MonitorState(NamedTuple):
+    """Everything the monitor carries (fixed shapes; nothing grows with the run).
+
+    k: samples processed; mean (n,), cov (n, n), refused (2,): the UKF's;
+    grind_start_s (inf until known); knob_mm: sum of delta~ steps, knob_ring
+    (CONTACT_STILL_OUTPUTS,) its values at the last stride samples; out_t_s,
+    out_vals (6,), out_theta_deg: the last stride sample (t, integrands, angle;
+    out_t_s = -inf before the first); integrals (4,): int mu F, |mu| sd_F,
+    dmu F, sd_theta dt over the window; theta_hist (n_bins,) s; fc_ring,
+    t_ring (nperseg,); last_bad_fc, last_bad_dt: last sample index with a
+    non-finite load cell / an uneven step; psd_sum (nperseg // 2 + 1,),
+    n_segments, segments_skipped; pending_psd, pending_t_s, pending_ok,
+    pending: a completed segment waiting for the next stride sample; health:
+    OR of the samples' health bits, flagged: samples with any bit; stop_s
+    (NaN until the stop rule fires)."""
+
+    config: MonitorConfig
+    params: MonitorParams
+    k: Array
+    mean: Array
+    cov: Array
+    refused: Array
+    grind_start_s: Array
+    knob_mm: Array
+    knob_ring: Array
+    out_t_s: Array
+    out_vals: Array
+    out_theta_deg: Array
+    integrals: Array
+    theta_hist: Array
+    fc_ring: Array
+    t_ring: Array
+    last_bad_fc: Array
+    last_bad_dt: Array
+    psd_sum: Array
+    n_segments: Array
+    segments_skipped: Array
+    pending_psd: Array
+    pending_t_s: Array
+    pending_ok: Array
+    pending: Array
+    health: Array
+    flagged: Array
+    stop_s: Array
+
+
+class MonitorChunk(NamedTuple):
+    """C prepared samples (:class:`endostate.monitor.prep.PreparedSamples`),
+    padded: valid (C,) bool marks the real ones."""
+
+    t_s: Array
+    dt_s: Array
+    u: E.StepInputs
+    y_loadcell: Array   # (C, 1)
+    camera: Array       # (C, 3)
+    fcell_raw_n: Array
+    flags: Array
+    valid: Array
+
+
+class MonitorStatus(NamedTuple):
+    """The removal so far at t_s (the last stride sample), mg.
+
+    started: the window is open and holds a whole spectrum segment (else the
+    masses are NaN and the probabilities 0); p_reach = P(M >= target),
+    p_overshoot20 = P(M > 1.2 target); stop: the stop rule has fired (at
+    stop_s); features: the run's ModelData over [grind_start_s, t_s] (R = 1);
+    fundamental_hz, spindle_rpm_used."""
+
+    t_s: Array
+    grind_start_s: Array
+    started: Array
+    mass_mean_mg: Array
+    mass_q05_mg: Array
+    mass_q50_mg: Array
+    mass_q95_mg: Array
+    p_reach: Array
+    p_overshoot20: Array
+    stop: Array
+    stop_s: Array
+    features: ModelData
+    fundamental_hz: Array
+    spindle_rpm_used: Array
+    n_segments: Array
+
+
+def monitor_init(config: MonitorConfig, params: MonitorParams) -> MonitorState:
+    """The state before the first sample (the filter's prior, empty sums)."""
+    p = params.endo
+    m0, P0 = E.initial_belief(p)
+    L = config.nperseg
+    K = L // 2 + 1
+    f = jnp.float64
+    return MonitorState(
+        config=config, params=params, k=jnp.zeros((), jnp.int64), mean=m0,
+        cov=0.5 * (P0 + P0.T), refused=jnp.zeros(2, jnp.int32),
+        grind_start_s=jnp.where(jnp.isnan(params.grind_start_s), jnp.inf,
+                                params.grind_start_s).astype(f),
+        knob_mm=jnp.zeros((), f), knob_ring=jnp.zeros(CONTACT_STILL_OUTPUTS, f),
+        out_t_s=jnp.asarray(-jnp.inf, f), out_vals=jnp.zeros(6, f),
+        out_theta_deg=jnp.zeros((), f), integrals=jnp.zeros(4, f),
+        theta_hist=jnp.zeros(config.n_bins, f), fc_ring=jnp.zeros(L, f),
+        t_ring=jnp.zeros(L, f), last_bad_fc=jnp.asarray(-1, jnp.int64),
+        last_bad_dt=jnp.asarray(-1, jnp.int64), psd_sum=jnp.zeros(K, f),
+        n_segments=jnp.zeros((), jnp.int64), segments_skipped=jnp.zeros((), jnp.int64),
+        pending_psd=jnp.zeros(K, f), pending_t_s=jnp.zeros((), f),
+        pending_ok=jnp.zeros((), bool), pending=jnp.zeros((), bool),
+        health=jnp.zeros((), jnp.int32), flagged=jnp.zeros((), jnp.int64),
+        stop_s=jnp.asarray(jnp.nan, f))
+
+
+def _bin(theta_deg: Array, n_bins: int) -> Array:
+    i = jnp.floor((theta_deg - THETA_GRID_DEG[0]) / THETA_BIN_DEG).astype(jnp.int64)
+    return jnp.clip(i, 0, n_bins - 1)
+
+
+def hist_quantiles(hist: Array, n_points: int) -> Array:
+    """Time-weighted quantiles (deg) at (k + 0.5) / n_points from the angle histogram,
+    the mass spread evenly within each bin. hist: (n_bins,) -> (n_points,)."""
+    c = jnp.cumsum(hist)
+    total = c[-1]
+    target = (jnp.arange(n_points) + 0.5) / n_points * total
+    idx = jnp.clip(jnp.searchsorted(c, target, side="left"), 0, hist.shape[0] - 1)
+    w = hist[idx]
+    frac = jnp.where(w > 0, (target - (c[idx] - w)) / jnp.where(w > 0, w, 1.0), 0.5)
+    return THETA_GRID_DEG[0] + (idx + frac) * THETA_BIN_DEG
+
+
+def _sample(state: MonitorState, x) -> tuple[MonitorState, tuple]:
+    cfg, par = state.config, state.params
+    p = par.endo
+    L, hop = cfg.nperseg, max(cfg.nperseg // 2, 1)
+    t, dt, u, y_lc, cam, fc_raw, flags = x
+    meas = cfg.measurements
+    masks = (jnp.isfinite(y_lc), jnp.isfinite(cam))
+    (mean, cov, refused), out = U.ukf_step(
+        (state.mean, state.cov, state.refused), (dt, u, (y_lc, cam), masks), E.PROCESS, meas,
+        p, E.sigma_point_params(p))
+    health = out[4] | flags
+    k = state.k
+    knob = state.knob_mm + u.knob_step_mm
+    # Welch ring buffer and segments
+    pos = k % L
+    fc_ring = state.fc_ring.at[pos].set(fc_raw)
+    t_ring = state.t_ring.at[pos].set(t)
+    last_bad_fc = jnp.where(jnp.isfinite(fc_raw), state.last_bad_fc, k)
+    uneven = (k > 0) & (jnp.abs(dt / par.dt_s - 1.0) > UNIFORM_TOLERANCE)
+    last_bad_dt = jnp.where(uneven, k, state.last_bad_dt)
+    seg0 = k - L + 1
+    complete = (seg0 >= 0) & (seg0 % hop == 0)
+
+    def segment(_):
+        frame = fc_ring[(seg0 + jnp.arange(L)) % L]
+        ok = (last_bad_fc < seg0) & (last_bad_dt <= seg0)
+        spec = rm.segment_periodograms(jnp.where(ok, frame, 0.0), 1.0 / par.dt_s)
+        return spec, t_ring[seg0 % L], ok
+
+    pend_psd, pend_t, pend_ok = lax.cond(
+        complete, segment, lambda _: (state.pending_psd, state.pending_t_s, state.pending_ok),
+        None)
+    pending = state.pending | complete
+
+    is_out = (k % cfg.stride) == 0
+    s = state._replace(k=k + 1, mean=mean, cov=cov, refused=refused, knob_mm=knob,
+                       fc_ring=fc_ring, t_ring=t_ring, last_bad_fc=last_bad_fc,
+                       last_bad_dt=last_bad_dt, pending_psd=pend_psd, pending_t_s=pend_t,
+                       pending_ok=pend_ok, pending=pending, health=state.health | health,
+                       flagged=state.flagged + (health != 0))
+
+    def output(s):
+        om, ov, _ = E.output_moments(mean, cov, u.delta_mm, p)
+        force = om[0]
+        sd_f = jnp.sqrt(jnp.maximum(ov[0], 0.0))
+        th_deg = om[4]
+        sd_th = jnp.sqrt(jnp.maximum(ov[4], 0.0))
+        # contact rule (module doc)
+        still = jnp.abs(knob - s.knob_ring[0]) <= CONTACT_STILL_MM
+        full = k >= cfg.stride * CONTACT_STILL_OUTPUTS
+        start = jnp.where(jnp.isinf(s.grind_start_s) & (force >= CONTACT_FORCE_N) & still & full,
+                          t, s.grind_start_s)
+        ring = jnp.concatenate([s.knob_ring[1:], knob[None]])
+        # integrands of the run features (v applied at the status)
+        gamma = rm.grinding_angle_rad(jnp.deg2rad(th_deg))
+        mu = rm.force_ratio(gamma, par.mu_amplitude, par.mu_phase_rad)
+        dmu = -par.mu_amplitude * jnp.sin(gamma - par.mu_phase_rad)
+        v1 = jnp.stack([mu * force, jnp.abs(mu) * sd_f, dmu * force, sd_th, th_deg, force])
+        t0, v0 = s.out_t_s, s.out_vals
+        has = jnp.isfinite(t0)
+        t0c = jnp.where(has, t0, t)
+        lo = jnp.clip(t0c, start, t)
+        hi = jnp.clip(t, start, t)
+        seg_dt = t - t0c
+        safe = jnp.where(seg_dt > 0, seg_dt, 1.0)
+        v_lo = v0 + (v1 - v0) * (lo - t0c) / safe
+        v_hi = v0 + (v1 - v0) * (hi - t0c) / safe
+        area = jnp.where(has, 0.5 * (hi - lo) * (v_lo + v_hi), 0.0)
+        r_lo, r_hi = (lo - t0c) / safe, (hi - t0c) / safe
+        half = jnp.where(has, 0.5 * (hi - lo), 0.0)
+        w0 = half * ((1.0 - r_lo) + (1.0 - r_hi))
+        w1 = half * (r_lo + r_hi)
+        bins = jnp.stack([_bin(s.out_theta_deg, cfg.n_bins), _bin(th_deg, cfg.n_bins)])
+        # a completed segment joins the spectrum if it starts inside the window
+        use = s.pending & s.pending_ok & (s.pending_t_s >= start)
+        skip = s.pending & ~s.pending_ok & (s.pending_t_s >= start)
+        s = s._replace(
+            grind_start_s=start, knob_ring=ring, out_t_s=t, out_vals=v1, out_theta_deg=th_deg,
+            integrals=s.integrals + area[:4],
+            psd_sum=s.psd_sum + jnp.where(use, s.pending_psd, 0.0),
+            n_segments=s.n_segments + use, segments_skipped=s.segments_skipped + skip,
+            pending=jnp.zeros((), bool))
+        return s, (bins, jnp.stack([w0, w1]))
+
+    def no_output(s):
+        return s, (jnp.zeros(2, jnp.int64), jnp.zeros(2))
+
+    return lax.cond(is_out, output, no_output, s)
+
+
+def _status(state: MonitorState) -> MonitorStatus:
+    cfg, par = state.config, state.params
+    mc = cfg.model_config
+    L = cfg.nperseg
+    fs = 1.0 / par.dt_s
+    b = state.out_t_s
+    start = state.grind_start_s
+    n_seg = state.n_segments
+    started = jnp.isfinite(start) & jnp.isfinite(b) & (b > start) & (n_seg >= 1)
+    duration = jnp.where(started, b - start, 1.0)
+    freq = jnp.arange(L // 2 + 1) * fs / L
+    psd = state.psd_sum / jnp.maximum(n_seg, 1)
+    bands = rm.bands_from_psd(freq, psd, n_seg, par.spindle_rpm, par.band_halfwidth_hz,
+                              mc.n_harmonics)
+    rpm_used = jnp.where(bands.band_powers_n2[0] > 0, 60.0 * bands.fundamental_hz,
+                         par.spindle_rpm)
+    v = rm.surface_speed_m_per_s(rpm_used, par.tool_diameter_mm)
+    ints = state.integrals
+    data = ModelData(
+        batch_index=par.batch_index[None], duration_s=duration[None],
+        e_tot_j=(ints[0] * v)[None], e_tot_force_sd_j=(ints[1] * v)[None],
+        e_tot_dtheta_j_per_deg=(ints[2] * v * jnp.pi / 180.0)[None],
+        theta_sd_deg=(ints[3] / duration)[None],
+        theta_deg=hist_quantiles(state.theta_hist, cfg.n_points)[None],
+        band_powers_n2=bands.band_powers_n2[None], band_powers_se_n2=bands.band_powers_se_n2[None],
+        mass_obs_mg=jnp.full(1, jnp.nan), reading_sd_mg=par.reading_sd_mg)
+    mass = predict_mass_draws(par.rng_key, par.draw, data, mc)
+    nan = jnp.asarray(jnp.nan)
+    q = jnp.quantile(mass, jnp.asarray([0.05, 0.5, 0.95]))
+    p_reach = jnp.where(started, jnp.mean(mass >= par.target_mg), 0.0)
+    p_over = jnp.where(started, jnp.mean(mass > 1.2 * par.target_mg), 0.0)
+    fire = jnp.isnan(state.stop_s) & (p_reach >= par.confidence)
+    stop_s = jnp.where(fire, b, state.stop_s)
+    return MonitorStatus(
+        t_s=b, grind_start_s=start, started=started,
+        mass_mean_mg=jnp.where(started, jnp.mean(mass), nan),
+        mass_q05_mg=jnp.where(started, q[0], nan), mass_q50_mg=jnp.where(started, q[1], nan),
+        mass_q95_mg=jnp.where(started, q[2], nan), p_reach=p_reach, p_overshoot20=p_over,
+        stop=~jnp.isnan(stop_s), stop_s=stop_s, features=data,
+        fundamental_hz=bands.fundamental_hz, spindle_rpm_used=rpm_used, n_segments=n_seg)
+
+
+def predict_mass_draws(rng_key: Array, draw: RemovalDraw, data: ModelData,
+                       config: ModelConfig) -> Array:
+    """Removed-mass draws (S,) of the one run in ``data`` through the one
+    predictive (:func:`endostate.calibrate.model.predict_draws`): the only
+    place the monitor and the planner call it."""
+    out = predict_draws(rng_key, draw, data, config,
+                        new_batch_ids=jnp.zeros(data.e_tot_j.shape[0], jnp.int64))
+    return out.mass_mg[:, 0] if data.e_tot_j.shape[0] == 1 else out.mass_mg
+
+
+@jax.jit
+def monitor_step(state: MonitorState, chunk: MonitorChunk) -> tuple[MonitorState, MonitorStatus]:
+    """Advance the monitor over one chunk; return the new state and its status.
+
+    Padded samples (valid False) leave the state as it is, so the result
+    depends on the samples only, not on how they were chunked.
+    """
+    def body(s, x):
+        *xs, valid = x
+        return lax.cond(valid, lambda s: _sample(s, tuple(xs)),
+                        lambda s: (s, (jnp.zeros(2, jnp.int64), jnp.zeros(2))), s)
+
+    xs = (chunk.t_s, chunk.dt_s, chunk.u, chunk.y_loadcell, chunk.camera, chunk.fcell_raw_n,
+          chunk.flags, chunk.valid)
+    state, (bins, weights) = lax.scan(body, state, xs)
+    state = state._replace(theta_hist=state.theta_hist.at[bins.reshape(-1)].add(
+        weights.reshape(-1)))
+    status = _status(state)
+    return state._replace(stop_s=status.stop_s), status
+
+
+def make_params(model, draw: RemovalDraw, *, batch_index: int, target_mg: float,
+                confidence: float, dt_s: float, spindle_rpm: float | None = None,
+                tool_diameter_mm: float | None = None, grind_start_s: float | None = None,
+                seed: int = 0) -> MonitorParams:
+    """MonitorParams from a loaded Model and posterior draws (host side)."""
+    r = model.removal
+    rpm = float(r.spindle_rpm) if spindle_rpm is None else float(spindle_rpm)
+    endo = E.model_params(model, rpm)._replace(plausibility=None)
+    f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
+    return MonitorParams(
+        endo=endo, draw=draw, batch_index=jnp.asarray(batch_index, jnp.int64),
+        target_mg=f(target_mg), confidence=f(confidence), spindle_rpm=f(rpm),
+        tool_diameter_mm=f(r.tool_diameter_mm if tool_diameter_mm is None else tool_diameter_mm),
+        mu_amplitude=f(r.mu_amplitude), mu_phase_rad=f(r.mu_phase_rad),
+        band_halfwidth_hz=f(r.band_halfwidth_hz), dt_s=f(dt_s),
+        reading_sd_mg=f(reading_sd_mg(float(r.scale_resolution_g))),
+        grind_start_s=f(math.nan if grind_start_s is None else grind_start_s),
+        rng_key=jax.random.PRNGKey(seed))
+
+
+def make_config(model, model_config: ModelConfig, dt_s: float,
+                chunk: int = CHUNK_SAMPLES) -> MonitorConfig:
+    """MonitorConfig for a model, a posterior's ModelConfig and a nominal step (s)."""
+    p = E.model_params(model)
+    nperseg = rm.welch_nperseg(1.0 / dt_s)
+    if CAMPAIGN_STRIDE > nperseg // 2:
+        raise ValueError("the stride must not exceed the Welch hop")
+    return MonitorConfig(model_config=model_config, nperseg=nperseg, chunk=chunk,
+                         measurements=tuple(E.state_space(p).measurements))
+
+
+def pad_chunk(samples, size: int) -> MonitorChunk:
+    """A MonitorChunk of ``size`` from up to ``size`` PreparedSamples (host side)."""
+    n = samples.n
+    if n > size:
+        raise ValueError(f"{n} samples do not fit a chunk of {size}")
+    pad = size - n
+
+    def p(a, fill=0.0):
+        a = np.asarray(a)
+        if not pad:
+            return a
+        shape = (pad,) + a.shape[1:]
+        return np.concatenate([a, np.full(shape, fill, a.dtype)])
+
+    u = E.StepInputs(p(samples.delta_mm), p(samples.knob_step_mm), p(samples.win_delta_mm),
+                     p(samples.win_lag_mm), p(samples.win_inv_neff, 1.0),
+                     p(samples.win_coverage, 1.0))
+    return MonitorChunk(t_s=p(samples.t_s), dt_s=p(samples.dt_s), u=u,
+                        y_loadcell=p(samples.y_loadcell[:, None], np.nan),
+                        camera=p(samples.camera, np.nan), fcell_raw_n=p(samples.fcell_raw_n),
+                        flags=p(samples.flags.astype(np.int32), 0),
+                        valid=np.r_[np.ones(n, bool), np.zeros(pad, bool)])

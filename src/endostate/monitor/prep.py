@@ -1,0 +1,404 @@
+"""Streaming log preparation: :func:`endostate.estimate.endoscope.prepare_inputs`
+sample by sample, with a bounded buffer (host side, numpy).
+
+A sample's filter inputs need a little of the future: the smoothed LVDT delta~
+is a local quadratic fit over +-m samples (m = KNOB_WINDOW_PERIODS spindle
+periods, 24 samples at 1 kHz and 5,000 rpm), a load-cell window's values are
+written at its last sample (known once the next sample arrives), and a bridged
+(implausible) LVDT sample needs the next valid one. So :class:`StreamPrep`
+holds back the newest m + 1 samples (plus any run of implausible LVDT samples)
+and emits the others, each with exactly the inputs ``prepare_inputs`` gives
+it on the whole log; :meth:`StreamPrep.finish` emits the rest with the
+log-end rules (the last samples' delta~ from the fit over the last 2m + 1
+samples, the last window closed at the last sample).
+
+Departures from the batch preparation (each a consequence of not having the
+whole log; tests/test_monitor.py measures the first):
+
+* the nominal step d (half-widths of the load-cell windows, the gap flag, m)
+  is the median of the first :data:`NOMINAL_STEPS` steps, not of the whole
+  log: on a log sampled on a grid (t = k / f_s) the two differ in the last
+  bits only (relative 1e-16), which moves the state by far less than 1e-9;
+* the whole-log checks that need the full log (a channel with more than
+  ``max_refused_share`` of its samples refused; every LVDT sample outside its
+  travel) are not made; a step above ``max_sample_interval_s`` stops the stream
+  as it does the batch.
+
+Memory: the buffer holds at most m + 2 samples beyond a run of implausible
+LVDT samples (capped at :data:`MAX_BRIDGE_SAMPLES`), and the open load-cell
+windows (at most two); nothing grows with the log's length.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from endostate.errors import EndostateInputError
+from endostate.estimate import endoscope as E
+
+#: Steps whose median is the nominal step d.
+NOMINAL_STEPS = 32
+#: Most consecutive implausible LVDT samples bridged while streaming.
+MAX_BRIDGE_SAMPLES = 5000
+
+
+class PreparedSamples(NamedTuple):
+    """Filter inputs of consecutive samples (numpy, leading axis T).
+
+    t_s, dt_s, delta_mm, knob_step_mm, win_delta_mm, win_lag_mm, win_inv_neff,
+    win_coverage: (T,); y_loadcell: (T,) N (NaN: no update); camera: (T, 3)
+    (NaN: missing); fcell_raw_n: (T,) the raw load cell (for the spectrum, as
+    the run features take it); flags: (T,) int32 (endoscope HEALTH_* bits).
+    """
+
+    t_s: np.ndarray
+    dt_s: np.ndarray
+    delta_mm: np.ndarray
+    knob_step_mm: np.ndarray
+    win_delta_mm: np.ndarray
+    win_lag_mm: np.ndarray
+    win_inv_neff: np.ndarray
+    win_coverage: np.ndarray
+    y_loadcell: np.ndarray
+    camera: np.ndarray
+    fcell_raw_n: np.ndarray
+    flags: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.t_s.shape[0])
+
+
+def empty_samples() -> PreparedSamples:
+    z = np.zeros(0)
+    return PreparedSamples(z, z, z, z, z, z, z, z, z, np.zeros((0, 3)), z,
+                           np.zeros(0, np.int32))
+
+
+def concat_samples(parts: list[PreparedSamples]) -> PreparedSamples:
+    parts = [p for p in parts if p.n]
+    if not parts:
+        return empty_samples()
+    return PreparedSamples(*(np.concatenate(a) for a in zip(*parts)))
+
+
+def slice_samples(p: PreparedSamples, lo: int, hi: int) -> PreparedSamples:
+    return PreparedSamples(*(a[lo:hi] for a in p))
+
+
+class _Window:
+    __slots__ = ("a", "b", "end")
+
+    def __init__(self):
+        # sums of (w, w^2, w F_cell, w delta, w delta~) from each sample's a part and b part
+        self.a = np.zeros(5)
+        self.b = np.zeros(5)
+        self.end = -1
+
+
+class StreamPrep:
+    """Incremental :func:`~endostate.estimate.endoscope.prepare_inputs` (module doc).
+
+    push(t, delta, fcell, cam) appends raw samples (arrays (T,), cam (T, 3))
+    and returns the samples now final (:class:`PreparedSamples`); finish()
+    returns the rest. Raises EndostateInputError for a log the filter cannot
+    take (time not increasing, non-finite time or delta, a step above
+    max_sample_interval_s, a spindle period shorter than two samples).
+    """
+
+    def __init__(self, params: E.EndoscopeModelParams, where: str = "log"):
+        self.params = params
+        self.where = where
+        self.win = float(params.window_s)
+        self.d: float | None = None
+        self.m: int | None = None
+        # raw buffer (global index of its first sample: self.base)
+        self.base = 0
+        self.t = np.zeros(0)
+        self.delta = np.zeros(0)      # raw
+        self.fcell = np.zeros(0)
+        self.cam = np.zeros((0, 3))
+        self.n_in = 0                 # samples received
+        self.n_out = 0                # samples emitted
+        self.origin: float | None = None
+        self.windows: dict[int, _Window] = {}
+        self.placed = 0               # samples whose window weights are accumulated
+        self._sd_cache: dict[int, float] = {}
+        self.last_t: float | None = None
+        e = params.endoscope
+        self._a1, self._a0, self._g = (float(e.intrinsic_slope_n_per_mm),
+                                       float(e.intrinsic_offset_n), float(e.force_gain))
+
+    # --- input --------------------------------------------------------------
+
+    def push(self, t_s, delta_mm, fcell_n, cam) -> PreparedSamples:
+        t = np.asarray(t_s, float).reshape(-1)
+        d = np.asarray(delta_mm, float).reshape(-1)
+        fc = np.asarray(fcell_n, float).reshape(-1)
+        cm = np.asarray(cam, float).reshape(-1, 3)
+        if not (t.shape == d.shape == fc.shape and cm.shape[0] == t.shape[0]):
+            raise EndostateInputError(self.where, "a chunk's columns differ in length")
+        if t.size == 0:
+            return empty_samples()
+        row0 = self.n_in
+        if not np.all(np.isfinite(t)):
+            i = int(np.flatnonzero(~np.isfinite(t))[0])
+            raise EndostateInputError(self.where, f"row {row0 + i + 1}, column 't_s': expected "
+                                                  "a finite time")
+        prev = np.r_[self.last_t if self.last_t is not None else -np.inf, t]
+        steps = np.diff(prev)
+        if np.any(steps <= 0):
+            i = int(np.flatnonzero(steps <= 0)[0])
+            raise EndostateInputError(self.where, f"row {row0 + i + 1}, column 't_s': time must "
+                                                  f"increase, got {prev[i + 1]:.6g} s after "
+                                                  f"{prev[i]:.6g} s")
+        p = self.params.plausibility
+        if p is not None:
+            # steps of this chunk's samples (the log's first sample has none)
+            first = 1 if self.last_t is None else 0
+            big = np.flatnonzero(steps[first:] > p.max_sample_interval_s)
+            if big.size:
+                i = int(big[0]) + first
+                raise EndostateInputError(
+                    self.where, f"row {row0 + i + 1}, column 't_s': step of {steps[i]:.6g} s "
+                                f"after {prev[i]:.6g} s, above max_sample_interval_s "
+                                f"{p.max_sample_interval_s:g} s (a log is one run)")
+        self.t = np.r_[self.t, t]
+        self.delta = np.r_[self.delta, d]
+        self.fcell = np.r_[self.fcell, fc]
+        self.cam = np.concatenate([self.cam, cm])
+        self.n_in += t.size
+        self.last_t = float(t[-1])
+        if self.d is None:
+            if self.n_in < NOMINAL_STEPS + 1:
+                return empty_samples()
+            self.d = float(np.median(np.diff(self.t[: NOMINAL_STEPS + 1])))
+            if self.win < 2.0 * self.d:
+                raise EndostateInputError(
+                    self.where, f"spindle period {self.win * 1e3:.3g} ms is shorter than two "
+                                f"samples ({self.d * 1e3:.3g} ms): cannot average a period")
+            self.m = max(1, int(round(E.KNOB_WINDOW_PERIODS * self.win / self.d)))
+            self.origin = float(self.t[0] - 0.5 * self.d)
+        return self._emit(final=False)
+
+    def finish(self) -> PreparedSamples:
+        """Emit every held sample with the log-end rules (needs >= 2 samples)."""
+        if self.n_in < 2 and self.n_out == 0:
+            raise EndostateInputError(self.where, f"expected at least 2 samples, got "
+                                                  f"{self.n_in}")
+        if self.d is None:
+            self.d = float(np.median(np.diff(self.t)))
+            if self.win < 2.0 * self.d:
+                raise EndostateInputError(
+                    self.where, f"spindle period {self.win * 1e3:.3g} ms is shorter than two "
+                                f"samples ({self.d * 1e3:.3g} ms): cannot average a period")
+            self.m = max(1, int(round(E.KNOB_WINDOW_PERIODS * self.win / self.d)))
+            self.origin = float(self.t[0] - 0.5 * self.d)
+        return self._emit(final=True)
+
+    # --- screening (endoscope._screen, per sample) ---------------------------
+
+    def _bad_delta(self) -> np.ndarray:
+        p = self.params.plausibility
+        d = self.delta
+        with np.errstate(invalid="ignore"):
+            return ~np.isfinite(d) if p is None else ~((d >= p.lvdt_min_mm) & (d <= p.lvdt_max_mm))
+
+    def _screened_delta(self, final: bool) -> tuple[np.ndarray, np.ndarray, int]:
+        """(delta bridged, bad mask, count of buffer samples whose delta is known)."""
+        d = self.delta
+        bad = self._bad_delta()
+        known = d.shape[0]
+        if bad.any():
+            good = ~bad
+            if not final:
+                # a trailing run of bad samples waits for the next valid one
+                last_good = np.flatnonzero(good)
+                known = int(last_good[-1]) + 1 if last_good.size else 0
+                if d.shape[0] - known > MAX_BRIDGE_SAMPLES:
+                    raise EndostateInputError(
+                        self.where, f"row {self.base + known + 1}: more than "
+                                    f"{MAX_BRIDGE_SAMPLES} consecutive LVDT samples outside its "
+                                    "travel")
+            if good.any():
+                d = d.copy()
+                d[bad] = np.interp(self.t[bad], self.t[good], d[good])
+            elif final:
+                raise EndostateInputError(self.where, "column 'delta_mm': every sample outside "
+                                                      "the LVDT travel")
+            else:
+                known = 0
+        return d, bad, known
+
+    # --- emission ------------------------------------------------------------
+
+    def _emit(self, final: bool) -> PreparedSamples:
+        m = self.m
+        n_buf = self.t.shape[0]
+        d_br, bad_d, known = self._screened_delta(final)
+        g_known = self.base + known            # global: delta known below this
+        if final:
+            upto = self.n_in
+        else:
+            # sample k needs delta~ (samples to k + m, or to 2m at the log start)
+            # and the next sample's window weights (k + 1 < g_known)
+            upto = max(0, g_known - m - 1)
+            if g_known < 2 * m + 1:
+                upto = 0
+        if upto <= self.n_out:
+            return empty_samples()
+        # delta~ over the buffer (interior values as on the whole log)
+        sd = E.smoothed_delta_mm(d_br[:known] if not final else d_br, m)
+        lo, hi = self.n_out - self.base, upto - self.base
+        # place window weights for samples up to upto (and the one after, if any)
+        last_place = upto + (0 if final else 1)
+        rec = self._place(d_br, sd, bad_d, self.placed, min(last_place, self.base + sd.shape[0]),
+                          final)
+        out = self._inputs(d_br, sd, bad_d, lo, hi, rec)
+        self.n_out = upto
+        self._trim()
+        return out
+
+    def _fcell_screened(self, lo: int, hi: int, d_br, bad_d) -> tuple[np.ndarray, np.ndarray]:
+        """(F_cell as the filter takes it, refused as implausible) of buffer samples lo..hi-1."""
+        fc = self.fcell[lo:hi]
+        p = self.params.plausibility
+        if p is None:
+            refused = np.zeros(fc.shape, bool)
+        else:
+            implied = (fc - (self._a1 * d_br[lo:hi] + self._a0)) / self._g
+            with np.errstate(invalid="ignore"):
+                refused = np.isfinite(fc) & ~((fc >= p.fcell_min_n) & (fc <= p.fcell_max_n)
+                                              & (implied >= p.fcell_min_tip_force_n))
+        return np.where(refused | bad_d[lo:hi], np.nan, fc), refused
+
+    def _place(self, d_br, sd, bad_d, start: int, stop: int, final: bool) -> dict:
+        """Accumulate window weights of samples start..stop-1 (the last one only
+        once the sample after it is in); return the windows closed so far
+        {global index of their last sample: [(window, _Window)]}."""
+        if not final:
+            stop = min(stop, self.n_in - 1)
+        self._closed = getattr(self, "_closed", {})
+        if stop > start:
+            win, d = self.win, self.d
+            gi = np.arange(start, stop)
+            i = gi - self.base
+            t = self.t
+            prev = np.where(gi == 0, d, np.minimum(t[i] - t[np.maximum(i - 1, 0)], d))
+            last = gi + 1 >= self.n_in
+            nxt = np.where(last, d, np.minimum(t[np.minimum(i + 1, t.shape[0] - 1)] - t[i], d))
+            a, b = t[i] - 0.5 * prev, t[i] + 0.5 * nxt
+            ja = np.floor((a - self.origin) / win).astype(np.int64)
+            jb = np.floor((b - self.origin) / win).astype(np.int64)
+            edge = self.origin + jb * win
+            split = jb > ja
+            wa = np.where(split, edge - a, b - a)
+            wb = np.where(split, b - edge, 0.0)
+            sliver = 1e-9 * d
+            wa = np.where(wa > sliver, wa, 0.0)
+            wb = np.where(wb > sliver, wb, 0.0)
+            fc, _ = self._fcell_screened(i[0], i[-1] + 1, d_br, bad_d)
+            finite = np.isfinite(fc)
+            fa, fb = np.where(finite, wa, 0.0), np.where(finite, wb, 0.0)
+            f0 = np.where(finite, fc, 0.0)
+            dd, ss = d_br[i], sd[i]
+            va = np.stack([fa, fa ** 2, fa * f0, fa * dd, fa * ss], axis=1)
+            vb = np.stack([fb, fb ** 2, fb * f0, fb * dd, fb * ss], axis=1)
+            j0 = int(ja.min())
+            nw = int(jb.max()) - j0 + 1
+            acc_a, acc_b = np.zeros((nw, 5)), np.zeros((nw, 5))
+            np.add.at(acc_a, ja - j0, va)
+            np.add.at(acc_b, jb - j0, vb)
+            end = np.full(nw, -1, np.int64)
+            np.maximum.at(end, ja[wa > 0] - j0, gi[wa > 0])
+            np.maximum.at(end, jb[wb > 0] - j0, gi[wb > 0])
+            touched = np.zeros(nw, bool)
+            touched[ja - j0] = True
+            touched[jb - j0] = True
+            for r in np.flatnonzero(touched):
+                rec = self.windows.setdefault(j0 + int(r), _Window())
+                rec.a += acc_a[r]
+                rec.b += acc_b[r]
+                rec.end = max(rec.end, int(end[r]))
+            k = -1
+            self.low_touch = int(ja[k]) if wa[k] > 0 else int(jb[k])
+            self.placed = stop
+        # windows below the last placed sample's lowest one are complete
+        limit = np.inf if (final and self.placed >= self.n_in) else getattr(self, "low_touch",
+                                                                            -np.inf)
+        for j in sorted(w for w in self.windows if w < limit):
+            r = self.windows.pop(j)
+            if r.end >= 0:    # (a window holding only sliver weights is none of the batch's)
+                self._closed.setdefault(r.end, []).append((j, r))
+        return self._closed
+
+    def _inputs(self, d_br, sd, bad_d, lo, hi, closed) -> PreparedSamples:
+        n = hi - lo
+        p = self.params.plausibility
+        t = self.t[lo:hi]
+        gidx = np.arange(self.base + lo, self.base + hi)
+        prev_i = np.maximum(np.arange(lo, hi) - 1, 0)
+        first = gidx == 0
+        dt = np.where(first, 0.0, t - self.t[prev_i])
+        delta = d_br[lo:hi].copy()
+        knob = np.where(first, 0.0, sd[lo:hi] - sd[prev_i])
+        flags = np.zeros(n, np.int32)
+        fraw = self.fcell[lo:hi].copy()
+        flags[~np.isfinite(fraw)] |= E.HEALTH_FCELL_MISSING
+        flags[bad_d[lo:hi]] |= E.HEALTH_LVDT_BRIDGED
+        _, refused = self._fcell_screened(lo, hi, d_br, bad_d)
+        flags[refused] |= E.HEALTH_FCELL_REFUSED
+        flags[(dt > E.GAP_FACTOR * self.d) & ~first] |= E.HEALTH_TIME_GAP
+        cam = self.cam[lo:hi].copy()
+        if p is not None:
+            clo = np.array([p.camera_x_min_mm, p.camera_y_min_mm, p.camera_theta_min_deg])
+            chi = np.array([p.camera_x_max_mm, p.camera_y_max_mm, p.camera_theta_max_deg])
+            with np.errstate(invalid="ignore"):
+                bad_cam = np.any(np.isfinite(cam) & ((cam < clo) | (cam > chi)), axis=1)
+            cam[bad_cam | bad_d[lo:hi]] = np.nan
+            flags[bad_cam] |= E.HEALTH_CAMERA_REFUSED
+        y = np.full(n, np.nan)
+        win_delta = delta.copy()
+        win_lag = np.zeros(n)
+        inv_neff = np.ones(n)
+        cov = np.ones(n)
+        for g in sorted(k for k in closed if self.base + lo <= k < self.base + hi):
+            r = g - self.base - lo
+            for _, rec in sorted(closed.pop(g), key=lambda x: x[0]):
+                sw, sw2, swf, swd, sws = rec.a + rec.b
+                if sw > 0:
+                    y[r] = swf / sw
+                    win_delta[r] = swd / sw
+                    win_lag[r] = sd[lo + r] - sws / sw
+                    inv_neff[r] = sw2 / sw ** 2
+                    c = min(sw / self.win, 1.0)
+                    cov[r] = c
+                    if c < 1.0 - 1e-6:
+                        flags[r] |= E.HEALTH_PARTIAL_WINDOW
+                else:
+                    flags[r] |= E.HEALTH_EMPTY_WINDOW
+        return PreparedSamples(t_s=t.copy(), dt_s=dt, delta_mm=delta, knob_step_mm=knob,
+                               win_delta_mm=win_delta, win_lag_mm=win_lag, win_inv_neff=inv_neff,
+                               win_coverage=cov, y_loadcell=y, camera=cam, fcell_raw_n=fraw,
+                               flags=flags)
+
+    def _trim(self) -> None:
+        """Drop buffer samples no longer needed (keep 2m + 2 before the first unemitted)."""
+        keep_from = max(0, self.n_out - 2 * self.m - 2)
+        # never drop the last valid LVDT sample before a bridged run
+        cut = keep_from - self.base
+        if cut <= 0:
+            return
+        bad = self._bad_delta()
+        good = np.flatnonzero(~bad)
+        before = good[good < cut]
+        cut = min(cut, int(before[-1])) if before.size else 0
+        if cut <= 0:
+            return
+        self.t = self.t[cut:]
+        self.delta = self.delta[cut:]
+        self.fcell = self.fcell[cut:]
+        self.cam = self.cam[cut:]
+        self.base += cut
