@@ -105,6 +105,28 @@ def _cmd_demo(args: argparse.Namespace) -> None:
     print(summary if isinstance(summary, str) else getattr(summary, "text", _one_line(summary)))
 
 
+def _cmd_monitor(args: argparse.Namespace) -> None:
+    from endostate.monitor.run import monitor_log
+
+    res = monitor_log(args.log, args.posterior, args.target_mg, batch=args.batch,
+                      confidence=args.confidence, follow=args.follow, out=args.out,
+                      grind_start_s=args.grind_start, spindle_rpm=args.rpm,
+                      tool_diameter_mm=args.tool_diameter_mm, model_path=args.model,
+                      idle_timeout_s=args.idle_timeout,
+                      progress=None if args.quiet else sys.stderr)
+    print(res.format())
+
+
+def _cmd_plan(args: argparse.Namespace) -> None:
+    from endostate.monitor.plan import plan_grind
+
+    res = plan_grind(args.posterior, args.target_mg, bend_deg=args.bend_deg,
+                     force_n=args.force_n, rpm=args.rpm, batch=args.batch,
+                     confidence=args.confidence, model_path=args.model, table=args.table,
+                     plot=args.plot)
+    print(res.format())
+
+
 def _campaign(args: argparse.Namespace):
     from endostate.io import read_campaign
 
@@ -248,6 +270,39 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=_cmd_demo)
+
+    m = sub.add_parser("monitor", help="live removal monitor and stop rule over a log, replayed "
+                                       "or followed (endostate.monitor.run.monitor_log)")
+    m.add_argument("log", type=Path)
+    m.add_argument("--posterior", type=Path, required=True)
+    m.add_argument("--target-mg", type=float, required=True)
+    m.add_argument("--batch", default=None, help="the wheel's batch: seen in the calibration "
+                                                 "(its kappa) or new (the population's spread)")
+    m.add_argument("--confidence", type=float, default=0.9)
+    m.add_argument("--follow", action="store_true", help="read a CSV still being appended")
+    m.add_argument("--out", type=Path, default=None, help="rows CSV (default LOG.monitor.csv)")
+    m.add_argument("--grind-start", type=float, default=None, help="grinding start (s); "
+                                                                   "default: detect contact")
+    m.add_argument("--rpm", type=float, default=None, help="spindle speed (default the model's)")
+    m.add_argument("--tool-diameter-mm", type=float, default=None)
+    m.add_argument("--idle-timeout", type=float, default=10.0, help="--follow: s without data")
+    m.add_argument("--model", type=Path, default=None, help=model_help)
+    m.add_argument("--quiet", action="store_true", help="no progress line")
+    m.set_defaults(func=_cmd_monitor)
+
+    n = sub.add_parser("plan", help="grinding time, least-risk setting and the value of a test "
+                                    "coupon (endostate.monitor.plan.plan_grind)")
+    n.add_argument("--posterior", type=Path, required=True)
+    n.add_argument("--target-mg", type=float, required=True)
+    n.add_argument("--bend-deg", type=float, default=None)
+    n.add_argument("--force-n", type=float, default=None)
+    n.add_argument("--rpm", type=float, default=None)
+    n.add_argument("--batch", default=None)
+    n.add_argument("--confidence", type=float, default=0.9)
+    n.add_argument("--table", type=Path, default=None, help="write the bend/force grid (CSV)")
+    n.add_argument("--plot", type=Path, default=None, help="write the grid's plot (PNG)")
+    n.add_argument("--model", type=Path, default=None, help=model_help)
+    n.set_defaults(func=_cmd_plan)
     return p
 
 

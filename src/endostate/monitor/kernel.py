@@ -47,8 +47,9 @@ at least 0.3 N while the smoothed LVDT has moved less than 0.01 mm over the last
 
 from __future__ import annotations
 
+import json
 import math
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -56,8 +57,9 @@ import numpy as np
 from jax import Array, lax
 
 from endostate.calibrate.features import N_THETA_POINTS, UNIFORM_TOLERANCE
-from endostate.calibrate.model import (ModelConfig, ModelData, RemovalDraw, predict_draws,
-                                       reading_sd_mg)
+from endostate.calibrate.model import (ModelConfig, ModelData, RemovalDraw, draw_from_samples,
+                                       predict_draws, reading_sd_mg)
+from endostate.calibrate.predict import read_posterior
 from endostate.estimate import endoscope as E
 from endostate.estimate import ukf as U
 from endostate.estimate.run import CAMPAIGN_STRIDE
@@ -197,8 +199,54 @@ class MonitorStatus(NamedTuple):
     n_segments: Array
 
 
-def monitor_init(config: MonitorConfig, params: MonitorParams) -> MonitorState:
-    """The state before the first sample (the filter's prior, empty sums)."""
+class Posterior(NamedTuple):
+    """A validated posterior: draws (S leading), the model's static config, batch names."""
+
+    draw: RemovalDraw
+    config: ModelConfig
+    batch_names: list
+
+
+def load_posterior(path, model) -> Posterior:
+    """Read and validate a posterior NetCDF (:func:`endostate.calibrate.predict.read_posterior`)."""
+    idata, attrs = read_posterior(path, model.fingerprint, model.removal.n_harmonics)
+    post = idata.posterior
+    names = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch", "chatter_lambda",
+             "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
+    samples = {v: np.asarray(post[v].values).reshape((-1,) + post[v].shape[2:]) for v in names}
+    return Posterior(draw_from_samples(samples), ModelConfig(**json.loads(attrs["config"])),
+                     list(json.loads(attrs["batch_names"])))
+
+
+def batch_index(posterior: Posterior, batch: str | None) -> int:
+    """Index of a seen batch, or -1 (no name, or a batch the calibration never saw)."""
+    if batch is None:
+        return -1
+    return posterior.batch_names.index(batch) if batch in posterior.batch_names else -1
+
+
+def monitor_init(model, posterior: Posterior, target_mg: float, dt_s: float, *,
+                 batch: str | None = None, confidence: float = 0.9,
+                 grind_start_s: float | None = None, spindle_rpm: float | None = None,
+                 tool_diameter_mm: float | None = None, seed: int = 0,
+                 chunk: int = CHUNK_SAMPLES) -> MonitorState:
+    """The monitor's state before the first sample of a run (host side: builds
+    the static config and the parameter arrays, then :func:`init_state`).
+
+    model: a loaded Model; posterior: :class:`Posterior`; dt_s: the log's
+    nominal step (s); batch: seen (its kappa) or new/None (the population's
+    spread); grind_start_s: None detects the contact (module doc).
+    """
+    cfg = make_config(model, posterior.config, dt_s, chunk)
+    par = make_params(model, posterior.draw, batch_index=batch_index(posterior, batch),
+                      target_mg=target_mg, confidence=confidence, dt_s=dt_s,
+                      spindle_rpm=spindle_rpm, tool_diameter_mm=tool_diameter_mm,
+                      grind_start_s=grind_start_s, seed=seed)
+    return init_state(cfg, par)
+
+
+def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
+    """The state before the first sample (the filter's prior, empty sums). Pure."""
     p = params.endo
     m0, P0 = E.initial_belief(p)
     L = config.nperseg
@@ -358,8 +406,9 @@ def _status(state: MonitorState) -> MonitorStatus:
     mass = predict_mass_draws(par.rng_key, par.draw, data, mc)
     nan = jnp.asarray(jnp.nan)
     q = jnp.quantile(mass, jnp.asarray([0.05, 0.5, 0.95]))
-    p_reach = jnp.where(started, jnp.mean(mass >= par.target_mg), 0.0)
-    p_over = jnp.where(started, jnp.mean(mass > 1.2 * par.target_mg), 0.0)
+    p_reach = jnp.where(started, jnp.mean((mass >= par.target_mg).astype(jnp.float64)), 0.0)
+    p_over = jnp.where(started, jnp.mean((mass > 1.2 * par.target_mg).astype(jnp.float64)),
+                       0.0)
     fire = jnp.isnan(state.stop_s) & (p_reach >= par.confidence)
     stop_s = jnp.where(fire, b, state.stop_s)
     return MonitorStatus(
@@ -371,13 +420,18 @@ def _status(state: MonitorState) -> MonitorStatus:
         fundamental_hz=bands.fundamental_hz, spindle_rpm_used=rpm_used, n_segments=n_seg)
 
 
+def predict_mass(rng_key: Array, draw: RemovalDraw, data: ModelData, config: ModelConfig):
+    """The one predictive (:func:`endostate.calibrate.model.predict_draws`) for
+    the runs in ``data``, every unseen-batch run of one new batch: the only
+    place the monitor and the planner call it. Returns its MassDraws (S, R)."""
+    return predict_draws(rng_key, draw, data, config,
+                         new_batch_ids=jnp.zeros(data.e_tot_j.shape[0], jnp.int64))
+
+
 def predict_mass_draws(rng_key: Array, draw: RemovalDraw, data: ModelData,
                        config: ModelConfig) -> Array:
-    """Removed-mass draws (S,) of the one run in ``data`` through the one
-    predictive (:func:`endostate.calibrate.model.predict_draws`): the only
-    place the monitor and the planner call it."""
-    out = predict_draws(rng_key, draw, data, config,
-                        new_batch_ids=jnp.zeros(data.e_tot_j.shape[0], jnp.int64))
+    """Removed-mass draws through :func:`predict_mass`: (S,) for one run, else (S, R)."""
+    out = predict_mass(rng_key, draw, data, config)
     return out.mass_mg[:, 0] if data.e_tot_j.shape[0] == 1 else out.mass_mg
 
 

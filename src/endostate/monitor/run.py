@@ -23,7 +23,6 @@ max_sample_interval_s stops the stream.
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 import time
@@ -33,8 +32,6 @@ from typing import Callable, NamedTuple, TextIO
 import jax
 import numpy as np
 
-from endostate.calibrate.model import ModelConfig, draw_from_samples
-from endostate.calibrate.predict import read_posterior
 from endostate.errors import EndostateInputError
 from endostate.estimate import endoscope as E
 from endostate.io import LOG_CAMERA, LOG_REQUIRED, check_output_file, read_log
@@ -51,33 +48,8 @@ MONITOR_COLUMNS = ("t_s", "mass_mean_mg", "mass_q05_mg", "mass_q50_mg", "mass_q9
 IDLE_TIMEOUT_S = 10.0
 #: --follow: poll interval (s).
 POLL_S = 0.05
-_SAMPLE_VARS = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
-                "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
-
-
-class Posterior(NamedTuple):
-    """A validated posterior: draws, the model's static config and the batch names."""
-
-    draw: object
-    config: ModelConfig
-    batch_names: list
-
-
-def load_posterior(path: str | Path, model: Model) -> Posterior:
-    """Read and validate a posterior (:func:`endostate.calibrate.predict.read_posterior`)."""
-    idata, attrs = read_posterior(path, model.fingerprint, model.removal.n_harmonics)
-    post = idata.posterior
-    samples = {v: np.asarray(post[v].values).reshape((-1,) + post[v].shape[2:])
-               for v in _SAMPLE_VARS}
-    return Posterior(draw_from_samples(samples), ModelConfig(**json.loads(attrs["config"])),
-                     list(json.loads(attrs["batch_names"])))
-
-
-def batch_index(posterior: Posterior, batch: str | None) -> int:
-    """Index of a seen batch, or -1 (no name, or a batch the calibration never saw)."""
-    if batch is None:
-        return -1
-    return posterior.batch_names.index(batch) if batch in posterior.batch_names else -1
+Posterior = K.Posterior
+load_posterior = K.load_posterior
 
 
 def status_row(st: K.MonitorStatus) -> dict:
@@ -114,7 +86,7 @@ class Monitor:
             posterior = load_posterior(posterior, model)
         self.model = model
         self.posterior = posterior
-        self.batch_index = batch_index(posterior, batch)
+        self.batch = batch
         self.settings = dict(target_mg=float(target_mg), confidence=float(confidence),
                              spindle_rpm=spindle_rpm, tool_diameter_mm=tool_diameter_mm,
                              grind_start_s=grind_start_s, seed=seed)
@@ -133,11 +105,8 @@ class Monitor:
     # the state is built once the nominal step is known (StreamPrep, 33 samples)
     def _ensure_state(self) -> None:
         if self.state is None and self.prep.d is not None:
-            d = self.prep.d
-            cfg = K.make_config(self.model, self.posterior.config, d, self.chunk)
-            par = K.make_params(self.model, self.posterior.draw, batch_index=self.batch_index,
-                                dt_s=d, **self.settings)
-            self.state = K.monitor_init(cfg, par)
+            self.state = K.monitor_init(self.model, self.posterior, dt_s=self.prep.d,
+                                        batch=self.batch, chunk=self.chunk, **self.settings)
 
     def _step(self, samples) -> None:
         for lo in range(0, samples.n, self.chunk):
@@ -301,6 +270,22 @@ class MonitorResult(NamedTuple):
     grind_start_s: float
     last: dict | None
     ended: str
+    out: str = ""
+    target_mg: float = math.nan
+    confidence: float = math.nan
+
+    def format(self) -> str:
+        """The command's summary (two lines)."""
+        start = ("grinding from " + (f"{self.grind_start_s:.3f} s" if math.isfinite(
+            self.grind_start_s) else "? (no contact detected)"))
+        if math.isfinite(self.stop_s):
+            head = (f"stop at {self.stop_s:.3f} s: P(removed >= {self.target_mg:g} mg) reached "
+                    f"{self.confidence:g}")
+        else:
+            p = self.last["p_reach"] if self.last else 0.0
+            head = (f"no stop: P(removed >= {self.target_mg:g} mg) = {p:.3f} at the end, below "
+                    f"{self.confidence:g}")
+        return f"{head}; {start}; {self.rows} rows ({self.ended}) in {self.out}"
 
 
 def _format_row(row: dict) -> str:
@@ -410,4 +395,5 @@ def monitor_log(log_path: str | Path, posterior_path: str | Path, target_mg: flo
     start = float(mon.state.grind_start_s) if mon.state is not None else math.nan
     return MonitorResult(rows=mon.rows_out, stop_s=mon.stop_s,
                          grind_start_s=start if math.isfinite(start) else math.nan,
-                         last=last, ended=ended)
+                         last=last, ended=ended, out=str(out_path), target_mg=float(target_mg),
+                         confidence=float(confidence))

@@ -1,0 +1,255 @@
+"""Does the monitor's stop rule hold its confidence? (issue 11, DESIGN 9)
+
+Per simulated campaign (removal truth drawn from DESIGN 6's ranges,
+:func:`endostate.sim.world.draw_removal_truth`, with 3 batches for the
+calibration and NEW_BATCHES more):
+
+1. calibrate: NUTS (:func:`endostate.calibrate.fit.fit_features`) on 27
+   weighed feature-level runs of one protocol (:func:`endostate.sim.features.simulate_features`);
+2. grind new runs of seen batches and of new batches, each with a target
+   drawn uniformly in 1-20 mg, stopped by the monitor's rule at confidence
+   0.9: stop at the first time P(M >= target) >= 0.9 under the one predictive
+   (:func:`endostate.monitor.kernel.predict_mass_draws`) given the run's
+   features so far.
+
+Feature level (the per-stop cost is one predictive call): a run at a held
+setting has features proportional to the time ground (energies, their
+filter sds, the window; the angle points and band powers fixed), so every
+predictive draw's mass is M(T) = T r, r its rate, and the rule stops at
+T_stop = target / q_0.1(r) (exactly where the streaming monitor, whose status
+is this predictive on these features, would; tests/test_monitor.py checks the
+monitor's features and masses against the offline ones). The true removal at
+the stop is r_true T_stop, r_true the simulated run's true rate (its batch
+kappa, true energies, run scatter). The full streaming filter is not run
+here (its equality with the batch filter and the offline features is tested;
+its speed is benchmarks/bench_monitor.py).
+
+Reported: the share of stops whose true removal reaches the target, for seen
+and new batches, with its binomial 95 % interval (Clopper-Pearson) and
+whether 0.9 lies in it (the rule says P(reach) >= 0.9 at the stop; with
+a continuous predictive the first time it reaches 0.9 it equals 0.9, so the
+share should be 0.9); the overshoot M / target - 1 (median, 90th percentile)
+against a fixed-time rule from the point model (the paper's deterministic
+chain, DESIGN 5, with the posterior-median parameters: stop at target /
+r_point); and, for new batches, the overshoot with one coupon of the run's
+batch ground and weighed first (the posterior reweighted by that weighing,
+:func:`endostate.monitor.plan.coupon_value`'s method) against what
+``plan`` predicts for that run's setting.
+
+    python benchmarks/eval_monitor.py --campaigns 10 --runs 12
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from endostate.calibrate.fit import fit_features
+from endostate.calibrate.model import ModelConfig, draw_from_samples, model_data
+from endostate.monitor import plan as P
+from endostate.monitor.kernel import Posterior, predict_mass, predict_mass_draws
+from endostate.params import load_model
+from endostate.physics import removal as rm
+from endostate.sim.features import draw_removal_truth, simulate_features
+from endostate.sim.world import WorldConfig
+
+CONF = 0.9
+SEEN_BATCHES = 3
+NEW_BATCHES = 4
+N_CAL = 27
+VARS = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch", "chatter_lambda",
+        "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
+
+
+def posterior_of(idata, config, batches) -> Posterior:
+    post = idata.posterior
+    samples = {v: np.asarray(post[v].values).reshape((-1,) + post[v].shape[2:]) for v in VARS}
+    return Posterior(draw_from_samples(samples), config, list(batches))
+
+
+def per_second(f: pd.DataFrame, truth: pd.DataFrame):
+    """Features and true mass of 1 s of grinding (every term is proportional to time)."""
+    f = f.copy()
+    dur = f["duration_s"].to_numpy()
+    for c in ("e_tot_j", "e_tot_force_sd_j", "e_tot_dtheta_j_per_deg"):
+        f[c] = f[c] / dur
+    f["duration_s"] = 1.0
+    return f, truth["mass_true_mg"].to_numpy() / dur, truth["e_s_j"].to_numpy() / dur
+
+
+def point_rate(post: Posterior, data, batch: np.ndarray) -> np.ndarray:
+    """The deterministic chain with posterior-median parameters (mg/s)."""
+    d = post.draw
+    med = lambda a: np.median(np.asarray(a), axis=0)  # noqa: E731
+    lam, alpha, beta = med(d.chatter_lambda), med(d.transmission_alpha_w), med(d.transmission_beta_deg)
+    theta = np.asarray(data.theta_deg)
+    e_t = np.asarray(data.duration_s) * np.mean(
+        np.asarray(rm.transmission_power_w(np.deg2rad(theta), jnp.asarray(alpha),
+                                           jnp.asarray(beta))), axis=-1)
+    p_cell = np.asarray(rm.chatter_fraction(data.band_powers_n2, jnp.asarray(lam)))
+    e_s = np.maximum(np.asarray(data.e_tot_j) - e_t, 0.0) * (1 - p_cell)
+    lk = np.where(batch >= 0, med(d.log_kappa_batch)[np.clip(batch, 0, None)],
+                  med(d.log_kappa_pop))
+    return np.exp(lk) * e_s
+
+
+def wq(x, w, p):
+    o = np.argsort(x)
+    c = np.cumsum(w[o])
+    return np.interp(p, c / c[-1], x[o])
+
+
+def campaign(seed: int, model, n_runs: int, draws: int, n_coupons: int) -> list[dict]:
+    rng = np.random.default_rng(1000 + seed)
+    truth = draw_removal_truth(rng, SEEN_BATCHES + NEW_BATCHES)
+    kappa = np.asarray(truth.kappa_batch_mg_per_j)
+    cal_truth = truth._replace(kappa_batch_mg_per_j=kappa[:SEEN_BATCHES])
+    f_cal, _ = simulate_features(2000 + seed, cal_truth, N_CAL, SEEN_BATCHES)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        idata, config, batches = fit_features(f_cal, model, chains=2, draws=draws, warmup=draws,
+                                              seed=seed)
+    post = posterior_of(idata, config, batches)
+    div = int(np.asarray(idata.sample_stats["diverging"]).sum())
+    one_s = WorldConfig(duration_scale=1.0 / 30.0)
+    rows = []
+    for kind, kap, nb in (("seen", kappa[:SEEN_BATCHES], SEEN_BATCHES),
+                          ("new", kappa[SEEN_BATCHES:], NEW_BATCHES)):
+        f, tr = simulate_features(3000 + 10 * seed + (kind == "new"),
+                                  truth._replace(kappa_batch_mg_per_j=kap), n_runs, nb,
+                                  config=one_s)
+        f, r_true, e_s_true = per_second(f, tr)
+        bidx = np.array([int(b[1:]) - 1 for b in f["batch"]])
+        names = batches if kind == "seen" else []
+        f["batch"] = [batches[i] if kind == "seen" else f"new{i}" for i in bidx]
+        data = model_data(f, names, model.removal.n_harmonics,
+                          float(model.removal.scale_resolution_g))
+        rate = np.asarray(predict_mass_draws(jax.random.PRNGKey(seed), post.draw, data,
+                                             post.config))          # (S, R) mg per s
+        target = rng.uniform(1.0, 20.0, n_runs)
+        q10 = np.quantile(rate, 1 - CONF, axis=0)
+        t_stop = target / q10
+        r_point = point_rate(post, data, np.asarray(data.batch_index))
+        t_fixed = target / r_point
+        for i in range(n_runs):
+            row = {"campaign": seed, "kind": kind, "target_mg": target[i],
+                   "stop_s": t_stop[i], "mass_mg": r_true[i] * t_stop[i],
+                   "reached": bool(r_true[i] * t_stop[i] >= target[i]),
+                   "overshoot": r_true[i] / q10[i] - 1.0,
+                   "fixed_overshoot": r_true[i] / r_point[i] - 1.0,
+                   "fixed_reached": bool(r_true[i] >= r_point[i]), "divergences": div}
+            rows.append(row)
+        if kind == "new":
+            _coupons(rows[-n_runs:], post, model, f, data, r_true, e_s_true, kap[bidx],
+                     float(truth.sigma_run), target, rng, seed, n_coupons)
+    return rows
+
+
+def _coupons(rows, post, model, f, data, r_true, e_s_true, kappa_true, sigma_true, target,
+             rng, seed, n_coupons):
+    """For each new-batch run: one coupon of its batch ground at its setting for
+    the plan's median time and weighed; the stop with the reweighted posterior;
+    and plan's prediction of the overshoot with and without a coupon."""
+    draw = P.new_batch_draw(post, seed)
+    b = draw.log_kappa_batch.shape[1] - 1
+    seen_data = data._replace(batch_index=jnp.full_like(data.batch_index, b))
+    out = predict_mass(jax.random.PRNGKey(seed + 7), draw, seen_data, post.config)
+    rate = np.asarray(out.mass_mg)                         # (S, R) per s, explicit batch
+    sigma = np.asarray(draw.sigma_run)
+    exp_log_rate = np.log(np.asarray(out.expected_mass_mg)) - 0.5 * sigma[:, None] ** 2
+    read = np.sqrt(2) * float(model.removal.scale_resolution_g) * 1000 / np.sqrt(12)
+    res = float(model.removal.scale_resolution_g) * 1000
+    for i, row in enumerate(rows):
+        t_c = target[i] / np.median(rate[:, i])
+        true_c = kappa_true[i] * e_s_true[i] * t_c * np.exp(sigma_true * rng.standard_normal())
+        obs = max(true_c + read * rng.standard_normal(), res / 2)
+        logw = (-0.5 * ((np.log(obs) - (exp_log_rate[:, i] + np.log(t_c))) / sigma) ** 2
+                - np.log(sigma))
+        w = np.exp(logw - logw.max())
+        q10 = wq(rate[:, i], w, 1 - CONF)
+        row["coupon_overshoot"] = r_true[i] / q10 - 1.0
+        row["coupon_reached"] = bool(r_true[i] >= q10)
+        row["coupon_ess"] = float(w.sum() ** 2 / np.sum(w ** 2))
+        setting = P.Setting(float(f["theta_mean_deg"].iloc[i]), float(f["force_mean_n"].iloc[i]),
+                            float(f["spindle_rpm_used"].iloc[i]))
+        bands = np.array([f[f"band_power{h + 1}_n2"].iloc[i]
+                          for h in range(model.removal.n_harmonics)])
+        cv = P.coupon_value(model, post, setting, float(target[i]), CONF,
+                            shares=(bands / bands[0])[None, :] if bands[0] > 0 else None,
+                            n_coupons=n_coupons, seed=seed + i)
+        row["plan_overshoot_without"] = cv["overshoot_without"]
+        row["plan_overshoot_with"] = cv["overshoot_with"]
+        row["plan_shrink"] = cv["shrink"]
+
+
+def clopper(k, n, level=0.95):
+    a = (1 - level) / 2
+    lo = stats.beta.ppf(a, k, n - k + 1) if k > 0 else 0.0
+    hi = stats.beta.ppf(1 - a, k + 1, n - k) if k < n else 1.0
+    return lo, hi
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--campaigns", type=int, default=10)
+    ap.add_argument("--runs", type=int, default=12, help="new runs per kind per campaign")
+    ap.add_argument("--draws", type=int, default=500)
+    ap.add_argument("--coupons", type=int, default=100)
+    ap.add_argument("--out", default=None, help="CSV of every stop")
+    args = ap.parse_args()
+    model = load_model()
+    t0 = time.perf_counter()
+    rows = []
+    for c in range(args.campaigns):
+        rows += campaign(c, model, args.runs, args.draws, args.coupons)
+        print(f"campaign {c}: {time.perf_counter() - t0:.0f} s", flush=True)
+    df = pd.DataFrame(rows)
+    if args.out:
+        df.to_csv(args.out, index=False)
+    print(f"\n{args.campaigns} campaigns, {args.runs} runs per kind each, posterior "
+          f"2 x {args.draws} draws; {time.perf_counter() - t0:.0f} s; divergences per fit: "
+          f"{sorted(df.groupby('campaign')['divergences'].first().tolist())}\n")
+    print("| batch | stops | reached (monitor, 0.9) | 95 % interval | 0.9 inside | median "
+          "overshoot | 90th pct | fixed-time rule reached | its median overshoot | its 90th pct |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for kind in ("seen", "new"):
+        d = df[df["kind"] == kind]
+        k, n = int(d["reached"].sum()), len(d)
+        lo, hi = clopper(k, n)
+        print(f"| {kind} | {n} | {k / n:.3f} | [{lo:.3f}, {hi:.3f}] | "
+              f"{'yes' if lo <= CONF <= hi else 'NO'} | {100 * d['overshoot'].median():.1f} % | "
+              f"{100 * d['overshoot'].quantile(0.9):.1f} % | {d['fixed_reached'].mean():.3f} | "
+              f"{100 * d['fixed_overshoot'].median():.1f} % | "
+              f"{100 * d['fixed_overshoot'].quantile(0.9):.1f} % |")
+    d = df[df["kind"] == "new"]
+    k, n = int(d["coupon_reached"].sum()), len(d)
+    lo, hi = clopper(k, n)
+    meas = d["overshoot"].median() - d["coupon_overshoot"].median()
+    boot = []
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        s = d.sample(len(d), replace=True, random_state=rng.integers(1 << 31))
+        boot.append(s["overshoot"].median() - s["coupon_overshoot"].median())
+    pred = d["plan_overshoot_without"].mean() - d["plan_overshoot_with"].mean()
+    print(f"\nnew batches with one coupon weighed first: reached {k / n:.3f} "
+          f"[{lo:.3f}, {hi:.3f}], median overshoot {100 * d['coupon_overshoot'].median():.1f} % "
+          f"(without {100 * d['overshoot'].median():.1f} %), 90th pct "
+          f"{100 * d['coupon_overshoot'].quantile(0.9):.1f} %; mean weights' ESS "
+          f"{d['coupon_ess'].mean():.0f}")
+    print(f"median-overshoot shrink: measured {100 * meas:.1f} points (bootstrap 95 % "
+          f"[{100 * np.quantile(boot, 0.025):.1f}, {100 * np.quantile(boot, 0.975):.1f}]); "
+          f"plan predicted {100 * pred:.1f} points (mean over the runs of plan's median "
+          f"overshoot without - with); plan's stop-time interval shrink "
+          f"{100 * d['plan_shrink'].mean():.0f} %")
+
+
+if __name__ == "__main__":
+    main()
