@@ -85,22 +85,6 @@ def per_second(f: pd.DataFrame, truth: pd.DataFrame):
     return f, truth["mass_true_mg"].to_numpy() / dur, truth["e_s_j"].to_numpy() / dur
 
 
-def point_rate(post: Posterior, data, batch: np.ndarray) -> np.ndarray:
-    """The deterministic chain with posterior-median parameters (mg/s)."""
-    d = post.draw
-    med = lambda a: np.median(np.asarray(a), axis=0)  # noqa: E731
-    lam, alpha, beta = med(d.chatter_lambda), med(d.transmission_alpha_w), med(d.transmission_beta_deg)
-    theta = np.asarray(data.theta_deg)
-    e_t = np.asarray(data.duration_s) * np.mean(
-        np.asarray(rm.transmission_power_w(np.deg2rad(theta), jnp.asarray(alpha),
-                                           jnp.asarray(beta))), axis=-1)
-    p_cell = np.asarray(rm.chatter_fraction(data.band_powers_n2, jnp.asarray(lam)))
-    e_s = np.maximum(np.asarray(data.e_tot_j) - e_t, 0.0) * (1 - p_cell)
-    lk = np.where(batch >= 0, med(d.log_kappa_batch)[np.clip(batch, 0, None)],
-                  med(d.log_kappa_pop))
-    return np.exp(lk) * e_s
-
-
 def wq(x, w, p):
     o = np.argsort(x)
     c = np.cumsum(w[o])
@@ -137,7 +121,7 @@ def campaign(seed: int, model, n_runs: int, draws: int, n_coupons: int) -> list[
         target = rng.uniform(1.0, 20.0, n_runs)
         q10 = np.quantile(rate, 1 - CONF, axis=0)
         t_stop = target / q10
-        r_point = point_rate(post, data, np.asarray(data.batch_index))
+        r_point = P.point_rate(post, data)
         t_fixed = target / r_point
         for i in range(n_runs):
             row = {"campaign": seed, "kind": kind, "target_mg": target[i],

@@ -338,3 +338,56 @@ def test_follow_truncated_last_line_and_idle_timeout(files, whole, tmp_path, cap
     mass = list(MONITOR_COLUMNS[:5])
     np.testing.assert_allclose(rows.loc[early, mass].to_numpy(float),
                                rows0.loc[early, mass].to_numpy(float), rtol=1e-5, atol=1e-9)
+
+
+# --- the report section ------------------------------------------------------------
+
+def test_report_page_of_a_monitored_run(files, whole, sim, capsys, tmp_path):
+    from endostate.cli import main
+    from endostate.report.monitor_section import (monitor_section_data,
+                                                  render_monitor_section)
+
+    top, post, log = files
+    rc = main(["monitor", str(log), "--posterior", str(post), "--target-mg", "0.3", "--batch",
+               "b1", "--out", str(tmp_path / "rows.csv"), "--report", str(tmp_path / "page"),
+               "--quiet"])
+    assert rc == 0
+    page = (tmp_path / "page" / "index.html").read_text()
+    mon, rows = whole
+    assert f"stop at {mon.stop_s:.3f} s" in page and "data:image/png;base64," in page
+    g0, g1 = sim.protocol.grind_start_s, sim.protocol.grind_end_s
+    t = rows["t_s"].to_numpy()
+    truth = pd.DataFrame({"t_s": t, "mass_true_mg": sim.mass_true_mg
+                          * np.clip((t - g0) / (g1 - g0), 0, 1)})   # (held setting: linear)
+    data = monitor_section_data(rows, 0.3, 0.9, mon.stop_s, float(mon.state.grind_start_s),
+                                "batch <b1>", truth=truth, run_id="<script>x</script>")
+    html = render_monitor_section(data)
+    assert "<script>" not in html and "&lt;script&gt;" in html and "true removal" in html
+    assert data["figure_png"][:8] == b"\x89PNG\r\n\x1a\n"
+
+
+# --- the planner -----------------------------------------------------------------------
+
+def test_plan_time_interval_risk_and_coupon(files, capsys, tmp_path):
+    from endostate.cli import main
+    from endostate.monitor.plan import plan_grind
+
+    top, post, log = files
+    res = plan_grind(post, 5.0, bend_deg=120.0, force_n=2.0, n_coupons=50)
+    s = res.setting
+    assert s["time_q05_s"] < s["time_q50_s"] < s["time_q95_s"]
+    assert s["stop_s"] > s["time_q50_s"]          # a 0.9 stop comes after the median time
+    assert 0.0 <= s["p_overshoot20"] <= 1.0
+    ok = res.grid.dropna(subset=["stop_s"])
+    assert res.best["p_overshoot20"] == ok["p_overshoot20"].min()
+    c = res.coupon                                 # no --batch: a new batch
+    assert c is not None and 0.0 < c["shrink"] < 1.0 and c["width_with_s"] < c["width_without_s"]
+    seen = plan_grind(post, 5.0, bend_deg=120.0, force_n=2.0, batch="b1")
+    assert seen.coupon is None
+    rc = main(["plan", "--posterior", str(post), "--target-mg", "5", "--bend-deg", "120",
+               "--force-n", "2", "--plot", str(tmp_path / "p.png"), "--table",
+               str(tmp_path / "p.csv")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "grinding time" in out and "test coupon" in out
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
+    assert len(pd.read_csv(tmp_path / "p.csv")) == len(res.grid)

@@ -108,12 +108,16 @@ def _cmd_demo(args: argparse.Namespace) -> None:
 def _cmd_monitor(args: argparse.Namespace) -> None:
     from endostate.monitor.run import monitor_log
 
-    res = monitor_log(args.log, args.posterior, args.target_mg, batch=args.batch,
-                      confidence=args.confidence, follow=args.follow, out=args.out,
-                      grind_start_s=args.grind_start, spindle_rpm=args.rpm,
-                      tool_diameter_mm=args.tool_diameter_mm, model_path=args.model,
-                      idle_timeout_s=args.idle_timeout,
-                      progress=None if args.quiet else sys.stderr)
+    kw = dict(batch=args.batch, confidence=args.confidence, follow=args.follow, out=args.out,
+              grind_start_s=args.grind_start, spindle_rpm=args.rpm,
+              tool_diameter_mm=args.tool_diameter_mm, model_path=args.model,
+              idle_timeout_s=args.idle_timeout, progress=None if args.quiet else sys.stderr)
+    if args.report is None:
+        res = monitor_log(args.log, args.posterior, args.target_mg, **kw)
+    else:
+        from endostate.report.monitor_section import monitor_report
+
+        res = monitor_report(args.log, args.posterior, args.target_mg, args.report, **kw)
     print(res.format())
 
 
@@ -287,6 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--tool-diameter-mm", type=float, default=None)
     m.add_argument("--idle-timeout", type=float, default=10.0, help="--follow: s without data")
     m.add_argument("--model", type=Path, default=None, help=model_help)
+    m.add_argument("--report", type=Path, default=None, help="also write a page of the run "
+                                                              "(DIR/index.html)")
     m.add_argument("--quiet", action="store_true", help="no progress line")
     m.set_defaults(func=_cmd_monitor)
 

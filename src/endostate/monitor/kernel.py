@@ -449,9 +449,10 @@ def monitor_step(state: MonitorState, chunk: MonitorChunk) -> tuple[MonitorState
 
     xs = (chunk.t_s, chunk.dt_s, chunk.u, chunk.y_loadcell, chunk.camera, chunk.fcell_raw_n,
           chunk.flags, chunk.valid)
-    state, (bins, weights) = lax.scan(body, state, xs)
-    state = state._replace(theta_hist=state.theta_hist.at[bins.reshape(-1)].add(
-        weights.reshape(-1)))
+    # the histogram stays out of the per-sample carry (so no branch copies it)
+    hist = state.theta_hist
+    state, (bins, weights) = lax.scan(body, state._replace(theta_hist=jnp.zeros(0)), xs)
+    state = state._replace(theta_hist=hist.at[bins.reshape(-1)].add(weights.reshape(-1)))
     status = _status(state)
     return state._replace(stop_s=status.stop_s), status
 

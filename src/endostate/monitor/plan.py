@@ -20,8 +20,10 @@ From the rate draws, for a target m:
   monitor seeing these features): t_stop = m / q_(1-c)(r); the removal at
   that stop is M = r t_stop, so P(overshoot > 20 %) = P(r > 1.2 q_(1-c)(r))
   and the median overshoot q50(r) / q_(1-c)(r) - 1;
-* the fixed-time rule of the paper's point model: t_paper = m / r_paper,
-  r_paper = kappa E_s per second with the model file's Table 3 numbers.
+* the fixed-time rule of the point model: t_point = m / r_point, r_point
+  the paper's deterministic chain with the posterior-median parameters
+  (:func:`point_rate`; the model file's Table 3 kappa has unclear units,
+  DESIGN 5, so the point model is the calibrated one).
 
 Least risk: over a grid of bends (95-150 deg) and forces (0.5-5 N) the
 setting with the smallest P(overshoot > 20 %) at the stop rule (ties: the
@@ -179,7 +181,8 @@ class PlanResult(NamedTuple):
                  f"  monitor stop (confidence {s['confidence']:g}) at {s['stop_s']:.2f} s: "
                  f"P(overshoot > 20 %) {s['p_overshoot20']:.3f}, median overshoot "
                  f"{100 * s['overshoot_median']:.1f} %",
-                 f"  paper point model's fixed time {s['paper_time_s']:.2f} s",
+                 f"  fixed-time rule of the point model (posterior medians): "
+                 f"{s['point_time_s']:.2f} s",
                  f"least risk: bend {self.best['bend_deg']:g} deg, force "
                  f"{self.best['force_n']:g} N: stop at {self.best['stop_s']:.2f} s, "
                  f"P(overshoot > 20 %) {self.best['p_overshoot20']:.3f}"]
@@ -210,15 +213,24 @@ def rate_draws(model: Model, posterior: Posterior, settings: list[Setting], batc
     return m[:, None] if m.ndim == 1 else m
 
 
-def paper_rate(model: Model, s: Setting) -> float:
-    """The paper's point model's removal rate (mg/s) at a setting, no chatter."""
-    r = model.removal
-    e_tot = float(rm.grinding_power_w(np.deg2rad(s.bend_deg), s.force_n, s.spindle_rpm,
-                                      float(r.tool_diameter_mm), r.mu_amplitude,
-                                      r.mu_phase_rad))
-    e_t = float(rm.transmission_power_w(np.deg2rad(s.bend_deg), r.transmission_alpha_w,
-                                        r.transmission_beta_deg))
-    return float(r.kappa_mg_per_j) * max(e_tot - e_t, 0.0)
+def point_rate(posterior: Posterior, data: ModelData) -> np.ndarray:
+    """The point model's removal rate (R,) mg per second of ``data``'s durations:
+    the paper's deterministic chain (DESIGN 5, exact hinge, no uncertainty)
+    with the posterior-median parameters (a seen batch's kappa, else the
+    population's): what a fixed-time rule would be calibrated with."""
+    d = posterior.draw
+    med = lambda a: np.median(np.asarray(a), axis=0)  # noqa: E731
+    lam, alpha, beta = (med(d.chatter_lambda), med(d.transmission_alpha_w),
+                        med(d.transmission_beta_deg))
+    theta = np.asarray(data.theta_deg)
+    dur = np.asarray(data.duration_s)
+    e_t = dur * np.mean(np.asarray(rm.transmission_power_w(
+        np.deg2rad(theta), jnp.asarray(alpha), jnp.asarray(beta))), axis=-1)
+    p_cell = np.asarray(rm.chatter_fraction(data.band_powers_n2, jnp.asarray(lam)))
+    e_s = np.maximum(np.asarray(data.e_tot_j) - e_t, 0.0) * (1 - p_cell)
+    bi = np.asarray(data.batch_index)
+    lk = np.where(bi >= 0, med(d.log_kappa_batch)[np.clip(bi, 0, None)], med(d.log_kappa_pop))
+    return np.exp(lk) * e_s / dur
 
 
 def _time(target_mg: float, rate: float) -> float:
@@ -305,11 +317,12 @@ def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = Non
         notes.append("the posterior carries no calibration features: chatter assumed absent "
                      "(P_cell = 0)")
     rates = rate_draws(model, post, grid_settings, bi, shares_grid, seed)
+    point = point_rate(post, setting_data(model, grid_settings, 1.0, bi, shares_grid))
     rows = []
     for j, s in enumerate(grid_settings):
         r = rate_summary(rates[:, j], target_mg, confidence)
         rows.append({"bend_deg": s.bend_deg, "force_n": s.force_n, **r,
-                     "paper_time_s": _time(target_mg, paper_rate(model, s))})
+                     "point_time_s": _time(target_mg, point[j])})
     grid = pd.DataFrame(rows)
     feasible = grid.dropna(subset=["stop_s"])
     if feasible.empty:
@@ -326,7 +339,8 @@ def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = Non
     kind = f"seen batch {batch}" if bi >= 0 else "new batch"
     out = {"target_mg": target_mg, "bend_deg": setting.bend_deg, "force_n": setting.force_n,
            "spindle_rpm": rpm, "confidence": confidence, "batch_kind": kind, **r,
-           "paper_time_s": _time(target_mg, paper_rate(model, setting))}
+           "point_time_s": _time(target_mg, float(point_rate(
+               post, setting_data(model, [setting], 1.0, bi, sh))[0]))}
     coupon = None
     if bi < 0:
         coupon = coupon_value(model, post, setting, target_mg, confidence, sh, n_coupons, seed)
@@ -343,15 +357,22 @@ def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = Non
 
 
 def _plot(grid: pd.DataFrame, setting: Setting) -> bytes:
-    # lazy: matplotlib only when a plan is made (report.figures sets its Agg backend)
-    from endostate.report.figures import plt, png_bytes
+    """PNG of P(overshoot > 20 %) over the bend/force grid, the setting starred."""
+    import io
+
+    # lazy: matplotlib only when a plan is made; a Figure without pyplot
+    # changes no global state (no backend switch)
+    from matplotlib.figure import Figure
 
     piv = grid.pivot(index="force_n", columns="bend_deg", values="p_overshoot20")
-    fig, ax = plt.subplots(figsize=(5.0, 3.2))
+    fig = Figure(figsize=(5.0, 3.2))
+    ax = fig.add_subplot()
     im = ax.pcolormesh(piv.columns, piv.index, piv.to_numpy(), shading="nearest", cmap="viridis")
     fig.colorbar(im, ax=ax, label="P(overshoot > 20 %) at the stop rule")
     ax.plot([setting.bend_deg], [setting.force_n], "r*", ms=10, label="setting")
     ax.set_xlabel("bend (deg)")
     ax.set_ylabel("force (N)")
-    ax.legend(loc="upper left")
-    return png_bytes(fig)
+    ax.legend(loc="upper left", fontsize=7)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=85, bbox_inches="tight")
+    return buf.getvalue()

@@ -34,6 +34,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
+from scipy.ndimage import convolve1d
+from scipy.signal import savgol_coeffs
 
 from endostate.errors import EndostateInputError
 from endostate.estimate import endoscope as E
@@ -234,6 +236,18 @@ class StreamPrep:
 
     # --- emission ------------------------------------------------------------
 
+    def _smoothed(self, d: np.ndarray, final: bool) -> np.ndarray:
+        """delta~ of the buffer. Away from the log's ends only the interior values
+        are used: they are savgol_filter's own convolution (mode "interp" convolves
+        with mode "constant", then refits the edges), computed without the edge
+        fits; at the log's start and end, smoothed_delta_mm itself."""
+        m = self.m
+        if final or self.base == 0 or d.shape[0] < 2 * m + 1:
+            return E.smoothed_delta_mm(d, m)
+        if getattr(self, "_coeffs", None) is None:
+            self._coeffs = savgol_coeffs(2 * m + 1, 2)
+        return convolve1d(d, self._coeffs, mode="constant")
+
     def _emit(self, final: bool) -> PreparedSamples:
         m = self.m
         n_buf = self.t.shape[0]
@@ -250,7 +264,7 @@ class StreamPrep:
         if upto <= self.n_out:
             return empty_samples()
         # delta~ over the buffer (interior values as on the whole log)
-        sd = E.smoothed_delta_mm(d_br[:known] if not final else d_br, m)
+        sd = self._smoothed(d_br if final else d_br[:known], final)
         lo, hi = self.n_out - self.base, upto - self.base
         # place window weights for samples up to upto (and the one after, if any)
         last_place = upto + (0 if final else 1)

@@ -1,0 +1,127 @@
+"""Real-time factor of the live monitor (issue 11): seconds of 1 kHz log per second
+of wall time, steady state, the process pinned to one core.
+
+A simulated run (DESIGN 6 world, 35 s at 1 kHz, camera fixes) is pushed through
+:class:`endostate.monitor.run.Monitor` in chunks of --chunk samples (as an
+acquisition would deliver them): once to compile, then --repeats times timed.
+Also timed apart: the streaming preparation alone, and the kernel's parts
+(the UKF steps with and without the output transform at every 10th sample).
+
+    python benchmarks/bench_monitor.py [--duration-scale 1.0] [--chunk 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration-scale", type=float, default=1.0)
+    ap.add_argument("--chunk", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--cores", default="0", help="CPU cores to pin to (comma list)")
+    args = ap.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {int(c) for c in args.cores.split(",")})
+
+    import endostate  # noqa: F401  (float64)
+    from endostate.calibrate.model import ModelConfig
+    from endostate.estimate import endoscope as E
+    from endostate.monitor.prep import StreamPrep
+    from endostate.monitor.run import Monitor, load_posterior
+    from endostate.params import load_model
+    from endostate.sim.world import WorldConfig, draw_world, simulate_run
+    from trust_support import posterior_dataset, write_posterior
+
+    model = load_model()
+    cfg = WorldConfig(duration_scale=args.duration_scale)
+    sim = simulate_run(5, draw_world(3, model, 2, cfg), 0, cfg)
+    log = sim.log
+    n = log.t_s.shape[0]
+    span = float(log.t_s[-1] - log.t_s[0])
+    tmp = Path(os.environ.get("TMPDIR", "/tmp")) / "bench_monitor_posterior.nc"
+    idata = posterior_dataset(chains=4, draws=1000)
+    c = ModelConfig(**json.loads(idata.posterior.attrs["config"]))._replace(
+        energy_uncertainty=True, band_uncertainty=True)
+    idata.posterior.attrs["config"] = json.dumps(c._asdict())
+    post = load_posterior(write_posterior(idata, tmp), model)
+
+    def run_once():
+        mon = Monitor(model, post, 5.0, batch="b1")
+        rows = 0
+        for i in range(0, n, args.chunk):
+            j = min(n, i + args.chunk)
+            rows += len(mon.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j],
+                                 log.camera[i:j]))
+        rows += len(mon.finish())
+        return rows
+
+    t0 = time.perf_counter()
+    rows = run_once()
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        run_once()
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+
+    params = E.model_params(model)
+    t0 = time.perf_counter()
+    sp = StreamPrep(params)
+    for i in range(0, n, args.chunk):
+        j = min(n, i + args.chunk)
+        sp.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j], log.camera[i:j])
+    sp.finish()
+    prep_s = time.perf_counter() - t0
+
+    # the batch filter on the same log, same process: scan alone, and with the
+    # output transform at every 10th sample (what the monitor computes)
+    import jax
+
+    from endostate.estimate import ukf as U
+    from endostate.estimate.run import CAMPAIGN_STRIDE
+
+    prep = E.prepare_inputs(log, params)
+    m0, P0 = E.initial_belief(params)
+    meas = E.state_space(params).measurements
+    scan = lambda: U.ukf_filter(E.PROCESS, meas, m0, P0, prep.inputs, params,  # noqa: E731
+                                E.sigma_point_params(params), store_predicted=False)
+    jax.block_until_ready(scan().filtered_means)
+    t0 = time.perf_counter()
+    out = scan()
+    jax.block_until_ready(out.filtered_means)
+    scan_s = time.perf_counter() - t0
+    sel = slice(None, None, CAMPAIGN_STRIDE)
+    mom = jax.jit(lambda m, P, d: E.moments_over_time(m, P, d, params))
+    args3 = (out.filtered_means[sel], out.filtered_covs[sel], prep.inputs.u.delta_mm[sel])
+    jax.block_until_ready(mom(*args3).mean)
+    t0 = time.perf_counter()
+    jax.block_until_ready(mom(*args3).mean)
+    mom_s = time.perf_counter() - t0
+
+    print(f"log: {n} samples, {span:.1f} s at 1 kHz; chunks of {args.chunk}; posterior "
+          f"{post.draw.sigma_run.shape[0]} draws; {rows} rows; cores {args.cores}")
+    print(f"first pass (compile + run): {first:.1f} s")
+    print(f"steady state: {best:.2f} s (best of {args.repeats}: "
+          f"{', '.join(f'{t:.2f}' for t in times)}) -> {n / best:,.0f} samples/s, "
+          f"real-time factor {span / best:.1f}x")
+    print(f"  streaming preparation alone: {prep_s:.2f} s ({span / prep_s:.0f}x)")
+    print(f"  batch filter scan alone: {scan_s:.2f} s ({span / scan_s:.0f}x); output transform "
+          f"every {CAMPAIGN_STRIDE}th sample: {mom_s:.2f} s; together {span / (scan_s + mom_s):.1f}x")
+    print(f"  monitor / (batch scan + outputs): {best / (scan_s + mom_s):.2f}")
+    print(f"load average: {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
