@@ -42,7 +42,6 @@ batch ground and weighed first (the posterior reweighted by that weighing,
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
 
@@ -53,11 +52,10 @@ import pandas as pd
 from scipy import stats
 
 from endostate.calibrate.fit import fit_features
-from endostate.calibrate.model import ModelConfig, draw_from_samples, model_data
+from endostate.calibrate.model import draw_from_samples, model_data
 from endostate.monitor import plan as P
 from endostate.monitor.kernel import Posterior, predict_mass, predict_mass_draws
 from endostate.params import load_model
-from endostate.physics import removal as rm
 from endostate.sim.features import draw_removal_truth, simulate_features
 from endostate.sim.world import WorldConfig
 

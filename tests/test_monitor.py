@@ -2,12 +2,9 @@
 invariance, the contact rule, bad input mid-stream, --follow, the planner."""
 
 import json
-import math
 import threading
 import time
-import warnings
 
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 import pytest
