@@ -21,8 +21,9 @@ is this predictive on these features, would; tests/test_monitor.py checks the
 monitor's features and masses against the offline ones). The true removal at
 the stop is r_true T_stop, r_true the simulated run's true rate (its batch
 kappa, true energies, run scatter). The full streaming filter is not run
-here (its equality with the batch filter and the offline features is tested;
-its speed is benchmarks/bench_monitor.py).
+in the main study (its equality with the batch filter and the offline
+features is tested; its speed is benchmarks/bench_monitor.py); ``--full-runs
+N`` runs it instead on N full world runs of campaign 0 (:func:`full_runs`).
 
 Reported: the share of stops whose true removal reaches the target, for seen
 and new batches, with its binomial 95 % interval (Clopper-Pearson) and
@@ -56,6 +57,7 @@ from endostate.calibrate.model import draw_from_samples, model_data
 from endostate.monitor import plan as P
 from endostate.monitor.kernel import Posterior, predict_mass, predict_mass_draws
 from endostate.params import load_model
+from endostate.physics import removal as rm
 from endostate.sim.features import draw_removal_truth, simulate_features
 from endostate.sim.world import WorldConfig
 
@@ -172,6 +174,71 @@ def _coupons(rows, post, model, f, data, r_true, e_s_true, kappa_true, sigma_tru
         row["plan_shrink"] = cv["shrink"]
 
 
+def full_runs(model, n_runs: int, draws: int, seed: int = 0) -> pd.DataFrame:
+    """The streaming monitor itself (filter, features, predictive) on n_runs
+    full synthetic-world runs (DESIGN 6, 35 s at 1 kHz) of one campaign's world,
+    calibrated at feature level as above; half of a seen batch, half of a new
+    one. Targets: a uniform 30-80 % of the run's true total removal (a 30 s
+    run removes 0.3-15 mg, so a 1-20 mg target would often be out of reach).
+    Grinding start from the contact rule. The true removal at the stop is the
+    world's (DESIGN 5 over [grind start, stop] from the true angle, force and
+    chatter amplitudes, the batch kappa and the run's scatter)."""
+    from endostate.monitor.run import Monitor
+    from endostate.sim.world import draw_world, simulate_run
+
+    rng = np.random.default_rng(1000 + seed)
+    truth = draw_removal_truth(rng, SEEN_BATCHES + NEW_BATCHES)
+    kappa = np.asarray(truth.kappa_batch_mg_per_j)
+    f_cal, _ = simulate_features(2000 + seed, truth._replace(
+        kappa_batch_mg_per_j=kappa[:SEEN_BATCHES]), N_CAL, SEEN_BATCHES)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        idata, config, batches = fit_features(f_cal, model, chains=2, draws=draws, warmup=draws,
+                                              seed=seed)
+    post = posterior_of(idata, config, batches)
+    cfg = WorldConfig()
+    world = draw_world(seed, model, SEEN_BATCHES + NEW_BATCHES, cfg)._replace(removal=truth)
+    out = []
+    for i in range(n_runs):
+        b = i % SEEN_BATCHES if i % 2 == 0 else SEEN_BATCHES + (i // 2) % NEW_BATCHES
+        sim = simulate_run(5000 + 100 * seed + i, world, b, cfg)
+        target = float(rng.uniform(0.3, 0.8) * sim.mass_true_mg)
+        mon = Monitor(model, post, target, batch=batches[b] if b < SEEN_BATCHES else None)
+        log, n = sim.log, sim.log.t_s.shape[0]
+        for lo in range(0, n, 1000):
+            mon.push(log.t_s[lo:lo + 1000], log.delta_mm[lo:lo + 1000],
+                     log.fcell_n[lo:lo + 1000], log.camera[lo:lo + 1000])
+            if np.isfinite(mon.stop_s):
+                break
+        stop = mon.stop_s
+        pr = sim.protocol
+        if np.isfinite(stop) and stop <= pr.grind_end_s:
+            tr, t = sim.truth, sim.truth.t_s
+            th, fo = jnp.asarray(tr.theta_rad), jnp.asarray(tr.force_n)
+            g0 = pr.grind_start_s
+            e_tot = float(rm.total_energy_j(t, th, fo, g0, stop, pr.spindle_rpm,
+                                            cfg.tool_diameter_mm, world.mu_amplitude,
+                                            world.mu_phase_rad))
+            e_t = float(rm.transmission_energy_j(t, th, g0, stop,
+                                                 jnp.asarray(truth.transmission_alpha_w),
+                                                 jnp.asarray(truth.transmission_beta_deg)))
+            band = np.asarray(rm.window_integral(t, 0.5 * tr.amplitude_n.T ** 2, g0, stop)) \
+                / (stop - g0)
+            p_cell = float(rm.chatter_fraction(jnp.asarray(band),
+                                               jnp.asarray(truth.chatter_lambda)))
+            mass = kappa[b] * float(rm.useful_energy_j(e_tot, e_t, p_cell)) * float(
+                np.exp(truth.sigma_run * pr.run_scatter_z))
+        else:
+            mass = np.nan
+        out.append({"run": i, "kind": "seen" if b < SEEN_BATCHES else "new",
+                    "target_mg": target, "grind_start_s": pr.grind_start_s,
+                    "detected_start_s": float(mon.state.grind_start_s), "stop_s": stop,
+                    "true_mass_at_stop_mg": mass, "reached": bool(mass >= target),
+                    "overshoot": mass / target - 1.0})
+        print(f"full run {i}: {out[-1]}", flush=True)
+    return pd.DataFrame(out)
+
+
 def clopper(k, n, level=0.95):
     a = (1 - level) / 2
     lo = stats.beta.ppf(a, k, n - k + 1) if k > 0 else 0.0
@@ -186,8 +253,16 @@ def main():
     ap.add_argument("--draws", type=int, default=500)
     ap.add_argument("--coupons", type=int, default=100)
     ap.add_argument("--out", default=None, help="CSV of every stop")
+    ap.add_argument("--full-runs", type=int, default=0,
+                    help="only: the streaming monitor on this many full world runs")
     args = ap.parse_args()
     model = load_model()
+    if args.full_runs:
+        d = full_runs(model, args.full_runs, args.draws)
+        print(d.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
+        print(f"reached {d['reached'].mean():.3f} of {len(d)} stops; median overshoot "
+              f"{100 * d['overshoot'].median():.1f} %")
+        return
     t0 = time.perf_counter()
     rows = []
     for c in range(args.campaigns):
