@@ -229,10 +229,13 @@ def full_runs(model, n_runs: int, draws: int, seed: int = 0) -> pd.DataFrame:
             mass = kappa[b] * float(rm.useful_energy_j(e_tot, e_t, p_cell)) * float(
                 np.exp(truth.sigma_run * pr.run_scatter_z))
         else:
-            mass = np.nan
+            # no stop before the grinding ended: the run removed its whole mass
+            mass = sim.mass_true_mg
         out.append({"run": i, "kind": "seen" if b < SEEN_BATCHES else "new",
                     "target_mg": target, "grind_start_s": pr.grind_start_s,
                     "detected_start_s": float(mon.state.grind_start_s), "stop_s": stop,
+                    "grind_end_s": pr.grind_end_s,
+                    "stopped_in_time": bool(np.isfinite(stop) and stop <= pr.grind_end_s),
                     "true_mass_at_stop_mg": mass, "reached": bool(mass >= target),
                     "overshoot": mass / target - 1.0})
         print(f"full run {i}: {out[-1]}", flush=True)
@@ -260,7 +263,8 @@ def main():
     if args.full_runs:
         d = full_runs(model, args.full_runs, args.draws)
         print(d.to_string(index=False, float_format=lambda x: f"{x:.3f}"))
-        print(f"reached {d['reached'].mean():.3f} of {len(d)} stops; median overshoot "
+        print(f"reached {d['reached'].mean():.3f} of {len(d)} runs; stopped before the "
+              f"grinding ended {d['stopped_in_time'].mean():.3f}; median overshoot "
               f"{100 * d['overshoot'].median():.1f} %")
         return
     t0 = time.perf_counter()

@@ -48,6 +48,8 @@ MONITOR_COLUMNS = ("t_s", "mass_mean_mg", "mass_q05_mg", "mass_q50_mg", "mass_q9
 IDLE_TIMEOUT_S = 10.0
 #: --follow: poll interval (s).
 POLL_S = 0.05
+#: Longest CSV line read (bytes); a longer one is skipped.
+MAX_LINE_BYTES = 1 << 16
 Posterior = K.Posterior
 load_posterior = K.load_posterior
 
@@ -199,6 +201,10 @@ class _CsvTail:
         self.buf += data
         lines = self.buf.split(b"\n")
         self.buf = lines.pop()
+        if len(self.buf) > MAX_LINE_BYTES:    # a line that never ends: not a log row
+            self.row += 1
+            self._skip(f"a line over {MAX_LINE_BYTES} bytes without a newline")
+            self.buf = b""
         out = []
         for raw in lines:
             text = raw.decode("utf-8", "replace").strip("\r")
