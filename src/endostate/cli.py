@@ -23,7 +23,10 @@ from endostate.errors import EndostateInputError
 from endostate.estimate.run import METHODS, filter_file
 from endostate.estimate.sensors import calibrate_sensors
 from endostate.io import cleanup_temporaries, read_campaign
+from endostate.monitor.plan import plan_grind
+from endostate.monitor.run import monitor_log
 from endostate.report import build_report
+from endostate.report.monitor_section import monitor_report
 from endostate.sim.world import simulate_calibration_sessions, simulate_campaign
 from endostate.validation.coverage import run_coverage
 
@@ -94,6 +97,26 @@ def _cmd_coverage(args: argparse.Namespace) -> None:
 def _cmd_demo(args: argparse.Namespace) -> None:
     summary = run_demo(out=args.out, quick=args.quick, seed=args.seed, progress=not args.quiet)
     print(summary.text)
+
+
+def _cmd_monitor(args: argparse.Namespace) -> None:
+    kw = dict(batch=args.batch, confidence=args.confidence, follow=args.follow, out=args.out,
+              grind_start_s=args.grind_start, spindle_rpm=args.rpm,
+              tool_diameter_mm=args.tool_diameter_mm, model_path=args.model,
+              idle_timeout_s=args.idle_timeout, progress=None if args.quiet else sys.stderr)
+    if args.report is None:
+        res = monitor_log(args.log, args.posterior, args.target_mg, **kw)
+    else:
+        res = monitor_report(args.log, args.posterior, args.target_mg, args.report, **kw)
+    print(res.format())
+
+
+def _cmd_plan(args: argparse.Namespace) -> None:
+    res = plan_grind(args.posterior, args.target_mg, bend_deg=args.bend_deg,
+                     force_n=args.force_n, rpm=args.rpm, batch=args.batch,
+                     confidence=args.confidence, model_path=args.model, table=args.table,
+                     plot=args.plot)
+    print(res.format())
 
 
 def _campaign(args: argparse.Namespace):
@@ -231,6 +254,39 @@ def build_parser() -> argparse.ArgumentParser:
                  "the whole chain on a fresh synthetic campaign (endostate.demo.run_demo)",
                  model=None, out=(Path("reports/demo"), None), seed=True, quiet=True)
     d.add_argument("--quick", action="store_true", help="reduced size (CI)")
+
+    m = _command(sub, "monitor", _cmd_monitor,
+                 "live removal monitor and stop rule over a log, replayed or followed "
+                 "(endostate.monitor.run.monitor_log)",
+                 out=(None, "rows CSV (default LOG.monitor.csv)"))
+    m.add_argument("log", type=Path)
+    m.add_argument("--posterior", type=Path, required=True)
+    m.add_argument("--target-mg", type=float, required=True)
+    m.add_argument("--batch", default=None, help="the wheel's batch: seen in the calibration "
+                                                 "(its kappa) or new (the population's spread)")
+    m.add_argument("--confidence", type=float, default=0.9)
+    m.add_argument("--follow", action="store_true", help="read a CSV still being appended")
+    m.add_argument("--grind-start", type=float, default=None, help="grinding start (s); "
+                                                                   "default: detect contact")
+    m.add_argument("--rpm", type=float, default=None, help="spindle speed (default the model's)")
+    m.add_argument("--tool-diameter-mm", type=float, default=None)
+    m.add_argument("--idle-timeout", type=float, default=10.0, help="--follow: s without data")
+    m.add_argument("--report", type=Path, default=None, help="also write a page of the run "
+                                                              "(DIR/index.html)")
+    m.add_argument("--quiet", action="store_true", help="no progress line")
+
+    n = _command(sub, "plan", _cmd_plan,
+                 "grinding time, least-risk setting and the value of a test coupon "
+                 "(endostate.monitor.plan.plan_grind)")
+    n.add_argument("--posterior", type=Path, required=True)
+    n.add_argument("--target-mg", type=float, required=True)
+    n.add_argument("--bend-deg", type=float, default=None)
+    n.add_argument("--force-n", type=float, default=None)
+    n.add_argument("--rpm", type=float, default=None)
+    n.add_argument("--batch", default=None)
+    n.add_argument("--confidence", type=float, default=0.9)
+    n.add_argument("--table", type=Path, default=None, help="write the bend/force grid (CSV)")
+    n.add_argument("--plot", type=Path, default=None, help="write the grid's plot (PNG)")
     return p
 
 
