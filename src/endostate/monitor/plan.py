@@ -46,6 +46,7 @@ sample size of the weights is reported (mean over coupons).
 
 from __future__ import annotations
 
+import io
 import math
 from typing import NamedTuple
 
@@ -57,6 +58,7 @@ import pandas as pd
 from endostate.calibrate.features import N_THETA_POINTS
 from endostate.calibrate.model import ModelData, reading_sd_mg
 from endostate.errors import EndostateInputError
+from endostate.io import atomic_path, check_output_file, read_inference_data, write_table
 from endostate.monitor.kernel import (Posterior, batch_index, load_posterior, predict_mass,
                                       predict_mass_draws)
 from endostate.params import Model, load_model
@@ -138,8 +140,6 @@ def rate_summary(rate: np.ndarray, target_mg: float, confidence: float,
 
 def _shares(posterior_path, model: Model, settings: list[Setting]):
     """Band shares of the nearest calibration run, or None (no constant_data)."""
-    from endostate.io import read_inference_data
-
     idata = read_inference_data(posterior_path)
     if "constant_data" not in idata.groups():
         return None
@@ -299,8 +299,6 @@ def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = Non
     batch) the value of one test coupon (module doc). bend/force default to
     the grid's least-risk setting; rpm to the model's. table (CSV) and plot
     (PNG): where to write the grid and its plot (checked before any work)."""
-    from endostate.io import check_output_file, write_table
-
     for path, suf, what in ((table, (".csv",), "plan table"), (plot, (".png",), "plan plot")):
         if path is not None:
             check_output_file(path, suf, what)
@@ -349,8 +347,6 @@ def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = Non
     if table is not None:
         write_table(grid, table)
     if plot is not None:
-        from endostate.io import atomic_path
-
         with atomic_path(plot) as tmp:
             tmp.write_bytes(res.plot_png)
     return res
@@ -358,8 +354,6 @@ def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = Non
 
 def _plot(grid: pd.DataFrame, setting: Setting) -> bytes:
     """PNG of P(overshoot > 20 %) over the bend/force grid, the setting starred."""
-    import io
-
     # lazy: matplotlib only when a plan is made; a Figure without pyplot
     # changes no global state (no backend switch)
     from matplotlib.figure import Figure
