@@ -1,7 +1,7 @@
 """Shared fixtures. Importing endostate turns float64 on for every test.
 
 The persistent JAX compilation cache that calibration turns on
-(``endostate.calibrate.fit.enable_compilation_cache``, ~/.cache/endostate/jax)
+(``endostate.parallel.enable_compilation_cache``, ~/.cache/endostate/jax)
 stays off in tests, for this process and the CLI subprocesses it starts: a
 test must not read executables that other processes wrote (docs/decisions.md).
 Set ENDOSTATE_NO_JAX_CACHE=0 to use it anyway.

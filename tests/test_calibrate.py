@@ -150,7 +150,8 @@ def test_features_cache_reuse_and_invalidation(tiny_campaign, tmp_path, model, m
 
     monkeypatch.setattr(feat, "filter_table", counting)
     first = feat.campaign_features(camp, model, method="paper")
-    assert len(calls) == 6 and (root / ".endostate_cache" / "features.parquet").is_file()
+    assert len(calls) == 6
+    assert len(list(feat.cache_folder(root).glob("r0?.paper.*.parquet"))) == 6
     again = feat.campaign_features(camp, model, method="paper")
     assert len(calls) == 6  # all from the cache
     pd.testing.assert_frame_equal(first, again)
@@ -161,6 +162,7 @@ def test_features_cache_reuse_and_invalidation(tiny_campaign, tmp_path, model, m
     changed = feat.campaign_features(camp, model, method="paper")
     assert len(calls) == 7
     assert changed.loc[1, "log_sha256"] != first.loc[1, "log_sha256"]
+    assert len(list(feat.cache_folder(root).glob("r02.*"))) == 1  # the stale file went
     # another model file recomputes everything
     other = tmp_path / "other.toml"
     other.write_text(model.path.read_text() + "\n# another model\n")

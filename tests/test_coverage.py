@@ -1,8 +1,8 @@
 """The coverage study at CI size: its statistics, its outputs, and that it resumes.
 
 The tiny study runs in this process (``scheduler="synchronous"``); the Dask
-path is checked separately with a trivial task on a one-worker LocalCluster, so
-no JAX compilation happens in a worker.
+path it shares with the run features (endostate.parallel.run_tasks) is
+tested in test_fleet.py.
 """
 
 from __future__ import annotations
@@ -43,26 +43,6 @@ def test_nees_band_and_central_inside():
     d = np.linspace(0.0, 1.0, 1001)
     inside = cov.central_inside(d, 0.2)  # 50 %: [0.25, 0.75]; 80 %: [0.1, 0.9]
     assert inside == {"0.5": False, "0.8": True, "0.9": True, "0.95": True}
-
-
-def test_execute_through_dask_localcluster():
-    """The distributed path: tasks go to a worker process and come back by name."""
-    got = {}
-    cov._execute([("a", pow, (2, 5)), ("b", pow, (3, 2))], got.__setitem__,
-                 scheduler=None, n_workers=1, progress=False)
-    assert got == {"a": 32, "b": 9}
-
-
-def test_execute_through_an_existing_scheduler():
-    """scheduler=ADDRESS connects to a running Dask scheduler (here an in-process one)."""
-    from distributed import LocalCluster
-
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
-                      dashboard_address=None) as cluster:
-        got = {}
-        cov._execute([("a", pow, (2, 3))], got.__setitem__,
-                     scheduler=cluster.scheduler_address, n_workers=1, progress=False)
-    assert got == {"a": 8}
 
 
 def test_tiny_study_writes_outputs_and_resumes(tmp_path, monkeypatch):

@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 
 from endostate import io
-from endostate.calibrate.features import CACHE_DIR, CACHE_FILE
+from endostate.calibrate.features import cache_folder
 from endostate.calibrate.predict import OUTPUT_COLUMNS, predict_campaign
 from endostate.errors import EndostateInputError
 from endostate.report import figures as fg
@@ -245,17 +245,15 @@ def test_output_paths_are_checked_before_any_work(base, tmp_path, capsys, monkey
 def test_edited_feature_cache_is_recomputed(base, tmp_path, edit):
     root0, post, table0 = base
     root = copy_campaign(root0, tmp_path / "camp")
-    path = root / CACHE_DIR / CACHE_FILE
+    [path] = cache_folder(root).glob("r02.*.parquet")
     cache = pd.read_parquet(path)
-    row = cache.index[cache["run_id"] == "r02"][0]
-    cache.loc[row, "e_tot_j"] = cache.loc[row, "e_tot_j"] * 1000 if edit == "x1000" else np.nan
+    cache.loc[0, "e_tot_j"] = cache.loc[0, "e_tot_j"] * 1000 if edit == "x1000" else np.nan
     cache.to_parquet(path, index=False)
     table = predict_campaign(root, post, out=tmp_path / "p.csv")
     pd.testing.assert_frame_equal(table, table0)
     fresh = pd.read_parquet(path)  # the entry was rewritten with the true value
-    assert fresh.loc[fresh["run_id"] == "r02", "e_tot_j"].iloc[0] == pytest.approx(
-        pd.read_parquet(root0 / CACHE_DIR / CACHE_FILE).set_index("run_id").loc[
-            "r02", "e_tot_j"])
+    assert fresh.loc[0, "e_tot_j"] == pytest.approx(
+        pd.read_parquet(cache_folder(root0) / path.name).loc[0, "e_tot_j"])
 
 
 def _posterior_variant(tmp_path, name, fn=None, attrs=None):

@@ -61,7 +61,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> None:
 
     result = calibrate_campaign(_campaign(args), model_path=args.model, out=args.out,
                                 chains=args.chains, draws=args.draws, warmup=args.warmup,
-                                seed=args.seed, method=args.method, progress=not args.quiet)
+                                seed=args.seed, method=args.method, progress=not args.quiet,
+                                scheduler=args.scheduler, n_workers=args.workers)
     print(result.format(with_warnings=False))
     for line in result.warnings:
         print(f"WARNING: {line}", file=sys.stderr)
@@ -86,8 +87,18 @@ def _cmd_report(args: argparse.Namespace) -> None:
     from endostate.report import build_report
 
     path = build_report(_campaign(args), posterior=args.posterior, out=args.out,
-                        model_path=args.model, method=args.method, progress=not args.quiet)
+                        model_path=args.model, method=args.method, progress=not args.quiet,
+                        scheduler=args.scheduler, n_workers=args.workers)
     print(f"report: {path}")
+
+
+def _cmd_features(args: argparse.Namespace) -> None:
+    from endostate.calibrate.features import fill_feature_caches
+
+    result = fill_feature_caches(args.campaigns, model_path=args.model, method=args.method,
+                                 scheduler=args.scheduler, n_workers=args.workers,
+                                 progress=not args.quiet, logs_outside=args.logs_outside)
+    print(result.format())
 
 
 def _cmd_coverage(args: argparse.Namespace) -> None:
@@ -135,6 +146,15 @@ def build_parser() -> argparse.ArgumentParser:
     model_help = "model file (default: the shipped models/pentax_es3801.toml)"
     outside_help = ("read logs that runs.csv names outside the campaign folder (absolute "
                     "paths, ../, symlinks out); refused by default")
+
+    def dask_options(parser: argparse.ArgumentParser, default: str | None, what: str) -> None:
+        parser.add_argument("--scheduler", default=default, metavar="ADDRESS",
+                            help=f"where {what} runs: a Dask scheduler's address, 'local' (a "
+                                 "LocalCluster of --workers single-thread processes) or "
+                                 "'synchronous' (this process); default: "
+                                 + ("local" if default is None else default))
+        parser.add_argument("--workers", type=int, default=2, metavar="N",
+                            help="processes of the local cluster (default 2)")
 
     s = sub.add_parser("simulate", help="write a synthetic campaign "
                                         "(endostate.sim.world.simulate_campaign)")
@@ -205,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="estimator behind the run features")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.add_argument("--logs-outside", action="store_true", help=outside_help)
+    dask_options(c, "synchronous", "filtering the runs not in the feature cache")
     c.set_defaults(func=_cmd_calibrate)
 
     r = sub.add_parser("predict", help="predict removed mass with intervals "
@@ -226,7 +247,20 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--method", default=METHODS[0], choices=METHODS)
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     g.add_argument("--logs-outside", action="store_true", help=outside_help)
+    dask_options(g, "synchronous", "filtering the runs not in the feature cache")
     g.set_defaults(func=_cmd_report)
+
+    e = sub.add_parser("features", help="compute and cache the run features of campaigns, "
+                                        "on a Dask cluster "
+                                        "(endostate.calibrate.features.fill_feature_caches)")
+    e.add_argument("campaigns", type=Path, nargs="+", metavar="CAMPAIGN")
+    e.add_argument("--model", type=Path, default=None, help=model_help)
+    e.add_argument("--method", default=METHODS[0], choices=METHODS,
+                   help="estimator behind the run features")
+    dask_options(e, None, "the filtering")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.add_argument("--logs-outside", action="store_true", help=outside_help)
+    e.set_defaults(func=_cmd_features)
 
     v = sub.add_parser("coverage", help="simulation-based calibration "
                                         "(endostate.validation.coverage.run_coverage)")

@@ -31,22 +31,35 @@ hierarchical model needs (a row of :data:`FEATURE_COLUMNS`):
 - The paper's deterministic prediction with the model file's (Table 3)
   removal numbers, ``paper_mass_mg`` (and its E_t, P_cell), as a baseline.
 
-:func:`campaign_features` does this for every run and caches the rows in
-``CAMPAIGN/.endostate_cache/features.parquet``, keyed by the log file's sha256,
-the model fingerprint, the filter method, the run's window, rpm and diameter,
-and :data:`FEATURE_VERSION`; a changed log or model recomputes that run only.
+:func:`campaign_features` does this for every run and caches each run's row in
+its own file, ``CAMPAIGN/.endostate_cache/features/RUN_ID.METHOD.HASH.parquet``
+(:func:`run_cache_path`), HASH from the run's key: the log file's sha256, the
+model fingerprint, the filter method, the run's window, rpm and diameter, and
+:data:`FEATURE_VERSION`; a changed log or model recomputes that run only. A
+file is written atomically as soon as its run is done, so an interrupted job
+resumes with the runs still missing, and concurrent writers (workers of a
+cluster, two commands on one campaign) cannot corrupt the cache: each file is
+one run's, written by a rename, and two writers of a run write the same row.
 Each cached row carries ``values_sha256``, a content hash of its values
 (:func:`endostate.io.row_digest`); a row whose values no longer match it (an
 edited or damaged cache) is recomputed, never used. The hash guards against
 accidents, not against someone who rewrites the hash too.
+
+:func:`fleet_features` computes the missing runs of several campaigns as
+independent tasks, in this process or on a Dask cluster
+(:func:`endostate.parallel.run_tasks`); :func:`fill_feature_caches` is
+``endostate features``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import os
+import time
 import warnings
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -54,9 +67,10 @@ import numpy as np
 import pandas as pd
 
 from endostate.errors import EndostateInputError
-from endostate.io import (Campaign, SensorLog, read_digested_rows, read_log, row_digest,
-                          write_table)
-from endostate.params import Model
+from endostate.io import (Campaign, SensorLog, read_campaign, read_digested_rows, read_log,
+                          row_digest, write_table)
+from endostate.parallel import is_failure, raise_failure, run_tasks
+from endostate.params import Model, load_model
 from endostate.physics import removal as rm
 
 #: Bump when a feature's definition changes (invalidates every cache).
@@ -64,7 +78,9 @@ FEATURE_VERSION = 4
 #: Number of time-weighted tip-angle quantiles kept per run.
 N_THETA_POINTS = 32
 CACHE_DIR = ".endostate_cache"
-CACHE_FILE = "features.parquet"
+#: Folder of the per-run cache files, in CACHE_DIR.
+CACHE_RUNS = "features"
+CACHE_SUFFIX = ".parquet"
 DIGEST_COLUMN = "values_sha256"
 #: Relative deviation of a time step from the median above which the log is
 #: resampled onto a uniform grid before the spectrum.
@@ -231,8 +247,16 @@ def run_features(log: SensorLog, table: pd.DataFrame, run: Mapping, model: Model
     return out
 
 
-def _cache_path(campaign: Campaign) -> Path:
-    return campaign.root / CACHE_DIR / CACHE_FILE
+def cache_folder(root: str | Path) -> Path:
+    """The per-run feature cache of the campaign in ``root``: one file a run and method."""
+    return Path(root) / CACHE_DIR / CACHE_RUNS
+
+
+def run_cache_path(root: str | Path, key: tuple) -> Path:
+    """The cache file of one run's features under ``key`` (:data:`KEY_COLUMNS` values):
+    ``RUN_ID.METHOD.HASH.parquet``, HASH from the whole key (so a changed log,
+    model, window or version is another file)."""
+    return cache_folder(root) / f"{key[0]}.{key[3]}.{row_digest(key)[:24]}{CACHE_SUFFIX}"
 
 
 def _digested(cols: list[str]) -> list[str]:
@@ -240,11 +264,45 @@ def _digested(cols: list[str]) -> list[str]:
     return [c for c in cols if c != "batch"]
 
 
-def _with_digests(store: pd.DataFrame, cols: list[str]) -> pd.DataFrame:
-    names = _digested(cols)
-    store = store.copy()
-    store[DIGEST_COLUMN] = [row_digest(rec) for rec in store[names].itertuples(index=False)]
-    return store
+def read_cached_run(path: Path, key: tuple, cols: list[str]) -> tuple[dict | None, bool]:
+    """The cached features of one run: (row or None, whether a file was there and refused).
+
+    A row is used only if its content hash holds and its key is ``key``; a
+    damaged, edited or foreign file is refused (and recomputed by the caller).
+    """
+    if not path.is_file():
+        return None, False
+    rows, refused = read_digested_rows(path, cols, DIGEST_COLUMN, _digested(cols))
+    if len(rows) == 1 and tuple(rows[0][c] for c in KEY_COLUMNS) == key:
+        return rows[0], False
+    return None, True
+
+
+def write_cached_run(path: Path, rec: Mapping, cols: list[str]) -> Path:
+    """Write one run's row (``cols`` and its content hash) to its cache file, atomically:
+    a reader sees the old file or the new one, never part of one, and writers of
+    the same run write the same bytes."""
+    df = pd.DataFrame([{c: rec[c] for c in cols}], columns=cols)
+    df[DIGEST_COLUMN] = [row_digest([rec[c] for c in _digested(cols)])]
+    return write_table(df, path)
+
+
+def _prune(root: Path, current: Mapping[str, str], method: str) -> None:
+    """Remove cache files of runs no longer in runs.csv, and this method's files of a
+    run other than its current one (``current``: run_id -> file name)."""
+    try:
+        entries = [e.name for e in os.scandir(cache_folder(root))
+                   if e.name.endswith(CACHE_SUFFIX) and not e.name.startswith(".")]
+    except OSError:
+        return
+    for name in entries:
+        parts = name[:-len(CACHE_SUFFIX)].rsplit(".", 2)
+        if len(parts) != 3:
+            continue
+        run_id, meth, _ = parts
+        if run_id not in current or (meth == method and name != current[run_id]):
+            with contextlib.suppress(OSError):
+                (cache_folder(root) / name).unlink()
 
 
 def _key(run: Mapping, sha: str, model: Model, method: str) -> tuple:
@@ -253,72 +311,165 @@ def _key(run: Mapping, sha: str, model: Model, method: str) -> tuple:
             float(run["spindle_rpm"]), float(run["tool_diameter_mm"]))
 
 
+def compute_run_features(log: SensorLog, run: Mapping, model: Model, method: str,
+                         where: str = "runs.csv") -> dict:
+    """One run's features from its raw log (:func:`filter_table`, then
+    :func:`run_features`): the task a worker runs. ``method`` must be one of
+    :data:`endostate.estimate.run.METHODS`."""
+    table, _ = filter_table(log, model, method)
+    return run_features(log, table, run, model, where=where)
+
+
+class FleetResult(NamedTuple):
+    """What :func:`fleet_features` did: a features table per campaign (as
+    :func:`campaign_features` gives it), runs computed now and taken from the
+    cache, the filter method used, wall seconds."""
+
+    tables: list
+    computed: int
+    reused: int
+    method: str
+    seconds: float
+
+    def format(self) -> str:
+        """One line: ``runs=N computed=C cached=R method=M seconds=S``."""
+        n = sum(len(t) for t in self.tables)
+        return (f"runs={n} computed={self.computed} cached={self.reused} "
+                f"method={self.method} seconds={self.seconds:.1f}")
+
+
+def _method_used(method: str) -> str:
+    from endostate.estimate import run as est
+
+    if method in est.METHODS:
+        return method
+    warnings.warn(f"filter method '{method}' is not available (have "
+                  f"{', '.join(est.METHODS)}); run features use the paper's "
+                  "estimator, without filter uncertainty", stacklevel=3)
+    return "paper"
+
+
+def fleet_features(campaigns: Sequence[Campaign], model: Model, method: str = "ukf",
+                   cache: bool = True, progress: bool = False,
+                   scheduler: str | None = "synchronous", n_workers: int = 2) -> FleetResult:
+    """Features of every run of several campaigns, the runs not in their caches
+    computed as independent tasks (:func:`endostate.parallel.run_tasks`).
+
+    scheduler: "synchronous" (this process, one run after the other), None or
+    "local" (a LocalCluster of ``n_workers`` single-thread processes, started
+    only if a run is missing), or a Dask scheduler address. This process reads
+    each log when its task is submitted and ships it to a worker (workers need
+    endostate, not the campaign folders); each result is written to its run's
+    cache file as soon as it comes back (:func:`write_cached_run`), so an
+    interrupted job resumes with the runs not yet written. A run whose worker
+    dies is rerun by Dask and written once. The rows are what the same run
+    gives in one process: the same computation on the same inputs (the tests
+    compare them bit for bit).
+    """
+    t0 = time.perf_counter()
+    used = _method_used(method)
+    cols = feature_columns(model.removal.n_harmonics)
+    rows: dict[tuple[int, int], dict] = {}
+    todo: list[tuple[int, int, tuple, Path]] = []
+    current: list[dict[str, str]] = [dict() for _ in campaigns]
+    refused = [False] * len(campaigns)
+    for c, camp in enumerate(campaigns):
+        for i in range(len(camp.runs)):
+            run = camp.runs.iloc[i]
+            log_path = camp.log_path(str(run["run_id"]))
+            if not log_path.is_file():
+                raise EndostateInputError(camp.root / "runs.csv",
+                                          f"row {i + 1}, run '{run['run_id']}': log file "
+                                          f"'{run['log']}' not found")
+            key = _key(run, file_sha256(log_path), model, used)
+            path = run_cache_path(camp.root, key)
+            current[c][key[0]] = path.name
+            rec, bad = read_cached_run(path, key, cols) if cache else (None, False)
+            refused[c] |= bad
+            if rec is None:
+                todo.append((c, i, key, log_path))
+            else:
+                rows[c, i] = rec
+
+    def tasks():
+        for c, i, key, log_path in todo:
+            camp = campaigns[c]
+            run = camp.runs.iloc[i]
+            spec = {k: float(run[k]) for k in ("grind_start_s", "grind_end_s", "spindle_rpm",
+                                               "tool_diameter_mm")}
+            where = f"{camp.root / 'runs.csv'}: row {i + 1}, run '{run['run_id']}'"
+            yield f"{c}:{i}", compute_run_features, (read_log(log_path), spec, model, used,
+                                                      where)
+
+    keys = {(c, i): key for c, i, key, _ in todo}
+    unwritable: set[int] = set()
+
+    def on_result(name: str, result) -> None:
+        if is_failure(result):
+            raise_failure(result)
+        c, i = (int(x) for x in name.split(":"))
+        rec = dict(zip(KEY_COLUMNS, keys[c, i]))
+        rec.update(result)
+        rec["batch"] = str(campaigns[c].runs.iloc[i]["batch"])
+        rows[c, i] = rec
+        if cache and c not in unwritable:
+            path = run_cache_path(campaigns[c].root, keys[c, i])
+            try:
+                write_cached_run(path, rec, cols)
+            except OSError as exc:  # a read-only campaign: features still returned
+                unwritable.add(c)
+                warnings.warn(f"{path.parent}: cannot write the features cache "
+                              f"({exc.strerror})", stacklevel=3)
+
+    run_tasks(tasks(), on_result, scheduler=scheduler, n_workers=n_workers, progress=progress,
+              total=len(todo), desc="run features", unit="run")
+    tables = []
+    for c, camp in enumerate(campaigns):
+        runs = camp.runs
+        recs = []
+        for i in range(len(runs)):
+            rec = dict(rows[c, i])
+            rec["batch"] = str(runs.iloc[i]["batch"])
+            recs.append(rec)
+        df = pd.DataFrame(recs, columns=cols)
+        df["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"]) * 1000.0).to_numpy()
+        tables.append(df)
+        if cache and c not in unwritable and (refused[c] or any(k[0] == c for k in keys)):
+            _prune(camp.root, current[c], used)
+    return FleetResult(tables=tables, computed=len(todo), reused=sum(len(t) for t in tables)
+                       - len(todo), method=used, seconds=time.perf_counter() - t0)
+
+
 def campaign_features(campaign: Campaign, model: Model, method: str = "ukf",
-                      cache: bool = True, progress: bool = False) -> pd.DataFrame:
+                      cache: bool = True, progress: bool = False,
+                      scheduler: str | None = "synchronous", n_workers: int = 2) -> pd.DataFrame:
     """Features of every run of a campaign, in runs.csv order, plus ``mass_obs_mg``.
 
     mass_obs_mg = (mass_before_g - mass_after_g) * 1000 (NaN for runs to predict).
-    Cached rows are reused when their key (log sha256, model fingerprint, method,
-    window, rpm, diameter, feature version) matches; others are recomputed and
-    the cache rewritten atomically.
+    Cached runs are reused when their key (log sha256, model fingerprint, method,
+    window, rpm, diameter, feature version) matches; the others are computed
+    (in this process by default; scheduler, n_workers: see
+    :func:`fleet_features`) and each written to its cache file at once.
     """
-    from endostate.estimate import run as est
+    return fleet_features([campaign], model, method=method, cache=cache, progress=progress,
+                          scheduler=scheduler, n_workers=n_workers).tables[0]
 
-    used = method if method in est.METHODS else "paper"
-    if used != method:
-        warnings.warn(f"filter method '{method}' is not available (have "
-                      f"{', '.join(est.METHODS)}); run features use the paper's "
-                      "estimator, without filter uncertainty", stacklevel=2)
-    cols = feature_columns(model.removal.n_harmonics)
-    path = _cache_path(campaign)
-    index: dict[tuple, dict] = {}
-    refused = 0
-    if cache:
-        cached, refused = read_digested_rows(path, cols, DIGEST_COLUMN, _digested(cols))
-        for rec in cached:
-            index[tuple(rec[c] for c in KEY_COLUMNS)] = rec
-    rows, changed = [], refused > 0
-    runs = campaign.runs
-    iterator = range(len(runs))
-    if progress:
-        from tqdm.auto import tqdm
-        iterator = tqdm(iterator, desc="run features", unit="run")
-    for i in iterator:
-        run = runs.iloc[i]
-        log_path = campaign.log_path(str(run["run_id"]))
-        if not log_path.is_file():
-            raise EndostateInputError(campaign.root / "runs.csv",
-                                      f"row {i + 1}, run '{run['run_id']}': log file "
-                                      f"'{run['log']}' not found")
-        sha = file_sha256(log_path)
-        key = _key(run, sha, model, used)
-        rec = index.get(key)
-        if rec is None:
-            log = read_log(log_path)
-            table, _ = filter_table(log, model, used)
-            feats = run_features(log, table, run, model,
-                                 where=f"{campaign.root / 'runs.csv'}: row {i + 1}, run "
-                                       f"'{run['run_id']}'")
-            rec = dict(zip(KEY_COLUMNS, key))
-            rec.update(feats)
-            changed = True
-        rec = dict(rec)
-        rec["batch"] = str(run["batch"])
-        rows.append(rec)
-    df = pd.DataFrame(rows, columns=cols)
-    if cache and changed:
-        # keep the other methods' rows of this campaign's runs (switching
-        # methods back and forth recomputes nothing); drop stale ones
-        current = {tuple(x[c] for c in KEY_COLUMNS) for x in rows}
-        run_ids = set(str(r) for r in runs["run_id"])
-        keep = [r for k, r in index.items() if k not in current and r["method"] != used
-                and str(r["run_id"]) in run_ids
-                and r["model_fingerprint"] == model.fingerprint]
-        store = _with_digests(pd.DataFrame(rows + keep, columns=cols), cols)
-        try:
-            write_table(store, path)
-        except OSError as exc:  # a read-only campaign: features still returned
-            warnings.warn(f"{path}: cannot write the features cache ({exc.strerror})",
-                          stacklevel=2)
-    df["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"]) * 1000.0).to_numpy()
-    return df
+
+def fill_feature_caches(campaigns: Sequence[str | Path | Campaign],
+                        model_path: str | Path | None = None, method: str = "ukf",
+                        scheduler: str | None = None, n_workers: int = 2,
+                        progress: bool = True, logs_outside: bool = False) -> FleetResult:
+    """Compute and cache the run features of campaigns (``endostate features``).
+
+    campaigns: folders (or :class:`~endostate.io.Campaign`); scheduler: None (a
+    LocalCluster of ``n_workers`` single-thread processes), a Dask scheduler
+    address, or "synchronous" (this process); see :func:`fleet_features`.
+    """
+    camps = [c if isinstance(c, Campaign) else read_campaign(c, logs_outside=logs_outside)
+             for c in campaigns]
+    roots = [c.root.resolve() for c in camps]
+    if len(set(roots)) != len(roots):
+        dup = next(r for r in roots if roots.count(r) > 1)
+        raise EndostateInputError(dup, "campaign given twice")
+    return fleet_features(camps, load_model(model_path), method=method, progress=progress,
+                          scheduler=scheduler, n_workers=n_workers)

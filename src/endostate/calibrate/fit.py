@@ -32,6 +32,7 @@ from endostate.calibrate.model import (ModelConfig, ModelData, Priors, default_c
                                        model_data, removal_model)
 from endostate.errors import EndostateInputError
 from endostate.io import Campaign, atomic_path, check_output_file, read_campaign
+from endostate.parallel import enable_compilation_cache
 from endostate.params import Model, load_model
 
 #: Version of the posterior file layout; predict refuses any other.
@@ -152,38 +153,6 @@ def diagnostic_warnings(table: pd.DataFrame, divergences: int, bfmi: np.ndarray,
 
 def _coerce_campaign(campaign: Campaign | str | Path) -> Campaign:
     return campaign if isinstance(campaign, Campaign) else read_campaign(campaign)
-
-
-def enable_compilation_cache() -> str | None:
-    """Turn on JAX's persistent compilation cache, unless it is set or disabled.
-
-    Compiling the sampler takes most of a first calibration (about 33 s of
-    it cold against 15 s warm for 27 runs on 2 cores, a development measurement);
-    the compiled programs depend only on the data's shapes and the model's
-    switches, so a disk cache makes every later process fast. Uses
-    JAX_COMPILATION_CACHE_DIR (jax's own setting) if given, else
-    $XDG_CACHE_HOME/endostate/jax (default ~/.cache/endostate/jax); set
-    ENDOSTATE_NO_JAX_CACHE=1 to leave it off. Returns the folder used (or None).
-    An unwritable folder only costs the speed-up (jax warns and carries on).
-    """
-    import os
-
-    if os.environ.get("ENDOSTATE_NO_JAX_CACHE", "").strip() not in ("", "0"):
-        return None
-    current = jax.config.jax_compilation_cache_dir
-    if current:
-        return str(current)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    path = os.path.join(base, "endostate", "jax")
-    try:
-        os.makedirs(path, exist_ok=True)
-    except OSError:
-        return None
-    jax.config.update("jax_compilation_cache_dir", path)
-    # also the many small programs of numpyro's eager set-up (about 30 ms each
-    # to compile, some 340 a fit)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    return path
 
 
 _SAMPLER_CACHE: dict = {}
@@ -398,13 +367,16 @@ def write_posterior(idata, path: str | Path) -> Path:
 def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path | None = None,
                        out: str | Path | None = None, chains: int = 4, draws: int = 1000,
                        warmup: int = 1000, seed: int = 0, method: str = "ukf",
-                       progress: bool = True) -> CalibrationResult:
+                       progress: bool = True, scheduler: str | None = "synchronous",
+                       n_workers: int = 2) -> CalibrationResult:
     """Calibrate the removal model on the runs with both weighings; write the posterior.
 
     campaign: a folder or :class:`~endostate.io.Campaign`; out: the NetCDF
     (default CAMPAIGN/posterior.nc); method: filter for the run features ("ukf",
     smoothed; falls back to "paper" with a warning if unavailable). progress:
-    progress bars for the features and the sampler. Prints nothing else: the
+    progress bars for the features and the sampler. scheduler, n_workers: where
+    the runs not in the feature cache are filtered (this process by default;
+    :func:`.features.fleet_features`). Prints nothing else: the
     diagnostics table is ``result.format()`` (``endostate calibrate`` prints it)
     and ``result.warnings`` holds a line for each of R-hat > 1.01, ESS < 400,
     divergences, low E-BFMI and a missing filter method.
@@ -424,7 +396,8 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
                                   "no weighed run (calibration needs at least one run with "
                                   "both mass_before_g and mass_after_g)")
     model = load_model(model_path)
-    features = campaign_features(camp, model, method=method, progress=progress)
+    features = campaign_features(camp, model, method=method, progress=progress,
+                                 scheduler=scheduler, n_workers=n_workers)
     from endostate.estimate import run as est
     method_used = method if method in est.METHODS else "paper"
     t1 = time.perf_counter()

@@ -68,7 +68,8 @@ def _coerce(campaign) -> Campaign:
 
 
 def resolve_posterior(camp: Campaign, posterior, model_path, method: str | None,
-                      progress: bool) -> tuple[Path, bool]:
+                      progress: bool, scheduler: str | None = "synchronous",
+                      n_workers: int = 2) -> tuple[Path, bool]:
     """The posterior file to use (see the module docstring) and whether it was made now."""
     if posterior is not None:
         return Path(posterior), False
@@ -78,7 +79,7 @@ def resolve_posterior(camp: Campaign, posterior, model_path, method: str | None,
     from endostate.calibrate.fit import calibrate_campaign
 
     calibrate_campaign(camp, model_path=model_path, out=default, method=method or "ukf",
-                       progress=progress)
+                       progress=progress, scheduler=scheduler, n_workers=n_workers)
     return default, True
 
 
@@ -245,7 +246,8 @@ def _pick_detail(views: list[RunView], runs: pd.DataFrame, n: int) -> list[int]:
 def build_report(campaign, posterior=None, out=None, model_path=None, method: str | None = None,
                  detail_runs: int = 3, seed: int = 0, progress: bool = True,
                  features: pd.DataFrame | None = None,
-                 views: list[RunView] | None = None) -> Path:
+                 views: list[RunView] | None = None, scheduler: str | None = "synchronous",
+                 n_workers: int = 2) -> Path:
     """Write the campaign's report; return the path of report.html.
 
     campaign: folder or :class:`~endostate.io.Campaign`; posterior: NetCDF from
@@ -257,7 +259,10 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
     caller that has already filtered the runs (the demo): the run features (as
     from :func:`endostate.calibrate.features.campaign_features`, with the
     posterior's filter method) and one :class:`RunView` per run, in runs.csv
-    order; then no log is filtered here.
+    order; then no log is filtered here. scheduler, n_workers: where the runs
+    not in the feature cache are filtered for their features (this process by
+    default; :func:`endostate.calibrate.features.fleet_features`); the run
+    figures are filtered here.
     """
     from tqdm.auto import tqdm
 
@@ -276,11 +281,13 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
     for name in ("report.html", "predictions.csv", "summary.md"):
         check_output_file(out / name, what="report file")
     model = load_model(model_path)
-    post_path, calibrated_now = resolve_posterior(camp, posterior, model_path, method, progress)
+    post_path, calibrated_now = resolve_posterior(camp, posterior, model_path, method, progress,
+                                                  scheduler, n_workers)
     idata, attrs = read_posterior(post_path, model.fingerprint, model.removal.n_harmonics)
     feat_method = str(attrs.get("method", "paper"))
     if features is None:
-        features = campaign_features(camp, model, method=feat_method, progress=progress)
+        features = campaign_features(camp, model, method=feat_method, progress=progress,
+                                     scheduler=scheduler, n_workers=n_workers)
     notes = []
     plot_method = method or feat_method
     if plot_method not in METHODS:

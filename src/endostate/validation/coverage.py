@@ -54,11 +54,12 @@ correct 2-sd fraction (0.954) of a quantity whose error is constant over a run
 reads 1.00 with probability 0.39, and a band of 0.90-0.98 holds it with
 probability 0.54 only; with 100, 0.94 (binomial).
 
-Parallelism: ``scheduler=None`` starts a ``distributed.LocalCluster`` of
-``n_workers`` processes with one thread each (so JAX in each worker is separate
-and single-threaded); ``scheduler="tcp://host:port"`` sends the same work to an
-existing Dask scheduler (results still come back to this process, which writes
-them; workers need endostate installed, not the output folder);
+Parallelism (:func:`endostate.parallel.run_tasks`): ``scheduler=None`` starts a
+``distributed.LocalCluster`` of ``n_workers`` processes with one thread each (so
+JAX in each worker is separate and single-threaded);
+``scheduler="tcp://host:port"`` sends the same work to an existing Dask
+scheduler (results still come back to this process, which writes them;
+workers need endostate installed, not the output folder);
 ``scheduler="synchronous"`` runs every replication in this process, one after
 the other (tests, debugging).
 """
@@ -67,28 +68,23 @@ from __future__ import annotations
 
 import functools
 import json
-import logging
 import sys
 import time
-import traceback
 import warnings
 from pathlib import Path
-from typing import Callable, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import pandas as pd
 
 from endostate.errors import EndostateInputError
 from endostate.io import check_output_folder, write_text
+from endostate.parallel import run_tasks
 
 LEVELS = (0.5, 0.8, 0.9, 0.95)
 FILTER_QUANTITIES = ("force_n", "tip_x_mm", "tip_y_mm", "tip_theta_deg", "slack_mm")
 #: Issue 3's tolerance for the 2-sd coverage of the filter.
 FILTER_2SD_BAND = (0.90, 0.98)
-#: Environment of LocalCluster workers: one thread for XLA each (2 workers on 2
-#: cores do not fight over threads).
-WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
-              "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class SBCConfig(NamedTuple):
@@ -448,15 +444,6 @@ def filter_replication(index: int, seed: int, config: FilterCheckConfig = Filter
 
 # --- running -------------------------------------------------------------------------
 
-def _safe(fn: Callable, *args) -> dict:
-    """Run a replication; an exception comes back as {"error": ...} (nothing written)."""
-    try:
-        return fn(*args)
-    except Exception as exc:  # a failed replication is reported, and retried next time
-        return {"error": f"{type(exc).__name__}: {exc}",
-                "traceback": traceback.format_exc(limit=5)}
-
-
 def _rep_path(folder: Path, index: int) -> Path:
     return folder / f"rep_{index:04d}.json"
 
@@ -476,48 +463,6 @@ def _load_done(folder: Path, config: dict, seed: int, what: str) -> dict[int, di
                                             "give another --out or remove this folder")
         done[int(rec["index"])] = rec
     return done
-
-
-def _execute(tasks: list[tuple[str, Callable, tuple]], on_result: Callable[[str, dict], None],
-             scheduler: str | None, n_workers: int, progress: bool) -> None:
-    """Run tasks (name, fn, args) through Dask (or in this process) and hand each
-    result to ``on_result`` as it arrives."""
-    from tqdm.auto import tqdm
-
-    if not tasks:
-        return
-    bar = tqdm(total=len(tasks), desc="coverage", unit="rep", disable=not progress)
-    try:
-        if scheduler == "synchronous":
-            for name, fn, args in tasks:
-                on_result(name, _safe(fn, *args))
-                bar.update()
-            return
-        from distributed import Client, LocalCluster, as_completed
-
-        cluster = None
-        if scheduler is None:
-            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR,
-                                   env=WORKER_ENV)
-            client = Client(cluster)
-        else:
-            client = Client(scheduler)
-        try:
-            futures = {client.submit(_safe, fn, *args, pure=False): name
-                       for name, fn, args in tasks}
-            for fut in as_completed(futures):
-                on_result(futures[fut], fut.result())
-                bar.update()
-        except BaseException:
-            client.cancel(list(futures) if "futures" in locals() else [])
-            raise
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    finally:
-        bar.close()
 
 
 def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
@@ -577,7 +522,8 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     if progress and tasks:
         print(f"coverage: {len(tasks)} replication(s) to run, "
               f"{len(done_sbc) + len(done_flt)} already in {out}", file=sys.stderr)
-    _execute(tasks, on_result, scheduler, n_workers, progress)
+    run_tasks(tasks, on_result, scheduler, n_workers, progress, total=len(tasks),
+              desc="coverage", unit="rep")
 
     sbc_recs = [done_sbc[i] for i in sorted(done_sbc) if i < reps]
     flt_recs = [done_flt[i] for i in sorted(done_flt) if i < filter_reps]

@@ -1,0 +1,180 @@
+"""Run features on Dask (``endostate features``, endostate.parallel.run_tasks).
+
+The cluster tests start a real one: a ``dask scheduler`` and two
+``dask worker --nthreads 1 --no-nanny`` processes on localhost (ports chosen by
+the OS, found through a scheduler file), stopped at the end of the module.
+The campaigns are tiny and use the paper's method (no UKF to compile in
+every worker); the UKF's equality with the single-process path is checked by
+benchmarks/bench_fleet.py (BENCHMARKS.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import endostate.calibrate.features as feat
+from endostate import io
+from endostate.cli import main
+from endostate.parallel import WORKER_ENV, is_failure, run_tasks
+from endostate.sim.world import WorldConfig, simulate_campaign
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+TINY = WorldConfig(duration_scale=0.1)
+
+
+def _cache(root: Path) -> pd.DataFrame:
+    """Every per-run cache file of a campaign, one row each, by file name."""
+    files = sorted(feat.cache_folder(root).glob("*.parquet"))
+    df = pd.concat([pd.read_parquet(p) for p in files], ignore_index=True)
+    df.index = [p.name for p in files]
+    return df
+
+
+def _campaign(root: Path, n_runs: int, seed: int) -> Path:
+    simulate_campaign(root, n_runs=n_runs, n_batches=2, seed=seed, config=TINY, progress=False)
+    return root
+
+
+def _reference(root: Path, tmp: Path, model) -> pd.DataFrame:
+    """The single-process cache of a copy of the campaign."""
+    import shutil
+
+    copy = tmp / f"{root.name}_single"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns(".endostate_cache"))
+    feat.campaign_features(io.read_campaign(copy), model, method="paper")
+    return _cache(copy)
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """(address, {worker name: Popen}) of a scheduler and two single-thread workers."""
+    top = tmp_path_factory.mktemp("cluster")
+    sfile = top / "scheduler.json"
+    env = dict(os.environ, PYTHONPATH=SRC, **WORKER_ENV)
+    common = ["--no-dashboard", "--host", "127.0.0.1"]
+    procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--port", "0",
+                               "--scheduler-file", str(sfile), *common], env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    workers = {}
+    try:
+        for name in ("w1", "w2"):
+            workers[name] = subprocess.Popen(
+                [sys.executable, "-m", "dask", "worker", "--scheduler-file", str(sfile),
+                 "--nthreads", "1", "--no-nanny", "--name", name, "--death-timeout", "60",
+                 "--local-directory", str(top / name), *common],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        procs += workers.values()
+        from distributed import Client
+
+        deadline = time.monotonic() + 60
+        while not sfile.is_file() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        address = json.loads(sfile.read_text())["address"]
+        with Client(address, timeout=60) as client:
+            client.wait_for_workers(2, timeout=60)
+        yield address, workers
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def test_run_tasks_on_a_local_cluster_and_in_process():
+    """Tasks come back by name; a failure comes back as a record, not an exception."""
+    tasks = [("a", pow, (2, 5)), ("b", pow, (3, 2)), ("c", pow, ("x", 2))]
+    for scheduler in ("synchronous", None):
+        got = {}
+        run_tasks(tasks, got.__setitem__, scheduler=scheduler, n_workers=1)
+        assert got["a"] == 32 and got["b"] == 9, scheduler
+        assert is_failure(got["c"]) and got["c"]["error"].startswith("TypeError"), scheduler
+
+
+def test_features_through_a_real_cluster_equal_the_single_process(cluster, tmp_path, capsys,
+                                                                  model):
+    from concurrent.futures import ThreadPoolExecutor
+
+    address, _ = cluster
+    root = _campaign(tmp_path / "camp", 4, seed=21)
+    with ThreadPoolExecutor(1) as pool:  # the reference compiles while the workers do
+        reference = pool.submit(_reference, root, tmp_path, model)
+        rc = main(["features", str(root), "--scheduler", address, "--method", "paper",
+                   "--quiet"])
+        ref = reference.result()
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "runs=4 computed=4 cached=0 method=paper" in out
+    got = _cache(root)
+    # the same files (the same keys) and the same values, bit for bit
+    pd.testing.assert_frame_equal(got, ref, check_exact=True)
+    assert main(["features", str(root), "--scheduler", address, "--method", "paper",
+                 "--quiet"]) == 0
+    assert "computed=0 cached=4" in capsys.readouterr().out
+
+
+def test_a_worker_killed_mid_campaign_leaves_every_run_done_once(cluster, tmp_path, model,
+                                                                 monkeypatch):
+    """The first result kills the worker that has the most tasks in hand (SIGKILL, no
+    nanny to restart it); Dask reruns its tasks on the other worker."""
+    from distributed import Client
+
+    address, workers = cluster
+    root = _campaign(tmp_path / "camp", 8, seed=22)
+    writes = Counter()
+    killed = []
+    real = feat.write_cached_run
+
+    def counting(path, rec, cols):
+        writes[rec["run_id"]] += 1
+        if not killed:
+            with Client(address, timeout=30) as client:
+                busy = {info["name"]: len(client.processing().get(addr, ()))
+                        for addr, info in client.scheduler_info(n_workers=-1)["workers"].items()}
+            name = max(sorted(busy), key=busy.get)
+            workers[name].kill()
+            workers[name].wait(timeout=30)
+            killed.append((name, busy))
+        return real(path, rec, cols)
+
+    monkeypatch.setattr(feat, "write_cached_run", counting)
+    result = feat.fill_feature_caches([root], method="paper", scheduler=address, progress=False)
+    assert killed and killed[0][1][killed[0][0]] >= 1, killed  # it had work when it died
+    assert result.computed == 8 and result.reused == 0
+    assert dict(writes) == {f"r{i:02d}": 1 for i in range(1, 9)}
+    pd.testing.assert_frame_equal(_cache(root), _reference(root, tmp_path, model),
+                                  check_exact=True)
+
+
+def test_an_interrupted_job_resumes_with_the_runs_not_written(tmp_path, model, monkeypatch):
+    root = _campaign(tmp_path / "camp", 4, seed=23)
+    camp = io.read_campaign(root)
+    real = feat.write_cached_run
+    done = []
+
+    def interrupt_after_two(path, rec, cols):
+        if len(done) == 2:
+            raise KeyboardInterrupt
+        done.append(rec["run_id"])
+        return real(path, rec, cols)
+
+    monkeypatch.setattr(feat, "write_cached_run", interrupt_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        feat.campaign_features(camp, model, method="paper")
+    assert sorted(p.name.split(".")[0] for p in feat.cache_folder(root).glob("*")) == done
+    monkeypatch.setattr(feat, "write_cached_run", real)
+    result = feat.fleet_features([camp], model, method="paper")
+    assert result.computed == 2 and result.reused == 2
+    assert not any(p.name.startswith(io.TEMP_MARK) for p in feat.cache_folder(root).iterdir())
