@@ -149,9 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     def dask_options(parser: argparse.ArgumentParser, default: str | None, what: str) -> None:
         parser.add_argument("--scheduler", default=default, metavar="ADDRESS",
-                            help=f"where {what} runs: a Dask scheduler's address, 'local' (a "
-                                 "LocalCluster of --workers single-thread processes) or "
-                                 "'synchronous' (this process); default: "
+                            help=f"Dask scheduler for {what}: an address (tcp://HOST:PORT), "
+                                 "'local' (a LocalCluster of --workers single-thread "
+                                 "processes) or 'synchronous' (this process); default: "
                                  + ("local" if default is None else default))
         parser.add_argument("--workers", type=int, default=2, metavar="N",
                             help="processes of the local cluster (default 2)")
@@ -257,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--model", type=Path, default=None, help=model_help)
     e.add_argument("--method", default=METHODS[0], choices=METHODS,
                    help="estimator behind the run features")
-    dask_options(e, None, "the filtering")
+    dask_options(e, None, "filtering the runs not in the feature cache")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.add_argument("--logs-outside", action="store_true", help=outside_help)
     e.set_defaults(func=_cmd_features)
