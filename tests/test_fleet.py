@@ -24,6 +24,7 @@ import pytest
 import endostate.calibrate.features as feat
 from endostate import io
 from endostate.cli import main
+from endostate.errors import EndostateInputError
 from endostate.parallel import WORKER_ENV, is_failure, run_tasks
 from endostate.sim.world import WorldConfig, simulate_campaign
 
@@ -159,7 +160,10 @@ def test_a_worker_killed_mid_campaign_leaves_every_run_done_once(cluster, tmp_pa
 
 
 def test_an_interrupted_job_resumes_with_the_runs_not_written(tmp_path, model, monkeypatch):
+    """In this process: two runs written, then an interrupt; the next job (this campaign
+    and another, one pool of tasks) computes only what is missing."""
     root = _campaign(tmp_path / "camp", 4, seed=23)
+    other = _campaign(tmp_path / "other", 2, seed=24)
     camp = io.read_campaign(root)
     real = feat.write_cached_run
     done = []
@@ -175,6 +179,10 @@ def test_an_interrupted_job_resumes_with_the_runs_not_written(tmp_path, model, m
         feat.campaign_features(camp, model, method="paper")
     assert sorted(p.name.split(".")[0] for p in feat.cache_folder(root).glob("*")) == done
     monkeypatch.setattr(feat, "write_cached_run", real)
-    result = feat.fleet_features([camp], model, method="paper")
-    assert result.computed == 2 and result.reused == 2
+    result = feat.fleet_features([camp, io.read_campaign(other)], model, method="paper")
+    assert result.computed == 2 + 2 and result.reused == 2
+    assert [len(t) for t in result.tables] == [4, 2]
+    assert list(result.tables[1]["run_id"]) == ["r01", "r02"]
+    with pytest.raises(EndostateInputError, match="campaign given twice"):
+        feat.fill_feature_caches([root, root / "." / ".." / "camp"], method="paper")
     assert not any(p.name.startswith(io.TEMP_MARK) for p in feat.cache_folder(root).iterdir())
