@@ -4,8 +4,9 @@ The cluster tests start a real one: a ``dask scheduler`` and two
 ``dask worker --nthreads 1 --no-nanny`` processes on localhost (ports chosen by
 the OS, found through a scheduler file), stopped at the end of the module.
 The campaigns are tiny and use the paper's method (no UKF to compile in
-every worker); the UKF's equality with the single-process path is checked by
-benchmarks/bench_fleet.py (BENCHMARKS.md).
+every worker); the UKF's equality with the single-process path is measured by
+benchmarks/bench_fleet.py (BENCHMARKS.md: bit for bit with the workers' XLA
+threading, 2e-13 at most from XLA's default threads).
 """
 
 from __future__ import annotations
