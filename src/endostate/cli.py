@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from endostate.calibrate.features import fill_feature_caches
 from endostate.calibrate.fit import calibrate_campaign
 from endostate.calibrate.predict import predict_campaign
 from endostate.demo import run_demo
@@ -65,7 +66,8 @@ def _cmd_filter(args: argparse.Namespace) -> None:
 def _cmd_calibrate(args: argparse.Namespace) -> None:
     result = calibrate_campaign(_campaign(args), model_path=args.model, out=args.out,
                                 chains=args.chains, draws=args.draws, warmup=args.warmup,
-                                seed=args.seed, method=args.method, progress=not args.quiet)
+                                seed=args.seed, method=args.method, progress=not args.quiet,
+                                scheduler=args.scheduler, n_workers=args.workers)
     print(result.format(with_warnings=False))
     for line in result.warnings:
         print(f"WARNING: {line}", file=sys.stderr)
@@ -84,8 +86,16 @@ def _cmd_predict(args: argparse.Namespace) -> None:
 
 def _cmd_report(args: argparse.Namespace) -> None:
     path = build_report(_campaign(args), posterior=args.posterior, out=args.out,
-                        model_path=args.model, method=args.method, progress=not args.quiet)
+                        model_path=args.model, method=args.method, progress=not args.quiet,
+                        scheduler=args.scheduler, n_workers=args.workers)
     print(f"report: {path}")
+
+
+def _cmd_features(args: argparse.Namespace) -> None:
+    result = fill_feature_caches(args.campaigns, model_path=args.model, method=args.method,
+                                 scheduler=args.scheduler, n_workers=args.workers,
+                                 progress=not args.quiet, logs_outside=args.logs_outside)
+    print(result.format())
 
 
 def _cmd_coverage(args: argparse.Namespace) -> None:
@@ -167,6 +177,15 @@ def build_parser() -> argparse.ArgumentParser:
         description="State estimation and calibrated removal for endoscopic grinding.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    def dask_options(parser: argparse.ArgumentParser, default: str | None, what: str) -> None:
+        parser.add_argument("--scheduler", default=default, metavar="ADDRESS",
+                            help=f"Dask scheduler for {what}: an address (tcp://HOST:PORT), "
+                                 "'local' (a LocalCluster of --workers single-thread "
+                                 "processes) or 'synchronous' (this process); default: "
+                                 + ("local" if default is None else default))
+        parser.add_argument("--workers", type=int, default=2, metavar="N",
+                            help="processes of the local cluster (default 2)")
+
     s = _command(sub, "simulate", _cmd_simulate,
                  "write a synthetic campaign (endostate.sim.world.simulate_campaign)",
                  seed=True, quiet=True)
@@ -221,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--chains", type=int, default=4)
     c.add_argument("--draws", type=int, default=1000)
     c.add_argument("--warmup", type=int, default=1000)
+    dask_options(c, "synchronous", "filtering the runs not in the feature cache")
 
     r = _command(sub, "predict", _cmd_predict,
                  "predict removed mass with intervals "
@@ -239,6 +259,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="posterior NetCDF (default: CAMPAIGN/posterior.nc, as `endostate "
                         "calibrate` writes it; the report never calibrates: without a "
                         "posterior it says so and exits 2)")
+
+    dask_options(g, "synchronous", "filtering the runs not in the feature cache")
+
+    e = _command(sub, "features", _cmd_features,
+                 "compute and cache the run features of campaigns, on a Dask cluster "
+                 "(endostate.calibrate.features.fill_feature_caches)",
+                 method="estimator behind the run features", quiet=True, outside=True)
+    e.add_argument("campaigns", type=Path, nargs="+", metavar="CAMPAIGN")
+    dask_options(e, None, "filtering the runs not in the feature cache")
 
     v = _command(sub, "coverage", _cmd_coverage,
                  "simulation-based calibration (endostate.validation.coverage.run_coverage)",

@@ -77,13 +77,16 @@ class ReportInputs(NamedTuple):
 def load_inputs(camp: Campaign, model, posterior: str | Path | None = None,
                 method: str | None = None, progress: bool = True,
                 features: pd.DataFrame | None = None,
-                views: Sequence[RunView] | None = None) -> ReportInputs:
-    """Read the posterior and compute (or take) the features and run views."""
+                views: Sequence[RunView] | None = None, scheduler: str | None = "synchronous",
+                n_workers: int = 2) -> ReportInputs:
+    """Read the posterior and compute (or take) the features (the runs not in the
+    feature cache on ``scheduler``) and run views."""
     post_path = resolve_posterior(camp, posterior)
     idata, attrs = read_posterior(post_path, model.fingerprint, model.removal.n_harmonics)
     feat_method = str(attrs.get("method", "paper"))
     if features is None:
-        features = campaign_features(camp, model, method=feat_method, progress=progress)
+        features = campaign_features(camp, model, method=feat_method, progress=progress,
+                                     scheduler=scheduler, n_workers=n_workers)
     plot_method, notes = plot_method_of(method, feat_method)
     if views is None:
         views = [run_view(camp, i, model, plot_method)
@@ -120,7 +123,8 @@ def write_report(data: ReportData, out: Path, t0: float | None = None) -> Path:
 def build_report(campaign, posterior=None, out=None, model_path=None, method: str | None = None,
                  detail_runs: int = 3, seed: int = 0, progress: bool = True,
                  features: pd.DataFrame | None = None,
-                 views: list[RunView] | None = None) -> Path:
+                 views: list[RunView] | None = None, scheduler: str | None = "synchronous",
+                 n_workers: int = 2) -> Path:
     """Write the campaign's report; return the path of report.html.
 
     campaign: folder or :class:`~endostate.io.Campaign`; posterior: NetCDF from
@@ -133,7 +137,10 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
     demo): the run features (as from
     :func:`endostate.calibrate.features.campaign_features`, with the posterior's
     filter method) and one :class:`~endostate.report.runs.RunView` per run, in
-    runs.csv order; then no log is filtered here.
+    runs.csv order; then no log is filtered here. scheduler, n_workers: where the runs
+    not in the feature cache are filtered for their features (this process by
+    default; :func:`endostate.calibrate.features.fleet_features`); the run
+    figures are filtered here.
     """
     t0 = time.perf_counter()
     camp = campaign if isinstance(campaign, Campaign) else read_campaign(campaign)
@@ -142,7 +149,8 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
     for name in REPORT_FILES:
         check_output_file(out / name, what="report file")
     model = load_model(model_path)
-    inp = load_inputs(camp, model, posterior, method, progress, features, views)
+    inp = load_inputs(camp, model, posterior, method, progress, features, views, scheduler,
+                      n_workers)
     pred = predictive_draws(inp.features, inp.idata, inp.attrs,
                             float(model.removal.scale_resolution_g), seed=seed)
     data = report_data(camp, inp.idata, inp.attrs, inp.features, inp.views, pred,

@@ -52,11 +52,12 @@ constant over a run, so only different runs give independent terms. Why 200
 filter replications by default: docs/decisions.md, "How many filter
 replications the coverage study needs".
 
-Parallelism: ``scheduler=None`` starts a ``distributed.LocalCluster`` of
-``n_workers`` processes with one thread each (so JAX in each worker is separate
-and single-threaded); ``scheduler="tcp://host:port"`` sends the same work to an
-existing Dask scheduler (results still come back to this process, which writes
-them; workers need endostate installed, not the output folder);
+Parallelism (:func:`endostate.parallel.run_tasks`): ``scheduler=None`` starts a
+``distributed.LocalCluster`` of ``n_workers`` processes with one thread each (so
+JAX in each worker is separate and single-threaded);
+``scheduler="tcp://host:port"`` sends the same work to an existing Dask
+scheduler (results still come back to this process, which writes them;
+workers need endostate installed, not the output folder);
 ``scheduler="synchronous"`` runs every replication in this process, one after
 the other (tests, debugging).
 """
@@ -67,20 +68,17 @@ import ast
 import functools
 import hashlib
 import json
-import logging
 import sys
 import time
-import traceback
 import warnings
 from pathlib import Path
-from typing import Callable, NamedTuple, Sequence
+from typing import NamedTuple, Sequence
 
 import jax
 import numpy as np
 import pandas as pd
 from numpyro.infer import Predictive
 from scipy.stats import beta, chi2
-from tqdm.auto import tqdm
 
 from endostate.calibrate import features as calibrate_features
 from endostate.calibrate import fit as calibrate_fit
@@ -91,6 +89,7 @@ from endostate.calibrate.model import (Priors, default_config, draw_from_samples
 from endostate.errors import EndostateInputError
 from endostate.estimate.run import check_method, filter_log
 from endostate.io import check_output_folder, write_text
+from endostate.parallel import run_tasks
 from endostate.params import load_model
 from endostate.report.parameters import parameter_draws
 from endostate.sim import features as sim_features
@@ -99,11 +98,6 @@ from endostate.sim.world import (RemovalTruth, WorldConfig, draw_removal_truth, 
                                  simulate_run, truth_frame)
 from endostate.validation.levels import FILTER_2SD_BAND, FILTER_QUANTITIES, LEVELS
 from endostate.validation.page import write_coverage_page
-
-#: Environment of LocalCluster workers: one thread for XLA each (2 workers on 2
-#: cores do not fight over threads).
-WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
-              "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class SBCConfig(NamedTuple):
@@ -421,15 +415,6 @@ def filter_replication(index: int, seed: int, config: FilterCheckConfig = Filter
 
 # --- running -------------------------------------------------------------------------
 
-def _safe(fn: Callable, *args) -> dict:
-    """Run a replication; an exception comes back as {"error": ...} (nothing written)."""
-    try:
-        return fn(*args)
-    except Exception as exc:  # a failed replication is reported, and retried next time
-        return {"error": f"{type(exc).__name__}: {exc}",
-                "traceback": traceback.format_exc(limit=5)}
-
-
 def _rep_path(folder: Path, index: int) -> Path:
     return folder / f"rep_{index:04d}.json"
 
@@ -449,47 +434,6 @@ def _load_done(folder: Path, config: dict, seed: int, what: str) -> dict[int, di
                                             "give another --out or remove this folder")
         done[int(rec["index"])] = rec
     return done
-
-
-def _execute(tasks: list[tuple[str, Callable, tuple]], on_result: Callable[[str, dict], None],
-             scheduler: str | None, n_workers: int, progress: bool) -> None:
-    """Run tasks (name, fn, args) through Dask (or in this process) and hand each
-    result to ``on_result`` as it arrives."""
-    if not tasks:
-        return
-    bar = tqdm(total=len(tasks), desc="coverage", unit="rep", disable=not progress)
-    try:
-        if scheduler == "synchronous":
-            for name, fn, args in tasks:
-                on_result(name, _safe(fn, *args))
-                bar.update()
-            return
-        # lazy: Dask's distributed (0.5 s to import) only where a cluster is used
-        from distributed import Client, LocalCluster, as_completed
-
-        cluster = None
-        if scheduler is None:
-            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR,
-                                   env=WORKER_ENV)
-            client = Client(cluster)
-        else:
-            client = Client(scheduler)
-        try:
-            futures = {client.submit(_safe, fn, *args, pure=False): name
-                       for name, fn, args in tasks}
-            for fut in as_completed(futures):
-                on_result(futures[fut], fut.result())
-                bar.update()
-        except BaseException:
-            client.cancel(list(futures) if "futures" in locals() else [])
-            raise
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-    finally:
-        bar.close()
 
 
 def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
@@ -544,7 +488,8 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     if progress and tasks:
         print(f"coverage: {len(tasks)} replication(s) to run, "
               f"{len(done_sbc) + len(done_flt)} already in {out}", file=sys.stderr)
-    _execute(tasks, on_result, scheduler, n_workers, progress)
+    run_tasks(tasks, on_result, scheduler, n_workers, progress, total=len(tasks),
+              desc="coverage", unit="rep")
 
     sbc_recs = [done_sbc[i] for i in sorted(done_sbc) if i < reps]
     flt_recs = [done_flt[i] for i in sorted(done_flt) if i < filter_reps]
