@@ -41,8 +41,7 @@ KNOWN_LAZY = {
     ("calibrate/fit.py", "arviz"),  # arviz may stay lazy, with the comment
 }
 #: Private names imported across packages, "file: module.name": removed at the merge.
-KNOWN_PRIVATE = {
-}
+KNOWN_PRIVATE: set[str] = set()
 
 
 def _lint(src: Path, config: Path, cwd: Path) -> subprocess.CompletedProcess:

@@ -354,9 +354,8 @@ def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = Non
 
 def _plot(grid: pd.DataFrame, setting: Setting) -> bytes:
     """PNG of P(overshoot > 20 %) over the bend/force grid, the setting starred."""
-    # lazy: matplotlib only when a plan is made; a Figure without pyplot
-    # changes no global state (no backend switch)
-    from matplotlib.figure import Figure
+    # a Figure without pyplot changes no global state (no backend switch)
+    from matplotlib.figure import Figure  # lazy: matplotlib only when a plan is drawn
 
     piv = grid.pivot(index="force_n", columns="bend_deg", values="p_overshoot20")
     fig = Figure(figsize=(5.0, 3.2))
