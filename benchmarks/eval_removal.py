@@ -25,6 +25,7 @@ sampler diagnostics of every fit, and the time of each fit.
     python benchmarks/eval_removal.py [--campaigns 10] [--seed0 100] [--method paper]
         [--chains 4 --draws 1000 --warmup 1000] [--workdir DIR] [--no-lobo]
         [--tau-prior MEDIAN LOG_SD]   # a sensitivity study of the batch-spread prior
+        [--chain-method sequential|vectorized]
     python benchmarks/eval_removal.py --timing CAMPAIGN   # calibration time, cached features
 
 Simulated campaigns are kept in --workdir (default a temporary folder) and
@@ -49,16 +50,15 @@ from scipy import optimize
 
 import endostate  # noqa: F401  (float64)
 from endostate.calibrate.features import campaign_features, theta_columns
-from endostate.calibrate.fit import diagnostics_table, fit_features
-from endostate.calibrate.model import draw_from_samples, model_data, predict_draws
+from endostate.calibrate.fit import (CHAIN_METHOD, calibrate_campaign, diagnostics_table,
+                                     enable_compilation_cache, fit_features)
+from endostate.calibrate.model import draw_from_posterior, model_data, new_batch_ids, predict_draws
 from endostate.io import read_campaign, read_table
 from endostate.params import load_model
 from endostate.physics import removal as rm
 from endostate.sim.world import simulate_campaign
 
 PAPER_MAPE = 20.6
-SAMPLE_VARS = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
-               "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
 
 
 def campaign(workdir: Path, seed: int, runs: int, batches: int, model) -> Path:
@@ -111,7 +111,8 @@ def _priors(args):
     return Priors(batch_sd_median=med, batch_sd_log_sd=lsd)
 
 
-def fit_and_predict(feats: pd.DataFrame, cal_mask: np.ndarray, model, args, seed: int):
+def fit_and_predict(feats: pd.DataFrame, cal_mask: np.ndarray, model, args, seed: int,
+                    samplers: dict):
     fcal = feats.copy()
     fcal.loc[~cal_mask, "mass_obs_mg"] = np.nan
     t = time.perf_counter()
@@ -120,20 +121,16 @@ def fit_and_predict(feats: pd.DataFrame, cal_mask: np.ndarray, model, args, seed
         idata, config, batches = fit_features(
             fcal, model, chains=args.chains, draws=args.draws, warmup=args.warmup, seed=seed,
             centred_batches=None if args.batches_param == "default"
-            else args.batches_param == "centred", priors=_priors(args))
+            else args.batches_param == "centred", priors=_priors(args),
+            chain_method=args.chain_method, samplers=samplers)
         diag = diagnostics_table(idata)
     seconds = time.perf_counter() - t
-    post = idata.posterior
-    samples = {v: np.asarray(post[v].values).reshape((-1,) + post[v].shape[2:])
-               for v in SAMPLE_VARS}
     held = feats.loc[~cal_mask].reset_index(drop=True)
     data = model_data(held, batches, model.removal.n_harmonics,
                       float(model.removal.scale_resolution_g))
-    unseen = {b: i for i, b in enumerate(dict.fromkeys(
-        str(b) for b in held["batch"] if str(b) not in batches))}
-    ids = np.array([unseen.get(str(b), 0) for b in held["batch"]])
-    draws = np.asarray(predict_draws(jax.random.PRNGKey(seed), draw_from_samples(samples), data,
-                                     config, new_batch_ids=ids).mass_mg)
+    draws = np.asarray(predict_draws(jax.random.PRNGKey(seed), draw_from_posterior(idata.posterior),
+                                     data, config,
+                                     new_batch_ids=new_batch_ids(held["batch"], batches)).mass_mg)
     info = {"seconds": seconds, "r_hat_max": float(diag["r_hat_max"].max()),
             "ess_bulk_min": float(diag["ess_bulk_min"].min()),
             "ess_tail_min": float(diag["ess_tail_min"].min()),
@@ -205,8 +202,6 @@ def summarise(rows: pd.DataFrame, fits: pd.DataFrame) -> str:
 
 
 def timing(campaign_dir: str, args) -> None:
-    from endostate.calibrate.fit import calibrate_campaign
-
     camp = read_campaign(campaign_dir)
     model = load_model(args.model)
     t = time.perf_counter()
@@ -247,11 +242,14 @@ def main(argv=None) -> int:
     ap.add_argument("--batches-param", default="default",
                     choices=("default", "centred", "noncentred"),
                     help="batch offsets' parameterisation (default: the model's)")
+    ap.add_argument("--chain-method", default=CHAIN_METHOD,
+                    choices=("sequential", "vectorized"), help="numpyro's MCMC chain_method")
     ap.add_argument("--timing", metavar="CAMPAIGN", default=None)
     ap.add_argument("--timing-reps", type=int, default=2)
     ap.add_argument("--out", default=None, help="CSV of every held-out prediction")
     args = ap.parse_args(argv)
     print("$ python " + " ".join(shlex.quote(a) for a in [sys.argv[0]] + (argv or sys.argv[1:])))
+    enable_compilation_cache()  # an entry point: as the endostate command does
     if args.timing:
         timing(args.timing, args)
         return 0
@@ -259,6 +257,7 @@ def main(argv=None) -> int:
     workdir = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="eval_removal_"))
     workdir.mkdir(parents=True, exist_ok=True)
     rows, fits = [], []
+    samplers: dict = {}  # compiled samplers, reused by every fit of this study
     t_all = time.perf_counter()
     for k in range(args.campaigns):
         seed = args.seed0 + k
@@ -274,7 +273,7 @@ def main(argv=None) -> int:
         if not args.no_lobo:
             plans += [("leave one batch out", batch != b) for b in names]
         for j, (protocol, cal) in enumerate(plans):
-            held, draws, info = fit_and_predict(feats, cal, model, args, seed * 10 + j)
+            held, draws, info = fit_and_predict(feats, cal, model, args, seed * 10 + j, samplers)
             rows.append(evaluate(held, draws, truth, rem, feats.loc[cal], protocol, seed))
             fits.append(dict(info, protocol=protocol, seed=seed))
         last = pd.DataFrame(fits[-len(plans):])

@@ -9,7 +9,10 @@ ESS, time) are in benchmarks/eval_removal.py.
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 import warnings
 
 import jax
@@ -21,14 +24,16 @@ from scipy import stats
 from endostate import io
 from endostate.calibrate import features as feat
 from endostate.calibrate.fit import calibrate_campaign, fit_features
-from endostate.calibrate.model import (Priors, default_config, draw_from_samples, energies,
-                                       model_data, predict_draws, removal_model)
-from endostate.calibrate.predict import OUTPUT_COLUMNS, predict_campaign, read_posterior
-from endostate.sim.features import draw_removal_truth, simulate_features
+from endostate.calibrate.model import (ModelConfig, Priors, default_config, draw_from_posterior,
+                                       energies, model_data, new_batch_ids, predict_draws,
+                                       removal_model)
+from endostate.calibrate.predict import (OUTPUT_COLUMNS, posterior_predictive, predict_campaign,
+                                         read_posterior)
+from endostate.sim.features import draw_removal_truth, simulate_features, truth_draw
 from endostate.errors import EndostateInputError
 from endostate.params import load_model
 from endostate.physics import removal as rm
-from endostate.sim.world import WorldConfig, simulate_campaign
+from endostate.sim.world import WorldConfig, batch_assignment, simulate_campaign
 
 FS = 1000.0
 
@@ -182,7 +187,8 @@ def test_missing_filter_method_falls_back_with_a_warning(tiny_campaign, tmp_path
 # --- the model at feature level ----------------------------------------------
 
 def test_features_of_the_generator_reproduce_its_truth(model):
-    """With no filter error, the model's energies at the true parameters give the true E_s."""
+    """With no filter error, the model's energies at the true parameters are the
+    simulator's true ones: the simulator draws through the model's own predictive."""
     truth_p = draw_removal_truth(np.random.default_rng(4), 2)
     f, truth = simulate_features(5, truth_p, 20, 2, force_sd_n=0.0, theta_sd_deg=0.0,
                                  band_rel_se=0.0)
@@ -190,11 +196,89 @@ def test_features_of_the_generator_reproduce_its_truth(model):
     e_tot, e_t, p_cell = energies(data, np.asarray(truth_p.chatter_lambda),
                                   np.asarray(truth_p.transmission_alpha_w),
                                   np.asarray(truth_p.transmission_beta_deg))
-    np.testing.assert_allclose(np.asarray(e_tot), truth["e_tot_j"], rtol=1e-9)
-    np.testing.assert_allclose(np.asarray(p_cell), truth["p_cell"], rtol=1e-9)
-    # E_t differs only by the smoothed hinge: at most alpha_1 w ln2 per second
-    bound = truth_p.transmission_alpha_w[0] * 0.5 * np.log(2) * data.duration_s
-    assert np.all(np.abs(np.asarray(e_t) - truth["e_t_j"]) <= np.asarray(bound) + 1e-9)
+    np.testing.assert_allclose(np.asarray(e_tot), truth["e_tot_j"], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(e_t), truth["e_t_j"], rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(p_cell), truth["p_cell"], rtol=1e-12)
+    kappa = np.asarray(truth_p.kappa_batch_mg_per_j)[[int(b[1:]) - 1 for b in f["batch"]]]
+    np.testing.assert_allclose(truth["kappa_mg_per_j"], kappa, rtol=1e-12)
+    # the weighings read the true mass to the scale's resolution (0.1 mg each)
+    assert np.all(np.abs(f["mass_obs_mg"] - truth["mass_true_mg"]) <= 0.2 + 1e-9)
+
+
+def test_feature_simulator_spreads_runs_as_the_world():
+    """One batch-assignment rule: the world's (7 runs in 5 batches: 2, 2, 1, 1, 1)."""
+    truth_p = draw_removal_truth(np.random.default_rng(0), 5)
+    f, _ = simulate_features(0, truth_p, 7, 5)
+    assert list(f["batch"]) == [f"b{b + 1}" for b in batch_assignment(7, 5)]
+    assert list(f["batch"]) == ["b1", "b1", "b2", "b2", "b3", "b4", "b5"]
+
+
+def test_feature_simulator_latent_errors_are_standard_normal():
+    """The true energies sit at features + z sd with z ~ N(0, 1), as the model says:
+    (E_tot,true - E_tot) / sd over 400 runs (no angle error, so only the force
+    term) has mean within 4 standard errors (0.2) of 0 and sd within 0.15 of 1
+    (the sd of a sample sd of 400 normals is 0.035)."""
+    truth_p = draw_removal_truth(np.random.default_rng(1), 4)
+    f, truth = simulate_features(3, truth_p, 400, 4, theta_sd_deg=0.0)
+    z = (truth["e_tot_j"] - f["e_tot_j"]) / f["e_tot_force_sd_j"]
+    assert abs(z.mean()) < 0.2 and abs(z.std() - 1.0) < 0.15, (z.mean(), z.std())
+
+
+@pytest.mark.parametrize("centred", [False, True])
+def test_batch_offsets_are_the_hierarchy(centred):
+    """The batch mean, ZeroSumNormal offsets and kappa_pop given the mean are an exact
+    change of coordinates: under the prior, z_b = (log kappa_b - log kappa_pop) / tau
+    are independent N(0, 1), centred or not. 20,000 prior draws, 3 batches: each
+    z_b's mean within 0.05 of 0, variance within 0.07 of 1 and pairwise
+    correlations within 0.05 of 0 (each about 5 standard errors: 0.007, 0.014, 0.007)."""
+    from numpyro.infer import Predictive
+
+    truth_p = draw_removal_truth(np.random.default_rng(0), 3)
+    f, _ = simulate_features(1, truth_p, 9, 3)
+    data = model_data(f, ["b1", "b2", "b3"], 3, 1e-4)
+    config = default_config(data, 3, centred_batches=centred)
+    assert config.centred_batches == centred
+    prior = Predictive(removal_model, num_samples=20000)(
+        jax.random.PRNGKey(1), data, config, Priors(), observe=False)
+    assert ("batch_offset" if centred else "batch_z") in prior
+    z = ((np.asarray(prior["log_kappa_batch"])
+          - np.log(np.asarray(prior["kappa_pop_mg_per_j"]))[:, None])
+         / np.asarray(prior["batch_sd_log_kappa"])[:, None])
+    assert np.all(np.abs(z.mean(0)) < 0.05), z.mean(0)
+    assert np.all(np.abs(z.var(0) - 1.0) < 0.07), z.var(0)
+    corr = np.corrcoef(z.T)[np.triu_indices(3, 1)]
+    assert np.all(np.abs(corr) < 0.05), corr
+
+
+def test_predictive_energies_masses_and_batches():
+    """predict_draws: mass = kappa E_s exp(scatter) for every draw and run, E_s from
+    its own E_tot, E_t, P_cell; a seen batch's runs get its kappa; unseen runs with
+    one new-batch id share a fresh kappa, other ids get another."""
+    truth_p = draw_removal_truth(np.random.default_rng(2), 2)
+    f, _ = simulate_features(2, truth_p, 8, 2)
+    f["batch"] = ["b1", "b1", "b1", "b1", "new_a", "new_a", "new_b", "new_b"]
+    data = model_data(f, ["b1"], 3, 1e-4)
+    draw = truth_draw(truth_p._replace(kappa_batch_mg_per_j=truth_p.kappa_batch_mg_per_j[:1]))
+    draw = jax.tree.map(lambda x: np.repeat(np.asarray(x), 50, axis=0), draw)
+    config = ModelConfig(n_batches=1, n_harmonics=3)
+    ids = new_batch_ids(f["batch"], ["b1"])
+    assert list(ids) == [0, 0, 0, 0, 0, 0, 1, 1]
+    out = jax.tree.map(np.asarray, predict_draws(jax.random.PRNGKey(0), draw, data, config,
+                                                 new_batch_ids=ids))
+    assert out.mass_mg.shape == (50, 8)
+    np.testing.assert_allclose(out.mass_mg, out.kappa_mg_per_j * out.e_s_j
+                               * np.exp(out.log_run_scatter), rtol=1e-12)
+    np.testing.assert_allclose(out.e_s_j, np.maximum(out.e_tot_j - out.e_t_j, 0)
+                               * (1 - out.p_cell), rtol=1e-12)
+    k = out.kappa_mg_per_j
+    np.testing.assert_allclose(k[:, :4], truth_p.kappa_batch_mg_per_j[0], rtol=1e-12)
+    assert np.all(k[:, 4] == k[:, 5]) and np.all(k[:, 6] == k[:, 7])
+    assert np.all(k[:, 4] != k[:, 6])
+    # the filter's uncertainty: fresh energies a draw
+    assert np.std(out.e_tot_j[:, 0]) > 0
+    # deterministic in the key
+    again = predict_draws(jax.random.PRNGKey(0), draw, data, config, new_batch_ids=ids)
+    np.testing.assert_array_equal(np.asarray(again.mass_mg), out.mass_mg)
 
 
 def test_prior_covers_design_ranges():
@@ -247,22 +331,85 @@ def _campaign(seed):
     return truth_p, f, truth, cal.to_numpy()
 
 
-def _fit(f, model, seed):
+def _fit(f, model, seed, samplers=None):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return fit_features(f, model, seed=seed, **CAL_DRAWS)
+        return fit_features(f, model, seed=seed, samplers=samplers, **CAL_DRAWS)
 
 
 @pytest.fixture(scope="module")
-def feature_fits(model):
+def samplers():
+    """Compiled samplers shared by this module's fits (as a study would share them)."""
+    return {}
+
+
+def _calibration_runs(seed):
+    truth_p, f, truth, cal = _campaign(seed)
+    fcal = f.copy()
+    fcal.loc[~cal, "mass_obs_mg"] = np.nan
+    return fcal
+
+
+@pytest.fixture(scope="module")
+def feature_fits(model, samplers):
     out = []
     for seed in range(4):
         truth_p, f, truth, cal = _campaign(seed)
-        fcal = f.copy()
-        fcal.loc[~cal, "mass_obs_mg"] = np.nan
-        idata, config, batches = _fit(fcal, model, seed)
+        idata, config, batches = _fit(_calibration_runs(seed), model, seed, samplers)
         out.append((truth_p, f, truth, cal, idata, config, batches))
     return out
+
+
+# a fresh process: one fit of _calibration_runs(SEED) (its first N weighed runs of
+# each batch), the posterior's sampled values to an npz
+_FRESH_FIT = """
+import sys, warnings
+import numpy as np
+sys.path.insert(0, {tests!r})
+from test_calibrate import _calibration_runs, _first_runs, _fit
+from endostate.params import load_model
+seed, per_batch, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
+idata, _, _ = _fit(_first_runs(_calibration_runs(seed), per_batch), load_model(), seed)
+np.savez(out, **{{k: v.values for k, v in idata.posterior.data_vars.items()}})
+"""
+
+
+def _first_runs(fcal, per_batch):
+    """The first ``per_batch`` weighed runs of each batch (the rest unweighed)."""
+    out = fcal.copy()
+    weighed = out["mass_obs_mg"].notna()
+    rank = weighed.groupby(out["batch"]).cumsum()
+    out.loc[weighed & (rank > per_batch), "mass_obs_mg"] = np.nan
+    return out
+
+
+def test_fits_of_different_run_counts_in_one_process_match_fresh_processes(
+        feature_fits, samplers, model, tmp_path):
+    """The first fit of this module (27 weighed runs) and, after it in the same
+    process with the same compiled sampler, a fit of 18 runs (6 a batch: the same
+    model switches, other shapes) against fresh processes that fit each alone with
+    the same seed. Same seed, same programs: the posteriors are bit-identical (so
+    the tolerance is 0: any difference, such as inits shaped by an earlier fit, fails)."""
+    seed = 0
+    in_process = {27: feature_fits[seed][4]}
+    idata18, config18, _ = _fit(_first_runs(_calibration_runs(seed), 6), model, seed, samplers)
+    assert config18 == feature_fits[seed][5]  # the same sampler served both
+    in_process[18] = idata18
+    assert idata18.posterior.sizes["run"] == 18
+    script = tmp_path / "fresh_fit.py"
+    script.write_text(_FRESH_FIT.format(tests=os.path.dirname(os.path.abspath(__file__))))
+    procs = {n: subprocess.Popen([sys.executable, str(script), str(seed), str(n // 3),
+                                  str(tmp_path / f"fresh{n}.npz")],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for n in (27, 18)}
+    for n, proc in procs.items():
+        log, _ = proc.communicate(timeout=600)
+        assert proc.returncode == 0, log[-2000:]
+        fresh = np.load(tmp_path / f"fresh{n}.npz")
+        post = in_process[n].posterior
+        assert set(fresh.files) == set(post.data_vars)
+        for k in fresh.files:
+            np.testing.assert_array_equal(post[k].values, fresh[k], err_msg=f"{n} runs: {k}")
 
 
 def _interval(x, level):
@@ -305,15 +452,10 @@ def test_heldout_predictive_coverage(feature_fits, model):
     gross miscalibration, not a precise one)."""
     hits50 = hits90 = n = 0
     for truth_p, f, truth, cal, idata, config, batches in feature_fits:
-        post = idata.posterior
-        samples = {v: post[v].values.reshape((-1,) + post[v].shape[2:]) for v in
-                   ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
-                    "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg",
-                    "sigma_run")}
         held = f.loc[~cal].reset_index(drop=True)
         data = model_data(held, batches, 3, 1e-4)
-        draws = predict_draws(jax.random.PRNGKey(7), draw_from_samples(samples), data, config,
-                              new_batch_ids=np.zeros(len(held), int))
+        draws = predict_draws(jax.random.PRNGKey(7), draw_from_posterior(idata.posterior), data,
+                              config, new_batch_ids=new_batch_ids(held["batch"], batches))
         m = np.asarray(draws.mass_mg)
         true = truth.loc[~cal, "mass_true_mg"].to_numpy()
         lo50, hi50 = _interval(m, 0.5)
@@ -374,6 +516,36 @@ def test_predict_every_run(calibrated, tiny_campaign, tmp_path):
     # deterministic for the same posterior and seed
     pd.testing.assert_frame_equal(table, predict_campaign(tiny_campaign, post,
                                                           out=tmp_path / "again.csv"))
+
+
+def test_report_energies_and_masses_come_from_the_same_draws(calibrated, tiny_campaign, model):
+    """The report's energies are those behind its masses, draw by draw: with E_s from
+    the report's E_tot, E_t and P_cell, expected mass / E_s is the draw's own
+    kappa_b exp(sigma^2 / 2) (posterior draws in chain-major order), and the
+    predictive's mass is kappa E_s exp(scatter) exactly; the masses are those of
+    endostate predict's table (same seed). A reordered key split fails this."""
+    from endostate.report.build import predictive_draws
+
+    _, post = calibrated
+    idata, attrs = read_posterior(post, model.fingerprint)
+    features = feat.campaign_features(io.read_campaign(tiny_campaign), model, method="paper")
+    pred = predictive_draws(features, idata, attrs, 1e-4, seed=3)
+    e_s = np.maximum(pred.e_tot_j - pred.e_t_j, 0.0) * (1.0 - pred.p_cell)
+    draw = draw_from_posterior(idata.posterior)
+    batch = [json.loads(attrs["batch_names"]).index(str(b)) for b in features["batch"]]
+    factor = np.exp(np.asarray(draw.log_kappa_batch)[:, batch]
+                    + 0.5 * np.asarray(draw.sigma_run)[:, None] ** 2)
+    ok = e_s > 0
+    assert ok.mean() > 0.9
+    np.testing.assert_allclose(pred.expected_mass_mg[ok] / e_s[ok], factor[ok], rtol=1e-10)
+    full = jax.tree.map(np.asarray, posterior_predictive(features, idata, attrs, 1e-4, seed=3))
+    np.testing.assert_array_equal(full.mass_mg, pred.mass_mg)
+    np.testing.assert_allclose(pred.mass_mg, full.kappa_mg_per_j * e_s
+                               * np.exp(full.log_run_scatter), rtol=1e-10)
+    from endostate.calibrate.predict import predict_features
+
+    table = predict_features(features, idata, attrs, 1e-4, seed=3)
+    np.testing.assert_allclose(table["mass_q50_mg"], np.quantile(pred.mass_mg, 0.5, axis=0))
 
 
 def test_posterior_from_another_model_or_format(calibrated, tiny_campaign, tmp_path):

@@ -4,6 +4,9 @@ Bad input (EndostateInputError) prints one line to stderr and exits with 2;
 no traceback. Every command is also a Python function (named in its help).
 SIGTERM (like Ctrl-C) stops a command with its temporary files removed: the
 handler is installed by :func:`main` only and restored when it returns.
+Process-wide settings are made here and nowhere in the library: the commands
+that sample the removal model turn on JAX's persistent compilation cache
+(:func:`endostate.calibrate.fit.enable_compilation_cache`).
 """
 
 from __future__ import annotations
@@ -259,10 +262,19 @@ def _on_sigterm(signum, frame):
     raise _Terminated()
 
 
+#: Commands that compile the removal model's sampler: they use the disk cache.
+SAMPLING_COMMANDS = ("calibrate", "report", "coverage", "demo")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from endostate.io import cleanup_temporaries
+
+    if args.command in SAMPLING_COMMANDS:
+        from endostate.calibrate.fit import enable_compilation_cache
+
+        enable_compilation_cache()
 
     previous = None
     if threading.current_thread() is threading.main_thread():

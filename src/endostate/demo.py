@@ -104,7 +104,8 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     from endostate.estimate.run import METHODS
     from endostate.io import read_campaign
     from endostate.params import load_model
-    from endostate.report.build import build_report, predictive_draws
+    from endostate.calibrate.predict import posterior_predictive
+    from endostate.report.build import build_report
     from endostate.sim.world import WorldConfig, simulate_campaign
 
     cfg = QUICK if quick else FULL
@@ -156,11 +157,11 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     seconds["total"] = time.perf_counter() - t_all
 
     # held-out runs against their weighings, from the same predictive draws as the report
-    pred = predictive_draws(features, idata, dict(idata.posterior.attrs),
-                            float(model.removal.scale_resolution_g), seed=seed)
+    pred = posterior_predictive(features, idata, dict(idata.posterior.attrs),
+                                float(model.removal.scale_resolution_g), seed=seed)
     measured = features["mass_obs_mg"].to_numpy(float)
     held = ~fit_on & np.isfinite(measured) & (measured > 0)
-    d, m = pred.mass_mg[:, held], measured[held]
+    d, m = np.asarray(pred.mass_mg)[:, held], measured[held]
     paper = features["paper_mass_mg"].to_numpy(float)[held]
     summary = DemoSummary(
         out=str(out), report=str(page), campaign=str(camp_dir), posterior=str(posterior),

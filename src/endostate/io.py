@@ -423,6 +423,12 @@ def read_campaign(folder: str | Path, logs_outside: bool = False) -> Campaign:
     return Campaign(root=root, runs=out, logs_outside=bool(logs_outside))
 
 
+def as_campaign(campaign: "Campaign | str | Path", logs_outside: bool = False) -> Campaign:
+    """A :class:`Campaign` as given, or read from its folder (:func:`read_campaign`)."""
+    return campaign if isinstance(campaign, Campaign) else read_campaign(
+        campaign, logs_outside=logs_outside)
+
+
 def write_campaign_runs(runs: pd.DataFrame, folder: str | Path) -> Path:
     """Write a campaign's ``runs.csv`` (columns in DESIGN 7 order) atomically."""
     return write_table(runs.loc[:, list(RUNS_COLUMNS)], Path(folder) / "runs.csv")
@@ -761,6 +767,15 @@ def read_digested_rows(path: str | Path, columns: Sequence[str], digest_column: 
 
 # --- posterior files ------------------------------------------------------------------
 
+def import_arviz():
+    """The arviz module, imported on first use (heavy: about a second, and only the
+    calibration and its pages need it), without its import-time FutureWarnings."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        import arviz
+    return arviz
+
+
 def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
     """An ArviZ InferenceData NetCDF, loaded into memory (a corrupted chunk is found here).
 
@@ -785,7 +800,7 @@ def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            import arviz as az
+            az = import_arviz()
             try:
                 idata = az.from_netcdf(str(path), engine="h5netcdf")
                 for group in idata.groups():

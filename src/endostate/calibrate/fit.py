@@ -17,21 +17,26 @@ model switches and the batch names (JSON).
 from __future__ import annotations
 
 import json
+import os
 import time
 import warnings
+from functools import partial
 from pathlib import Path
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
+import xarray as xr
+from numpyro.infer import MCMC, NUTS, Predictive, init_to_uniform
 
+from endostate import __version__
 from endostate.calibrate.features import FEATURE_VERSION, N_THETA_POINTS, campaign_features
 from endostate.calibrate.model import (ModelConfig, ModelData, Priors, default_config,
                                        model_data, removal_model)
 from endostate.errors import EndostateInputError
-from endostate.io import Campaign, atomic_path, check_output_file, read_campaign
+from endostate.estimate import run as est
+from endostate.io import Campaign, as_campaign, atomic_path, check_output_file, import_arviz
 from endostate.params import Model, load_model
 
 #: Version of the posterior file layout; predict refuses any other.
@@ -39,27 +44,28 @@ POSTERIOR_FORMAT = "endostate-removal-posterior/1"
 RHAT_MAX = 1.01
 ESS_MIN = 400.0
 BFMI_MIN = 0.3
-#: NUTS chains on CPU: "sequential" (lax.map over chains) measured faster than
-#: "vectorized" (vmap: the chains wait for the deepest tree) for 4 chains on
-#: 2 cores, 27 runs: 7.0 s against 9.4 s a fit once compiled (a development
-#: measurement; its notes are not in the repository).
+#: NUTS chains on CPU (numpyro's MCMC chain_method), measured on the 2-core box
+#: (BENCHMARKS.md, issue 10).
 CHAIN_METHOD = "sequential"
 #: NUTS target acceptance (dual averaging of the step size).
 TARGET_ACCEPT = 0.95
+#: NUTS maximum tree depth.
+MAX_TREE_DEPTH = 10
+#: The global coordinates that share one dense block of the mass matrix (those
+#: in the model; the per-run latents keep a diagonal one).
+GLOBAL_SITES = ("log_kappa_mean_z", "log_kappa_pop_z", "batch_sd_log_kappa", "lambda_z",
+                "alpha1_z", "beta1_z", "sigma_run_z", "batch_z", "batch_offset",
+                "alpha2_z", "beta2_z")
+#: The sampler's statistics kept per draw (numpyro's names; ArviZ renames them).
+EXTRA_FIELDS = ("diverging", "energy", "num_steps", "accept_prob", "potential_energy",
+                "adapt_state.step_size")
 
-DIMS = {"batch_z": ["batch"], "batch_offset_c": ["batch_contrast"],
+DIMS = {"batch_z": ["batch"], "batch_offset": ["batch"],
         "log_kappa_batch": ["batch"], "lambda_z": ["harmonic_above_1"],
         "chatter_lambda": ["harmonic"], "transmission_alpha_w": ["term"],
         "transmission_beta_deg": ["term"], "energy_force_z": ["run"],
         "energy_theta_z": ["run"], "band_z": ["run", "harmonic"], "e_s_j": ["run"],
         "mass_z": ["run"], "mass_obs_mg": ["run"]}
-
-
-def _import_arviz():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)
-        import arviz as az
-    return az
 
 
 class CalibrationResult(NamedTuple):
@@ -97,7 +103,7 @@ def diagnostics_table(idata) -> pd.DataFrame:
     Elements that do not vary (lambda_1 = 1, alpha_2 = 0 when it is off) are
     left out; a variable with none that varies is dropped.
     """
-    az = _import_arviz()
+    az = import_arviz()
     post = idata.posterior
     with warnings.catch_warnings(), np.errstate(invalid="ignore", divide="ignore"):
         warnings.simplefilter("ignore")
@@ -150,24 +156,19 @@ def diagnostic_warnings(table: pd.DataFrame, divergences: int, bfmi: np.ndarray,
     return out
 
 
-def _coerce_campaign(campaign: Campaign | str | Path) -> Campaign:
-    return campaign if isinstance(campaign, Campaign) else read_campaign(campaign)
-
-
 def enable_compilation_cache() -> str | None:
     """Turn on JAX's persistent compilation cache, unless it is set or disabled.
 
-    Compiling the sampler takes most of a first calibration (about 33 s of
-    it cold against 15 s warm for 27 runs on 2 cores, a development measurement);
-    the compiled programs depend only on the data's shapes and the model's
-    switches, so a disk cache makes every later process fast. Uses
+    Changes jax's global configuration, so only a program's entry point calls
+    it (:func:`endostate.cli.main`), never a library function. Compiling the
+    sampler takes most of a first calibration (BENCHMARKS.md, removal
+    calibration time); the compiled programs depend only on the data's shapes
+    and the model's switches, so a disk cache makes every later process fast. Uses
     JAX_COMPILATION_CACHE_DIR (jax's own setting) if given, else
     $XDG_CACHE_HOME/endostate/jax (default ~/.cache/endostate/jax); set
     ENDOSTATE_NO_JAX_CACHE=1 to leave it off. Returns the folder used (or None).
     An unwritable folder only costs the speed-up (jax warns and carries on).
     """
-    import os
-
     if os.environ.get("ENDOSTATE_NO_JAX_CACHE", "").strip() not in ("", "0"):
         return None
     current = jax.config.jax_compilation_cache_dir
@@ -186,201 +187,116 @@ def enable_compilation_cache() -> str | None:
     return path
 
 
-_SAMPLER_CACHE: dict = {}
+def nuts_sampler(config: ModelConfig, priors: Priors = Priors(), *, chains: int = 4,
+                 draws: int = 1000, warmup: int = 1000, chain_method: str = CHAIN_METHOD,
+                 dense_globals: bool = True, progress: bool = False):
+    """numpyro's MCMC with NUTS for the model with static ``config``: reusable for any data.
 
-
-class Sampler:
-    """NUTS (numpyro's kernel) for the model with static ``config``, compiled once.
-
-    numpyro's ``MCMC`` retraces its loop on every run (seconds of Python work
-    a fit); here the data are traced arguments of jitted functions that are
-    built once per (config, priors, chains, draws, warmup, chain method, mass
-    matrix) and reused for every data set of the same shapes, so benchmarks,
-    tests and coverage runs that fit many campaigns pay the tracing once.
-    NUTS settings: target acceptance 0.95 (0.9 left about one divergence per
-    4000 draws at small sigma_run), maximum tree depth 10, step size and
-    mass matrix adapted over the warmup (numpyro's windowed schedule); a dense
-    mass matrix over the global coordinates (kappa, tau, lambda, alpha, beta,
+    The data are a traced argument (``jit_model_args=True``), so one sampler
+    serves every data set: its programs are compiled once per data shape, and
+    each ``run`` initialises its chains afresh from the data it is given.
+    NUTS settings: target acceptance TARGET_ACCEPT, maximum tree depth
+    MAX_TREE_DEPTH, step size and mass matrix adapted over the warmup
+    (numpyro's windowed schedule); with ``dense_globals`` a dense mass matrix
+    over the GLOBAL_SITES in the model (kappa, tau, lambda, alpha, beta,
     sigma trade off against each other, e.g. alpha_1 against beta_1 through
-    E_t ~ alpha_1 T (theta - beta_1)), diagonal over the per-run latents. Each
-    chain starts at uniform(-1, 1) draws of every unconstrained coordinate (all
-    sampled sites are O(1) standard normals or a log scale).
+    E_t ~ alpha_1 T (theta - beta_1)), diagonal over the per-run latents.
+    Each chain starts at uniform(-1, 1) draws of every unconstrained
+    coordinate (all sampled sites are O(1) standard normals or a log scale).
+    progress: numpyro's progress bar (a line per chain).
     """
-
-    def __init__(self, data: ModelData, config: ModelConfig, priors: Priors, chains: int,
-                 draws: int, warmup: int, chain_method: str, dense_globals: bool):
-        from functools import partial
-
-        from numpyro.infer import Predictive
-        from numpyro.infer.hmc import hmc
-        from numpyro.infer.util import initialize_model
-
-        self.chains, self.draws, self.warmup = chains, draws, warmup
-        self.vectorized = chain_method == "vectorized" and chains > 1
-        model = partial(removal_model, config=config, priors=priors)
-        info, pe_gen, self._post_gen, _ = initialize_model(
-            jax.random.PRNGKey(0), model, dynamic_args=True, model_args=(data,))
-        self._proto = info.z
-        init_fn, sample_fn = hmc(potential_fn_gen=pe_gen, algo="NUTS")
-        dense = []
-        if dense_globals:
-            names = ("log_kappa_mean_z", "log_kappa_pop_z", "batch_sd_log_kappa", "lambda_z",
-                     "alpha1_z", "beta1_z", "sigma_run_z", "batch_z", "batch_offset_c",
-                     "alpha2_z", "beta2_z")
-            dense = [tuple(n for n in names if n in info.z)]
-
-        def init_one(key, z, data):
-            return init_fn(z, num_warmup=warmup, dense_mass=dense,
-                           target_accept_prob=TARGET_ACCEPT,
-                           max_tree_depth=10, model_args=(data,), rng_key=key)
-
-        def advance(state, data, n, collect):
-            def step(st, _):
-                st = sample_fn(st, model_args=(data,))
-                if not collect:
-                    return st, None
-                return st, (st.z, st.diverging, st.energy, st.num_steps, st.accept_prob,
-                            st.potential_energy, st.adapt_state.step_size)
-            return jax.lax.scan(step, state, None, length=n)
-
-        def over_chains(fn):
-            if self.vectorized:
-                return jax.vmap(fn, in_axes=(0, None))
-            return lambda states, data: jax.lax.map(lambda st: fn(st, data), states)
-
-        self._init = jax.jit(jax.vmap(init_one, in_axes=(0, 0, None)))
-        self._advance = {}
-        self._over_chains = over_chains
-        self._advance_fn = advance
-        self._constrain = jax.jit(lambda z, data: jax.vmap(jax.vmap(
-            self._post_gen(data)))(z))
-        n_prior = max(draws, 500)
-        self._prior = jax.jit(lambda key, data: Predictive(
-            partial(removal_model, config=config, priors=priors, observe=False),
-            num_samples=n_prior)(key, data))
-
-    def _chunk(self, n: int, collect: bool):
-        key = (n, collect)
-        if key not in self._advance:
-            fn = self._over_chains(lambda st, data: self._advance_fn(st, data, n, collect))
-            self._advance[key] = jax.jit(fn)
-        return self._advance[key]
-
-    @staticmethod
-    def _chunk_length(warmup: int, draws: int, parts: int) -> int:
-        """The largest divisor of gcd(warmup, draws) at most (warmup + draws) / parts."""
-        import math
-
-        g = math.gcd(warmup, draws)
-        cap = max(1, (warmup + draws) // parts)
-        return max(d for d in range(1, min(g, cap) + 1) if g % d == 0)
-
-    def run(self, rng_key, data: ModelData, progress: bool = False) -> tuple[dict, dict, dict]:
-        """(constrained samples, sample stats, prior draws); samples (chains, draws, ...)."""
-        k_init, k_z, k_prior = jax.random.split(rng_key, 3)
-        leaves, tree = jax.tree.flatten(self._proto)
-        zkeys = jax.random.split(k_z, len(leaves))
-        z0 = jax.tree.unflatten(tree, [jax.random.uniform(k, (self.chains,) + jnp.shape(x),
-                                                          minval=-1.0, maxval=1.0)
-                                       for k, x in zip(zkeys, leaves)])
-        states = self._init(jax.random.split(k_init, self.chains), z0, data)
-        bar = None
-        if progress:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=self.warmup + self.draws, unit="it",
-                       desc=f"NUTS {self.chains} chain{'s' * (self.chains > 1)}")
-        # one compiled chunk (collecting) serves warmup and sampling alike: the
-        # chunk length divides both (about 20 chunks with progress, else as few
-        # as possible), so NUTS is traced once
-        n = self._chunk_length(self.warmup, self.draws, 20 if progress else 1)
-        step = self._chunk(n, True)
-        collected = []
-        for i in range((self.warmup + self.draws) // n):
-            states, out = step(states, data)
-            if i * n >= self.warmup:
-                collected.append(out)
-            if bar is not None:
-                jax.block_until_ready(out)
-                bar.update(n)
-                if collected:
-                    bar.set_postfix(divergences=int(sum(np.sum(c[1]) for c in collected)))
-        if bar is not None:
-            bar.close()
-        # each chunk's outputs are (chains, n, ...) vectorised or (chains, n, ...) mapped
-        out = jax.tree.map(lambda *xs: jnp.concatenate(xs, axis=1), *collected)
-        z, diverging, energy, num_steps, accept, potential, step_size = out
-        samples = {k: np.asarray(v) for k, v in self._constrain(z, data).items()}
-        num_steps = np.asarray(num_steps)
-        stats = {"diverging": np.asarray(diverging), "energy": np.asarray(energy),
-                 "n_steps": num_steps, "tree_depth": np.log2(np.maximum(num_steps, 1)).astype(
-                     int) + 1, "acceptance_rate": np.asarray(accept),
-                 "lp": -np.asarray(potential), "step_size": np.asarray(step_size)}
-        prior = {k: np.asarray(v) for k, v in self._prior(k_prior, data).items()}
-        return samples, stats, prior
+    dense: list = []
+    if dense_globals:
+        present = set(GLOBAL_SITES) - {"batch_z", "batch_offset", "alpha2_z", "beta2_z"}
+        if config.n_batches > 1:
+            present.add("batch_offset" if config.centred_batches else "batch_z")
+        if config.use_alpha2:
+            present |= {"alpha2_z", "beta2_z"}
+        dense = [tuple(n for n in GLOBAL_SITES if n in present)]
+    kernel = NUTS(partial(removal_model, config=config, priors=priors),
+                  target_accept_prob=TARGET_ACCEPT, max_tree_depth=MAX_TREE_DEPTH,
+                  dense_mass=dense, init_strategy=init_to_uniform(radius=1.0))
+    return MCMC(kernel, num_warmup=warmup, num_samples=draws, num_chains=chains,
+                chain_method=chain_method, progress_bar=progress, jit_model_args=True)
 
 
-def _sampler(data: ModelData, config: ModelConfig, priors: Priors, chains: int, draws: int,
-             warmup: int, chain_method: str, dense_globals: bool) -> Sampler:
-    key = (config, priors, chains, draws, warmup, chain_method, dense_globals)
-    sampler = _SAMPLER_CACHE.get(key)
+def sample_posterior(rng_key, data: ModelData, config: ModelConfig, priors: Priors = Priors(),
+                     *, chains: int = 4, draws: int = 1000, warmup: int = 1000,
+                     chain_method: str = CHAIN_METHOD, dense_globals: bool = True,
+                     progress: bool = False, sampler=None):
+    """Run NUTS on ``data``; returns (the MCMC that ran, prior draws).
+
+    The prior draws (``max(draws, 500)`` of :func:`.model.removal_model` with
+    observe=False) come from the same key. sampler: a :func:`nuts_sampler` of
+    the same settings to reuse (its compiled programs), or None for a new one.
+    """
     if sampler is None:
-        sampler = Sampler(data, config, priors, chains, draws, warmup, chain_method,
-                          dense_globals)
-        if len(_SAMPLER_CACHE) >= 8:
-            _SAMPLER_CACHE.pop(next(iter(_SAMPLER_CACHE)))
-        _SAMPLER_CACHE[key] = sampler
-    return sampler
+        sampler = nuts_sampler(config, priors, chains=chains, draws=draws, warmup=warmup,
+                               chain_method=chain_method, dense_globals=dense_globals,
+                               progress=progress)
+    k_mcmc, k_prior = jax.random.split(rng_key)
+    sampler.run(k_mcmc, data, extra_fields=EXTRA_FIELDS)
+    prior = Predictive(partial(removal_model, config=config, priors=priors, observe=False),
+                       num_samples=max(draws, 500))(k_prior, data)
+    return sampler, {k: np.asarray(v) for k, v in prior.items()}
 
 
 def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws: int = 1000,
                  warmup: int = 1000, seed: int = 0, priors: Priors = Priors(),
                  use_alpha2: bool = False, progress: bool = False,
                  attrs: dict | None = None, chain_method: str = CHAIN_METHOD,
-                 dense_globals: bool = True, centred_batches: bool | None = None):
+                 dense_globals: bool = True, centred_batches: bool | None = None,
+                 samplers: dict | None = None):
     """NUTS on a features table's weighed rows; returns (InferenceData, config, batch names).
 
     features: rows with mass_obs_mg (NaN rows are ignored), as from
     :func:`.features.campaign_features` or :func:`endostate.sim.features.simulate_features`.
+    samplers: a dict the caller keeps between fits to reuse compiled samplers
+    (:func:`nuts_sampler`, keyed by every static setting; the data's shapes
+    need no key: each run re-initialises from its data and jax compiles per
+    shape); None builds one for this fit. The result does not depend on it.
     """
-    enable_compilation_cache()
-    az = _import_arviz()
+    az = import_arviz()
     feats = features.loc[features["mass_obs_mg"].notna()].reset_index(drop=True)
     batch_names = list(dict.fromkeys(str(b) for b in feats["batch"]))
     h = model.removal.n_harmonics
     data = model_data(feats, batch_names, h, float(model.removal.scale_resolution_g))
     config = default_config(data, len(batch_names), use_alpha2=use_alpha2,
                             centred_batches=centred_batches)
-    sampler = _sampler(data, config, priors, chains, draws, warmup, chain_method, dense_globals)
-    samples, stats, prior = sampler.run(jax.random.PRNGKey(seed), data, progress=progress)
-    run_ids = list(feats["run_id"].astype(str))
-    coords = {"run": run_ids, "batch": batch_names,
-              "batch_contrast": list(range(1, len(batch_names))),
+    settings = dict(chains=chains, draws=draws, warmup=warmup, chain_method=chain_method,
+                    dense_globals=dense_globals, progress=progress)
+    sampler = None
+    if samplers is not None:
+        key = (config, priors, tuple(sorted(settings.items())))
+        sampler = samplers.get(key)
+        if sampler is None:
+            sampler = samplers[key] = nuts_sampler(config, priors, **settings)
+    mcmc, prior = sample_posterior(jax.random.PRNGKey(seed), data, config, priors,
+                                   sampler=sampler, **settings)
+    coords = {"run": list(feats["run_id"].astype(str)), "batch": batch_names,
               "harmonic": list(range(1, h + 1)), "harmonic_above_1": list(range(2, h + 1)),
               "term": [1, 2]}
-    observed = ["mass_obs_mg"]
-    observed_data = {"mass_obs_mg": np.asarray(data.mass_obs_mg)}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        idata = az.from_dict(
-            posterior=samples, sample_stats=stats,
-            prior={k: v[None] for k, v in prior.items() if k not in observed},
-            prior_predictive={k: prior[k][None] for k in observed},
-            observed_data=observed_data, coords=coords, dims=DIMS)
     const = {c: ("run", feats[c].to_numpy()) for c in feats.columns
              if c not in ("run_id",) and feats[c].dtype != object
              and pd.api.types.is_numeric_dtype(feats[c])}
     const["batch_name"] = ("run", feats["batch"].astype(str).to_numpy())
-    import xarray as xr
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        idata.add_groups(constant_data=xr.Dataset(const, coords={"run": coords["run"]}))
+        idata = az.from_numpyro(mcmc, prior=prior, coords=coords, dims=DIMS,
+                                log_likelihood=False)
+        # the model observes a masked copy of the masses (see removal_model):
+        # the file keeps the weighed masses themselves
+        del idata.observed_data
+        idata.add_groups(
+            observed_data=xr.Dataset({"mass_obs_mg": ("run", np.asarray(data.mass_obs_mg))},
+                                     coords={"run": coords["run"]}),
+            constant_data=xr.Dataset(const, coords={"run": coords["run"]}))
     meta = {"posterior_format": POSTERIOR_FORMAT, "model_fingerprint": model.fingerprint,
             "model_name": model.name, "feature_version": FEATURE_VERSION,
             "n_theta_points": N_THETA_POINTS, "batch_names": json.dumps(batch_names),
             "config": json.dumps(config._asdict()), "priors": json.dumps(priors._asdict()),
-            "chains": chains, "draws": draws, "warmup": warmup, "seed": seed}
-    from endostate import __version__
-    meta["endostate_version"] = __version__
+            "chains": chains, "draws": draws, "warmup": warmup, "seed": seed,
+            "endostate_version": __version__}
     meta.update(attrs or {})
     idata.posterior.attrs.update(meta)
     return idata, config, batch_names
@@ -416,7 +332,7 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
                              ("--warmup", warmup, 0)):
         if isinstance(value, bool) or int(value) != value or value < low:
             raise EndostateInputError(name, f"expected a whole number >= {low}, got {value!r}")
-    camp = _coerce_campaign(campaign)
+    camp = as_campaign(campaign)
     path = Path(out) if out is not None else camp.root / "posterior.nc"
     check_output_file(path, what="posterior file")
     if camp.weighed.empty:
@@ -425,7 +341,6 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
                                   "both mass_before_g and mass_after_g)")
     model = load_model(model_path)
     features = campaign_features(camp, model, method=method, progress=progress)
-    from endostate.estimate import run as est
     method_used = method if method in est.METHODS else "paper"
     t1 = time.perf_counter()
     idata, config, _ = fit_features(features, model, chains=chains, draws=draws,
@@ -435,7 +350,7 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
     t2 = time.perf_counter()
     table = diagnostics_table(idata)
     div = int(np.asarray(idata.sample_stats["diverging"]).sum())
-    az = _import_arviz()
+    az = import_arviz()
     bfmi = np.asarray(az.bfmi(idata))
     notes = diagnostic_warnings(table, div, bfmi, chains)
     if method_used != method:

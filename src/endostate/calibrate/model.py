@@ -3,10 +3,11 @@
 Generative story for run i of batch b (features from :mod:`.features`):
 
     log kappa_b = log kappa_pop + tau z_b,             z_b ~ N(0, 1)
-                  (sampled as the batch mean, the zero-sum offsets and
-                  kappa_pop given the mean: an exact change of coordinates,
-                  see removal_model; offsets non-centred, or centred where
-                  every batch has >= 3 weighed runs)
+                  (sampled as the batch mean, the zero-sum offsets
+                  (numpyro's ZeroSumNormal) and kappa_pop given the mean: an
+                  exact change of coordinates, see removal_model; offsets
+                  non-centred, or centred where every batch has >= 3 weighed
+                  runs)
     E_tot,i = e_tot_i + zF_i sF_i + zT_i sT_i dE_i                  (filter uncertainty)
     theta_ik = theta_obs_ik + zT_i sT_i,  k < K                     (same angle offset)
     E_t,i = (T_i / K) sum_k sum_j alpha_j ((theta_ik - beta_j)+)^j
@@ -37,11 +38,14 @@ one stiff latent a run (the weighing pins M_i to a fraction of a per cent,
 which made NUTS take small steps and diverge where sigma_run moved): u_i is
 then left to its prior. Smaller masses (readings of 0 to 0.2 mg) use u_i
 (non-centred: there the weighing informs M_i weakly against the scatter)
-with the normal reading likelihood, valid down to zero. A threshold of 20 s_read
-put masses of 0.2-0.8 mg, which the weighing pins to 5-20 %, on the
-non-centred latent and made NUTS stick (campaign 105 of
-benchmarks/eval_removal.py, leave-one-batch-out: 140 divergences, R-hat 1.05). Which runs are which is a mask computed from
+with the normal reading likelihood, valid down to zero (the threshold's
+choice: docs/decisions.md). Which runs are which is a mask computed from
 the data inside the model, so the compiled sampler does not depend on it.
+
+The predictive (:func:`predict_draws`) runs the same story forward through
+the same function (:func:`run_removal`): fresh latents zF, zT, zP, u and, for
+a batch the calibration never saw, a fresh z_b; the feature-level simulator
+(:func:`endostate.sim.features.simulate_features`) draws its masses through it.
 
 Priors (all sampled through standard normals, ``*_z`` sites, so every sampled
 coordinate is O(1); physical values are deterministic sites). DESIGN 6's
@@ -68,14 +72,13 @@ checks the prior predictive covers them:
 The medians of lambda, alpha_1 and sigma_run sit nearer the middle of their
 ranges than the geometric centre: kappa, alpha_1 and lambda_h trade off
 (E_s rises as alpha_1 or lambda_h fall), so a prior centred low pulls kappa
-low along that ridge for a typical value in the range (in exploratory runs
-with geometric-centre medians the true kappa's posterior rank averaged 0.64
-over 8 DESIGN-uniform campaigns).
+low along that ridge for a typical value in the range (docs/decisions.md).
 """
 
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -160,13 +163,6 @@ class ModelConfig(NamedTuple):
     energy_uncertainty: bool = True
     band_uncertainty: bool = True
     centred_batches: bool = False
-
-
-def zero_sum_basis(n: int) -> np.ndarray:
-    """(n, n-1) orthonormal columns spanning the vectors that sum to zero."""
-    a = np.eye(n)[:, : n - 1] - 1.0 / n
-    q, _ = np.linalg.qr(a)
-    return q
 
 
 def reading_sd_mg(scale_resolution_g: float) -> float:
@@ -280,6 +276,60 @@ def energies(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
     return e_tot, e_t, rm.chatter_fraction(bands, lam)
 
 
+class RunLatents(NamedTuple):
+    """Standard-normal latents of R runs (one parameter draw).
+
+    energy_force_z, energy_theta_z: (R,) the energies' filter errors (zF, zT);
+    band_z: (R, H) the band powers' errors (zP); mass_z: (R,) the run scatter (u).
+    Zeros where the model switches a latent off.
+    """
+
+    energy_force_z: Array
+    energy_theta_z: Array
+    band_z: Array
+    mass_z: Array
+
+
+class RunRemoval(NamedTuple):
+    """What one parameter draw says of R runs (each (R,)).
+
+    e_tot_j, e_t_j (J), p_cell: the true energies and chatter fraction behind
+    the features; e_s_j = max(E_tot - E_t, 0) (1 - P_cell) (J); kappa_mg_per_j:
+    the run's batch kappa; log_run_scatter = sigma_run u; median_mass_mg =
+    kappa E_s (the median over run scatter); mass_mg = kappa E_s exp(sigma_run u).
+    """
+
+    e_tot_j: Array
+    e_t_j: Array
+    p_cell: Array
+    e_s_j: Array
+    kappa_mg_per_j: Array
+    log_run_scatter: Array
+    median_mass_mg: Array
+    mass_mg: Array
+
+
+def run_removal(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
+                log_kappa_run: Array, sigma_run: Array, latents: RunLatents,
+                use_alpha2: bool = True) -> RunRemoval:
+    """The generative story of the module docstring for one parameter draw, given its latents.
+
+    lam: (H,); alpha_w, beta_deg: (2,) (W/deg^i, deg); log_kappa_run: (R,) the
+    log kappa (mg/J) of each run's batch; sigma_run: (). The model
+    (:func:`removal_model`), the predictive (:func:`predict_draws`) and so the
+    feature-level simulator all compute runs through this one function.
+    """
+    e_tot, e_t, p_cell = energies(data, lam, alpha_w, beta_deg, latents.energy_force_z,
+                                  latents.energy_theta_z, latents.band_z, use_alpha2=use_alpha2)
+    e_s = rm.useful_energy_j(e_tot, e_t, p_cell)
+    kappa = jnp.exp(log_kappa_run)
+    median = rm.removed_mass_mg(kappa, e_s)
+    scatter = sigma_run * latents.mass_z
+    return RunRemoval(e_tot_j=e_tot, e_t_j=e_t, p_cell=p_cell, e_s_j=e_s, kappa_mg_per_j=kappa,
+                      log_run_scatter=scatter, median_mass_mg=median,
+                      mass_mg=median * jnp.exp(scatter))
+
+
 def removal_model(data: ModelData, config: ModelConfig, priors: Priors = Priors(),
                   observe: bool = True) -> None:
     """NumPyro model of the weighed runs in ``data`` (see the module docstring).
@@ -292,30 +342,24 @@ def removal_model(data: ModelData, config: ModelConfig, priors: Priors = Priors(
     # log kappa_pop ~ N(loc, s), log kappa_b = log kappa_pop + tau z_b, z_b ~ N(0, 1),
     # sampled exactly but in coordinates that the data do not bend: the batch
     # mean m = log kappa_pop + tau mean(z) (what the weighings pin down), the
-    # zero-sum offsets tau (z_b - mean(z)), and log kappa_pop given m. The
-    # offsets are non-centred (tau times standard normals) or, when every batch
-    # is weighed enough to pin its kappa (config.centred_batches), centred
-    # contrasts c ~ N(0, tau) in an orthonormal zero-sum basis: with 9 runs a
-    # batch the non-centred offsets (z = delta / tau) bend along tau, and NUTS
-    # diverged in 18 of 30 two-batch fits against 8 centred (benchmarks).
+    # zero-sum offsets tau (z_b - mean(z)) ~ ZeroSumNormal(tau) (independent of
+    # mean(z)), and log kappa_pop given m. The offsets are non-centred (tau
+    # times a ZeroSumNormal(1)) or, when every batch is weighed enough to pin
+    # its kappa (config.centred_batches), centred: ZeroSumNormal(tau) itself,
+    # whose B - 1 unconstrained coordinates are N(0, tau) in an orthonormal
+    # basis of the zero-sum subspace (numpyro's ZeroSumTransform, log-Jacobian
+    # 0). Why centred where batches are well weighed: docs/decisions.md.
     b = config.n_batches
-    s2, t2 = p.log_kappa_scale ** 2, None
+    s2 = p.log_kappa_scale ** 2
     tau = numpyro.sample("batch_sd_log_kappa",
                          dist.LogNormal(math.log(p.batch_sd_median), p.batch_sd_log_sd))
     t2 = tau ** 2 / b
     m = p.log_kappa_loc + jnp.sqrt(s2 + t2) * numpyro.sample(
         "log_kappa_mean_z", dist.Normal(0.0, 1.0))
     if b > 1 and config.centred_batches:
-        # the zero-sum offsets in an orthonormal basis of the zero-sum subspace,
-        # centred: c ~ N(0, tau^2 I_(B-1)), offsets = Q c
-        q = jnp.asarray(zero_sum_basis(b))
-        with numpyro.plate("batch_contrast", b - 1):
-            c = numpyro.sample("batch_offset_c", dist.Normal(0.0, tau))
-        offsets = q @ c
+        offsets = numpyro.sample("batch_offset", dist.ZeroSumNormal(tau, event_shape=(b,)))
     elif b > 1:
-        with numpyro.plate("batch", b):
-            z_b = numpyro.sample("batch_z", dist.Normal(0.0, 1.0))
-        offsets = tau * (z_b - jnp.mean(z_b))
+        offsets = tau * numpyro.sample("batch_z", dist.ZeroSumNormal(1.0, event_shape=(b,)))
     else:
         offsets = jnp.zeros(1)
     log_kappa_b = numpyro.deterministic("log_kappa_batch", m + offsets)
@@ -344,17 +388,20 @@ def removal_model(data: ModelData, config: ModelConfig, priors: Priors = Priors(
         p.sigma_run_log_sd * numpyro.sample("sigma_run_z", dist.Normal(0.0, 1.0))))
 
     with numpyro.plate("run", r):
-        z_f = z_t = z_p = None
+        z_f = z_t = jnp.zeros(r)
+        z_p = jnp.zeros((r, h))
         if config.energy_uncertainty:
             z_f = numpyro.sample("energy_force_z", dist.Normal(0.0, 1.0))
             z_t = numpyro.sample("energy_theta_z", dist.Normal(0.0, 1.0))
         if config.band_uncertainty:
             z_p = numpyro.sample("band_z", dist.Normal(0.0, 1.0).expand([r, h]).to_event(1))
-        e_tot, e_t, p_cell = energies(data, lam, alpha_w, beta_deg, z_f, z_t, z_p,
-                                      use_alpha2=config.use_alpha2)
-        e_s = numpyro.deterministic("e_s_j", rm.useful_energy_j(e_tot, e_t, p_cell))
-    log_mean = jnp.log(rm.removed_mass_mg(jnp.exp(log_kappa_b[data.batch_index]), e_s)
-                       + MASS_FLOOR_MG)
+    with numpyro.plate("run_mass", r):
+        mass_z = numpyro.sample("mass_z", dist.Normal(0.0, 1.0))
+    run = run_removal(data, lam, alpha_w, beta_deg, log_kappa_b[data.batch_index], sigma,
+                      RunLatents(z_f, z_t, z_p, mass_z), use_alpha2=config.use_alpha2)
+    numpyro.deterministic("e_s_j", run.e_s_j)
+    log_mean = jnp.log(run.median_mass_mg + MASS_FLOOR_MG)
+    log_m = log_mean + run.log_run_scatter
     obs = data.mass_obs_mg
     read = data.reading_sd_mg
     # runs weighed below SMALL_MASS_READINGS reading sds: explicit latent mass;
@@ -362,8 +409,6 @@ def removal_model(data: ModelData, config: ModelConfig, priors: Priors = Priors(
     # one compiled sampler
     small = obs < SMALL_MASS_READINGS * read
     with numpyro.plate("run_mass", r):
-        mass_z = numpyro.sample("mass_z", dist.Normal(0.0, 1.0))
-        log_m = log_mean + sigma * mass_z
         if not observe:
             numpyro.sample("mass_obs_mg", dist.Normal(jnp.exp(log_m), read))
         else:
@@ -376,6 +421,12 @@ def removal_model(data: ModelData, config: ModelConfig, priors: Priors = Priors(
             numpyro.sample("mass_obs_small_mg",
                            dist.Normal(jnp.exp(jnp.where(small, log_m, 0.0)), read).mask(small),
                            obs=jnp.where(small, obs, 0.0))
+
+
+#: The posterior variables a predictive needs (the physical parameters).
+PREDICTIVE_VARIABLES = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
+                        "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg",
+                        "sigma_run")
 
 
 def draw_from_samples(samples: dict) -> RemovalDraw:
@@ -391,53 +442,91 @@ def draw_from_samples(samples: dict) -> RemovalDraw:
     )
 
 
+def draw_from_posterior(posterior) -> RemovalDraw:
+    """Physical parameters of an InferenceData posterior group (chain, draw, ...), its
+    chains and draws flattened into one leading axis S = chains x draws (chain-major)."""
+    return draw_from_samples({v: np.asarray(posterior[v].values).reshape(
+        (-1,) + tuple(posterior[v].shape[2:])) for v in PREDICTIVE_VARIABLES})
+
+
+def new_batch_ids(batches, batch_names: list[str]) -> np.ndarray:
+    """(R,) int: for each run's batch not in ``batch_names`` (an unseen batch), its
+    number among the unseen batches in order of first appearance; 0 for seen ones."""
+    batches = [str(b) for b in batches]
+    unseen = {b: i for i, b in enumerate(dict.fromkeys(
+        b for b in batches if b not in set(batch_names)))}
+    return np.asarray([unseen.get(b, 0) for b in batches], dtype=int)
+
+
 class MassDraws(NamedTuple):
-    """Draws (S, R) of a run's removed mass (mg): predictive and expected (mean removal)."""
+    """Predictive draws (S, R) of each run's removed mass and of the energies behind it.
+
+    mass_mg: predictive removed mass (mg); expected_mass_mg: its mean over run
+    scatter (and, for an unseen batch, over the batch spread) given the draw's
+    energies. e_tot_j, e_t_j (J), p_cell, e_s_j (J): the energies of the same
+    draws; kappa_mg_per_j: the run's batch kappa in that draw (a fresh batch's
+    for an unseen one); log_run_scatter: sigma_run u. Invariant:
+    mass_mg = kappa_mg_per_j e_s_j exp(log_run_scatter).
+    """
 
     mass_mg: Array
     expected_mass_mg: Array
+    e_tot_j: Array
+    e_t_j: Array
+    p_cell: Array
+    e_s_j: Array
+    kappa_mg_per_j: Array
+    log_run_scatter: Array
 
 
+@partial(jax.jit, static_argnames=("config",))
 def predict_draws(rng_key: Array, draw: RemovalDraw, data: ModelData,
                   config: ModelConfig, new_batch_ids: Array | None = None) -> MassDraws:
-    """Posterior predictive of removed mass for every run in ``data``, from its features.
+    """The removal predictive: for each of S parameter draws, every run of ``data``.
 
-    Per posterior draw: fresh latent energy and band errors (the filter's
-    uncertainty), the run's batch kappa (or, for a batch the calibration never
-    saw, batch_index -1, a fresh batch offset tau z shared by the runs that have
-    the same ``new_batch_ids`` entry), and a fresh run scatter. The weighings of
-    the run itself are not used (predict is what the model says before weighing).
+    draw: posterior or prior draws with a leading sample axis S
+    (:func:`draw_from_samples`); data: R runs' features (:func:`model_data`;
+    its weighings are not used: predict is what the model says before
+    weighing). Per draw, through :func:`run_removal`: fresh latent energy and
+    band errors (the filter's uncertainty, where ``config`` has them on), the
+    run's batch kappa or, for a batch the calibration never saw (batch_index
+    -1), a fresh batch offset tau z_b shared by the runs with the same
+    ``new_batch_ids`` entry (ints in 0..R-1; default: each unseen run its own
+    batch), and a fresh run scatter. Returns :class:`MassDraws`, each (S, R).
 
-    expected_mass_mg is the mean removal over run scatter (and, for an unseen
-    batch, over the batch spread): kappa E_s exp(sigma^2/2) [exp(tau^2/2)].
+    expected_mass_mg = kappa E_s exp(sigma^2/2) for a seen batch and
+    kappa_pop E_s exp(sigma^2/2) exp(tau^2/2) for an unseen one.
+    Jitted (``config`` static); deterministic in ``rng_key``.
     """
     s = draw.sigma_run.shape[0]
     r = data.n_runs
     h = config.n_harmonics
     kf, kt, kp, kb, kr = jax.random.split(rng_key, 5)
-    z_f = jax.random.normal(kf, (s, r)) if config.energy_uncertainty else jnp.zeros((s, r))
-    z_t = jax.random.normal(kt, (s, r)) if config.energy_uncertainty else jnp.zeros((s, r))
-    z_p = (jax.random.normal(kp, (s, r, h)) if config.band_uncertainty
-           else jnp.zeros((s, r, h)))
-    e_tot, e_t, p_cell = jax.vmap(lambda lam, a, b, zf, zt, zp: energies(
-        data, lam, a, b, zf, zt, zp, use_alpha2=config.use_alpha2))(
-            draw.chatter_lambda, draw.transmission_alpha_w, draw.transmission_beta_deg,
-            z_f, z_t, z_p)
-    e_s = rm.useful_energy_j(e_tot, e_t, p_cell)  # (S, R)
+    zeros = jnp.zeros((s, r))
+    latents = RunLatents(
+        energy_force_z=jax.random.normal(kf, (s, r)) if config.energy_uncertainty else zeros,
+        energy_theta_z=jax.random.normal(kt, (s, r)) if config.energy_uncertainty else zeros,
+        band_z=(jax.random.normal(kp, (s, r, h)) if config.band_uncertainty
+                else jnp.zeros((s, r, h))),
+        mass_z=jax.random.normal(kr, (s, r)))
     seen = data.batch_index >= 0
     if new_batch_ids is None:
         new_batch_ids = jnp.where(seen, 0, jnp.arange(r))
-    n_new = r
-    z_new = jax.random.normal(kb, (s, n_new))[:, jnp.clip(new_batch_ids, 0, n_new - 1)]
+    z_new = jax.random.normal(kb, (s, r))[:, jnp.clip(jnp.asarray(new_batch_ids), 0, r - 1)]
     tau = draw.batch_sd_log_kappa[:, None]
     log_k_seen = draw.log_kappa_batch[:, jnp.clip(data.batch_index, 0, None)]
-    log_k_new = draw.log_kappa_pop[:, None] + tau * z_new
-    log_k = jnp.where(seen, log_k_seen, log_k_new)
+    log_k = jnp.where(seen, log_k_seen, draw.log_kappa_pop[:, None] + tau * z_new)
+    run = jax.vmap(lambda lam, a, b, lk, sig, z: run_removal(
+        data, lam, a, b, lk, sig, z, use_alpha2=config.use_alpha2))(
+            draw.chatter_lambda, draw.transmission_alpha_w, draw.transmission_beta_deg,
+            log_k, draw.sigma_run, latents)
     sigma = draw.sigma_run[:, None]
-    mass = jnp.exp(log_k + sigma * jax.random.normal(kr, (s, r))) * e_s
-    mean_factor = jnp.exp(0.5 * sigma ** 2) * jnp.where(
-        seen, jnp.exp(log_k_seen), jnp.exp(draw.log_kappa_pop[:, None] + 0.5 * tau ** 2))
-    return MassDraws(mass_mg=mass, expected_mass_mg=mean_factor * e_s)
+    mean_kappa = jnp.where(seen, jnp.exp(log_k_seen),
+                           jnp.exp(draw.log_kappa_pop[:, None] + 0.5 * tau ** 2))
+    return MassDraws(mass_mg=run.mass_mg,
+                     expected_mass_mg=jnp.exp(0.5 * sigma ** 2) * mean_kappa * run.e_s_j,
+                     e_tot_j=run.e_tot_j, e_t_j=run.e_t_j, p_cell=run.p_cell, e_s_j=run.e_s_j,
+                     kappa_mg_per_j=run.kappa_mg_per_j, log_run_scatter=run.log_run_scatter)
 
 
 def summarize_draws(draws: np.ndarray, prefix: str) -> dict[str, np.ndarray]:

@@ -14,21 +14,21 @@ from their features too; their own weighings are not used.
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
 from endostate.calibrate.features import FEATURE_VERSION, campaign_features
-from endostate.calibrate.fit import POSTERIOR_FORMAT, _coerce_campaign, _import_arviz
-from endostate.calibrate.model import (ModelConfig, draw_from_samples, model_data,
-                                       predict_draws, summarize_draws)
+from endostate.calibrate.fit import POSTERIOR_FORMAT
+from endostate.calibrate.model import (MassDraws, ModelConfig, draw_from_posterior,
+                                       model_data, new_batch_ids, predict_draws,
+                                       summarize_draws)
 from endostate.errors import EndostateInputError
-from endostate.io import (Campaign, check_name, check_output_file, check_posterior_variables,
-                          json_attr, read_inference_data, write_table)
+from endostate.io import (Campaign, as_campaign, check_name, check_output_file,
+                          check_posterior_variables, json_attr, read_inference_data,
+                          write_table)
 from endostate.params import load_model
 
 PREDICTION_COLUMNS = ["run_id"] + [f"{p}mass_{s}_mg" for p in ("", "expected_")
@@ -36,8 +36,6 @@ PREDICTION_COLUMNS = ["run_id"] + [f"{p}mass_{s}_mg" for p in ("", "expected_")
 #: The table endostate predict writes: PREDICTION_COLUMNS and ``flag``
 #: (:func:`flag_predictions`: empty, or why a run's prediction is implausible).
 OUTPUT_COLUMNS = PREDICTION_COLUMNS + ["flag"]
-_SAMPLE_VARS = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
-                "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
 
 
 def read_posterior(path: str | Path, model_fingerprint: str | None = None,
@@ -146,20 +144,23 @@ def check_finite_predictions(table: pd.DataFrame, where: str | Path) -> None:
                                          "and the posterior)")
 
 
+def posterior_predictive(features: pd.DataFrame, idata, attrs: dict,
+                         scale_resolution_g: float, seed: int = 0) -> MassDraws:
+    """The predictive (:func:`.model.predict_draws`) of every run of a features table
+    from a posterior (:func:`read_posterior`): masses and the energies behind them,
+    (S, R) with S = chains x draws. Runs of a batch the calibration never saw share
+    one fresh batch offset per batch name. Deterministic in ``seed``."""
+    batch_names = json.loads(attrs["batch_names"])
+    config = ModelConfig(**json.loads(attrs["config"]))
+    data = model_data(features, batch_names, config.n_harmonics, scale_resolution_g)
+    return predict_draws(jax.random.PRNGKey(seed), draw_from_posterior(idata.posterior), data,
+                         config, new_batch_ids=new_batch_ids(features["batch"], batch_names))
+
+
 def predict_features(features: pd.DataFrame, idata, attrs: dict, scale_resolution_g: float,
                      seed: int = 0) -> pd.DataFrame:
     """Prediction table (DESIGN 7 columns) for a features table and a posterior."""
-    batch_names = json.loads(attrs["batch_names"])
-    config = ModelConfig(**json.loads(attrs["config"]))
-    post = idata.posterior
-    samples = {v: np.asarray(post[v].values).reshape((-1,) + post[v].shape[2:])
-               for v in _SAMPLE_VARS}
-    draw = draw_from_samples(samples)
-    data = model_data(features, batch_names, config.n_harmonics, scale_resolution_g)
-    unseen = [str(b) for b in features["batch"] if str(b) not in batch_names]
-    new_ids = {b: i for i, b in enumerate(dict.fromkeys(unseen))}
-    ids = jnp.asarray([new_ids.get(str(b), 0) for b in features["batch"]], int)
-    out = predict_draws(jax.random.PRNGKey(seed), draw, data, config, new_batch_ids=ids)
+    out = posterior_predictive(features, idata, attrs, scale_resolution_g, seed=seed)
     table = {"run_id": features["run_id"].astype(str).to_numpy()}
     table.update(summarize_draws(np.asarray(out.mass_mg), "mass_"))
     table.update(summarize_draws(np.asarray(out.expected_mass_mg), "expected_mass_"))
@@ -178,7 +179,7 @@ def predict_campaign(campaign: Campaign | str | Path, posterior_path: str | Path
     whose median prediction is above the coupon's mass; a non-finite
     prediction is refused (EndostateInputError).
     """
-    camp = _coerce_campaign(campaign)
+    camp = as_campaign(campaign)
     path = Path(out) if out is not None else camp.root / "predictions.csv"
     check_output_file(path, (".csv", ".parquet"), "prediction table")
     model = load_model(model_path)

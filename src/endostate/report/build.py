@@ -45,8 +45,6 @@ from endostate.report.trust import PIT_TAIL, flags, predictive_pit
 
 #: Columns of the filter table kept for the figures (thinned in time).
 PLOT_COLUMNS = ("force_n", "tip_x_mm", "tip_y_mm", "tip_theta_deg", "slack_mm")
-_SAMPLE_VARS = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
-                "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
 
 
 class RunView(NamedTuple):
@@ -167,41 +165,16 @@ class Predictive(NamedTuple):
 
 def predictive_draws(features: pd.DataFrame, idata, attrs: dict, scale_resolution_g: float,
                      seed: int = 0) -> Predictive:
-    """Masses exactly as :func:`endostate.calibrate.predict.predict_features` draws them
-    (same key, same batches), and the energies of the same kind of draws."""
-    import jax
-    import jax.numpy as jnp
+    """Masses and the energies behind them, from the one predictive
+    (:func:`endostate.calibrate.predict.posterior_predictive`, as ``endostate predict``
+    draws them with the same seed): every field comes from the same draws."""
+    from endostate.calibrate.predict import posterior_predictive
 
-    from endostate.calibrate.model import (ModelConfig, draw_from_samples, energies,
-                                           model_data, predict_draws)
-
-    batch_names = json.loads(attrs["batch_names"])
-    config = ModelConfig(**json.loads(attrs["config"]))
-    post = idata.posterior
-    samples = {v: np.asarray(post[v].values).reshape((-1,) + post[v].shape[2:])
-               for v in _SAMPLE_VARS}
-    draw = draw_from_samples(samples)
-    data = model_data(features, batch_names, config.n_harmonics, scale_resolution_g)
-    unseen = [str(b) for b in features["batch"] if str(b) not in batch_names]
-    new_ids = {b: i for i, b in enumerate(dict.fromkeys(unseen))}
-    ids = jnp.asarray([new_ids.get(str(b), 0) for b in features["batch"]], int)
-    out = predict_draws(jax.random.PRNGKey(seed), draw, data, config, new_batch_ids=ids)
-    # energies: fresh latent errors as predict_draws uses (its first three keys)
-    s, r, h = draw.sigma_run.shape[0], data.n_runs, config.n_harmonics
-    kf, kt, kp, _, _ = jax.random.split(jax.random.PRNGKey(seed), 5)
-    zero = jnp.zeros((s, r))
-    z_f = jax.random.normal(kf, (s, r)) if config.energy_uncertainty else zero
-    z_t = jax.random.normal(kt, (s, r)) if config.energy_uncertainty else zero
-    z_p = (jax.random.normal(kp, (s, r, h)) if config.band_uncertainty
-           else jnp.zeros((s, r, h)))
-    e_tot, e_t, p_cell = jax.vmap(lambda lam, a, b, zf, zt, zp: energies(
-        data, lam, a, b, zf, zt, zp, use_alpha2=config.use_alpha2))(
-            draw.chatter_lambda, draw.transmission_alpha_w, draw.transmission_beta_deg,
-            z_f, z_t, z_p)
+    out = posterior_predictive(features, idata, attrs, scale_resolution_g, seed=seed)
     return Predictive(mass_mg=np.asarray(out.mass_mg),
                       expected_mass_mg=np.asarray(out.expected_mass_mg),
-                      e_tot_j=np.asarray(e_tot), e_t_j=np.asarray(e_t),
-                      p_cell=np.asarray(p_cell))
+                      e_tot_j=np.asarray(out.e_tot_j), e_t_j=np.asarray(out.e_t_j),
+                      p_cell=np.asarray(out.p_cell))
 
 
 def energy_parts(pred: Predictive) -> dict[str, np.ndarray]:
@@ -262,8 +235,8 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
     from tqdm.auto import tqdm
 
     from endostate.calibrate.features import campaign_features
-    from endostate.calibrate.fit import (_import_arviz, diagnostic_warnings,
-                                         diagnostics_table)
+    from endostate.calibrate.fit import diagnostic_warnings, diagnostics_table
+    from endostate.io import import_arviz
     from endostate.calibrate.predict import (PREDICTION_COLUMNS, check_finite_predictions,
                                              flag_predictions, read_posterior)
     from endostate.calibrate.model import summarize_draws
@@ -333,7 +306,7 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
             prior = parameter_draws(idata.prior, batch_names)
         except KeyError:
             prior = {}
-    az = _import_arviz()
+    az = import_arviz()
     diag = diagnostics_table(idata)
     div = int(np.asarray(idata.sample_stats["diverging"]).sum())
     with warnings.catch_warnings():

@@ -91,6 +91,12 @@ WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallel
               "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
+#: Compiled samplers of this process (a Dask worker, or this process when synchronous),
+#: reused by all its replications: :func:`endostate.calibrate.fit.fit_features`'s
+#: ``samplers``, keyed by every static setting; results do not depend on it.
+PROCESS_SAMPLERS: dict = {}
+
+
 class SBCConfig(NamedTuple):
     """Settings of one removal-model replication (the defaults were measured on the 2-core
     development machine; the notes of that measurement are not in the
@@ -320,7 +326,7 @@ def sbc_replication(index: int, seed: int, config: SBCConfig = SBCConfig(),
     import jax
 
     from endostate.calibrate.fit import diagnostics_table, fit_features
-    from endostate.calibrate.model import draw_from_samples, model_data, predict_draws
+    from endostate.calibrate.model import draw_from_posterior, model_data, predict_draws
     from endostate.sim.features import simulate_features
     from endostate.params import load_model
     from endostate.report.parameters import parameter_draws
@@ -352,7 +358,8 @@ def sbc_replication(index: int, seed: int, config: SBCConfig = SBCConfig(),
         warnings.simplefilter("ignore")
         idata, mcfg, batch_names = fit_features(
             fit_feats, model, chains=config.chains, draws=config.draws, warmup=config.warmup,
-            seed=int(s_fit % (2 ** 31)), chain_method=config.chain_method)
+            seed=int(s_fit % (2 ** 31)), chain_method=config.chain_method,
+            samplers=PROCESS_SAMPLERS)
         diag = diagnostics_table(idata)
     t_fit = time.perf_counter() - t0
     post = parameter_draws(idata.posterior, batch_names)
@@ -363,13 +370,8 @@ def sbc_replication(index: int, seed: int, config: SBCConfig = SBCConfig(),
         params[name] = {"truth": t, "rank": int(np.sum(thinned(d, config.rank_draws) < t)),
                         "pit": float(np.mean(d < t)), "inside": central_inside(d, t)}
     # held-out runs: posterior predictive of the true removed mass
-    p = idata.posterior
-    samples = {v: np.asarray(p[v].values).reshape((-1,) + p[v].shape[2:])
-               for v in ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch",
-                         "chatter_lambda", "transmission_alpha_w", "transmission_beta_deg",
-                         "sigma_run")}
     data = model_data(feats.loc[heldout].reset_index(drop=True), batch_names, h, res_g)
-    pred = np.asarray(predict_draws(_key(s_pred), draw_from_samples(samples), data,
+    pred = np.asarray(predict_draws(_key(s_pred), draw_from_posterior(idata.posterior), data,
                                     mcfg).mass_mg)
     masses = []
     for j, m_true in enumerate(sim_truth.loc[heldout, "mass_true_mg"].to_numpy()):
