@@ -50,7 +50,7 @@ from scipy import optimize
 
 import endostate  # noqa: F401  (float64)
 from endostate.calibrate.features import campaign_features, theta_columns
-from endostate.calibrate.fit import (CHAIN_METHOD, calibrate_campaign, diagnostics_table,
+from endostate.calibrate.fit import (calibrate_campaign, diagnostics_table,
                                      enable_compilation_cache, fit_features)
 from endostate.calibrate.model import draw_from_posterior, model_data, new_batch_ids, predict_draws
 from endostate.io import read_campaign, read_table
@@ -122,7 +122,8 @@ def fit_and_predict(feats: pd.DataFrame, cal_mask: np.ndarray, model, args, seed
             fcal, model, chains=args.chains, draws=args.draws, warmup=args.warmup, seed=seed,
             centred_batches=None if args.batches_param == "default"
             else args.batches_param == "centred", priors=_priors(args),
-            chain_method=args.chain_method, samplers=samplers)
+            chain_method=args.chain_method,
+            samplers=samplers if args.chain_method == "sequential" else None)
         diag = diagnostics_table(idata)
     seconds = time.perf_counter() - t
     held = feats.loc[~cal_mask].reset_index(drop=True)
@@ -242,8 +243,10 @@ def main(argv=None) -> int:
     ap.add_argument("--batches-param", default="default",
                     choices=("default", "centred", "noncentred"),
                     help="batch offsets' parameterisation (default: the model's)")
-    ap.add_argument("--chain-method", default=CHAIN_METHOD,
-                    choices=("sequential", "vectorized"), help="numpyro's MCMC chain_method")
+    ap.add_argument("--chain-method", default="sequential",
+                    choices=("sequential", "vectorized"),
+                    help="numpyro's MCMC chain_method (sequential: the fits share compiled "
+                         "samplers; vectorized: each fit compiles its own)")
     ap.add_argument("--timing", metavar="CAMPAIGN", default=None)
     ap.add_argument("--timing-reps", type=int, default=2)
     ap.add_argument("--out", default=None, help="CSV of every held-out prediction")

@@ -320,7 +320,8 @@ def test_prior_covers_design_ranges():
 # batches 1-3 (27 runs, the paper's campaign size), predict the last run of
 # those batches and all of the unseen batch 4 (13 held-out runs a campaign)
 N_RUNS, N_BATCHES, N_CAL = 40, 4, 9
-CAL_DRAWS = dict(chains=2, draws=500, warmup=500)
+# sequential chains: the fits of this module reuse one compiled sampler
+CAL_DRAWS = dict(chains=2, draws=500, warmup=500, chain_method="sequential")
 
 
 def _campaign(seed):

@@ -45,8 +45,9 @@ RHAT_MAX = 1.01
 ESS_MIN = 400.0
 BFMI_MIN = 0.3
 #: NUTS chains on CPU (numpyro's MCMC chain_method), measured on the 2-core box
-#: (BENCHMARKS.md, issue 10).
-CHAIN_METHOD = "sequential"
+#: (BENCHMARKS.md, issue 10): "vectorized" initialises all chains in one
+#: compiled program, where "sequential" compiles each chain's initialisation.
+CHAIN_METHOD = "vectorized"
 #: NUTS target acceptance (dual averaging of the step size).
 TARGET_ACCEPT = 0.95
 #: NUTS maximum tree depth.
@@ -254,7 +255,9 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
     samplers: a dict the caller keeps between fits to reuse compiled samplers
     (:func:`nuts_sampler`, keyed by every static setting; the data's shapes
     need no key: each run re-initialises from its data and jax compiles per
-    shape); None builds one for this fit. The result does not depend on it.
+    shape), with chain_method="sequential" only (ValueError otherwise: numpyro
+    re-vmaps a vectorized kernel at every run); None builds one for this fit.
+    The result does not depend on it.
     """
     az = import_arviz()
     feats = features.loc[features["mass_obs_mg"].notna()].reset_index(drop=True)
@@ -266,6 +269,11 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
     settings = dict(chains=chains, draws=draws, warmup=warmup, chain_method=chain_method,
                     dense_globals=dense_globals, progress=progress)
     sampler = None
+    if samplers is not None and chain_method != "sequential":
+        # numpyro 0.22 wraps a vectorized kernel's sample function in one more vmap
+        # at every run, so a reused vectorized sampler fails at a new data shape
+        raise ValueError("fit_features: samplers (reuse) needs chain_method='sequential', "
+                         f"got {chain_method!r}")
     if samplers is not None:
         key = (config, priors, tuple(sorted(settings.items())))
         sampler = samplers.get(key)
@@ -282,7 +290,7 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
     const["batch_name"] = ("run", feats["batch"].astype(str).to_numpy())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        idata = az.from_numpyro(mcmc, prior=prior, coords=coords, dims=DIMS,
+        idata = az.from_numpyro(mcmc, prior=prior, coords=coords, dims=DIMS, pred_dims={},
                                 log_likelihood=False)
         # the model observes a masked copy of the masses (see removal_model):
         # the file keeps the weighed masses themselves
