@@ -4,6 +4,9 @@ Bad input (EndostateInputError) prints one line to stderr and exits with 2;
 no traceback. Every command is also a Python function (named in its help).
 SIGTERM (like Ctrl-C) stops a command with its temporary files removed: the
 handler is installed by :func:`main` only and restored when it returns.
+Process-wide settings are made here and nowhere in the library: the commands
+that sample the removal model turn on JAX's persistent compilation cache
+(:func:`endostate.parallel.enable_compilation_cache`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from endostate.errors import EndostateInputError
 from endostate.estimate.run import METHODS, filter_file
 from endostate.estimate.sensors import calibrate_sensors
 from endostate.io import cleanup_temporaries, read_campaign
+from endostate.parallel import enable_compilation_cache
 from endostate.monitor.plan import plan_grind
 from endostate.monitor.run import monitor_log
 from endostate.report import build_report
@@ -327,9 +331,16 @@ def _on_sigterm(signum, frame):
     raise _Terminated()
 
 
+#: Commands that compile the removal model's sampler: they use the disk cache.
+SAMPLING_COMMANDS = ("calibrate", "report", "coverage", "demo")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command in SAMPLING_COMMANDS:
+        enable_compilation_cache()
+
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGTERM, _on_sigterm)

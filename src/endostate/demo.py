@@ -33,10 +33,11 @@ import numpy as np
 
 from endostate.calibrate.features import campaign_features
 from endostate.calibrate.fit import fit_features, write_posterior
+from endostate.calibrate.predict import posterior_predictive
 from endostate.estimate.run import check_method
 from endostate.io import check_output_folder, read_campaign
 from endostate.params import load_model
-from endostate.report import build_report, mape, predictive_draws
+from endostate.report import build_report, mape
 from endostate.sim.world import WorldConfig, simulate_campaign
 
 
@@ -151,11 +152,11 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     seconds["total"] = time.perf_counter() - t_all
 
     # held-out runs against their weighings, from the same predictive draws as the report
-    pred = predictive_draws(features, idata, dict(idata.posterior.attrs),
-                            float(model.removal.scale_resolution_g), seed=seed)
+    pred = posterior_predictive(features, idata, dict(idata.posterior.attrs),
+                                float(model.removal.scale_resolution_g), seed=seed)
     measured = features["mass_obs_mg"].to_numpy(float)
     held = ~fit_on & np.isfinite(measured) & (measured > 0)
-    d, m = pred.mass_mg[:, held], measured[held]
+    d, m = np.asarray(pred.mass_mg)[:, held], measured[held]
     paper = features["paper_mass_mg"].to_numpy(float)[held]
     summary = DemoSummary(
         out=str(out), report=str(page), campaign=str(camp_dir), posterior=str(posterior),

@@ -57,7 +57,7 @@ import numpy as np
 from jax import Array, lax
 
 from endostate.calibrate.features import N_THETA_POINTS, UNIFORM_TOLERANCE
-from endostate.calibrate.model import (ModelConfig, ModelData, RemovalDraw, draw_from_samples,
+from endostate.calibrate.model import (ModelConfig, ModelData, RemovalDraw, draw_from_posterior,
                                        predict_draws, reading_sd_mg)
 from endostate.calibrate.predict import read_posterior
 from endostate.estimate import endoscope as E
@@ -210,11 +210,7 @@ class Posterior(NamedTuple):
 def load_posterior(path, model) -> Posterior:
     """Read and validate a posterior NetCDF (:func:`endostate.calibrate.predict.read_posterior`)."""
     idata, attrs = read_posterior(path, model.fingerprint, model.removal.n_harmonics)
-    post = idata.posterior
-    names = ("kappa_pop_mg_per_j", "batch_sd_log_kappa", "log_kappa_batch", "chatter_lambda",
-             "transmission_alpha_w", "transmission_beta_deg", "sigma_run")
-    samples = {v: np.asarray(post[v].values).reshape((-1,) + post[v].shape[2:]) for v in names}
-    return Posterior(draw_from_samples(samples), ModelConfig(**json.loads(attrs["config"])),
+    return Posterior(draw_from_posterior(idata.posterior), ModelConfig(**json.loads(attrs["config"])),
                      list(json.loads(attrs["batch_names"])))
 
 
