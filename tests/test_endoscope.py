@@ -110,6 +110,81 @@ def test_fixed_point_iterations_reach_the_tip_within_1e3_mm(model):
     assert np.max(np.abs(tip(E.FIXED_POINT_ITERATIONS) - tip(300))) < 1e-3
 
 
+def _reference_moments(mean, cov, delta_mm, params, iterations=300):
+    """The output transform's mean and sd, written out directly: the unscented
+    transform of z = (f, eps_g, b + e_delta, c, d) with every sigma point's chain
+    solved by `iterations` relaxed fixed-point steps (mechanics.forced_joints)."""
+    n_links = params.endoscope.stiffness_nmm_per_rad.shape[-1]
+    ip = E.N_EXTRA + n_links
+    idx = np.r_[E.I_FORCE, E.I_EPS_G, E.I_SLACK, np.arange(E.I_C, ip + E.N_POSE)]
+    Pzz = cov[np.ix_(idx, idx)].at[2, 2].add(params.filter.lvdt_sd_mm ** 2)
+    pts, wm, wc, _, _ = U.sigma_points(mean[idx], Pzz, E.sigma_point_params(params))
+    e = params.endoscope
+
+    def g(z):
+        force = z[0] / (1.0 + z[1])
+        scope = e._replace(stiffness_nmm_per_rad=e.stiffness_nmm_per_rad * jnp.exp(-z[3:ip - 3]))
+        q = forced_joints((delta_mm - z[2]) / e.ring_radius_mm, force, scope, True, iterations)
+        p = tip_pose(q, e.link_length_mm)
+        pose = jnp.stack([p[0], p[1], jnp.rad2deg(p[2])])
+        pose = pose + E.pose_discrepancy(force, z[ip - 3:], params)
+        return jnp.concatenate([force[None], pose, q])
+
+    G = jax.vmap(g)(pts)
+    gm = wm @ G
+    var = jnp.diag(((G - gm).T * wc) @ (G - gm))
+    return (jnp.concatenate([gm[:1], mean[E.I_SLACK][None], gm[1:]]),
+            jnp.sqrt(jnp.concatenate([var[:1], cov[E.I_SLACK, E.I_SLACK][None], var[1:]])))
+
+
+def test_output_transform_matches_300_iterations_over_the_operating_range(model):
+    # bends 80-160 deg, forces 0-7 N, stiffness 0.7-1.3 of the model's (+-15 %
+    # alternating per joint on top), each with the prior's spread of the
+    # constants (no camera: the widest sigma points) and a force sd of 0.3 N
+    params = E.model_params(model)
+    e = model.endoscope
+    m0, P0 = E.initial_belief(params)
+    P = P0.at[E.I_FORCE, E.I_FORCE].set(0.3 ** 2)
+    alt = jnp.log(1 + 0.15 * jnp.array([1.0, -1.0] * 5))
+    cases = []
+    for bend in (80.0, 120.0, 160.0):
+        for force in (0.0, 3.5, 7.0):
+            for stiff in (0.7, 1.0, 1.3):
+                m = (m0.at[E.I_FORCE].set(force).at[E.I_SLACK].set(0.1)
+                     .at[E.I_C:E.I_C + e.n_links].set(-jnp.log(stiff) - alt))
+                cases.append((m, float(e.ring_radius_mm) * np.deg2rad(bend) + 0.1))
+    means = jnp.stack([c[0] for c in cases])
+    covs = jnp.broadcast_to(P, (len(cases),) + P.shape)
+    delta = jnp.asarray([c[1] for c in cases])
+    fast = E.moments_over_time(means, covs, delta, params)
+    ref_m, ref_sd = jax.jit(jax.vmap(lambda m, P, d: _reference_moments(m, P, d, params)))(
+        means, covs, delta)
+    ref_m, ref_sd = np.asarray(ref_m), np.asarray(ref_sd)
+    # the filter's needs: means within 1e-2 sd and sds within 1 % (a 2-sd
+    # interval's coverage then moves by under 1e-3, below any study's Monte-Carlo
+    # error); measured 4.7e-3 sd, 7.2e-3 and 3.4e-3 mm (the 15 fixed-point
+    # iterations this replaced: 2.6e-2 sd, 3.7e-2 and 5.5e-2 mm on this grid)
+    assert np.max(np.abs(np.asarray(fast.mean) - ref_m) / ref_sd) < 1e-2
+    assert np.max(np.abs(np.asarray(fast.sd) - ref_sd) / ref_sd) < 1e-2
+    assert np.max(np.abs(np.asarray(fast.mean)[:, 2:4] - ref_m[:, 2:4])) < 1e-2   # mm
+
+
+def test_chain_solve_reaches_the_equilibrium_at_the_centre(model):
+    # one point (the centre alone): fixed-point start, then chord steps: the
+    # self-consistency residual of mechanics is at rounding level
+    from endostate.physics.mechanics import self_consistency_residual
+
+    params = E.model_params(model)
+    e = model.endoscope
+    for stiff in (0.7, 1.3):
+        for force in (0.5, 7.0):
+            soft = e._replace(stiffness_nmm_per_rad=e.stiffness_nmm_per_rad * stiff)
+            theta = jnp.deg2rad(jnp.array([160.0]))
+            q = E._chain_solve(theta, force / soft.stiffness_nmm_per_rad[None, :], params)[0]
+            assert float(self_consistency_residual(q, theta[0], force, soft)) < 1e-9
+            assert abs(float(jnp.sum(q) - theta[0])) < 1e-12
+
+
 def test_boxcar_windows_null_spindle_harmonics_and_cover_time(model):
     # the window mechanics alone: +-3 N of chatter around 2 N would imply a
     # negative tip force, refused as implausible (tests/test_faults.py)
@@ -327,6 +402,12 @@ def test_outputs_consistent_and_smoother_tightens(model):
     thin = E.filter_arrays(sim.log, model, smooth=True, full_cov=True, output_stride=7)
     np.testing.assert_allclose(thin.smoothed.mean, est.smoothed.mean[::7], rtol=1e-10, atol=1e-12)
     assert np.array_equal(thin.output_index, np.arange(0, sim.log.n_samples, 7))
+    # only the smoothed outputs asked: the same smoothed numbers, no filtered ones
+    only = E.filter_arrays(sim.log, model, smooth=True, full_cov=True, output_stride=7,
+                           filtered_outputs=False)
+    assert only.filtered is None
+    for a, b in zip(only.smoothed, thin.smoothed):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 
 # ---------------------------------------------------------------------------

@@ -110,13 +110,35 @@ Sensors:
   ``camera_gate_prob`` (chi-square, dof = observed elements). Accepted and
   rejected fixes are counted.
 
-Self-consistent arms: ``forced_joints(..., iterations=FIXED_POINT_ITERATIONS)``
-with 15 iterations; over F in [0, 7] N, bends 80-160 deg and stiffness down to
-0.7 of the model's (+-15 % alternating, beyond the widest sigma point) the tip
-is then within 3e-4 mm of the 300-iteration solution (1e-7 mm at the model's
-stiffness), against tip sds of 0.1 mm and more (measured during development;
-tests/test_endoscope.py checks 1e-3 mm over that range). 60 iterations would
-quadruple the output transform.
+Self-consistent arms in the camera model: ``forced_joints(...,
+iterations=FIXED_POINT_ITERATIONS)`` with 15 iterations; over F in [0, 7] N,
+bends 80-160 deg and stiffness down to 0.7 of the model's (+-15 % alternating,
+beyond the widest sigma point) the tip is then within 3e-4 mm of the
+300-iteration solution (1e-7 mm at the model's stiffness), against tip sds of
+0.1 mm and more (tests/test_endoscope.py checks 1e-3 mm over that range).
+
+Output transform (:func:`output_moments`, per kept sample): the unscented
+transform of z = (f, eps_g, b + e_delta, c, d), 2 n_z + 1 sigma points
+(n_z = N + 5). The chain is solved only at the 2 (n_z - 2) + 1 points that
+move (F, theta, c): the square root is lower triangular with d last, so the
+points along d's columns share the centre's chain. The solve
+(:func:`_chain_solve`) shares work across a sample's points: CENTRE_ITERATIONS
+relaxed fixed-point steps on the centre, the closed-form Jacobian J0 of the
+equilibrium there (:func:`~endostate.physics.mechanics.equilibrium_jacobian`)
+inverted once, then CHORD_STEPS chord steps q <- q - J0^-1 r(q) at every point
+from the centre's solution (the first is the implicit-function linearisation;
+each further one shrinks the error by about the points' spread). Over the
+operating range (bend 80-160 deg, force 0-7 N, stiffness 0.7-1.3 of the
+model's, +-15 % per joint, the prior's spread of the constants and a force sd
+of 0.3 N) the means are within 5e-3 sd, the sds within 0.8 % and the tip
+within 4e-3 mm of the transform with 300 fixed-point iterations at every point
+(tests/test_endoscope.py checks 1e-2 sd, 1 %, 1e-2 mm: a 2-sd interval's
+coverage then moves by under 1e-3; the 15 iterations of the camera model are
+off by 2.6e-2 sd there); on the states of a filtered log (narrower sigma
+points) within 2e-4 sd (benchmarks/bench_pipeline.py prints new - old). The
+square roots of a chunk are plain Cholesky factors; only a chunk with a
+non-finite one takes :func:`ukf.safe_sqrt`'s repair (a lax.cond outside the
+vmap), so the repair costs nothing in the normal case.
 
 Implausible samples (DESIGN 10; ranges in the model file's [plausibility],
 :class:`~endostate.params.PlausibilityParams`), screened on the host before
@@ -179,7 +201,8 @@ from endostate.estimate import ukf as U
 from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.params import EndoscopeParams, FilterParams, Model
 from endostate.physics.kinematics import tip_pose
-from endostate.physics.mechanics import forced_joints, total_angle_rad
+from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_jacobian,
+                                         equilibrium_residual, forced_joints, total_angle_rad)
 
 __all__ = [
     "FIXED_POINT_ITERATIONS", "GAP_FACTOR", "KNOB_WINDOW_PERIODS", "I_FORCE", "I_SLACK", "I_CREEP", "I_EPS_A1",
@@ -199,9 +222,14 @@ GAP_FACTOR = 2.5
 #: Smoothed LVDT delta~: local quadratic fit over +- this many spindle periods.
 KNOB_WINDOW_PERIODS = 2.0
 #: Samples per chunk of the output transform: it bounds the transform's
-#: working memory (about 27 sigma points x 15 fixed-point iterations of the
-#: chain per sample) and sets the vmap width; chunks run one after another.
+#: working memory (about 27 sigma points x a few (N,) and one (N, N) array per
+#: sample) and sets the vmap width; chunks run one after another.
 OUTPUT_CHUNK = 64
+#: The output transform's chain solve (module doc, "Output transform"):
+#: relaxed fixed-point steps on the centre sigma point, then chord steps at
+#: every sigma point with the centre's Jacobian.
+CENTRE_ITERATIONS = 20
+CHORD_STEPS = 3
 
 # state layout: the N_EXTRA head, c_1..c_N, then the N_POSE pose discrepancy
 I_FORCE, I_SLACK, I_CREEP, I_EPS_A1, I_EPS_G, I_BETA, I_C = 0, 1, 2, 3, 4, 5, 6
@@ -311,7 +339,8 @@ class EndoscopeEstimate(NamedTuple):
 
     t_s: (T,) the log's times. output_index: samples at which the moments are
     given (all, unless an output_stride was asked).
-    filtered, smoothed: EndoscopeMoments (smoothed None unless asked).
+    filtered, smoothed: EndoscopeMoments (smoothed None unless asked; filtered
+    None where only the smoothed outputs were asked, filtered_outputs=False).
     log_likelihood: float. health: (T,) int32 bits (core + module).
     smoother_health: (T,) int32 or None. loadcell_status, camera_status: (T,)
     int8 SENSOR_* codes. camera_nis: (T,). fixes_used / fixes_rejected: camera
@@ -784,32 +813,104 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
 # Output transform (per sample; vmapped / chunked over time)
 
 
+def _inverse(J: Array) -> Array:
+    """J^-1 of a nonsingular J (N, N): Gauss-Jordan on the normal equations J'J X = J'
+    (symmetric positive definite, so no pivoting is needed). Plain jnp in a rolled
+    loop: no LAPACK call, little to compile."""
+    n = J.shape[-1]
+    rows = jnp.arange(n)
+
+    def eliminate(k, aug):
+        row = aug[k] / aug[k, k]
+        aug = aug - jnp.outer(jnp.where(rows == k, 0.0, aug[:, k]), row)
+        return aug.at[k].set(row)
+
+    return lax.fori_loop(0, n, eliminate, jnp.concatenate([J.T @ J, J.T], axis=1))[:, n:]
+
+
+def _chain_solve(theta_rad: Array, load_rad_per_mm: Array, params: EndoscopeModelParams) -> Array:
+    """Self-consistent joint angles (P, N) rad at P sigma points, point 0 the centre.
+
+    theta_rad (P,); load_rad_per_mm (P, N) = F / K_i. CENTRE_ITERATIONS relaxed
+    fixed-point steps on the centre alone, then CHORD_STEPS chord (simplified
+    Newton) steps at every point, q <- q - J0^-1 r(q), with J0 the closed-form
+    Jacobian at the centre's solution (module doc, "Output transform").
+    """
+    e = params.endoscope
+    args = (e.link_length_mm, e.psi)
+    n = load_rad_per_mm.shape[-1]
+    th0, ld0 = theta_rad[0], load_rad_per_mm[0]
+    q0 = jnp.full((n,), 1.0, theta_rad.dtype) * th0 / n
+    q0 = lax.fori_loop(0, CENTRE_ITERATIONS, lambda _, q: q - SELF_CONSISTENT_RELAXATION
+                       * equilibrium_residual(q, th0, ld0, *args), q0)
+    j_inv_t = _inverse(equilibrium_jacobian(q0, th0, ld0, *args)).T
+    q = jnp.broadcast_to(q0, load_rad_per_mm.shape)
+    return lax.fori_loop(0, CHORD_STEPS, lambda _, q: q - equilibrium_residual(
+        q, theta_rad, load_rad_per_mm, *args) @ j_inv_t, q)
+
+
+def _poses(q_rad: Array, params: EndoscopeModelParams) -> Array:
+    """Tip pose (..., 3): x_mm, y_mm, theta_deg of joint angles (..., N) (as _pose)."""
+    phi = jnp.cumsum(q_rad, axis=-1)
+    length = params.endoscope.link_length_mm
+    return jnp.stack([jnp.sum(length * jnp.sin(phi), -1), jnp.sum(length * jnp.cos(phi), -1),
+                      jnp.rad2deg(phi[..., -1])], axis=-1)
+
+
+def _z_index(n_links: int) -> np.ndarray:
+    """State elements the outputs depend on: z = (f, eps_g, b, c_1..c_N, d_x, d_y)."""
+    return np.r_[I_FORCE, I_EPS_G, I_SLACK, np.arange(I_C, _i_pose(n_links) + N_POSE)]
+
+
+def _z_cov(cov: Array, params: EndoscopeModelParams) -> Array:
+    """cov[z, z] (symmetrised) plus the LVDT noise on b + e_delta (module doc)."""
+    idx = _z_index(_n_links(params))
+    Pzz = cov[np.ix_(idx, idx)].at[2, 2].add(params.filter.lvdt_sd_mm ** 2)
+    return 0.5 * (Pzz + Pzz.T)
+
+
 def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeModelParams,
-                   full_cov: bool = False):
+                   full_cov: bool = False, root: Optional[Array] = None):
     """Moments of the DESIGN 7 quantities at one sample.
 
     mean (n,), cov (n, n): the state's belief; delta_mm: the sample's LVDT
     reading. slack_mm is a state element (exact). The force, the tip pose and
-    q come from the unscented transform of z = (f, eps_g, b + e_delta, c), with
-    e_delta ~ N(0, lvdt_sd^2) the LVDT noise (the chain depends on b and delta
-    only through theta). Returns (mean (5 + N,), var (5 + N,), cov (5 + N,
-    5 + N) or None); the slack's cross-covariances are by statistical linear
-    regression on z (the unscented transform's own linearisation).
+    q come from the unscented transform of z = (f, eps_g, b + e_delta, c, d),
+    with e_delta ~ N(0, lvdt_sd^2) the LVDT noise (the chain depends on b and
+    delta only through theta). root: a lower square root of z's covariance
+    (:func:`_z_cov`) if already known, else :func:`ukf.safe_sqrt`'s. Returns
+    (mean (5 + N,), var (5 + N,), cov (5 + N, 5 + N) or None); the slack's
+    cross-covariances are by statistical linear regression on z (the
+    unscented transform's own linearisation).
+
+    The chain is solved at the 2 (n_z - N_POSE) + 1 sigma points that differ
+    in (f, eps_g, b, c) (root lower triangular with d last: the points along
+    d's two columns have the centre's chain) by :func:`_chain_solve`.
     """
     n_links = _n_links(params)
-    ip = _i_pose(n_links)
-    idx = np.r_[I_FORCE, I_EPS_G, I_SLACK, np.arange(I_C, ip + N_POSE)]
+    idx = _z_index(n_links)
+    nz = idx.shape[0]
     zm = mean[idx]
-    Pzz = cov[np.ix_(idx, idx)].at[2, 2].add(params.filter.lvdt_sd_mm ** 2)
-
-    def g(z):
-        force = z[0] / (1.0 + z[1])
-        q = joints_rad(force, z[2], z[3:3 + n_links], delta_mm, params)
-        pose = _pose(q, params) + pose_discrepancy(force, z[3 + n_links:], params)
-        return jnp.concatenate([force[None], pose, q])
-
-    pts, wm, wc, _, _ = U.sigma_points(zm, Pzz, sigma_point_params(params))
-    G = jax.vmap(g)(pts)
+    if root is None:
+        root = U.safe_sqrt(_z_cov(cov, params))[0]
+    wm, wc, scale = U.merwe_weights(nz, sigma_point_params(params))
+    S = scale * root.T
+    pts = jnp.concatenate([zm[None, :], zm[None, :] + S, zm[None, :] - S], axis=0)
+    nc = nz - N_POSE                                           # columns that move the chain
+    rows = np.r_[0, 1:1 + nc, 1 + nz:1 + nz + nc]              # points with a chain of their own
+    where = np.zeros(2 * nz + 1, np.int64)
+    where[rows] = np.arange(rows.shape[0])                     # the others: the centre's (row 0)
+    e = params.endoscope
+    force = pts[:, 0] / (1.0 + pts[:, 1])
+    cp = pts[rows]
+    theta = total_angle_rad(delta_mm, cp[:, 2], e.ring_radius_mm)
+    load = force[rows][:, None] / (e.stiffness_nmm_per_rad * jnp.exp(-cp[:, 3:3 + n_links]))
+    qc = _chain_solve(theta, load, params)
+    q, pose = qc[where], _poses(qc, params)[where]
+    fp = jnp.maximum(force, 0.0)
+    a = fp / (fp + params.filter.pose_discrepancy_force_n)
+    pose = pose.at[:, :2].add(a[:, None] * pts[:, 3 + n_links:])
+    G = jnp.concatenate([force[:, None], pose, q], axis=1)
     gm = wm @ G
     dG = G - gm
     Pgg = (dG.T * wc) @ dG
@@ -819,7 +920,6 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     if not full_cov:
         return out_mean, out_var, None
     Pzg = ((pts - zm).T * wc) @ dG
-    root, _, _ = U.safe_sqrt(Pzz)     # the points' root (the same ops: XLA computes it once)
     cov_bg = cov[I_SLACK, idx] @ U.cho_solve_lower(root, Pzg)    # (1 + 3 + N,)
     order = np.r_[0, np.arange(1, 4 + n_links)]
     full = jnp.zeros((5 + n_links, 5 + n_links))
@@ -829,16 +929,26 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     return out_mean, out_var, full
 
 
+def _chunk_moments(means: Array, covs: Array, delta_mm: Array, params: EndoscopeModelParams,
+                   full_cov: bool):
+    """:func:`output_moments` over one chunk (B samples). The square roots are
+    plain Cholesky factors; only if one of them is not finite does the chunk
+    take :func:`ukf.safe_sqrt`'s repair chain (a lax.cond outside the vmap, so
+    the repair costs nothing in the normal case)."""
+    Pzz = jax.vmap(lambda P: _z_cov(P, params))(covs)
+    roots = jax.vmap(U.cholesky_lower)(Pzz)
+    roots = lax.cond(jnp.all(jnp.isfinite(roots)), lambda: roots,
+                     lambda: jax.vmap(lambda P: U.safe_sqrt(P)[0])(Pzz))
+    return jax.vmap(lambda m, P, d, r: output_moments(m, P, d, params, full_cov, r))(
+        means, covs, delta_mm, roots)
+
+
 def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: EndoscopeModelParams,
                       full_cov: bool = False) -> EndoscopeMoments:
     """:func:`output_moments` over T samples (chunked vmap in a scan).
 
     means (T, n), covs (T, n, n), delta_mm (T,) -> EndoscopeMoments.
     """
-    def one(args):
-        m, P, d = args
-        return output_moments(m, P, d, params, full_cov)
-
     # Chunks of OUTPUT_CHUNK samples, padded with copies of the last sample (a
     # scan over vmapped chunks, no remainder pass).
     T = means.shape[0]
@@ -850,7 +960,8 @@ def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: Endosc
         a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]) if pad else a
         return a.reshape((n_chunks, chunk) + a.shape[1:])
 
-    res = lax.map(jax.vmap(one), (blocks(means), blocks(covs), blocks(delta_mm)))
+    res = lax.map(lambda b: _chunk_moments(*b, params, full_cov),
+                  (blocks(means), blocks(covs), blocks(delta_mm)))
     om, ov, oc = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:T], res)
     sd = jnp.sqrt(jnp.maximum(ov, 0.0))
     ssd = jnp.sqrt(jnp.maximum(jnp.diagonal(covs, axis1=-2, axis2=-1), 0.0))
@@ -860,14 +971,17 @@ def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: Endosc
 
 def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: bool = False,
                   full_cov: bool = False, gate_prob: float = 0.999,
-                  output_stride: int = 1, loadcell_gate: tuple = (None, None)) -> dict:
+                  output_stride: int = 1, loadcell_gate: tuple = (None, None),
+                  filtered_outputs: bool = True) -> dict:
     """Filter (and smooth) one prepared log and derive the outputs. Pure JAX:
-    jit it with smooth, full_cov, gate_prob (the camera's), output_stride and
-    loadcell_gate ((gate_prob, reopen windows) of the load cell) static; vmap
-    or lax.map it over logs.
+    jit it with smooth, full_cov, gate_prob (the camera's), output_stride,
+    loadcell_gate ((gate_prob, reopen windows) of the load cell) and
+    filtered_outputs static; vmap or lax.map it over logs.
 
     Outputs (EndoscopeMoments) are derived at samples 0, s, 2s, ... (s =
-    output_stride). Returns a dict: filtered, smoothed (or None),
+    output_stride). With smooth=True and filtered_outputs=False only the
+    smoothed outputs are derived ("filtered" is None): one output transform
+    instead of two. Returns a dict: filtered (or None), smoothed (or None),
     log_likelihood, health (T,), smoother_health (T,) or None, sensor_status
     (T, 2), nis (T, 2).
     """
@@ -885,6 +999,11 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
                                             delta, params, full_cov)
         return res
     sm = U.ukf_smoother(PROCESS, out, inputs, params, sp)
+    res["smoother_health"] = sm.health
+    if not filtered_outputs:
+        res["filtered"] = None
+        res["smoothed"] = moments_over_time(sm.means[sel], sm.covs[sel], delta, params, full_cov)
+        return res
     # one output transform over both
     T = delta.shape[0]
     both = moments_over_time(jnp.concatenate([out.filtered_means[sel], sm.means[sel]]),
@@ -892,11 +1011,10 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
                              jnp.concatenate([delta, delta]), params, full_cov)
     res["filtered"] = jax.tree_util.tree_map(lambda a: a[:T], both)
     res["smoothed"] = jax.tree_util.tree_map(lambda a: a[T:], both)
-    res["smoother_health"] = sm.health
     return res
 
 
-_STATIC = ("smooth", "full_cov", "gate_prob", "output_stride", "loadcell_gate")
+_STATIC = ("smooth", "full_cov", "gate_prob", "output_stride", "loadcell_gate", "filtered_outputs")
 _estimate_jit = jax.jit(estimate_core, static_argnames=_STATIC)
 
 
@@ -929,7 +1047,8 @@ def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams,
 
 def filter_arrays(log: SensorLog, model: Model, smooth: bool = False,
                   spindle_rpm: float | None = None, full_cov: bool = False,
-                  where: str = "log", output_stride: int = 1) -> EndoscopeEstimate:
+                  where: str = "log", output_stride: int = 1,
+                  filtered_outputs: bool = True) -> EndoscopeEstimate:
     """Filter one sensor log with the endoscope UKF.
 
     log: a SensorLog (NaN F_cell and NaN camera entries allowed: left out).
@@ -938,13 +1057,16 @@ def filter_arrays(log: SensorLog, model: Model, smooth: bool = False,
     keep the full state and output covariances (T, n, n), (T, 5+N, 5+N).
     where: name used in error messages. output_stride: derive the outputs at
     every output_stride-th sample only (the filter still uses every sample).
+    filtered_outputs: with smooth=True, False derives the smoothed outputs only
+    (``.filtered`` is None; half the output transform).
     """
     params = model_params(model, spindle_rpm)
     prep = prepare_inputs(log, params, where)
     stride = check_stride(output_stride)
     res = _estimate_jit(prep.inputs, params, smooth=smooth, full_cov=full_cov,
                         gate_prob=_gate(params), output_stride=stride,
-                        loadcell_gate=_loadcell_gate(params))
+                        loadcell_gate=_loadcell_gate(params),
+                        filtered_outputs=bool(filtered_outputs) or not smooth)
     return _to_estimate(res, prep, params, stride)
 
 
@@ -963,7 +1085,8 @@ BATCHINGS = ("map", "threads", "vmap", "loop")
 def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
                  spindle_rpm: float | None = None, full_cov: bool = False,
                  batching: str = "map", output_stride: int = 1,
-                 workers: int | None = None) -> list[EndoscopeEstimate]:
+                 workers: int | None = None,
+                 filtered_outputs: bool = True) -> list[EndoscopeEstimate]:
     """Filter many logs of equal length with one compiled program.
 
     batching: "map" (lax.map over logs in one call), "threads" (single-log
@@ -975,6 +1098,7 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
     other with outputs (probably because XLA already spreads the output
     transform's kernels over the cores); for the scan alone threads were the
     fastest.
+    filtered_outputs: as in :func:`filter_arrays`.
     Measured in benchmarks/bench_filter.py (BENCHMARKS.md). Every batching
     is safe from many threads at once: the filter and the output transform
     call no LAPACK kernel (:mod:`endostate.estimate.ukf`, "Linear algebra").
@@ -992,11 +1116,13 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
                                           f"{sorted(lengths)} samples")
     gate = _gate(params)
     stride = check_stride(output_stride)
+    fo = bool(filtered_outputs) or not smooth
 
     def single(p):
         return _to_estimate(_estimate_jit(p.inputs, params, smooth=smooth, full_cov=full_cov,
                                           gate_prob=gate, output_stride=stride,
-                                          loadcell_gate=_loadcell_gate(params)), p, params, stride)
+                                          loadcell_gate=_loadcell_gate(params),
+                                          filtered_outputs=fo), p, params, stride)
 
     if batching == "loop":
         return [single(p) for p in preps]
@@ -1009,7 +1135,7 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p.inputs for p in preps])
     res = _batch_jit(stacked, params, smooth=smooth, full_cov=full_cov, gate_prob=gate,
                      output_stride=stride, batching=batching,
-                     loadcell_gate=_loadcell_gate(params))
+                     loadcell_gate=_loadcell_gate(params), filtered_outputs=fo)
     out = []
     for i, p in enumerate(preps):
         ri = jax.tree_util.tree_map(lambda a: a[i], res)
@@ -1019,10 +1145,10 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
 
 @functools.partial(jax.jit, static_argnames=_STATIC + ("batching",))
 def _batch_jit(stacked, params, smooth, full_cov, gate_prob, output_stride, batching,
-               loadcell_gate=(None, None)):
+               loadcell_gate=(None, None), filtered_outputs=True):
     def one(inp):
         return estimate_core(inp, params, smooth, full_cov, gate_prob, output_stride,
-                             loadcell_gate)
+                             loadcell_gate, filtered_outputs)
 
     if batching == "vmap":
         return jax.vmap(one)(stacked)

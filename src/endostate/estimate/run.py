@@ -85,8 +85,9 @@ def _ukf(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
          full_cov: bool, output_stride: int = 1, where: str = "log"):
     from endostate.estimate.endoscope import filter_arrays
 
+    # the table holds one of the two estimates: derive only its outputs
     est = filter_arrays(log, model, smooth=smooth, spindle_rpm=spindle_rpm, full_cov=full_cov,
-                        output_stride=output_stride, where=where)
+                        output_stride=output_stride, where=where, filtered_outputs=not smooth)
     means, sds = est.columns(smoothed=smooth)
     table = estimate_table(log.t_s[est.output_index], means, sds, est.n_links)
     summary = {"method": "ukf", "smoothed": bool(smooth), "samples": log.n_samples,

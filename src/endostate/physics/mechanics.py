@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from endostate.params import EndoscopeParams
@@ -113,3 +114,39 @@ def loadcell_force_n(delta_mm: Array, force_n: Array, params: EndoscopeParams) -
 def static_force_estimate_n(fcell_n: Array, delta_mm: Array, params: EndoscopeParams) -> Array:
     """The paper's static force estimate F_est = (F_cell - F_int(delta)) / G, N."""
     return (fcell_n - intrinsic_force_n(delta_mm, params)) / params.force_gain
+
+
+def equilibrium_residual(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
+                         link_length_mm: Array, psi: Array) -> Array:
+    """Residual r(q) = q - theta/N + redistribute(load * d(q)) of the self-consistent arms.
+
+    Batched over leading dimensions. q_rad (..., N) rad, theta_rad (...) the
+    total bend, load_rad_per_mm (..., N) = F / K_i (rad per mm of arm),
+    psi (N, N). The arms are d_i = L sum_(k >= i) cos(theta - phi_k) (the tip
+    tangent taken at theta, which is sum(q) at every iterate that keeps the
+    sum, so r = 0 at exactly :func:`forced_joints`' fixed point). Returns
+    (..., N) rad.
+    """
+    n = q_rad.shape[-1]
+    phi = jnp.cumsum(q_rad, axis=-1)
+    arms = link_length_mm * jnp.flip(jnp.cumsum(jnp.flip(jnp.cos(theta_rad[..., None] - phi), -1),
+                                                axis=-1), -1)
+    dtheta = load_rad_per_mm * arms
+    off = psi * (1.0 - jnp.eye(n, dtype=psi.dtype))
+    return q_rad - theta_rad[..., None] / n + dtheta - dtheta @ off.T
+
+
+def equilibrium_jacobian(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
+                         link_length_mm: Array, psi: Array) -> Array:
+    """d r / d q of :func:`equilibrium_residual`, (..., N, N).
+
+    d d_i / d q_j = L sum_(k >= max(i, j)) sin(theta - phi_k) (closed form).
+    """
+    n = q_rad.shape[-1]
+    phi = jnp.cumsum(q_rad, axis=-1)
+    tail = link_length_mm * jnp.flip(jnp.cumsum(jnp.flip(jnp.sin(theta_rad[..., None] - phi), -1),
+                                                axis=-1), -1)
+    i = np.arange(n)
+    a = load_rad_per_mm[..., :, None] * tail[..., np.maximum(i[:, None], i[None, :])]
+    off = psi * (1.0 - jnp.eye(n, dtype=psi.dtype))
+    return jnp.eye(n, dtype=a.dtype) + a - jnp.einsum("ij,...jk->...ik", off, a)
