@@ -2,7 +2,7 @@
 
     python benchmarks/bench_pipeline.py [--old-rev afa9c2e] [--reps 3]
                                         [--transform-samples 2048] [--skip-campaign]
-                                        [--demo]
+                                        [--campaign-runs 27] [--demo]
 
 The older commit is checked out with ``git worktree add --detach`` into a
 temporary folder (removed at the end). Each tree runs in its own long-lived
@@ -19,8 +19,8 @@ Tasks, all on the same inputs (simulated here, with this tree's simulator):
    every sample, as ``endostate filter`` does): cold and steady, in the worker.
    Also ``python -m endostate filter LOG`` in a fresh process per tree (cold:
    import, compile, run, write), wall.
-3. campaign: ``demo.filter_campaign`` of a 27-run, 3-batch simulated campaign
-   (the demo's full settings): every run smoothed, outputs at every
+3. campaign: ``demo.filter_campaign`` of a --campaign-runs, 3-batch simulated
+   campaign (27 runs of 35 s: the demo's full settings): every run smoothed, outputs at every
    CAMPAIGN_STRIDE-th sample, run features; first call (cold) and a second
    (steady).
 4. --demo: ``python -m endostate demo`` wall in a fresh process per tree
@@ -70,9 +70,12 @@ def timed(fn):
     t0 = time.perf_counter(); fn(); return time.perf_counter() - t0
 
 def filt(log_path, out_path):
+    from endostate.io import read_log
     cold = timed(lambda: R.filter_file(log_path, out_path=out_path))
     best = min(timed(lambda: R.filter_file(log_path, out_path=out_path)) for _ in range(REPS))
-    return {"cold_s": cold, "steady_s": best}
+    log = read_log(log_path)
+    compute = min(timed(lambda: R.filter_log(log, model)) for _ in range(REPS))
+    return {"cold_s": cold, "steady_s": best, "filter_log_s": compute}
 
 def campaign(camp_dir):
     from endostate.demo import filter_campaign
@@ -131,7 +134,7 @@ def fresh_wall(tree: Path, args: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def inputs(work: Path, n_transform: int, campaign: bool) -> tuple[Path, Path, Path]:
+def inputs(work: Path, n_transform: int, campaign: bool, n_runs: int = 27) -> tuple[Path, Path, Path]:
     """A simulated 35 s log (CSV), smoothed states for the transform, a 27-run campaign."""
     import numpy as np
 
@@ -163,7 +166,7 @@ def inputs(work: Path, n_transform: int, campaign: bool) -> tuple[Path, Path, Pa
              D=np.asarray(prep.inputs.u.delta_mm)[sel])
     camp = work / "campaign"
     if campaign:
-        simulate_campaign(camp, n_runs=27, n_batches=3, seed=0, config=cfg, progress=False)
+        simulate_campaign(camp, n_runs=n_runs, n_batches=3, seed=0, config=cfg, progress=False)
     return log_path, states, camp
 
 
@@ -173,6 +176,7 @@ def main(argv=None) -> None:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--transform-samples", type=int, default=2048)
     ap.add_argument("--skip-campaign", action="store_true")
+    ap.add_argument("--campaign-runs", type=int, default=27)
     ap.add_argument("--demo", action="store_true")
     args = ap.parse_args(argv)
     print(f"machine: {platform.machine()} {os.cpu_count()} CPUs, python {platform.python_version()}; "
@@ -187,7 +191,7 @@ def main(argv=None) -> None:
     subprocess.run(["git", "worktree", "add", "--detach", str(old_tree), args.old_rev], cwd=ROOT,
                    check=True, capture_output=True)
     try:
-        log_path, states, camp = inputs(work, args.transform_samples, not args.skip_campaign)
+        log_path, states, camp = inputs(work, args.transform_samples, not args.skip_campaign, args.campaign_runs)
         trees = {"old": old_tree, "new": ROOT}
         workers = {tag: Worker(tag, tree, args.reps) for tag, tree in trees.items()}
         res: dict = {}
@@ -239,12 +243,14 @@ def report(res: dict, states: Path, work: Path, args, peak: dict) -> None:
     f = res["filter"]
     row("filter_file 35 s log, every sample, steady", f["old"]["steady_s"], f["new"]["steady_s"])
     row("filter_file 35 s log, every sample, cold", f["old"]["cold_s"], f["new"]["cold_s"])
+    row("  of it filter_log (no file reading/writing)", f["old"]["filter_log_s"],
+        f["new"]["filter_log_s"])
     c = res["cli_filter"]
     row("endostate filter 35 s log, fresh process", c["old"]["cold_s"], c["new"]["cold_s"])
     if "campaign" in res:
         c = res["campaign"]
-        row("27-run campaign filter+features, steady", c["old"]["steady_s"], c["new"]["steady_s"])
-        row("27-run campaign filter+features, cold", c["old"]["cold_s"], c["new"]["cold_s"])
+        row(f"{c['new']['runs']}-run campaign filter+features, steady", c["old"]["steady_s"], c["new"]["steady_s"])
+        row(f"{c['new']['runs']}-run campaign filter+features, cold", c["old"]["cold_s"], c["new"]["cold_s"])
         import pandas as pd
         fo, fn = (pd.read_csv(work / f"features.{t}.csv") for t in ("old", "new"))
         num = fo.select_dtypes("number").columns

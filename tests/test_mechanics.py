@@ -124,3 +124,21 @@ def test_mechanics_is_jit_vmap_and_grad_friendly(model):
     assert out.shape == (2, 3) and bool(jnp.all(jnp.isfinite(out)))
     g = jax.grad(lambda F: kin.tip_pose(mech.forced_joints(2.0, F, p, True), p.link_length_mm)[0])(2.0)
     assert np.isfinite(float(g)) and float(g) != 0.0
+
+
+def test_equilibrium_residual_vanishes_at_the_fixed_point_and_jacobian_is_exact(model):
+    # r(q) of the chain solve is zero exactly at forced_joints' self-consistent
+    # solution, and the closed-form Jacobian equals forward-mode differentiation
+    p = model.endoscope
+    soft = p._replace(stiffness_nmm_per_rad=p.stiffness_nmm_per_rad * 0.7
+                      * (1 + 0.15 * jnp.array([1.0, -1.0] * 5)))
+    for theta, force in ((np.deg2rad(80.0), 0.0), (np.deg2rad(160.0), 7.0)):
+        load = force / soft.stiffness_nmm_per_rad
+        q = mech.forced_joints(theta, force, soft, True, 300)
+        r = mech.equilibrium_residual(q, jnp.asarray(theta), load, p.link_length_mm, p.psi)
+        assert float(jnp.max(jnp.abs(r))) < 1e-12
+        q1 = q + 0.05 * jnp.sin(jnp.arange(10.0))
+        J = mech.equilibrium_jacobian(q1, jnp.asarray(theta), load, p.link_length_mm, p.psi)
+        Jad = jax.jacfwd(lambda x: mech.equilibrium_residual(x, jnp.asarray(theta), load,
+                                                             p.link_length_mm, p.psi))(q1)
+        np.testing.assert_allclose(J, Jad, atol=1e-12)
