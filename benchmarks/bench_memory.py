@@ -8,7 +8,7 @@ peak resident memory (ru_maxrss) after ``filter_arrays`` (output stride
 --stride). The
 slope between two lengths, bytes per sample, is compared with the estimate
 that ``endostate.estimate.endoscope`` refuses logs by: n^2 x 8 bytes x
-COV_ARRAYS per sample (n = n_links + 6).
+COV_ARRAYS per sample (n = n_links + 8, the state).
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def main() -> None:
         print(f"samples={rows[-1]['samples']} peak_rss_mib={rows[-1]['peak_rss_mib']:.0f}")
     (n0, m0), (n1, m1) = ((r["samples"], r["peak_rss_mib"]) for r in rows)
     slope = (m1 - m0) * 2 ** 20 / (n1 - n0)
-    n = load_model().endoscope.n_links + E.N_EXTRA
+    n = load_model().endoscope.n_links + E.N_EXTRA + E.N_POSE
     estimate = n * n * 8 * E.COV_ARRAYS
     print(f"smooth={int(args.smooth)} stride={args.stride} measured_bytes_per_sample={slope:.0f} "
           f"refusal_estimate_bytes_per_sample={estimate} (n={n}, COV_ARRAYS={E.COV_ARRAYS})")
