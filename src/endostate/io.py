@@ -780,7 +780,7 @@ def import_arviz():
     calibration and its pages need it), without its import-time FutureWarnings."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)
-        import arviz
+        import arviz  # lazy: heavy, only the calibration and its pages need it
     return arviz
 
 
