@@ -31,15 +31,7 @@ LAZY_OK = ("arviz", "distributed", "dask", "matplotlib")
 
 #: Function-level imports in files of other engineers, (file, module): each removed at the
 #: merge of issue 10 (an entry no longer found fails the test, so the list only shrinks).
-KNOWN_LAZY = {
-    # issue 10: owned by core, removed at merge
-    ("calibrate/fit.py", "os"), ("calibrate/fit.py", "xarray"),
-    ("calibrate/fit.py", "endostate"), ("calibrate/fit.py", "endostate.estimate"),
-    ("calibrate/fit.py", "functools"), ("calibrate/fit.py", "numpyro.infer"),
-    ("calibrate/fit.py", "numpyro.infer.hmc"), ("calibrate/fit.py", "numpyro.infer.util"),
-    ("calibrate/fit.py", "math"), ("calibrate/fit.py", "tqdm.auto"),
-    ("calibrate/fit.py", "arviz"),  # arviz may stay lazy, with the comment
-}
+KNOWN_LAZY: set[tuple[str, str]] = set()
 #: Private names imported across packages, "file: module.name": removed at the merge.
 KNOWN_PRIVATE: set[str] = set()
 
