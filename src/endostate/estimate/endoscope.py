@@ -693,6 +693,22 @@ def smoothed_delta_mm(delta_mm: np.ndarray, m: int) -> np.ndarray:
     return savgol_filter(delta_mm, w, 2, mode="interp")
 
 
+def window_split(a: np.ndarray, b: np.ndarray, origin: float, win: float,
+                 d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Split each sample's interval [a, b] (s) over the spindle windows of length
+    ``win`` (s) counted from ``origin``: (ja, jb) the window numbers of its ends
+    (int64) and (wa, wb) the lengths (s) in each (wb = 0 unless it crosses an
+    edge; slivers under 1e-9 of the nominal step ``d`` are dropped)."""
+    ja = np.floor((a - origin) / win).astype(np.int64)
+    jb = np.floor((b - origin) / win).astype(np.int64)
+    edge = origin + jb * win
+    split = jb > ja
+    wa = np.where(split, edge - a, b - a)
+    wb = np.where(split, b - edge, 0.0)
+    sliver = 1e-9 * d
+    return ja, jb, np.where(wa > sliver, wa, 0.0), np.where(wb > sliver, wb, 0.0)
+
+
 def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
                    where: str = "log") -> PreparedLog:
     """Time steps, load-cell windows, camera fixes and flags of one log (module doc).
@@ -723,15 +739,7 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     half_next = 0.5 * np.minimum(np.r_[dts, d], d)
     a, b = t - half_prev, t + half_next
     origin = a[0]
-    ja = np.floor((a - origin) / win).astype(np.int64)
-    jb = np.floor((b - origin) / win).astype(np.int64)
-    edge = origin + jb * win
-    split = jb > ja
-    wa = np.where(split, edge - a, b - a)
-    wb = np.where(split, b - edge, 0.0)
-    sliver = 1e-9 * d
-    wa = np.where(wa > sliver, wa, 0.0)
-    wb = np.where(wb > sliver, wb, 0.0)
+    ja, jb, wa, wb = window_split(a, b, origin, win, d)
     # window numbers -> indices of the windows that hold a sample (at most 2n,
     # whatever the time span)
     win_ids, inverse = np.unique(np.r_[ja, jb], return_inverse=True)

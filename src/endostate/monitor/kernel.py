@@ -344,13 +344,10 @@ def _sample(state: MonitorState, x) -> tuple[MonitorState, tuple]:
         t0, v0 = s.out_t_s, s.out_vals
         has = jnp.isfinite(t0)
         t0c = jnp.where(has, t0, t)
-        lo = jnp.clip(t0c, start, t)
-        hi = jnp.clip(t, start, t)
+        lo, hi, v_lo, v_hi = rm.clipped_segment(t0c, t, v0, v1, start, t)
+        area = jnp.where(has, 0.5 * (hi - lo) * (v_lo + v_hi), 0.0)
         seg_dt = t - t0c
         safe = jnp.where(seg_dt > 0, seg_dt, 1.0)
-        v_lo = v0 + (v1 - v0) * (lo - t0c) / safe
-        v_hi = v0 + (v1 - v0) * (hi - t0c) / safe
-        area = jnp.where(has, 0.5 * (hi - lo) * (v_lo + v_hi), 0.0)
         r_lo, r_hi = (lo - t0c) / safe, (hi - t0c) / safe
         half = jnp.where(has, 0.5 * (hi - lo), 0.0)
         w0 = half * ((1.0 - r_lo) + (1.0 - r_hi))

@@ -176,14 +176,19 @@ class StreamPrep:
         if self.d is None:
             if self.n_in < NOMINAL_STEPS + 1:
                 return empty_samples()
-            self.d = float(np.median(np.diff(self.t[: NOMINAL_STEPS + 1])))
-            if self.win < 2.0 * self.d:
-                raise EndostateInputError(
-                    self.where, f"spindle period {self.win * 1e3:.3g} ms is shorter than two "
-                                f"samples ({self.d * 1e3:.3g} ms): cannot average a period")
-            self.m = max(1, int(round(E.KNOB_WINDOW_PERIODS * self.win / self.d)))
-            self.origin = float(self.t[0] - 0.5 * self.d)
+            self._set_nominal_step(self.t[: NOMINAL_STEPS + 1])
         return self._emit(final=False)
+
+    def _set_nominal_step(self, t: np.ndarray) -> None:
+        """The nominal step d (s, the median step of ``t``), the knob window m and
+        the windows' origin; one line if a spindle period is under two samples."""
+        self.d = float(np.median(np.diff(t)))
+        if self.win < 2.0 * self.d:
+            raise EndostateInputError(
+                self.where, f"spindle period {self.win * 1e3:.3g} ms is shorter than two "
+                            f"samples ({self.d * 1e3:.3g} ms): cannot average a period")
+        self.m = max(1, int(round(E.KNOB_WINDOW_PERIODS * self.win / self.d)))
+        self.origin = float(self.t[0] - 0.5 * self.d)
 
     def finish(self) -> PreparedSamples:
         """Emit every held sample with the log-end rules (needs >= 2 samples)."""
@@ -191,13 +196,7 @@ class StreamPrep:
             raise EndostateInputError(self.where, f"expected at least 2 samples, got "
                                                   f"{self.n_in}")
         if self.d is None:
-            self.d = float(np.median(np.diff(self.t)))
-            if self.win < 2.0 * self.d:
-                raise EndostateInputError(
-                    self.where, f"spindle period {self.win * 1e3:.3g} ms is shorter than two "
-                                f"samples ({self.d * 1e3:.3g} ms): cannot average a period")
-            self.m = max(1, int(round(E.KNOB_WINDOW_PERIODS * self.win / self.d)))
-            self.origin = float(self.t[0] - 0.5 * self.d)
+            self._set_nominal_step(self.t)
         return self._emit(final=True)
 
     # --- screening (endoscope._screen, per sample) ---------------------------
@@ -250,7 +249,6 @@ class StreamPrep:
 
     def _emit(self, final: bool) -> PreparedSamples:
         m = self.m
-        n_buf = self.t.shape[0]
         d_br, bad_d, known = self._screened_delta(final)
         g_known = self.base + known            # global: delta known below this
         if final:
@@ -304,15 +302,7 @@ class StreamPrep:
             last = gi + 1 >= self.n_in
             nxt = np.where(last, d, np.minimum(t[np.minimum(i + 1, t.shape[0] - 1)] - t[i], d))
             a, b = t[i] - 0.5 * prev, t[i] + 0.5 * nxt
-            ja = np.floor((a - self.origin) / win).astype(np.int64)
-            jb = np.floor((b - self.origin) / win).astype(np.int64)
-            edge = self.origin + jb * win
-            split = jb > ja
-            wa = np.where(split, edge - a, b - a)
-            wb = np.where(split, b - edge, 0.0)
-            sliver = 1e-9 * d
-            wa = np.where(wa > sliver, wa, 0.0)
-            wb = np.where(wb > sliver, wb, 0.0)
+            ja, jb, wa, wb = E.window_split(a, b, self.origin, win, d)
             fc, _ = self._fcell_screened(i[0], i[-1] + 1, d_br, bad_d)
             finite = np.isfinite(fc)
             fa, fb = np.where(finite, wa, 0.0), np.where(finite, wb, 0.0)

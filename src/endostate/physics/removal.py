@@ -103,16 +103,23 @@ def window_integral(t_s: Array, values: Array, start_s: Array, end_s: Array) -> 
     window, so a window edge between samples is handled exactly and shapes never
     depend on the data. Outside [t_0, t_(T-1)] the integrand is taken as zero.
     """
-    t0, t1 = t_s[:-1], t_s[1:]
-    v0, v1 = values[..., :-1], values[..., 1:]
-    lo = jnp.clip(t0, start_s, end_s)
-    hi = jnp.clip(t1, start_s, end_s)
-    dt = t1 - t0
-    safe_dt = jnp.where(dt > 0, dt, 1.0)
-    # values of the linear interpolant at the clipped ends
-    v_lo = v0 + (v1 - v0) * (lo - t0) / safe_dt
-    v_hi = v0 + (v1 - v0) * (hi - t0) / safe_dt
+    lo, hi, v_lo, v_hi = clipped_segment(t_s[:-1], t_s[1:], values[..., :-1], values[..., 1:],
+                                         start_s, end_s)
     return jnp.sum(0.5 * (hi - lo) * (v_lo + v_hi), axis=-1)
+
+
+def clipped_segment(t0_s: Array, t1_s: Array, v0: Array, v1: Array, start_s: Array,
+                    end_s: Array) -> tuple[Array, Array, Array, Array]:
+    """A linear segment from (t0_s, v0) to (t1_s, v1) clipped to [start_s, end_s]:
+    (lo_s, hi_s, v_lo, v_hi), the clipped ends and the interpolant's values there
+    (a segment of zero length keeps v0). Its trapezoid is 0.5 (hi - lo)(v_lo + v_hi)."""
+    lo = jnp.clip(t0_s, start_s, end_s)
+    hi = jnp.clip(t1_s, start_s, end_s)
+    dt = t1_s - t0_s
+    safe_dt = jnp.where(dt > 0, dt, 1.0)
+    v_lo = v0 + (v1 - v0) * (lo - t0_s) / safe_dt
+    v_hi = v0 + (v1 - v0) * (hi - t0_s) / safe_dt
+    return lo, hi, v_lo, v_hi
 
 
 def total_energy_j(t_s: Array, theta_rad: Array, force_n: Array, start_s: Array,
