@@ -57,7 +57,6 @@ from endostate.calibrate.model import draw_from_samples, model_data
 from endostate.monitor import plan as P
 from endostate.monitor.kernel import Posterior, predict_mass, predict_mass_draws
 from endostate.params import load_model
-from endostate.physics import removal as rm
 from endostate.sim.features import draw_removal_truth, simulate_features
 from endostate.sim.world import WorldConfig
 
@@ -122,7 +121,6 @@ def campaign(seed: int, model, n_runs: int, draws: int, n_coupons: int) -> list[
         q10 = np.quantile(rate, 1 - CONF, axis=0)
         t_stop = target / q10
         r_point = P.point_rate(post, data)
-        t_fixed = target / r_point
         for i in range(n_runs):
             row = {"campaign": seed, "kind": kind, "target_mg": target[i],
                    "stop_s": t_stop[i], "mass_mg": r_true[i] * t_stop[i],
@@ -184,7 +182,7 @@ def full_runs(model, n_runs: int, draws: int, seed: int = 0) -> pd.DataFrame:
     world's (DESIGN 5 over [grind start, stop] from the true angle, force and
     chatter amplitudes, the batch kappa and the run's scatter)."""
     from endostate.monitor.run import Monitor
-    from endostate.sim.world import draw_world, simulate_run
+    from endostate.sim.world import draw_world, simulate_run, true_energies
 
     rng = np.random.default_rng(1000 + seed)
     truth = draw_removal_truth(rng, SEEN_BATCHES + NEW_BATCHES)
@@ -213,21 +211,11 @@ def full_runs(model, n_runs: int, draws: int, seed: int = 0) -> pd.DataFrame:
         stop = mon.stop_s
         pr = sim.protocol
         if np.isfinite(stop) and stop <= pr.grind_end_s:
-            tr, t = sim.truth, sim.truth.t_s
-            th, fo = jnp.asarray(tr.theta_rad), jnp.asarray(tr.force_n)
-            g0 = pr.grind_start_s
-            e_tot = float(rm.total_energy_j(t, th, fo, g0, stop, pr.spindle_rpm,
-                                            cfg.tool_diameter_mm, world.mu_amplitude,
-                                            world.mu_phase_rad))
-            e_t = float(rm.transmission_energy_j(t, th, g0, stop,
-                                                 jnp.asarray(truth.transmission_alpha_w),
-                                                 jnp.asarray(truth.transmission_beta_deg)))
-            band = np.asarray(rm.window_integral(t, 0.5 * tr.amplitude_n.T ** 2, g0, stop)) \
-                / (stop - g0)
-            p_cell = float(rm.chatter_fraction(jnp.asarray(band),
-                                               jnp.asarray(truth.chatter_lambda)))
-            mass = kappa[b] * float(rm.useful_energy_j(e_tot, e_t, p_cell)) * float(
-                np.exp(truth.sigma_run * pr.run_scatter_z))
+            tr = sim.truth
+            e_s = true_energies(tr.t_s, tr.theta_rad, tr.force_n, tr.amplitude_n,
+                                pr.grind_start_s, stop, pr.spindle_rpm, cfg.tool_diameter_mm,
+                                world)[-1]
+            mass = kappa[b] * e_s * float(np.exp(truth.sigma_run * pr.run_scatter_z))
         else:
             # no stop before the grinding ended: the run removed its whole mass
             mass = sim.mass_true_mg

@@ -651,6 +651,25 @@ def _ou(rng: np.random.Generator, n: int, dt_s: float, sd: float, tau_s: float) 
 
 # --- one run -------------------------------------------------------------------
 
+def true_energies(t_s: np.ndarray, theta_rad: np.ndarray, force_n: np.ndarray,
+                  amplitude_n: np.ndarray, start_s: float, end_s: float, spindle_rpm: float,
+                  tool_diameter_mm: float, world: World) -> tuple:
+    """DESIGN 5 over [start_s, end_s] from a run's true angle (T,), force (T,) and
+    chatter amplitudes (T, H): (E_tot J, E_t J, band powers (H,) N^2, P_cell, E_s J),
+    with the world's force ratio and removal truth."""
+    r = world.removal
+    th, fo = jnp.asarray(theta_rad), jnp.asarray(force_n)
+    e_tot = float(rm.total_energy_j(t_s, th, fo, start_s, end_s, spindle_rpm, tool_diameter_mm,
+                                    world.mu_amplitude, world.mu_phase_rad))
+    e_t = float(rm.transmission_energy_j(t_s, th, start_s, end_s,
+                                         jnp.asarray(r.transmission_alpha_w),
+                                         jnp.asarray(r.transmission_beta_deg)))
+    band = np.asarray(rm.window_integral(t_s, 0.5 * np.asarray(amplitude_n).T ** 2, start_s,
+                                         end_s)) / (end_s - start_s)
+    p_cell = float(rm.chatter_fraction(jnp.asarray(band), jnp.asarray(r.chatter_lambda)))
+    return e_tot, e_t, band, p_cell, float(rm.useful_energy_j(e_tot, e_t, p_cell))
+
+
 def simulate_run(seed: Any, world: World, batch_index: int = 0,
                  config: WorldConfig = WorldConfig()) -> RunSimulation:
     """Simulate one grinding run of ``world`` (batch ``batch_index``).
@@ -726,17 +745,9 @@ def simulate_run(seed: Any, world: World, batch_index: int = 0,
     cam, frame, outlier = _camera(rng, t, tip, config, mis)
 
     # removal (DESIGN 5) from the true states over the grinding window
-    g0, g1 = proto.grind_start_s, proto.grind_end_s
-    th, fo = jnp.asarray(theta), jnp.asarray(force)
-    e_tot = float(rm.total_energy_j(t, th, fo, g0, g1, proto.spindle_rpm,
-                                    config.tool_diameter_mm, world.mu_amplitude,
-                                    world.mu_phase_rad))
-    e_t = float(rm.transmission_energy_j(t, th, g0, g1,
-                                         jnp.asarray(truth_rm.transmission_alpha_w),
-                                         jnp.asarray(truth_rm.transmission_beta_deg)))
-    band = np.asarray(rm.window_integral(t, 0.5 * amp.T ** 2, g0, g1)) / (g1 - g0)
-    p_cell = float(rm.chatter_fraction(jnp.asarray(band), jnp.asarray(truth_rm.chatter_lambda)))
-    e_s = float(rm.useful_energy_j(e_tot, e_t, p_cell))
+    e_tot, e_t, band, p_cell, e_s = true_energies(t, theta, force, amp, proto.grind_start_s,
+                                                  proto.grind_end_s, proto.spindle_rpm,
+                                                  config.tool_diameter_mm, world)
     kappa = float(truth_rm.kappa_batch_mg_per_j[batch_index])
     mass_mg = float(rm.removed_mass_mg(kappa, e_s)) * float(np.exp(truth_rm.sigma_run
                                                                   * proto.run_scatter_z))
