@@ -59,12 +59,18 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize("old,new,message", BAD)
-def test_bad_model_file_one_line(tmp_path, old, new, message):
+def _refused_in_one_line(tmp_path, old, new, message):
+    """The model file with ``old`` replaced by ``new`` is refused with one line matching
+    ``message``."""
     with pytest.raises(EndostateInputError) as info:
         load_model(_variant(tmp_path, old, new))
     text = str(info.value)
     assert "\n" not in text and re.search(message, text), text
+
+
+@pytest.mark.parametrize("old,new,message", BAD)
+def test_bad_model_file_one_line(tmp_path, old, new, message):
+    _refused_in_one_line(tmp_path, old, new, message)
 
 
 def test_missing_key_named(tmp_path):
@@ -120,10 +126,7 @@ BOUNDS = [
 
 @pytest.mark.parametrize("old,new,message", BOUNDS)
 def test_out_of_bounds_parameter_is_one_line_naming_key_and_range(tmp_path, old, new, message):
-    with pytest.raises(EndostateInputError) as info:
-        load_model(_variant(tmp_path, old, new))
-    text = str(info.value)
-    assert "\n" not in text and re.search(message, text), text
+    _refused_in_one_line(tmp_path, old, new, message)
 
 
 def test_every_parameter_has_bounds_and_the_shipped_values_lie_inside():
