@@ -17,7 +17,6 @@ before any work, row digests of caches and the checks behind
 from __future__ import annotations
 
 import contextlib
-import gc
 import hashlib
 import json
 import os
@@ -26,11 +25,11 @@ import secrets
 import shutil
 import stat
 import struct
-import sys
 import warnings
 from pathlib import Path
 from typing import Iterator, Mapping, NamedTuple, Sequence
 
+import h5py
 import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
@@ -260,7 +259,7 @@ def read_table(path: str | Path, max_rows: int | None = None,
     except EndostateInputError:
         raise
     except Exception as exc:  # parser errors of either format
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        msg = first_line(exc)
         raise EndostateInputError(path, f"cannot parse as {suffix[1:]} ({msg})") from None
     df.columns = [str(c).strip() for c in df.columns]
     if max_rows is not None and len(df) > max_rows:
@@ -784,6 +783,28 @@ def import_arviz():
     return arviz
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message, or its type's name when it has none."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def hdf5_structure_failure(path: Path) -> str | None:
+    """None if every group and dataset header of the HDF5 file at ``path`` reads, else why not.
+
+    Checked with h5py before h5netcdf opens the file: a File of h5netcdf whose
+    opening fails prints "Exception ignored in File.close" when it is collected,
+    while h5py's context manager closes cleanly (data chunks are read later, by
+    the caller).
+    """
+    try:
+        with h5py.File(path, "r") as f:
+            f.visititems(lambda name, obj: None)
+    except Exception as exc:  # not HDF5, a damaged superblock or object header
+        return first_line(exc)
+    return None
+
+
 def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
     """An ArviZ InferenceData NetCDF, loaded into memory (a corrupted chunk is found here).
 
@@ -791,18 +812,8 @@ def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
     """
     path = Path(path)
     check_input_file(path, max_bytes, "posterior file")
-    failure = None
-    # h5netcdf's File, when its opening fails, prints "Exception ignored in
-    # File.close" (a traceback) when it is collected: that message alone is
-    # silenced, only while the failed file is let go here
-    hook = sys.unraisablehook
-
-    def quiet(unraisable):
-        if not str(getattr(unraisable.object, "__module__", "")).startswith("h5netcdf"):
-            hook(unraisable)
-
-    sys.unraisablehook = quiet
-    try:
+    failure = hdf5_structure_failure(path)
+    if failure is None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             az = import_arviz()
@@ -811,12 +822,7 @@ def read_inference_data(path: str | Path, max_bytes: int = MAX_POSTERIOR_BYTES):
                 for group in idata.groups():
                     idata[group].load()
             except Exception as exc:  # any unreadable file or chunk
-                text = str(exc).strip()
-                failure = text.splitlines()[0] if text else type(exc).__name__
-        if failure is not None:
-            gc.collect()
-    finally:
-        sys.unraisablehook = hook
+                failure = first_line(exc)
     if failure is not None:
         raise EndostateInputError(path, f"not a readable posterior NetCDF ({failure[:200]})")
     return idata
