@@ -210,11 +210,21 @@ def test_sigterm_handler_is_installed_by_main_only():
 def test_output_paths_are_checked_before_any_work(base, tmp_path, capsys, monkeypatch):
     root0, post, _ = base
     root = copy_campaign(root0, tmp_path / "camp")
-    import endostate.calibrate.features as feats
+    import endostate.calibrate.fit as fit
+    import endostate.calibrate.predict as predict
+    import endostate.cli as cli
+    import endostate.demo as demo
+    import endostate.estimate.run as run
+    import endostate.report.build as build
+    import endostate.validation.coverage as coverage
 
     def boom(*a, **k):
         raise AssertionError("computed before checking the output path")
-    monkeypatch.setattr(feats, "campaign_features", boom)
+    # the work of each command, patched where the command's module bound the name
+    for module, name in [(fit, "campaign_features"), (predict, "campaign_features"),
+                         (build, "campaign_features"), (demo, "simulate_campaign"),
+                         (run, "read_log"), (coverage, "run_tasks")]:
+        monkeypatch.setattr(module, name, boom)
     a_dir = tmp_path / "adir.csv"
     a_dir.mkdir()
     a_file = tmp_path / "file"
