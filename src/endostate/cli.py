@@ -33,6 +33,7 @@ from endostate.monitor.run import monitor_log
 from endostate.report import build_report
 from endostate.report.monitor_section import monitor_report
 from endostate.sim.world import simulate_calibration_sessions, simulate_campaign
+from endostate.validation.batches import BatchSBCConfig, run_batch_coverage
 from endostate.validation.coverage import run_coverage
 
 
@@ -103,8 +104,19 @@ def _cmd_features(args: argparse.Namespace) -> None:
 
 
 def _cmd_coverage(args: argparse.Namespace) -> None:
+    if args.batches:
+        config = BatchSBCConfig(runs_per_batch=args.batch_runs, chains=args.chains,
+                                warmup=args.warmup, draws=args.draws, truth=args.truth)
+        result = run_batch_coverage(reps=args.reps, out=args.out, scheduler=args.scheduler,
+                                    seed=args.seed, progress=not args.quiet,
+                                    n_workers=args.workers, config=config)
+        print(result.text)
+        if not result.passed:
+            sys.exit(1)
+        return
     result = run_coverage(reps=args.reps, filter_reps=args.filter_reps, out=args.out,
-                          scheduler=args.scheduler, seed=args.seed, progress=not args.quiet)
+                          scheduler=args.scheduler, seed=args.seed, progress=not args.quiet,
+                          n_workers=args.workers)
     print(result.text)
 
 
@@ -282,6 +294,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 200; 0 to skip)")
     v.add_argument("--scheduler", default=None,
                    help="address of an existing Dask scheduler (default: a local cluster)")
+    v.add_argument("--batches", action="store_true",
+                   help="the batch-level study instead: whole batches held out, both "
+                        "protocols (endostate.validation.batches.run_batch_coverage); "
+                        "exits 1 when a test fails")
+    v.add_argument("--truth", default="prior", choices=("prior", "world"),
+                   help="--batches: truths from the calibration's prior (an SBC) or from "
+                        "DESIGN 6's ranges (default prior)")
+    v.add_argument("--batch-runs", type=int, default=9, help="--batches: runs per batch")
+    v.add_argument("--chains", type=int, default=4, help="--batches: NUTS chains")
+    v.add_argument("--warmup", type=int, default=1000, help="--batches: warmup per chain")
+    v.add_argument("--draws", type=int, default=1000, help="--batches: draws per chain")
+    v.add_argument("--workers", type=int, default=2, help="local cluster processes")
 
     d = _command(sub, "demo", _cmd_demo,
                  "the whole chain on a fresh synthetic campaign (endostate.demo.run_demo)",
