@@ -56,8 +56,10 @@ def test_tiny_study_end_to_end_and_resume(tmp_path, monkeypatch):
     monkeypatch.setattr(bt, "batch_sbc_replication", counting)
     res = bt.run_batch_coverage(reps=2, **kw)
     assert calls == [1] and res.reps_done == 2  # replication 0 came from disk
-    # the same seed gives the same record (deterministic streams)
-    assert json.loads((out / "batches/rep_0000.json").read_text()) == rec
+    # each replication its own streams: another campaign
+    rec1 = json.loads((out / "batches/rep_0001.json").read_text())
+    assert rec1["batch_sd_true"] != rec["batch_sd_true"]
+    assert json.loads((out / "batches/rep_0000.json").read_text()) == rec  # not rewritten
     with pytest.raises(EndostateInputError, match="other settings"):
         bt.run_batch_coverage(reps=1, **{**kw, "config": TINY._replace(draws=70)})
     with pytest.raises(EndostateInputError, match="truth"):
