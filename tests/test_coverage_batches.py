@@ -118,3 +118,17 @@ def test_summary_passes_a_calibrated_predictive_and_rejects_a_narrow_one():
     mass = ok["levels"].query("quantity == 'new-batch run mass (n_eff = batches)'")
     assert (mass["n"] == 200 * 5).all() and (mass["n_eff"] == 200).all()
     assert (ok["diagnostics_summary"]["share_r_hat_ok"] == 1.0).all()
+
+
+def test_grouped_coverage_counts_groups():
+    # 4 batches of 5 runs, 12 of 20 runs inside: coverage 0.6, interval of 2.4 in 4
+    inside = np.r_[np.ones(12), np.zeros(8)].astype(bool)
+    groups = np.repeat(["s1/b2", "s1/b3", "s2/b2", "s2/b3"], 5)
+    g = bt.grouped_coverage(inside, groups)
+    assert g["coverage"] == pytest.approx(0.6) and (g["runs"], g["groups"]) == (20, 4)
+    assert (g["ci_low"], g["ci_high"]) == pytest.approx(bt.clopper_pearson(2.4, 4))
+    # wider than the interval that takes the 20 runs as independent
+    lo20, hi20 = bt.clopper_pearson(12, 20)
+    assert g["ci_low"] < lo20 and g["ci_high"] > hi20
+    with pytest.raises(EndostateInputError):
+        bt.grouped_coverage(inside, groups[:-1])

@@ -250,6 +250,28 @@ def batch_sbc_replication(index: int, seed: int, config: BatchSBCConfig = BatchS
 
 # --- summaries -----------------------------------------------------------------------
 
+def grouped_coverage(inside, groups, confidence: float = 0.95) -> dict:
+    """Coverage of intervals whose trials come in correlated groups (the runs of a batch).
+
+    inside: (N,) bools, one a run; groups: (N,) labels (one per batch, e.g.
+    "seed/batch"). The coverage is the fraction of runs inside; its
+    Clopper-Pearson interval counts groups, not runs (k = coverage x groups,
+    n = groups: as if the runs of a group were perfectly correlated, so
+    conservative), the effective sample size this module's tests use. For
+    other callers (benchmarks/eval_removal.py's unseen batches).
+    Returns {"coverage", "runs", "groups", "ci_low", "ci_high"}.
+    """
+    inside = np.asarray(inside, bool)
+    n_groups = int(pd.Series(np.asarray(groups)).nunique())
+    if inside.size != len(groups):
+        raise EndostateInputError("groups", f"{len(groups)} labels for {inside.size} runs")
+    cov = float(inside.mean()) if inside.size else float("nan")
+    lo, hi = clopper_pearson(cov * n_groups, n_groups, confidence) if n_groups else (
+        float("nan"), float("nan"))
+    return {"coverage": cov, "runs": int(inside.size), "groups": n_groups,
+            "ci_low": lo, "ci_high": hi}
+
+
 def _row(protocol: str, quantity: str, level: float, inside: np.ndarray, n_eff: int,
          test: bool, confidence_test: float) -> dict:
     cov = float(np.mean(inside)) if len(inside) else np.nan
