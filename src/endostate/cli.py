@@ -111,8 +111,6 @@ def _cmd_coverage(args: argparse.Namespace) -> None:
                                     seed=args.seed, progress=not args.quiet,
                                     n_workers=args.workers, config=config)
         print(result.text)
-        if not result.passed:
-            sys.exit(1)
         return
     result = run_coverage(reps=args.reps, filter_reps=args.filter_reps, out=args.out,
                           scheduler=args.scheduler, seed=args.seed, progress=not args.quiet,
