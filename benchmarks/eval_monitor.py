@@ -59,6 +59,7 @@ from endostate.monitor.kernel import Posterior, predict_mass, predict_mass_draws
 from endostate.params import load_model
 from endostate.sim.features import draw_removal_truth, simulate_features
 from endostate.sim.world import WorldConfig
+from endostate.validation.coverage import prior_truth
 
 CONF = 0.9
 SEEN_BATCHES = 3
@@ -90,9 +91,27 @@ def wq(x, w, p):
     return np.interp(p, c / c[-1], x[o])
 
 
-def campaign(seed: int, model, n_runs: int, draws: int, n_coupons: int) -> list[dict]:
-    rng = np.random.default_rng(1000 + seed)
+def campaign_truth(seed: int, model, truth_from: str, rng):
+    """The campaign's removal truth: DESIGN 6's ranges (``world``,
+    :func:`draw_removal_truth`) or one draw of the calibration's own prior
+    (``prior``, :func:`endostate.validation.coverage.prior_truth`: the NumPyro
+    model's priors as calibrate/model.py defines them, so this follows any
+    change there)."""
     truth = draw_removal_truth(rng, SEEN_BATCHES + NEW_BATCHES)
+    if truth_from == "world":
+        return truth
+    # the prior needs the features' shapes only (a calibration campaign's)
+    shapes, _ = simulate_features(2000 + seed, truth._replace(
+        kappa_batch_mg_per_j=np.asarray(truth.kappa_batch_mg_per_j)[:SEEN_BATCHES]), N_CAL,
+        SEEN_BATCHES)
+    return prior_truth(jax.random.PRNGKey(5000 + seed), shapes, model,
+                       SEEN_BATCHES + NEW_BATCHES)
+
+
+def campaign(seed: int, model, n_runs: int, draws: int, n_coupons: int,
+             truth_from: str = "world") -> list[dict]:
+    rng = np.random.default_rng(1000 + seed)
+    truth = campaign_truth(seed, model, truth_from, rng)
     kappa = np.asarray(truth.kappa_batch_mg_per_j)
     cal_truth = truth._replace(kappa_batch_mg_per_j=kappa[:SEEN_BATCHES])
     f_cal, _ = simulate_features(2000 + seed, cal_truth, N_CAL, SEEN_BATCHES)
@@ -123,11 +142,14 @@ def campaign(seed: int, model, n_runs: int, draws: int, n_coupons: int) -> list[
         r_point = P.point_rate(post, data)
         for i in range(n_runs):
             row = {"campaign": seed, "kind": kind, "target_mg": target[i],
+                   "tau_true": float(truth.log_kappa_batch_sd),
+                   "tau_post_mean": float(np.mean(np.asarray(post.draw.batch_sd_log_kappa))),
                    "stop_s": t_stop[i], "mass_mg": r_true[i] * t_stop[i],
                    "reached": bool(r_true[i] * t_stop[i] >= target[i]),
                    "overshoot": r_true[i] / q10[i] - 1.0,
                    "fixed_overshoot": r_true[i] / r_point[i] - 1.0,
-                   "fixed_reached": bool(r_true[i] >= r_point[i]), "divergences": div}
+                   "fixed_reached": bool(r_true[i] >= r_point[i]), "divergences": div,
+                   "batch": str(f["batch"].iloc[i])}
             rows.append(row)
         if kind == "new":
             _coupons(rows[-n_runs:], post, model, f, data, r_true, e_s_true, kap[bidx],
@@ -170,6 +192,9 @@ def _coupons(rows, post, model, f, data, r_true, e_s_true, kappa_true, sigma_tru
         row["plan_overshoot_without"] = cv["overshoot_without"]
         row["plan_overshoot_with"] = cv["overshoot_with"]
         row["plan_shrink"] = cv["shrink"]
+        # plan's simulated realised overshoots (its worlds: the posterior predictive)
+        row["plan_sim_without"] = cv["sim_overshoot_without"]
+        row["plan_sim_with"] = cv["sim_overshoot_with"]
 
 
 def full_runs(model, n_runs: int, draws: int, seed: int = 0) -> pd.DataFrame:
@@ -244,6 +269,9 @@ def main():
     ap.add_argument("--draws", type=int, default=500)
     ap.add_argument("--coupons", type=int, default=100)
     ap.add_argument("--out", default=None, help="CSV of every stop")
+    ap.add_argument("--truth", choices=("world", "prior"), default="world",
+                    help="removal truth: DESIGN 6's ranges (world) or the calibration's prior")
+    ap.add_argument("--seed0", type=int, default=0, help="first campaign's seed")
     ap.add_argument("--full-runs", type=int, default=0,
                     help="only: the streaming monitor on this many full world runs")
     args = ap.parse_args()
@@ -257,13 +285,14 @@ def main():
         return
     t0 = time.perf_counter()
     rows = []
-    for c in range(args.campaigns):
-        rows += campaign(c, model, args.runs, args.draws, args.coupons)
+    for c in range(args.seed0, args.seed0 + args.campaigns):
+        rows += campaign(c, model, args.runs, args.draws, args.coupons, args.truth)
         print(f"campaign {c}: {time.perf_counter() - t0:.0f} s", flush=True)
     df = pd.DataFrame(rows)
     if args.out:
-        df.to_csv(args.out, index=False)
-    print(f"\n{args.campaigns} campaigns, {args.runs} runs per kind each, posterior "
+        df.drop(columns=["plan_sim_without", "plan_sim_with"]).to_csv(args.out, index=False)
+        pd.to_pickle(df, str(args.out) + ".pkl")
+    print(f"\n{args.campaigns} campaigns ({args.truth} truth), {args.runs} runs per kind each, posterior "
           f"2 x {args.draws} draws; {time.perf_counter() - t0:.0f} s; divergences per fit: "
           f"{sorted(df.groupby('campaign')['divergences'].first().tolist())}\n")
     print("| batch | stops | reached (monitor, 0.9) | 95 % interval | 0.9 inside | median "
@@ -281,24 +310,89 @@ def main():
     d = df[df["kind"] == "new"]
     k, n = int(d["coupon_reached"].sum()), len(d)
     lo, hi = clopper(k, n)
-    meas = d["overshoot"].median() - d["coupon_overshoot"].median()
-    boot = []
-    rng = np.random.default_rng(0)
-    for _ in range(2000):
-        s = d.sample(len(d), replace=True, random_state=rng.integers(1 << 31))
-        boot.append(s["overshoot"].median() - s["coupon_overshoot"].median())
-    pred = d["plan_overshoot_without"].mean() - d["plan_overshoot_with"].mean()
     print(f"\nnew batches with one coupon weighed first: reached {k / n:.3f} "
           f"[{lo:.3f}, {hi:.3f}], median overshoot {100 * d['coupon_overshoot'].median():.1f} % "
           f"(without {100 * d['overshoot'].median():.1f} %), 90th pct "
           f"{100 * d['coupon_overshoot'].quantile(0.9):.1f} %; mean weights' ESS "
-          f"{d['coupon_ess'].mean():.0f}")
-    print(f"median-overshoot shrink: measured {100 * meas:.1f} points (bootstrap 95 % "
-          f"[{100 * np.quantile(boot, 0.025):.1f}, {100 * np.quantile(boot, 0.975):.1f}]); "
-          f"plan predicted {100 * pred:.1f} points (mean over the runs of plan's median "
-          f"overshoot without - with); plan's stop-time interval shrink "
+          f"{d['coupon_ess'].mean():.0f}; plan's stop-time interval shrink "
           f"{100 * d['plan_shrink'].mean():.0f} %")
+    fin = np.isfinite(d["overshoot"]) & np.isfinite(d["coupon_overshoot"])
+    if not fin.all():
+        print(f"({int((~fin).sum())} new-batch runs without a finite stop left out: the "
+              "predictive's rate is 0 there)")
+    print_coupon_comparison(d[fin])
 
+
+def coupon_comparison(d: pd.DataFrame, n_boot: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """The coupon's shrink of the overshoot (points), measured on the campaigns'
+    new-batch runs against plan's prediction for the same runs and targets,
+    for three statistics (rows):
+
+    * ``diff of medians``: median over runs of the realised overshoot without
+      minus with; plan: the same over its simulated worlds (every run's
+      ``n_coupons`` simulated coupons pooled, :func:`endostate.monitor.plan.coupon_value`'s
+      ``sim_overshoot_*``);
+    * ``mean of differences``: mean over runs of (without - with), realised; plan:
+      mean over the same runs of its simulated mean difference;
+    * ``plan as reported``: the realised diff of medians against the mean over runs of
+      plan's predictive median overshoot without - with (what BENCHMARKS first compared).
+
+    The measured 95 % interval resamples whole new batches (campaign, batch: the
+    runs of one batch share its kappa) ``n_boot`` times; plan's side is
+    resampled with the same clusters (its Monte-Carlo error over the simulated
+    coupons is far smaller). ``paired`` is measured - predicted with its
+    interval: 0 inside it means the prediction holds within Monte-Carlo error.
+    """
+    real_wo, real_w = d["overshoot"].to_numpy(float), d["coupon_overshoot"].to_numpy(float)
+    sim_wo, sim_w = list(d["plan_sim_without"]), list(d["plan_sim_with"])
+    plan_med = d["plan_overshoot_without"].to_numpy(float) - d["plan_overshoot_with"].to_numpy(
+        float)
+
+    def stats_of(idx):
+        swo = np.concatenate([sim_wo[i] for i in idx])
+        sw = np.concatenate([sim_w[i] for i in idx])
+        ok = np.isfinite(swo) & np.isfinite(sw)
+        return np.array([
+            np.median(real_wo[idx]) - np.median(real_w[idx]),
+            np.median(swo[ok]) - np.median(sw[ok]),
+            np.mean(real_wo[idx] - real_w[idx]),
+            np.mean([np.nanmean(sim_wo[i] - sim_w[i]) for i in idx]),
+            np.median(real_wo[idx]) - np.median(real_w[idx]),
+            np.mean(plan_med[idx])])
+
+    clusters = d.groupby(["campaign", "batch"]).indices
+    groups = [np.asarray(v) for v in clusters.values()]
+    est = stats_of(np.arange(len(d)))
+    rng = np.random.default_rng(seed)
+    boot = np.array([stats_of(np.concatenate([groups[j] for j in rng.integers(
+        len(groups), size=len(groups))])) for _ in range(n_boot)])
+    rows = []
+    for j, name in enumerate(("diff of medians", "mean of differences", "plan as reported")):
+        m, p = est[2 * j], est[2 * j + 1]
+        bm, bp = boot[:, 2 * j], boot[:, 2 * j + 1]
+        rows.append({"statistic": name, "measured": 100 * m,
+                     "measured_lo": 100 * np.quantile(bm, 0.025),
+                     "measured_hi": 100 * np.quantile(bm, 0.975), "plan": 100 * p,
+                     "paired": 100 * (m - p), "paired_lo": 100 * np.quantile(bm - bp, 0.025),
+                     "paired_hi": 100 * np.quantile(bm - bp, 0.975)})
+    return pd.DataFrame(rows)
+
+
+def print_coupon_comparison(d: pd.DataFrame) -> None:
+    c = coupon_comparison(d)
+    n_cl = d.groupby(["campaign", "batch"]).ngroups
+    print(f"\novershoot shrink from one coupon (points), {len(d)} new-batch runs in {n_cl} "
+          "new batches; 95 % intervals resample whole batches")
+    print("| statistic | measured | its 95 % interval | plan predicted | measured - predicted "
+          "| its 95 % interval | 0 inside |")
+    print("|---|---|---|---|---|---|---|")
+    for r in c.itertuples():
+        print(f"| {r.statistic} | {r.measured:.1f} | [{r.measured_lo:.1f}, {r.measured_hi:.1f}] "
+              f"| {r.plan:.1f} | {r.paired:.1f} | [{r.paired_lo:.1f}, {r.paired_hi:.1f}] | "
+              f"{'yes' if r.paired_lo <= 0 <= r.paired_hi else 'NO'} |")
+    tau = d.groupby("campaign")[["tau_true", "tau_post_mean"]].first()
+    print("batch sd tau per campaign (true, posterior mean): "
+          + ", ".join(f"{a:.3f}/{b:.3f}" for a, b in tau.to_numpy()))
 
 if __name__ == "__main__":
     main()

@@ -42,6 +42,14 @@ conditioned on the weighing); the time interval, stop time and overshoot are
 recomputed with the weights and averaged over the simulated coupons. The
 shrink is 1 - (mean width with a coupon) / (width without). The effective
 sample size of the weights is reported (mean over coupons).
+
+The realised overshoot of each simulated coupon's world (``sim_overshoot_*``,
+(n_coupons,) each): the draw s that made the coupon is that world's truth, so
+the job's true rate there is rate[s] (that draw's batch kappa, the job's own
+run scatter) and its overshoot at the stop without / with the coupon is
+rate[s] t_stop / target - 1. These are what a study that grinds real jobs
+measures (benchmarks/eval_monitor.py compares them, same statistic, with the
+realised overshoots of simulated campaigns).
 """
 
 from __future__ import annotations
@@ -266,7 +274,8 @@ def coupon_value(model: Model, posterior: Posterior, setting: Setting, target_mg
     exp_log = np.log(np.asarray(out.expected_mass_mg)[:, 0]) - 0.5 * sigma ** 2
     rng = np.random.default_rng(seed + 2)
     read = reading_sd_mg(float(model.removal.scale_resolution_g))
-    widths, overs, pover, stops, ess = [], [], [], [], []
+    widths, overs, pover, stops, ess, real_with = [], [], [], [], [], []
+    truths = []
     for c in range(n_coupons):
         s_true = int(rng.integers(coupon_mass.shape[0]))
         obs = max(coupon_mass[s_true] + read * rng.standard_normal(), 1e-6)
@@ -279,6 +288,12 @@ def coupon_value(model: Model, posterior: Posterior, setting: Setting, target_mg
         overs.append(r["overshoot_median"])
         pover.append(r["p_overshoot20"])
         stops.append(r["stop_s"])
+        truths.append(s_true)
+        # the job's realised overshoot in the simulated world of draw s_true
+        # (its rate there: that draw's batch kappa, its own run scatter)
+        real_with.append(rate[s_true] * r["stop_s"] / target_mg - 1.0)
+    truths = np.asarray(truths)
+    real_without = rate[truths] * base["stop_s"] / target_mg - 1.0
     return {"coupon_time_s": t_c, "n_coupons": n_coupons,
             "width_without_s": base["time_width_s"], "width_with_s": float(np.mean(widths)),
             "shrink": 1.0 - float(np.mean(widths)) / base["time_width_s"],
@@ -286,7 +301,8 @@ def coupon_value(model: Model, posterior: Posterior, setting: Setting, target_mg
             "overshoot_with": float(np.mean(overs)),
             "p_over_without": base["p_overshoot20"], "p_over_with": float(np.mean(pover)),
             "stop_without_s": base["stop_s"], "stop_with_s": float(np.mean(stops)),
-            "ess_mean": float(np.mean(ess))}
+            "ess_mean": float(np.mean(ess)),
+            "sim_overshoot_without": real_without, "sim_overshoot_with": np.asarray(real_with)}
 
 
 def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = None,
