@@ -28,6 +28,8 @@ def main():
     ap.add_argument("--chunk", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--cores", default="0", help="CPU cores to pin to (comma list)")
+    ap.add_argument("--status-draws", type=int, default=None,
+                    help="posterior draws a status takes (default the monitor's STATUS_DRAWS)")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {int(c) for c in args.cores.split(",")})
@@ -35,6 +37,7 @@ def main():
     import endostate  # noqa: F401  (float64)
     from endostate.calibrate.model import ModelConfig
     from endostate.estimate import endoscope as E
+    from endostate.monitor import kernel as K
     from endostate.monitor.prep import StreamPrep
     from endostate.monitor.run import Monitor, load_posterior
     from endostate.params import load_model
@@ -54,14 +57,17 @@ def main():
     idata.posterior.attrs["config"] = json.dumps(c._asdict())
     post = load_posterior(write_posterior(idata, tmp), model)
 
+    n_status = K.STATUS_DRAWS if args.status_draws is None else args.status_draws
+
     def run_once():
-        mon = Monitor(model, post, 5.0, batch="b1")
+        mon = Monitor(model, post, 5.0, batch="b1", status_draws=n_status)
         rows = 0
         for i in range(0, n, args.chunk):
             j = min(n, i + args.chunk)
             rows += len(mon.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j],
                                  log.camera[i:j]))
         rows += len(mon.finish())
+        run_once.mon = mon
         return rows
 
     t0 = time.perf_counter()
@@ -73,6 +79,16 @@ def main():
         run_once()
         times.append(time.perf_counter() - t0)
     best = min(times)
+    # the status alone (what a report row costs beyond the scan), on the last state
+    st = run_once.mon.state
+    import jax
+
+    jax_block = jax.block_until_ready
+    jax_block(K.monitor_status(st))
+    t0 = time.perf_counter()
+    for _ in range(rows):
+        jax_block(K.monitor_status(st))
+    status_s = time.perf_counter() - t0
 
     params = E.model_params(model)
     t0 = time.perf_counter()
@@ -85,8 +101,6 @@ def main():
 
     # the batch filter on the same log, same process: scan alone, and with the
     # output transform at every 10th sample (what the monitor computes)
-    import jax
-
     from endostate.estimate import ukf as U
     from endostate.estimate.run import CAMPAIGN_STRIDE
 
@@ -109,7 +123,8 @@ def main():
     mom_s = time.perf_counter() - t0
 
     print(f"log: {n} samples, {span:.1f} s at 1 kHz; chunks of {args.chunk}; posterior "
-          f"{post.draw.sigma_run.shape[0]} draws; {rows} rows; cores {args.cores}")
+          f"{post.draw.sigma_run.shape[0]} draws, {min(n_status, post.draw.sigma_run.shape[0])}"
+          f" a status; {rows} rows; cores {args.cores}")
     print(f"first pass (compile + run): {first:.1f} s")
     print(f"steady state: {best:.2f} s (best of {args.repeats}: "
           f"{', '.join(f'{t:.2f}' for t in times)}) -> {n / best:,.0f} samples/s, "
@@ -117,7 +132,10 @@ def main():
     print(f"  streaming preparation alone: {prep_s:.2f} s ({span / prep_s:.0f}x)")
     print(f"  batch filter scan alone: {scan_s:.2f} s ({span / scan_s:.0f}x); output transform "
           f"every {CAMPAIGN_STRIDE}th sample: {mom_s:.2f} s; together {span / (scan_s + mom_s):.1f}x")
-    print(f"  monitor / (batch scan + outputs): {best / (scan_s + mom_s):.2f}")
+    print(f"  statuses alone ({rows}, one a row): {status_s:.3f} s "
+          f"({1e3 * status_s / rows:.2f} ms each)")
+    print(f"  monitor / (batch scan + outputs): {best / (scan_s + mom_s):.2f}; monitor / batch "
+          f"scan: {best / scan_s:.2f}")
     print(f"load average: {os.getloadavg()}")
 
 

@@ -274,7 +274,11 @@ def main():
     ap.add_argument("--seed0", type=int, default=0, help="first campaign's seed")
     ap.add_argument("--full-runs", type=int, default=0,
                     help="only: the streaming monitor on this many full world runs")
+    ap.add_argument("--tables", default=None,
+                    help="only: print the tables of a finished or partial study (its --out .pkl)")
     args = ap.parse_args()
+    if args.tables:
+        return tables(pd.read_pickle(args.tables), args)
     model = load_model()
     if args.full_runs:
         d = full_runs(model, args.full_runs, args.draws)
@@ -288,12 +292,18 @@ def main():
     for c in range(args.seed0, args.seed0 + args.campaigns):
         rows += campaign(c, model, args.runs, args.draws, args.coupons, args.truth)
         print(f"campaign {c}: {time.perf_counter() - t0:.0f} s", flush=True)
+        if args.out:      # every campaign so far (plan's simulated worlds too): --tables
+            pd.to_pickle(pd.DataFrame(rows), str(args.out) + ".pkl")
     df = pd.DataFrame(rows)
     if args.out:
         df.drop(columns=["plan_sim_without", "plan_sim_with"]).to_csv(args.out, index=False)
-        pd.to_pickle(df, str(args.out) + ".pkl")
-    print(f"\n{args.campaigns} campaigns ({args.truth} truth), {args.runs} runs per kind each, posterior "
-          f"2 x {args.draws} draws; {time.perf_counter() - t0:.0f} s; divergences per fit: "
+    tables(df, args)
+
+
+def tables(df: pd.DataFrame, args) -> None:
+    """The study's tables from its stops (one row a stop)."""
+    print(f"\n{df['campaign'].nunique()} campaigns ({args.truth} truth), {args.runs} runs per "
+          f"kind each, posterior 2 x {args.draws} draws; divergences per fit: "
           f"{sorted(df.groupby('campaign')['divergences'].first().tolist())}\n")
     print("| batch | stops | reached (monitor, 0.9) | 95 % interval | 0.9 inside | median "
           "overshoot | 90th pct | fixed-time rule reached | its median overshoot | its 90th pct |")

@@ -390,3 +390,48 @@ def test_plan_time_interval_risk_and_coupon(files, capsys, tmp_path):
     assert rc == 0 and "grinding time" in out and "test coupon" in out
     assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
     assert len(pd.read_csv(tmp_path / "p.csv")) == len(res.grid)
+
+
+# --- the status's draws: thinned, with a stated Monte-Carlo error -----------------------
+
+def test_status_draws_thinned_evenly_with_stated_monte_carlo_error(whole):
+    """The status takes STATUS_DRAWS = 1000 posterior draws, evenly spaced
+    (index floor(i S / n)). Against all 4,000 draws (the same features, the one
+    predictive, fresh latents on each side, so the two estimates are
+    independent given the features): P(M >= target) at a target where it is
+    about 0.9, and the shares of the thinned draws below the full 5/50/95 %
+    quantiles, each within 4 sd of a binomial with n = 1000 and 4000
+    (sd sqrt(p (1 - p) (1/1000 + 1/4000)): 0.011 at p = 0.9, 0.016 at 0.5):
+    a false failure has probability about 6e-5 per check (normal
+    approximation). The draws of posterior_dataset are independent, so the
+    binomial is exact for them; MCMC draws, thinned, are nearly so."""
+    import jax
+
+    from endostate.monitor import kernel as K
+
+    idata = posterior_dataset(chains=4, draws=1000, seed=3)
+    cfg = ModelConfig(**json.loads(idata.posterior.attrs["config"]))._replace(
+        energy_uncertainty=True, band_uncertainty=True)
+    idata.posterior.attrs["config"] = json.dumps(cfg._asdict())
+    from endostate.calibrate.model import draw_from_posterior
+
+    full = draw_from_posterior(idata.posterior)
+    thin = K.thin_draws(full, K.STATUS_DRAWS)
+    assert thin.sigma_run.shape[0] == K.STATUS_DRAWS == 1000
+    idx = np.floor(np.arange(1000) * 4000 / 1000).astype(int)
+    np.testing.assert_array_equal(np.asarray(thin.log_kappa_batch),
+                                  np.asarray(full.log_kappa_batch)[idx])
+    assert K.thin_draws(thin, 4000) is thin           # fewer draws than asked: all of them
+    data = whole[0].last_status.features
+    m_full = np.asarray(K.predict_mass_draws(jax.random.PRNGKey(11), full, data, cfg))
+    m_thin = np.asarray(K.predict_mass_draws(jax.random.PRNGKey(12), thin, data, cfg))
+    target = float(np.quantile(m_full, 0.1))
+    p_full, p_thin = np.mean(m_full >= target), np.mean(m_thin >= target)
+
+    def bound(p):
+        return 4.0 * np.sqrt(p * (1 - p) * (1 / 1000 + 1 / 4000))
+
+    assert abs(p_thin - p_full) <= bound(0.9), (p_thin, p_full)
+    for q in (0.05, 0.5, 0.95):
+        share = np.mean(m_thin <= np.quantile(m_full, q))
+        assert abs(share - q) <= bound(q), (q, share)

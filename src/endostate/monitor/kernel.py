@@ -1,9 +1,18 @@
 """The streaming removal estimator: pure ``monitor_init`` / ``monitor_step`` (DESIGN 9).
 
 State (:class:`MonitorState`, a pytree of fixed shapes) and one step over a
-chunk of prepared samples (:class:`MonitorChunk`, padded to a fixed length with
-a ``valid`` mask, so one compiled program serves every chunk). Per sample,
-inside one ``lax.scan``:
+chunk of prepared samples (:class:`MonitorChunk`: a fixed number of slots with a
+``valid`` mask, so one compiled program serves every chunk).
+:func:`monitor_step` is :func:`monitor_advance` (the scan) then
+:func:`monitor_status` (the predictive); the live object
+(:class:`endostate.monitor.run.Monitor`) advances chunk by chunk and takes a
+status once a report row. The slots come in blocks of ``stride`` that end at
+a stride sample (sample 0 alone, then samples stride j + 1 .. stride (j + 1)):
+a ``lax.scan`` over blocks, each an inner scan of the per-sample work (1, 4)
+and then, at its last slot, the per-stride-sample work (2, 3 and the
+spectrum of 4), so no per-sample branch carries more than the filter's own
+mean and covariance, and the posterior draws and the model are loop
+constants, outside the carry. Per sample:
 
 1. the UKF step (:func:`endostate.estimate.ukf.ukf_step` with the endoscope's
    model, the scan body of the batch filter);
@@ -21,10 +30,11 @@ inside one ``lax.scan``:
    of the features are read: exact to within one bin (0.002 deg) where the
    angle fills its range densely, as it does while grinding (a sample each
    10 ms); angles outside the grid fall in its edge bins;
-4. the raw load cell goes to a ring buffer of one Welch segment; each
-   segment completed (hop nperseg / 2 from the log's first sample, as
+4. the raw load cell goes to a ring buffer of one Welch segment plus one
+   block; each segment completed (hop nperseg / 2 from the log's first sample, as
    :func:`endostate.physics.removal.welch_psd` frames it) gets its
-   periodogram (:func:`endostate.physics.removal.segment_periodograms`), added
+   periodogram (:func:`endostate.physics.removal.segment_periodograms`) at the
+   next stride sample, added
    to a running sum if it starts inside the window and holds no non-finite
    load-cell sample and no step off the nominal one by more than
    :data:`endostate.calibrate.features.UNIFORM_TOLERANCE` (the batch
@@ -37,7 +47,12 @@ computes for the window [grind_start, t], t the last stride sample) and
 takes the removed mass through the one predictive
 (:func:`endostate.calibrate.model.predict_draws`) with a fixed key, so a
 posterior draw's mass rises smoothly with time; stop rule: the first status
-with P(mass >= target) >= confidence (latched in the state).
+with P(mass >= target) >= confidence (latched in the state). The status
+uses :data:`STATUS_DRAWS` posterior draws (evenly thinned, :func:`thin_draws`;
+all of them where there are fewer): its P(M >= target) has a Monte-Carlo sd
+of sqrt(p (1 - p) / 1000), 0.0095 at p = 0.9, and its quantiles are those of
+1000 draws (the 5 % quantile's rank within +-0.7 % at 1 sd); tested in
+tests/test_monitor.py.
 
 Grinding start: ``grind_start_s`` given, or detected (:data:`CONTACT_FORCE_N`,
 :data:`CONTACT_STILL_MM`): the first stride sample where the filtered force is
@@ -74,8 +89,10 @@ CONTACT_STILL_OUTPUTS = 5
 #: Tip-angle histogram range (deg) and bin width (deg).
 THETA_GRID_DEG = (60.0, 200.0)
 THETA_BIN_DEG = 0.002
-#: Samples per compiled chunk.
-CHUNK_SAMPLES = 128
+#: Slots per compiled chunk: 16 blocks of the stride (one report row at 1 kHz is 10).
+CHUNK_SAMPLES = 16 * CAMPAIGN_STRIDE
+#: Posterior draws the status takes through the predictive (thinned evenly, :func:`thin_draws`).
+STATUS_DRAWS = 1000
 
 
 @jax.tree_util.register_static
@@ -122,10 +139,10 @@ class MonitorState(NamedTuple):
     out_vals (6,), out_theta_deg: the last stride sample (t, integrands, angle;
     out_t_s = -inf before the first); integrals (4,): int mu F, |mu| sd_F,
     dmu F, sd_theta dt over the window; theta_hist (n_bins,) s; fc_ring,
-    t_ring (nperseg,); last_bad_fc, last_bad_dt: last sample index with a
+    t_ring (nperseg + stride,); last_bad_fc, last_bad_dt: last sample index with a
     non-finite load cell / an uneven step; psd_sum (nperseg // 2 + 1,),
-    n_segments, segments_skipped; pending_psd, pending_t_s, pending_ok,
-    pending: a completed segment waiting for the next stride sample; health:
+    n_segments, segments_skipped; pending_seg0 (its first sample), pending_t_s,
+    pending_ok, pending: a completed segment waiting for the next stride sample; health:
     OR of the samples' health bits, flagged: samples with any bit; stop_s
     (NaN until the stop rule fires)."""
 
@@ -150,7 +167,7 @@ class MonitorState(NamedTuple):
     psd_sum: Array
     n_segments: Array
     segments_skipped: Array
-    pending_psd: Array
+    pending_seg0: Array
     pending_t_s: Array
     pending_ok: Array
     pending: Array
@@ -225,16 +242,17 @@ def monitor_init(model, posterior: Posterior, target_mg: float, dt_s: float, *,
                  batch: str | None = None, confidence: float = 0.9,
                  grind_start_s: float | None = None, spindle_rpm: float | None = None,
                  tool_diameter_mm: float | None = None, seed: int = 0,
-                 chunk: int = CHUNK_SAMPLES) -> MonitorState:
+                 chunk: int = CHUNK_SAMPLES, status_draws: int = STATUS_DRAWS) -> MonitorState:
     """The monitor's state before the first sample of a run (host side: builds
     the static config and the parameter arrays, then :func:`init_state`).
 
     model: a loaded Model; posterior: :class:`Posterior`; dt_s: the log's
     nominal step (s); batch: seen (its kappa) or new/None (the population's
-    spread); grind_start_s: None detects the contact (module doc).
+    spread); grind_start_s: None detects the contact (module doc); status_draws:
+    the posterior draws the status uses (:func:`thin_draws`).
     """
     cfg = make_config(model, posterior.config, dt_s, chunk)
-    par = make_params(model, posterior.draw, batch_index=batch_index(posterior, batch),
+    par = make_params(model, thin_draws(posterior.draw, status_draws), batch_index=batch_index(posterior, batch),
                       target_mg=target_mg, confidence=confidence, dt_s=dt_s,
                       spindle_rpm=spindle_rpm, tool_diameter_mm=tool_diameter_mm,
                       grind_start_s=grind_start_s, seed=seed)
@@ -247,7 +265,9 @@ def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
     m0, P0 = E.initial_belief(p)
     L = config.nperseg
     K = L // 2 + 1
+    R = _ring(config)
     f = jnp.float64
+    m0, P0 = jnp.array(m0), jnp.array(P0)
     return MonitorState(
         config=config, params=params, k=jnp.zeros((), jnp.int64), mean=m0,
         cov=0.5 * (P0 + P0.T), refused=jnp.zeros(2, jnp.int32),
@@ -256,11 +276,11 @@ def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
         knob_mm=jnp.zeros((), f), knob_ring=jnp.zeros(CONTACT_STILL_OUTPUTS, f),
         out_t_s=jnp.asarray(-jnp.inf, f), out_vals=jnp.zeros(6, f),
         out_theta_deg=jnp.zeros((), f), integrals=jnp.zeros(4, f),
-        theta_hist=jnp.zeros(config.n_bins, f), fc_ring=jnp.zeros(L, f),
-        t_ring=jnp.zeros(L, f), last_bad_fc=jnp.asarray(-1, jnp.int64),
+        theta_hist=jnp.zeros(config.n_bins, f), fc_ring=jnp.zeros(R, f),
+        t_ring=jnp.zeros(R, f), last_bad_fc=jnp.asarray(-1, jnp.int64),
         last_bad_dt=jnp.asarray(-1, jnp.int64), psd_sum=jnp.zeros(K, f),
         n_segments=jnp.zeros((), jnp.int64), segments_skipped=jnp.zeros((), jnp.int64),
-        pending_psd=jnp.zeros(K, f), pending_t_s=jnp.zeros((), f),
+        pending_seg0=jnp.zeros((), jnp.int64), pending_t_s=jnp.zeros((), f),
         pending_ok=jnp.zeros((), bool), pending=jnp.zeros((), bool),
         health=jnp.zeros((), jnp.int32), flagged=jnp.zeros((), jnp.int64),
         stop_s=jnp.asarray(jnp.nan, f))
@@ -283,91 +303,137 @@ def hist_quantiles(hist: Array, n_points: int) -> Array:
     return THETA_GRID_DEG[0] + (idx + frac) * THETA_BIN_DEG
 
 
-def _sample(state: MonitorState, x) -> tuple[MonitorState, tuple]:
-    cfg, par = state.config, state.params
+def _sample(c: MonitorState, x, par: MonitorParams, cfg: MonitorConfig) -> MonitorState:
+    """One slot of a block: the UKF step and the Welch bookkeeping (a padded slot,
+    valid False, changes nothing). No output transform here (:func:`_output`)."""
     p = par.endo
-    L, hop = cfg.nperseg, max(cfg.nperseg // 2, 1)
-    t, dt, u, y_lc, cam, fc_raw, flags = x
+    L, hop, R = cfg.nperseg, max(cfg.nperseg // 2, 1), _ring(cfg)
+    t, dt, u, y_lc, cam, fc_raw, flags, valid = x
     meas = cfg.measurements
     masks = (jnp.isfinite(y_lc), jnp.isfinite(cam))
-    (mean, cov, refused), out = U.ukf_step(
-        (state.mean, state.cov, state.refused), (dt, u, (y_lc, cam), masks), E.PROCESS, meas,
-        p, E.sigma_point_params(p))
-    health = out[4] | flags
-    k = state.k
-    knob = state.knob_mm + u.knob_step_mm
-    # Welch ring buffer and segments
-    pos = k % L
-    fc_ring = state.fc_ring.at[pos].set(fc_raw)
-    t_ring = state.t_ring.at[pos].set(t)
-    last_bad_fc = jnp.where(jnp.isfinite(fc_raw), state.last_bad_fc, k)
-    uneven = (k > 0) & (jnp.abs(dt / par.dt_s - 1.0) > UNIFORM_TOLERANCE)
-    last_bad_dt = jnp.where(uneven, k, state.last_bad_dt)
+
+    def ukf(m):
+        m, out = U.ukf_step(m, (dt, u, (y_lc, cam), masks), E.PROCESS, meas, p,
+                            E.sigma_point_params(p))
+        return m, out[4].astype(jnp.int32)
+
+    # only the filter's own small carry goes through the branch
+    (mean, cov, refused), h = lax.cond(valid, ukf, lambda m: (m, jnp.zeros((), jnp.int32)),
+                                       (c.mean, c.cov, c.refused))
+    health = jnp.where(valid, h | flags, 0)
+    k = c.k
+    pos = k % R
+    fc_ring = c.fc_ring.at[pos].set(jnp.where(valid, fc_raw, c.fc_ring[pos]))
+    t_ring = c.t_ring.at[pos].set(jnp.where(valid, t, c.t_ring[pos]))
+    last_bad_fc = jnp.where(valid & ~jnp.isfinite(fc_raw), k, c.last_bad_fc)
+    uneven = valid & (k > 0) & (jnp.abs(dt / par.dt_s - 1.0) > UNIFORM_TOLERANCE)
+    last_bad_dt = jnp.where(uneven, k, c.last_bad_dt)
+    # a Welch segment completes at its last sample (hop nperseg / 2 from the first)
     seg0 = k - L + 1
-    complete = (seg0 >= 0) & (seg0 % hop == 0)
+    complete = valid & (seg0 >= 0) & (seg0 % hop == 0)
+    ok = (last_bad_fc < seg0) & (last_bad_dt <= seg0)
+    return c._replace(
+        k=k + valid, mean=mean, cov=cov, refused=refused,
+        knob_mm=c.knob_mm + jnp.where(valid, u.knob_step_mm, 0.0), fc_ring=fc_ring,
+        t_ring=t_ring, last_bad_fc=last_bad_fc, last_bad_dt=last_bad_dt,
+        pending_seg0=jnp.where(complete, seg0, c.pending_seg0),
+        pending_t_s=jnp.where(complete, t_ring[seg0 % R], c.pending_t_s),
+        pending_ok=jnp.where(complete, ok, c.pending_ok), pending=c.pending | complete,
+        health=c.health | health, flagged=c.flagged + (health != 0))
 
-    def segment(_):
-        frame = fc_ring[(seg0 + jnp.arange(L)) % L]
-        ok = (last_bad_fc < seg0) & (last_bad_dt <= seg0)
-        spec = rm.segment_periodograms(jnp.where(ok, frame, 0.0), 1.0 / par.dt_s)
-        return spec, t_ring[seg0 % L], ok
 
-    pend_psd, pend_t, pend_ok = lax.cond(
-        complete, segment, lambda _: (state.pending_psd, state.pending_t_s, state.pending_ok),
-        None)
-    pending = state.pending | complete
+def _output(s: MonitorState, x, par: MonitorParams, cfg: MonitorConfig):
+    """The output transform at a stride sample (the last slot of a block, just
+    stepped): contact rule, the features' trapezoids, the angle's histogram
+    weights, a completed segment's periodogram joining the spectrum."""
+    p = par.endo
+    L, R = cfg.nperseg, _ring(cfg)
+    t, u = x[0], x[2]
+    k = s.k - 1                      # the stride sample's index
+    knob = s.knob_mm
+    om, ov, _ = E.output_moments(s.mean, s.cov, u.delta_mm, p)
+    force = om[0]
+    sd_f = jnp.sqrt(jnp.maximum(ov[0], 0.0))
+    th_deg = om[4]
+    sd_th = jnp.sqrt(jnp.maximum(ov[4], 0.0))
+    # contact rule (module doc)
+    still = jnp.abs(knob - s.knob_ring[0]) <= CONTACT_STILL_MM
+    full = k >= cfg.stride * CONTACT_STILL_OUTPUTS
+    start = jnp.where(jnp.isinf(s.grind_start_s) & (force >= CONTACT_FORCE_N) & still & full,
+                      t, s.grind_start_s)
+    ring = jnp.concatenate([s.knob_ring[1:], knob[None]])
+    # integrands of the run features (v applied at the status)
+    gamma = rm.grinding_angle_rad(jnp.deg2rad(th_deg))
+    mu = rm.force_ratio(gamma, par.mu_amplitude, par.mu_phase_rad)
+    dmu = -par.mu_amplitude * jnp.sin(gamma - par.mu_phase_rad)
+    v1 = jnp.stack([mu * force, jnp.abs(mu) * sd_f, dmu * force, sd_th, th_deg, force])
+    t0, v0 = s.out_t_s, s.out_vals
+    has = jnp.isfinite(t0)
+    t0c = jnp.where(has, t0, t)
+    lo, hi, v_lo, v_hi = rm.clipped_segment(t0c, t, v0, v1, start, t)
+    area = jnp.where(has, 0.5 * (hi - lo) * (v_lo + v_hi), 0.0)
+    seg_dt = t - t0c
+    safe = jnp.where(seg_dt > 0, seg_dt, 1.0)
+    r_lo, r_hi = (lo - t0c) / safe, (hi - t0c) / safe
+    half = jnp.where(has, 0.5 * (hi - lo), 0.0)
+    w0 = half * ((1.0 - r_lo) + (1.0 - r_hi))
+    w1 = half * (r_lo + r_hi)
+    bins = jnp.stack([_bin(s.out_theta_deg, cfg.n_bins), _bin(th_deg, cfg.n_bins)])
+    # a completed segment joins the spectrum if it starts inside the window (its
+    # periodogram computed here, once a segment: the ring holds nperseg + stride samples)
+    use = s.pending & s.pending_ok & (s.pending_t_s >= start)
+    skip = s.pending & ~s.pending_ok & (s.pending_t_s >= start)
 
-    is_out = (k % cfg.stride) == 0
-    s = state._replace(k=k + 1, mean=mean, cov=cov, refused=refused, knob_mm=knob,
-                       fc_ring=fc_ring, t_ring=t_ring, last_bad_fc=last_bad_fc,
-                       last_bad_dt=last_bad_dt, pending_psd=pend_psd, pending_t_s=pend_t,
-                       pending_ok=pend_ok, pending=pending, health=state.health | health,
-                       flagged=state.flagged + (health != 0))
+    def join(psd):
+        frame = s.fc_ring[(s.pending_seg0 + jnp.arange(L)) % R]
+        return psd + rm.segment_periodograms(frame, 1.0 / par.dt_s)
 
-    def output(s):
-        om, ov, _ = E.output_moments(mean, cov, u.delta_mm, p)
-        force = om[0]
-        sd_f = jnp.sqrt(jnp.maximum(ov[0], 0.0))
-        th_deg = om[4]
-        sd_th = jnp.sqrt(jnp.maximum(ov[4], 0.0))
-        # contact rule (module doc)
-        still = jnp.abs(knob - s.knob_ring[0]) <= CONTACT_STILL_MM
-        full = k >= cfg.stride * CONTACT_STILL_OUTPUTS
-        start = jnp.where(jnp.isinf(s.grind_start_s) & (force >= CONTACT_FORCE_N) & still & full,
-                          t, s.grind_start_s)
-        ring = jnp.concatenate([s.knob_ring[1:], knob[None]])
-        # integrands of the run features (v applied at the status)
-        gamma = rm.grinding_angle_rad(jnp.deg2rad(th_deg))
-        mu = rm.force_ratio(gamma, par.mu_amplitude, par.mu_phase_rad)
-        dmu = -par.mu_amplitude * jnp.sin(gamma - par.mu_phase_rad)
-        v1 = jnp.stack([mu * force, jnp.abs(mu) * sd_f, dmu * force, sd_th, th_deg, force])
-        t0, v0 = s.out_t_s, s.out_vals
-        has = jnp.isfinite(t0)
-        t0c = jnp.where(has, t0, t)
-        lo, hi, v_lo, v_hi = rm.clipped_segment(t0c, t, v0, v1, start, t)
-        area = jnp.where(has, 0.5 * (hi - lo) * (v_lo + v_hi), 0.0)
-        seg_dt = t - t0c
-        safe = jnp.where(seg_dt > 0, seg_dt, 1.0)
-        r_lo, r_hi = (lo - t0c) / safe, (hi - t0c) / safe
-        half = jnp.where(has, 0.5 * (hi - lo), 0.0)
-        w0 = half * ((1.0 - r_lo) + (1.0 - r_hi))
-        w1 = half * (r_lo + r_hi)
-        bins = jnp.stack([_bin(s.out_theta_deg, cfg.n_bins), _bin(th_deg, cfg.n_bins)])
-        # a completed segment joins the spectrum if it starts inside the window
-        use = s.pending & s.pending_ok & (s.pending_t_s >= start)
-        skip = s.pending & ~s.pending_ok & (s.pending_t_s >= start)
-        s = s._replace(
-            grind_start_s=start, knob_ring=ring, out_t_s=t, out_vals=v1, out_theta_deg=th_deg,
-            integrals=s.integrals + area[:4],
-            psd_sum=s.psd_sum + jnp.where(use, s.pending_psd, 0.0),
-            n_segments=s.n_segments + use, segments_skipped=s.segments_skipped + skip,
-            pending=jnp.zeros((), bool))
-        return s, (bins, jnp.stack([w0, w1]))
+    psd_sum = lax.cond(use, join, lambda psd: psd, s.psd_sum)
+    s = s._replace(
+        grind_start_s=start, knob_ring=ring, out_t_s=t, out_vals=v1, out_theta_deg=th_deg,
+        integrals=s.integrals + area[:4], psd_sum=psd_sum, n_segments=s.n_segments + use,
+        segments_skipped=s.segments_skipped + skip, pending=jnp.zeros((), bool))
+    return s, (bins, jnp.stack([w0, w1]))
 
-    def no_output(s):
-        return s, (jnp.zeros(2, jnp.int64), jnp.zeros(2))
 
-    return lax.cond(is_out, output, no_output, s)
+def _ring(cfg: MonitorConfig) -> int:
+    """Length of the load-cell ring: a segment plus the block it may complete in."""
+    return cfg.nperseg + cfg.stride
+
+
+def _no_output(s):
+    return s, (jnp.zeros(2, jnp.int64), jnp.zeros(2))
+
+
+@jax.jit
+def _advance(params: MonitorParams, s: MonitorState, chunk: MonitorChunk) -> MonitorState:
+    cfg = s.config
+    n = cfg.stride
+    xs = (chunk.t_s, chunk.dt_s, chunk.u, chunk.y_loadcell, chunk.camera, chunk.fcell_raw_n,
+          chunk.flags, chunk.valid)
+    blocks = jax.tree_util.tree_map(lambda a: a.reshape((-1, n) + a.shape[1:]), xs)
+
+    def block(c, xb):
+        c, _ = lax.scan(lambda c, x: (_sample(c, x, params, cfg), None), c, xb)
+        last = jax.tree_util.tree_map(lambda a: a[-1], xb)
+        return lax.cond(last[-1], lambda c: _output(c, last, params, cfg), _no_output, c)
+
+    # the histogram stays out of the per-block carry (so no branch copies it)
+    hist = s.theta_hist
+    s, (bins, weights) = lax.scan(block, s._replace(theta_hist=jnp.zeros(0)), blocks)
+    return s._replace(theta_hist=hist.at[bins.reshape(-1)].add(weights.reshape(-1)))
+
+
+def monitor_advance(state: MonitorState, chunk: MonitorChunk) -> MonitorState:
+    """Advance the monitor over one chunk (:func:`pad_chunk`: whole blocks of
+    ``stride`` slots, a block's last slot its stride sample); no status.
+
+    Padded slots (valid False) leave the state as it is, so the result depends
+    on the samples only, not on how they were chunked. Jitted (the posterior
+    draws and the model are loop constants, outside the scan's carry).
+    """
+    out = _advance(state.params, state._replace(params=None), chunk)
+    return out._replace(params=state.params)
 
 
 def _status(state: MonitorState) -> MonitorStatus:
@@ -413,6 +479,14 @@ def _status(state: MonitorState) -> MonitorStatus:
         fundamental_hz=bands.fundamental_hz, spindle_rpm_used=rpm_used, n_segments=n_seg)
 
 
+@jax.jit
+def monitor_status(state: MonitorState) -> tuple[MonitorState, MonitorStatus]:
+    """The status now (module doc) and the state with the stop rule applied
+    (the first status with P(M >= target) >= confidence latches stop_s). Jitted."""
+    status = _status(state)
+    return state._replace(stop_s=status.stop_s), status
+
+
 def predict_mass(rng_key: Array, draw: RemovalDraw, data: ModelData, config: ModelConfig):
     """The one predictive (:func:`endostate.calibrate.model.predict_draws`) for
     the runs in ``data``, every unseen-batch run of one new batch: the only
@@ -428,26 +502,20 @@ def predict_mass_draws(rng_key: Array, draw: RemovalDraw, data: ModelData,
     return out.mass_mg[:, 0] if data.e_tot_j.shape[0] == 1 else out.mass_mg
 
 
-@jax.jit
 def monitor_step(state: MonitorState, chunk: MonitorChunk) -> tuple[MonitorState, MonitorStatus]:
-    """Advance the monitor over one chunk; return the new state and its status.
+    """Advance the monitor over one chunk and take its status:
+    :func:`monitor_advance` then :func:`monitor_status` (both jitted)."""
+    return monitor_status(monitor_advance(state, chunk))
 
-    Padded samples (valid False) leave the state as it is, so the result
-    depends on the samples only, not on how they were chunked.
-    """
-    def body(s, x):
-        *xs, valid = x
-        return lax.cond(valid, lambda s: _sample(s, tuple(xs)),
-                        lambda s: (s, (jnp.zeros(2, jnp.int64), jnp.zeros(2))), s)
 
-    xs = (chunk.t_s, chunk.dt_s, chunk.u, chunk.y_loadcell, chunk.camera, chunk.fcell_raw_n,
-          chunk.flags, chunk.valid)
-    # the histogram stays out of the per-sample carry (so no branch copies it)
-    hist = state.theta_hist
-    state, (bins, weights) = lax.scan(body, state._replace(theta_hist=jnp.zeros(0)), xs)
-    state = state._replace(theta_hist=hist.at[bins.reshape(-1)].add(weights.reshape(-1)))
-    status = _status(state)
-    return state._replace(stop_s=status.stop_s), status
+def thin_draws(draw: RemovalDraw, n: int) -> RemovalDraw:
+    """n of the S posterior draws, evenly spaced along the (chain-major) sample
+    axis, index floor(i S / n) (all S when S <= n): deterministic."""
+    s = int(draw.sigma_run.shape[0])
+    if s <= n:
+        return draw
+    idx = np.floor(np.arange(n) * s / n).astype(np.int64)
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[idx]), draw)
 
 
 def make_params(model, draw: RemovalDraw, *, batch_index: int, target_mg: float,
@@ -477,23 +545,32 @@ def make_config(model, model_config: ModelConfig, dt_s: float,
     nperseg = rm.welch_nperseg(1.0 / dt_s)
     if CAMPAIGN_STRIDE > nperseg // 2:
         raise ValueError("the stride must not exceed the Welch hop")
+    if chunk % CAMPAIGN_STRIDE:
+        raise ValueError(f"a chunk holds whole blocks of {CAMPAIGN_STRIDE} slots, got {chunk}")
     return MonitorConfig(model_config=model_config, nperseg=nperseg, chunk=chunk,
                          measurements=tuple(E.state_space(p).measurements))
 
 
-def pad_chunk(samples, size: int) -> MonitorChunk:
-    """A MonitorChunk of ``size`` from up to ``size`` PreparedSamples (host side)."""
+def block_lead(k: int, stride: int = CAMPAIGN_STRIDE) -> int:
+    """Padded slots before sample k in its block (a block ends at a stride sample:
+    sample 0 alone, then k = stride j + 1 .. stride (j + 1))."""
+    return (k + stride - 1) % stride
+
+
+def pad_chunk(samples, size: int, lead: int = 0) -> MonitorChunk:
+    """A MonitorChunk of ``size`` slots: ``lead`` padded slots, up to ``size -
+    lead`` PreparedSamples, padding after them (host side)."""
     n = samples.n
-    if n > size:
-        raise ValueError(f"{n} samples do not fit a chunk of {size}")
-    pad = size - n
+    if lead + n > size:
+        raise ValueError(f"{n} samples after {lead} padded slots do not fit a chunk of {size}")
+    pad = size - n - lead
 
     def p(a, fill=0.0):
         a = np.asarray(a)
-        if not pad:
+        if not pad and not lead:
             return a
-        shape = (pad,) + a.shape[1:]
-        return np.concatenate([a, np.full(shape, fill, a.dtype)])
+        return np.concatenate([np.full((lead,) + a.shape[1:], fill, a.dtype), a,
+                               np.full((pad,) + a.shape[1:], fill, a.dtype)])
 
     u = E.StepInputs(p(samples.delta_mm), p(samples.knob_step_mm), p(samples.win_delta_mm),
                      p(samples.win_lag_mm), p(samples.win_inv_neff, 1.0),
@@ -502,4 +579,4 @@ def pad_chunk(samples, size: int) -> MonitorChunk:
                         y_loadcell=p(samples.y_loadcell[:, None], np.nan),
                         camera=p(samples.camera, np.nan), fcell_raw_n=p(samples.fcell_raw_n),
                         flags=p(samples.flags.astype(np.int32), 0),
-                        valid=np.r_[np.ones(n, bool), np.zeros(pad, bool)])
+                        valid=np.r_[np.zeros(lead, bool), np.ones(n, bool), np.zeros(pad, bool)])

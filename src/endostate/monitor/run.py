@@ -1,11 +1,14 @@
 """The live monitor for Python users and ``endostate monitor`` (DESIGN 9).
 
-:class:`Monitor` is the thin object over :func:`.kernel.monitor_step`: push raw
+:class:`Monitor` is the thin object over the kernel (:mod:`.kernel`): push raw
 samples in chunks of any size, get status rows on a fixed report grid
 (every :data:`REPORT_PERIOD_S` from the log's first sample). The samples are
 prepared as they come (:class:`.prep.StreamPrep`, which holds back about 25 ms)
-and stepped in compiled chunks cut at the report times, so every row is
-the same whatever the chunking.
+and stepped (:func:`.kernel.monitor_advance`) in compiled chunks of whole
+blocks (a block ends at a stride sample, where the output transform runs);
+the status (:func:`.kernel.monitor_status`, the predictive) is taken once a
+row, after the blocks up to the report time. A status reads the stride
+samples only, so every row is the same whatever the chunking.
 
 :func:`monitor_log` is the command: replay a finished log, or follow a CSV
 being appended (``follow=True``), writing the DESIGN 9 rows to a CSV as they
@@ -70,7 +73,8 @@ class Monitor:
     target_mg > 0; batch: a batch name (seen: its kappa; unknown or None: a
     new batch); confidence in (0, 1); grind_start_s: the window's start (None:
     the contact rule of :mod:`.kernel`); spindle_rpm, tool_diameter_mm:
-    default the model's. ``push`` returns the new rows (dicts of
+    default the model's; status_draws: posterior draws a status takes
+    (:func:`.kernel.thin_draws`). ``push`` returns the new rows (dicts of
     :data:`MONITOR_COLUMNS`); ``statuses`` keeps nothing: rows are returned,
     and only the last status is held (``last_status``).
     """
@@ -79,7 +83,7 @@ class Monitor:
                  confidence: float = 0.9, grind_start_s: float | None = None,
                  spindle_rpm: float | None = None, tool_diameter_mm: float | None = None,
                  seed: int = 0, where: str = "log", chunk: int = K.CHUNK_SAMPLES,
-                 report_period_s: float = REPORT_PERIOD_S):
+                 report_period_s: float = REPORT_PERIOD_S, status_draws: int = K.STATUS_DRAWS):
         for name, v, ok in (("--target-mg", target_mg, lambda x: x > 0),
                             ("--confidence", confidence, lambda x: 0 < x < 1)):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and ok(v)):
@@ -91,7 +95,7 @@ class Monitor:
         self.batch = batch
         self.settings = dict(target_mg=float(target_mg), confidence=float(confidence),
                              spindle_rpm=spindle_rpm, tool_diameter_mm=tool_diameter_mm,
-                             grind_start_s=grind_start_s, seed=seed)
+                             grind_start_s=grind_start_s, seed=seed, status_draws=status_draws)
         rpm = float(model.removal.spindle_rpm) if spindle_rpm is None else float(spindle_rpm)
         self.prep = StreamPrep(E.model_params(model, rpm), where)
         self.where = where
@@ -103,6 +107,7 @@ class Monitor:
         self.last_status: K.MonitorStatus | None = None
         self.rows_out = 0
         self.samples_in = 0
+        self.stepped = 0          # samples through the kernel
 
     # the state is built once the nominal step is known (StreamPrep, 33 samples)
     def _ensure_state(self) -> None:
@@ -111,10 +116,26 @@ class Monitor:
                                         batch=self.batch, chunk=self.chunk, **self.settings)
 
     def _step(self, samples) -> None:
-        for lo in range(0, samples.n, self.chunk):
-            part = slice_samples(samples, lo, min(samples.n, lo + self.chunk))
-            self.state, self.last_status = K.monitor_step(self.state,
-                                                          K.pad_chunk(part, self.chunk))
+        """Samples through the kernel, in chunks of whole blocks (:func:`.kernel.pad_chunk`)."""
+        lo = 0
+        while lo < samples.n:
+            lead = K.block_lead(self.stepped)
+            hi = min(samples.n, lo + self.chunk - lead)
+            part = slice_samples(samples, lo, hi)
+            self.state = K.monitor_advance(self.state, K.pad_chunk(part, self.chunk, lead))
+            self.stepped += part.n
+            lo = hi
+
+    def _whole(self, n: int) -> int:
+        """How many of the first n held samples fill whole blocks (end at a stride sample)."""
+        last = self.stepped + n - 1
+        g = last - last % self.state.config.stride
+        return max(0, g - self.stepped + 1)
+
+    def _row(self) -> dict:
+        """The status now (the stop rule applied) as a row."""
+        self.state, self.last_status = K.monitor_status(self.state)
+        return status_row(self.last_status)
 
     def _advance(self, final: bool) -> list[dict]:
         rows = []
@@ -126,21 +147,25 @@ class Monitor:
             # samples up to the report time; a row once a later sample shows they are all in
             cut = int(np.searchsorted(p.t_s, self.next_report, side="right"))
             if cut < p.n:
-                if cut:
-                    self._step(slice_samples(p, 0, cut))
-                    p = slice_samples(p, cut, p.n)
-                if self.last_status is not None:
-                    rows.append(status_row(self.last_status))
+                # the status reads the stride samples only: step the whole blocks up
+                # to the report time, hold the rest of the last one
+                whole = self._whole(cut)
+                if whole:
+                    self._step(slice_samples(p, 0, whole))
+                    p = slice_samples(p, whole, p.n)
+                if self.stepped:
+                    rows.append(self._row())
                 self.report_j += 1
                 self.next_report = self.t_first + self.report_j * self.period
                 continue
             if final:
                 self._step(p)
-                rows.append(status_row(self.last_status))
+                rows.append(self._row())
                 p = empty_samples()
                 break
-            # hold them, but step whole chunks (the cut points depend on the samples only)
-            whole = (p.n // self.chunk) * self.chunk
+            # hold them, but step whole blocks once a chunk is held (memory stays bounded;
+            # what is stepped when does not change any status)
+            whole = self._whole(p.n) if p.n >= self.chunk else 0
             if whole:
                 self._step(slice_samples(p, 0, whole))
                 p = slice_samples(p, whole, p.n)
