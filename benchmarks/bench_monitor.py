@@ -4,8 +4,10 @@ of wall time, steady state, the process pinned to one core.
 A simulated run (DESIGN 6 world, 35 s at 1 kHz, camera fixes) is pushed through
 :class:`endostate.monitor.run.Monitor` in chunks of --chunk samples (as an
 acquisition would deliver them): once to compile, then --repeats times timed.
-Also timed apart: the streaming preparation alone, and the kernel's parts
-(the UKF steps with and without the output transform at every 10th sample).
+Also timed apart (each best of --repeats, in the same process, so their
+ratios to the monitor hold on a loaded machine): the streaming preparation
+alone, the batch filter's scan over the same log and its output transform at
+every 10th sample, and the statuses alone (one a report row).
 
     python benchmarks/bench_monitor.py [--duration-scale 1.0] [--chunk 100]
 """
@@ -91,13 +93,24 @@ def main():
     status_s = time.perf_counter() - t0
 
     params = E.model_params(model)
-    t0 = time.perf_counter()
-    sp = StreamPrep(params)
-    for i in range(0, n, args.chunk):
-        j = min(n, i + args.chunk)
-        sp.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j], log.camera[i:j])
-    sp.finish()
-    prep_s = time.perf_counter() - t0
+
+    def best_of(f):
+        """Best of --repeats timings of f() (a shared machine: the least disturbed)."""
+        out = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            f()
+            out.append(time.perf_counter() - t0)
+        return min(out)
+
+    def prep_once():
+        sp = StreamPrep(params)
+        for i in range(0, n, args.chunk):
+            j = min(n, i + args.chunk)
+            sp.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j], log.camera[i:j])
+        sp.finish()
+
+    prep_s = best_of(prep_once)
 
     # the batch filter on the same log, same process: scan alone, and with the
     # output transform at every 10th sample (what the monitor computes)
@@ -109,18 +122,14 @@ def main():
     meas = E.state_space(params).measurements
     scan = lambda: U.ukf_filter(E.PROCESS, meas, m0, P0, prep.inputs, params,  # noqa: E731
                                 E.sigma_point_params(params), store_predicted=False)
-    jax.block_until_ready(scan().filtered_means)
-    t0 = time.perf_counter()
     out = scan()
     jax.block_until_ready(out.filtered_means)
-    scan_s = time.perf_counter() - t0
+    scan_s = best_of(lambda: jax.block_until_ready(scan().filtered_means))
     sel = slice(None, None, CAMPAIGN_STRIDE)
     mom = jax.jit(lambda m, P, d: E.moments_over_time(m, P, d, params))
     args3 = (out.filtered_means[sel], out.filtered_covs[sel], prep.inputs.u.delta_mm[sel])
     jax.block_until_ready(mom(*args3).mean)
-    t0 = time.perf_counter()
-    jax.block_until_ready(mom(*args3).mean)
-    mom_s = time.perf_counter() - t0
+    mom_s = best_of(lambda: jax.block_until_ready(mom(*args3).mean))
 
     print(f"log: {n} samples, {span:.1f} s at 1 kHz; chunks of {args.chunk}; posterior "
           f"{post.draw.sigma_run.shape[0]} draws, {min(n_status, post.draw.sigma_run.shape[0])}"

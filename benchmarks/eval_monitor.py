@@ -53,7 +53,8 @@ import pandas as pd
 from scipy import stats
 
 from endostate.calibrate.fit import fit_features
-from endostate.calibrate.model import draw_from_samples, model_data
+from endostate.calibrate.model import (Priors, default_config, draw_from_samples, model_data,
+                                       removal_model)
 from endostate.monitor import plan as P
 from endostate.monitor.kernel import Posterior, predict_mass, predict_mass_draws
 from endostate.params import load_model
@@ -108,23 +109,47 @@ def campaign_truth(seed: int, model, truth_from: str, rng):
                        SEEN_BATCHES + NEW_BATCHES)
 
 
+def prior_posterior(model, f_cal: pd.DataFrame, n_draws: int, seed: int) -> Posterior:
+    """n_draws of the calibration's prior (calibrate/model.py's removal_model and
+    Priors, nothing observed) as a Posterior over the batches b1..b3: the
+    posterior of a calibration that saw nothing. With worlds drawn from the same
+    prior (``--truth prior``) the predictive is calibrated by construction, so
+    any gap between plan's predicted coupon shrink and the measured one is the
+    machinery's, not a prior-world mismatch (``--posterior prior``)."""
+    from numpyro.infer import Predictive
+
+    names = [f"b{b + 1}" for b in range(SEEN_BATCHES)]
+    data = model_data(f_cal, names, model.removal.n_harmonics,
+                      float(model.removal.scale_resolution_g))
+    config = default_config(data, SEEN_BATCHES)
+    smp = Predictive(removal_model, num_samples=n_draws)(jax.random.PRNGKey(7000 + seed), data,
+                                                         config, Priors(), observe=False)
+    samples = {v: np.asarray(smp[v]) for v in VARS}
+    return Posterior(draw_from_samples(samples), config, names)
+
+
 def campaign(seed: int, model, n_runs: int, draws: int, n_coupons: int,
-             truth_from: str = "world") -> list[dict]:
+             truth_from: str = "world", posterior_from: str = "fit") -> list[dict]:
     rng = np.random.default_rng(1000 + seed)
     truth = campaign_truth(seed, model, truth_from, rng)
     kappa = np.asarray(truth.kappa_batch_mg_per_j)
     cal_truth = truth._replace(kappa_batch_mg_per_j=kappa[:SEEN_BATCHES])
     f_cal, _ = simulate_features(2000 + seed, cal_truth, N_CAL, SEEN_BATCHES)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        idata, config, batches = fit_features(f_cal, model, chains=2, draws=draws, warmup=draws,
-                                              seed=seed)
-    post = posterior_of(idata, config, batches)
-    div = int(np.asarray(idata.sample_stats["diverging"]).sum())
+    kinds = (("seen", kappa[:SEEN_BATCHES], SEEN_BATCHES),
+             ("new", kappa[SEEN_BATCHES:], NEW_BATCHES))
+    if posterior_from == "prior":
+        post, div, batches = prior_posterior(model, f_cal, 2 * draws, seed), 0, None
+        kinds = kinds[1:]     # (a seen batch's kappa is not learnt: new batches only)
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            idata, config, batches = fit_features(f_cal, model, chains=2, draws=draws,
+                                                  warmup=draws, seed=seed)
+        post = posterior_of(idata, config, batches)
+        div = int(np.asarray(idata.sample_stats["diverging"]).sum())
     one_s = WorldConfig(duration_scale=1.0 / 30.0)
     rows = []
-    for kind, kap, nb in (("seen", kappa[:SEEN_BATCHES], SEEN_BATCHES),
-                          ("new", kappa[SEEN_BATCHES:], NEW_BATCHES)):
+    for kind, kap, nb in kinds:
         f, tr = simulate_features(3000 + 10 * seed + (kind == "new"),
                                   truth._replace(kappa_batch_mg_per_j=kap), n_runs, nb,
                                   config=one_s)
@@ -272,6 +297,9 @@ def main():
     ap.add_argument("--truth", choices=("world", "prior"), default="world",
                     help="removal truth: DESIGN 6's ranges (world) or the calibration's prior")
     ap.add_argument("--seed0", type=int, default=0, help="first campaign's seed")
+    ap.add_argument("--posterior", choices=("fit", "prior"), default="fit",
+                    help="NUTS on the campaign's weighed runs (fit), or the prior's draws "
+                         "(no calibration: with --truth prior, a check of the machinery)")
     ap.add_argument("--full-runs", type=int, default=0,
                     help="only: the streaming monitor on this many full world runs")
     ap.add_argument("--tables", default=None,
@@ -290,7 +318,8 @@ def main():
     t0 = time.perf_counter()
     rows = []
     for c in range(args.seed0, args.seed0 + args.campaigns):
-        rows += campaign(c, model, args.runs, args.draws, args.coupons, args.truth)
+        rows += campaign(c, model, args.runs, args.draws, args.coupons, args.truth,
+                         args.posterior)
         print(f"campaign {c}: {time.perf_counter() - t0:.0f} s", flush=True)
         if args.out:      # every campaign so far (plan's simulated worlds too): --tables
             pd.to_pickle(pd.DataFrame(rows), str(args.out) + ".pkl")
@@ -310,6 +339,8 @@ def tables(df: pd.DataFrame, args) -> None:
     print("|---|---|---|---|---|---|---|---|---|---|")
     for kind in ("seen", "new"):
         d = df[df["kind"] == kind]
+        if d.empty:
+            continue
         k, n = int(d["reached"].sum()), len(d)
         lo, hi = clopper(k, n)
         print(f"| {kind} | {n} | {k / n:.3f} | [{lo:.3f}, {hi:.3f}] | "
