@@ -84,6 +84,7 @@ def main():
     # the status alone (what a report row costs beyond the scan), on the last state
     st = run_once.mon.state
     import jax
+    import numpy as np
 
     jax_block = jax.block_until_ready
     jax_block(K.monitor_status(st))
@@ -145,6 +146,21 @@ def main():
           f"({1e3 * status_s / rows:.2f} ms each)")
     print(f"  monitor / (batch scan + outputs): {best / (scan_s + mom_s):.2f}; monitor / batch "
           f"scan: {best / scan_s:.2f}")
+    # interleaved pairs (a monitor pass, then the batch scan + outputs): on a machine whose
+    # load changes during the run, the ratio within a pair is the load-robust one
+    pairs = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        run_once()
+        t_mon = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        o = scan()
+        jax.block_until_ready(o.filtered_means)
+        jax.block_until_ready(mom(o.filtered_means[sel], o.filtered_covs[sel],
+                                  prep.inputs.u.delta_mm[sel]).mean)
+        pairs.append(t_mon / (time.perf_counter() - t0))
+    print(f"  interleaved pairs, monitor / (batch scan + outputs): median "
+          f"{np.median(pairs):.2f} ({', '.join(f'{x:.2f}' for x in pairs)})")
     print(f"load average: {os.getloadavg()}")
 
 
