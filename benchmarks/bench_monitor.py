@@ -4,8 +4,10 @@ of wall time, steady state, the process pinned to one core.
 A simulated run (DESIGN 6 world, 35 s at 1 kHz, camera fixes) is pushed through
 :class:`endostate.monitor.run.Monitor` in chunks of --chunk samples (as an
 acquisition would deliver them): once to compile, then --repeats times timed.
-Also timed apart: the streaming preparation alone, and the kernel's parts
-(the UKF steps with and without the output transform at every 10th sample).
+Also timed apart (each best of --repeats, in the same process, so their
+ratios to the monitor hold on a loaded machine): the streaming preparation
+alone, the batch filter's scan over the same log and its output transform at
+every 10th sample, and the statuses alone (one a report row).
 
     python benchmarks/bench_monitor.py [--duration-scale 1.0] [--chunk 100]
 """
@@ -28,6 +30,8 @@ def main():
     ap.add_argument("--chunk", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--cores", default="0", help="CPU cores to pin to (comma list)")
+    ap.add_argument("--status-draws", type=int, default=None,
+                    help="posterior draws a status takes (default the monitor's STATUS_DRAWS)")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {int(c) for c in args.cores.split(",")})
@@ -35,6 +39,7 @@ def main():
     import endostate  # noqa: F401  (float64)
     from endostate.calibrate.model import ModelConfig
     from endostate.estimate import endoscope as E
+    from endostate.monitor import kernel as K
     from endostate.monitor.prep import StreamPrep
     from endostate.monitor.run import Monitor, load_posterior
     from endostate.params import load_model
@@ -54,14 +59,17 @@ def main():
     idata.posterior.attrs["config"] = json.dumps(c._asdict())
     post = load_posterior(write_posterior(idata, tmp), model)
 
+    n_status = K.STATUS_DRAWS if args.status_draws is None else args.status_draws
+
     def run_once():
-        mon = Monitor(model, post, 5.0, batch="b1")
+        mon = Monitor(model, post, 5.0, batch="b1", status_draws=n_status)
         rows = 0
         for i in range(0, n, args.chunk):
             j = min(n, i + args.chunk)
             rows += len(mon.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j],
                                  log.camera[i:j]))
         rows += len(mon.finish())
+        run_once.mon = mon
         return rows
 
     t0 = time.perf_counter()
@@ -73,20 +81,40 @@ def main():
         run_once()
         times.append(time.perf_counter() - t0)
     best = min(times)
+    # the status alone (what a report row costs beyond the scan), on the last state
+    st = run_once.mon.state
+    import jax
+    import numpy as np
+
+    jax_block = jax.block_until_ready
+    jax_block(K.monitor_status(st))
+    t0 = time.perf_counter()
+    for _ in range(rows):
+        jax_block(K.monitor_status(st))
+    status_s = time.perf_counter() - t0
 
     params = E.model_params(model)
-    t0 = time.perf_counter()
-    sp = StreamPrep(params)
-    for i in range(0, n, args.chunk):
-        j = min(n, i + args.chunk)
-        sp.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j], log.camera[i:j])
-    sp.finish()
-    prep_s = time.perf_counter() - t0
+
+    def best_of(f):
+        """Best of --repeats timings of f() (a shared machine: the least disturbed)."""
+        out = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            f()
+            out.append(time.perf_counter() - t0)
+        return min(out)
+
+    def prep_once():
+        sp = StreamPrep(params)
+        for i in range(0, n, args.chunk):
+            j = min(n, i + args.chunk)
+            sp.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j], log.camera[i:j])
+        sp.finish()
+
+    prep_s = best_of(prep_once)
 
     # the batch filter on the same log, same process: scan alone, and with the
     # output transform at every 10th sample (what the monitor computes)
-    import jax
-
     from endostate.estimate import ukf as U
     from endostate.estimate.run import CAMPAIGN_STRIDE
 
@@ -95,21 +123,18 @@ def main():
     meas = E.state_space(params).measurements
     scan = lambda: U.ukf_filter(E.PROCESS, meas, m0, P0, prep.inputs, params,  # noqa: E731
                                 E.sigma_point_params(params), store_predicted=False)
-    jax.block_until_ready(scan().filtered_means)
-    t0 = time.perf_counter()
     out = scan()
     jax.block_until_ready(out.filtered_means)
-    scan_s = time.perf_counter() - t0
+    scan_s = best_of(lambda: jax.block_until_ready(scan().filtered_means))
     sel = slice(None, None, CAMPAIGN_STRIDE)
     mom = jax.jit(lambda m, P, d: E.moments_over_time(m, P, d, params))
     args3 = (out.filtered_means[sel], out.filtered_covs[sel], prep.inputs.u.delta_mm[sel])
     jax.block_until_ready(mom(*args3).mean)
-    t0 = time.perf_counter()
-    jax.block_until_ready(mom(*args3).mean)
-    mom_s = time.perf_counter() - t0
+    mom_s = best_of(lambda: jax.block_until_ready(mom(*args3).mean))
 
     print(f"log: {n} samples, {span:.1f} s at 1 kHz; chunks of {args.chunk}; posterior "
-          f"{post.draw.sigma_run.shape[0]} draws; {rows} rows; cores {args.cores}")
+          f"{post.draw.sigma_run.shape[0]} draws, {min(n_status, post.draw.sigma_run.shape[0])}"
+          f" a status; {rows} rows; cores {args.cores}")
     print(f"first pass (compile + run): {first:.1f} s")
     print(f"steady state: {best:.2f} s (best of {args.repeats}: "
           f"{', '.join(f'{t:.2f}' for t in times)}) -> {n / best:,.0f} samples/s, "
@@ -117,7 +142,25 @@ def main():
     print(f"  streaming preparation alone: {prep_s:.2f} s ({span / prep_s:.0f}x)")
     print(f"  batch filter scan alone: {scan_s:.2f} s ({span / scan_s:.0f}x); output transform "
           f"every {CAMPAIGN_STRIDE}th sample: {mom_s:.2f} s; together {span / (scan_s + mom_s):.1f}x")
-    print(f"  monitor / (batch scan + outputs): {best / (scan_s + mom_s):.2f}")
+    print(f"  statuses alone ({rows}, one a row): {status_s:.3f} s "
+          f"({1e3 * status_s / rows:.2f} ms each)")
+    print(f"  monitor / (batch scan + outputs): {best / (scan_s + mom_s):.2f}; monitor / batch "
+          f"scan: {best / scan_s:.2f}")
+    # interleaved pairs (a monitor pass, then the batch scan + outputs): on a machine whose
+    # load changes during the run, the ratio within a pair is the load-robust one
+    pairs = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        run_once()
+        t_mon = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        o = scan()
+        jax.block_until_ready(o.filtered_means)
+        jax.block_until_ready(mom(o.filtered_means[sel], o.filtered_covs[sel],
+                                  prep.inputs.u.delta_mm[sel]).mean)
+        pairs.append(t_mon / (time.perf_counter() - t0))
+    print(f"  interleaved pairs, monitor / (batch scan + outputs): median "
+          f"{np.median(pairs):.2f} ({', '.join(f'{x:.2f}' for x in pairs)})")
     print(f"load average: {os.getloadavg()}")
 
 
