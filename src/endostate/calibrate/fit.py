@@ -25,9 +25,11 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
+import numpyro
 import pandas as pd
 import xarray as xr
 from numpyro.infer import MCMC, NUTS, Predictive, init_to_uniform
+from tqdm.auto import tqdm
 
 from endostate import __version__
 from endostate.calibrate.features import FEATURE_VERSION, N_THETA_POINTS, campaign_features
@@ -47,6 +49,8 @@ BFMI_MIN = 0.3
 #: (BENCHMARKS.md, issue 10): "vectorized" initialises all chains in one
 #: compiled program, where "sequential" compiles each chain's initialisation.
 CHAIN_METHOD = "vectorized"
+#: The chain methods :class:`NutsSampler` runs.
+CHAIN_METHODS = ("vectorized", "sequential")
 #: NUTS target acceptance (dual averaging of the step size).
 TARGET_ACCEPT = 0.95
 #: NUTS maximum tree depth.
@@ -156,14 +160,23 @@ def diagnostic_warnings(table: pd.DataFrame, divergences: int, bfmi: np.ndarray,
     return out
 
 
-def nuts_sampler(config: ModelConfig, priors: Priors = Priors(), *, chains: int = 4,
-                 draws: int = 1000, warmup: int = 1000, chain_method: str = CHAIN_METHOD,
-                 dense_globals: bool = True, progress: bool = False):
-    """numpyro's MCMC with NUTS for the model with static ``config``: reusable for any data.
+class NutsSampler:
+    """NUTS (numpyro's ``MCMC`` and ``NUTS``) for the model with static ``config``,
+    as one compiled program per data shape.
 
-    The data are a traced argument (``jit_model_args=True``), so one sampler
-    serves every data set: its programs are compiled once per data shape, and
-    each ``run`` initialises its chains afresh from the data it is given.
+    ``sampler(rng_key, data)`` returns ``(posterior, stats, prior)``, numpy
+    dicts: posterior the constrained sampled and deterministic sites, (chains,
+    draws, ...); stats numpyro's EXTRA_FIELDS, (chains, draws); prior
+    ``max(draws, 500)`` draws of :func:`.model.removal_model` with observe=False,
+    (draws, ...). The whole fit runs under one ``jax.jit``: numpyro's
+    initialisation (init_to_uniform's search for valid parameters, the step-size
+    search, under a vmap over the chains), warmup, sampling, the constrained values
+    and the prior draws. Called eagerly, numpyro's MCMC runs the initialisation
+    op by op and compiles it apart from the sampling loop, seconds a fit
+    (BENCHMARKS.md, issue 10). A fresh ``MCMC`` is built inside each trace, so
+    one sampler serves data of every shape (jax compiles once per shape) and
+    holds no state between calls but its compiled programs.
+
     NUTS settings: target acceptance TARGET_ACCEPT, maximum tree depth
     MAX_TREE_DEPTH, step size and mass matrix adapted over the warmup
     (numpyro's windowed schedule); with ``dense_globals`` a dense mass matrix
@@ -172,42 +185,127 @@ def nuts_sampler(config: ModelConfig, priors: Priors = Priors(), *, chains: int 
     E_t ~ alpha_1 T (theta - beta_1)), diagonal over the per-run latents.
     Each chain starts at uniform(-1, 1) draws of every unconstrained
     coordinate (all sampled sites are O(1) standard normals or a log scale).
-    progress: numpyro's progress bar (a line per chain).
+    chain_method: "vectorized" (numpyro's: the chains under one vmap) or
+    "sequential" (the chains one after another, ``lax.map`` over them inside the
+    program). progress: a bar of iterations (a host callback every iteration;
+    the numbers do not change).
     """
-    dense: list = []
-    if dense_globals:
-        present = set(GLOBAL_SITES) - {"batch_z", "batch_offset", "alpha2_z", "beta2_z"}
-        if config.n_batches > 1:
-            present.add("batch_offset" if config.centred_batches else "batch_z")
-        if config.use_alpha2:
-            present |= {"alpha2_z", "beta2_z"}
-        dense = [tuple(n for n in GLOBAL_SITES if n in present)]
-    kernel = NUTS(partial(removal_model, config=config, priors=priors),
-                  target_accept_prob=TARGET_ACCEPT, max_tree_depth=MAX_TREE_DEPTH,
-                  dense_mass=dense, init_strategy=init_to_uniform(radius=1.0))
-    return MCMC(kernel, num_warmup=warmup, num_samples=draws, num_chains=chains,
-                chain_method=chain_method, progress_bar=progress, jit_model_args=True)
+
+    def __init__(self, config: ModelConfig, priors: Priors = Priors(), *, chains: int = 4,
+                 draws: int = 1000, warmup: int = 1000, chain_method: str = CHAIN_METHOD,
+                 dense_globals: bool = True, progress: bool = False):
+        if chain_method not in CHAIN_METHODS:
+            raise ValueError(f"chain_method: expected one of {CHAIN_METHODS}, "
+                             f"got {chain_method!r}")
+        self.config, self.priors = config, priors
+        self.chains, self.draws, self.warmup = chains, draws, warmup
+        self.chain_method, self.progress = chain_method, progress
+        dense: list = []
+        if dense_globals:
+            present = set(GLOBAL_SITES) - {"batch_z", "batch_offset", "alpha2_z", "beta2_z"}
+            if config.n_batches > 1:
+                present.add("batch_offset" if config.centred_batches else "batch_z")
+            if config.use_alpha2:
+                present |= {"alpha2_z", "beta2_z"}
+            dense = [tuple(n for n in GLOBAL_SITES if n in present)]
+        self._dense = dense
+        self._bar, self._ticks = None, 0
+        self._program = jax.jit(self._fit)
+
+    def _kernel(self):
+        kernel_cls = _NUTSProgress if self.progress else NUTS
+        kernel = kernel_cls(partial(removal_model, config=self.config, priors=self.priors),
+                            target_accept_prob=TARGET_ACCEPT, max_tree_depth=MAX_TREE_DEPTH,
+                            dense_mass=self._dense, init_strategy=init_to_uniform(radius=1.0))
+        if self.progress:
+            kernel.tick = self._tick
+        return kernel
+
+    def _fit(self, rng_key, data: ModelData):
+        k_mcmc, k_prior = jax.random.split(rng_key)
+        method = ("vectorized" if self.chain_method == "vectorized"
+                  else lambda f: partial(jax.lax.map, f))
+        mcmc = MCMC(self._kernel(), num_warmup=self.warmup, num_samples=self.draws,
+                    num_chains=self.chains, chain_method=method, progress_bar=False,
+                    jit_model_args=True)
+        mcmc.run(k_mcmc, data, extra_fields=EXTRA_FIELDS)
+        prior = Predictive(partial(removal_model, config=self.config, priors=self.priors,
+                                   observe=False),
+                           num_samples=max(self.draws, 500))(k_prior, data)
+        return (mcmc.get_samples(group_by_chain=True),
+                mcmc.get_extra_fields(group_by_chain=True), prior)
+
+    def _tick(self, i):
+        """Chain iterations done (host side of the callback; i: their index, one per chain
+        under vmap)."""
+        if self._bar is not None:
+            self._ticks += np.size(i)  # one iteration of each chain under vmap
+            if self._ticks - self._bar.n >= 100 or self._ticks == self._bar.total:
+                self._bar.update(self._ticks - self._bar.n)
+
+    def __call__(self, rng_key, data: ModelData) -> tuple[dict, dict, dict]:
+        if self.progress:
+            self._ticks = 0
+            self._bar = tqdm(total=self.chains * (self.warmup + self.draws),
+                             unit="it", desc=f"NUTS {self.chains} chain"
+                             f"{'s' * (self.chains > 1)} x {self.warmup + self.draws}")
+        try:
+            out = jax.device_get(self._program(rng_key, data))
+        finally:
+            if self._bar is not None:
+                self._bar.close()
+                self._bar = None
+        return tuple({k: np.asarray(v) for k, v in part.items()} for part in out)
+
+
+class _NUTSProgress(NUTS):
+    """NUTS that calls ``self.tick(i)`` on the host after every iteration."""
+
+    tick = None
+
+    def sample(self, state, model_args, model_kwargs):
+        state = super().sample(state, model_args, model_kwargs)
+        jax.debug.callback(self.tick, state.i)
+        return state
+
+
+def nuts_sampler(config: ModelConfig, priors: Priors = Priors(), **settings) -> NutsSampler:
+    """A :class:`NutsSampler` (settings: chains, draws, warmup, chain_method,
+    dense_globals, progress); reusable for any data of the model's ``config``."""
+    return NutsSampler(config, priors, **settings)
 
 
 def sample_posterior(rng_key, data: ModelData, config: ModelConfig, priors: Priors = Priors(),
                      *, chains: int = 4, draws: int = 1000, warmup: int = 1000,
                      chain_method: str = CHAIN_METHOD, dense_globals: bool = True,
-                     progress: bool = False, sampler=None):
-    """Run NUTS on ``data``; returns (the MCMC that ran, prior draws).
+                     progress: bool = False, sampler: NutsSampler | None = None):
+    """Run NUTS on ``data``; returns (posterior, stats, prior) as :class:`NutsSampler`.
 
-    The prior draws (``max(draws, 500)`` of :func:`.model.removal_model` with
-    observe=False) come from the same key. sampler: a :func:`nuts_sampler` of
-    the same settings to reuse (its compiled programs), or None for a new one.
+    The MCMC and the prior draws have keys split from ``rng_key``. sampler: a
+    :func:`nuts_sampler` of the same settings to reuse (its compiled programs),
+    or None for a new one.
     """
     if sampler is None:
         sampler = nuts_sampler(config, priors, chains=chains, draws=draws, warmup=warmup,
                                chain_method=chain_method, dense_globals=dense_globals,
                                progress=progress)
-    k_mcmc, k_prior = jax.random.split(rng_key)
-    sampler.run(k_mcmc, data, extra_fields=EXTRA_FIELDS)
-    prior = Predictive(partial(removal_model, config=config, priors=priors, observe=False),
-                       num_samples=max(draws, 500))(k_prior, data)
-    return sampler, {k: np.asarray(v) for k, v in prior.items()}
+    return sampler(rng_key, data)
+
+
+#: numpyro's extra fields -> ArviZ's sample_stats names (as az.from_numpyro).
+_STAT_NAMES = {"potential_energy": "lp", "adapt_state.step_size": "step_size",
+               "num_steps": "n_steps", "accept_prob": "acceptance_rate"}
+
+
+def _sample_stats(stats: dict) -> dict:
+    """numpyro's extra fields as ArviZ's sample_stats (az.from_numpyro's renaming:
+    lp = -potential energy, tree_depth = log2(n_steps) + 1)."""
+    out = {}
+    for k, v in stats.items():
+        out[_STAT_NAMES.get(k, k)] = -v if k == "potential_energy" else v
+        if k == "num_steps":
+            out["tree_depth"] = np.log2(v).astype(int) + 1
+    return out
 
 
 def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws: int = 1000,
@@ -222,10 +320,9 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
     :func:`.features.campaign_features` or :func:`endostate.sim.features.simulate_features`.
     samplers: a dict the caller keeps between fits to reuse compiled samplers
     (:func:`nuts_sampler`, keyed by every static setting; the data's shapes
-    need no key: each run re-initialises from its data and jax compiles per
-    shape), with chain_method="sequential" only (ValueError otherwise: numpyro
-    re-vmaps a vectorized kernel at every run); None builds one for this fit.
-    The result does not depend on it.
+    need no key: a sampler compiles once per shape and initialises every
+    chain from the data it is given); None builds one for this fit. The result
+    does not depend on it.
     """
     az = import_arviz()
     feats = features.loc[features["mass_obs_mg"].notna()].reset_index(drop=True)
@@ -237,18 +334,13 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
     settings = dict(chains=chains, draws=draws, warmup=warmup, chain_method=chain_method,
                     dense_globals=dense_globals, progress=progress)
     sampler = None
-    if samplers is not None and chain_method != "sequential":
-        # numpyro 0.22 wraps a vectorized kernel's sample function in one more vmap
-        # at every run, so a reused vectorized sampler fails at a new data shape
-        raise ValueError("fit_features: samplers (reuse) needs chain_method='sequential', "
-                         f"got {chain_method!r}")
     if samplers is not None:
         key = (config, priors, tuple(sorted(settings.items())))
         sampler = samplers.get(key)
         if sampler is None:
             sampler = samplers[key] = nuts_sampler(config, priors, **settings)
-    mcmc, prior = sample_posterior(jax.random.PRNGKey(seed), data, config, priors,
-                                   sampler=sampler, **settings)
+    posterior, stats, prior = sample_posterior(jax.random.PRNGKey(seed), data, config, priors,
+                                               sampler=sampler, **settings)
     coords = {"run": list(feats["run_id"].astype(str)), "batch": batch_names,
               "harmonic": list(range(1, h + 1)), "harmonic_above_1": list(range(2, h + 1)),
               "term": [1, 2]}
@@ -258,11 +350,18 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
     const["batch_name"] = ("run", feats["batch"].astype(str).to_numpy())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        idata = az.from_numpyro(mcmc, prior=prior, coords=coords, dims=DIMS, pred_dims={},
-                                log_likelihood=False)
-        # the model observes a masked copy of the masses (see removal_model):
-        # the file keeps the weighed masses themselves
-        del idata.observed_data
+        # az.from_numpyro's groups, without its second trace of the model: the
+        # prior draws of sampled sites are the prior, the rest (mass_obs_mg,
+        # unobserved there) the prior predictive; observed_data keeps the
+        # weighed masses themselves (the model observes a masked copy)
+        idata = az.from_dict(
+            posterior=posterior, sample_stats=_sample_stats(stats),
+            prior={k: v[None] for k, v in prior.items() if k in posterior},
+            prior_predictive={k: v[None] for k, v in prior.items() if k not in posterior},
+            coords=coords, dims=DIMS)
+        for group in ("posterior", "sample_stats", "prior", "prior_predictive"):
+            idata[group].attrs.update(inference_library="numpyro",
+                                      inference_library_version=numpyro.__version__)
         idata.add_groups(
             observed_data=xr.Dataset({"mass_obs_mg": ("run", np.asarray(data.mass_obs_mg))},
                                      coords={"run": coords["run"]}),
