@@ -1,6 +1,6 @@
-"""Fresh-process `endostate calibrate` wall and CPU time, two source trees alternated in one run.
+"""Fresh-process `endostate calibrate` wall and CPU time of source trees, alternated in one run.
 
-Each tree gets its own copy of the campaign (``--campaign-old``, ``--campaign-new``:
+Each tree gets its own copy of the campaign (``--tree NAME TREE CAMPAIGN``:
 copies of one simulated campaign, e.g. ``endostate simulate DIR --runs 27 --batches 3
 --seed 2013`` for calibration_runs/paper_like), whose run features are computed and
 cached first by that tree (untimed), so the timed runs read the features from the
@@ -11,14 +11,15 @@ Each timed run is
 
     ENDOSTATE_NO_JAX_CACHE=1 PYTHONPATH=TREE/src PYTHON -m endostate calibrate COPY --out X.nc --quiet
 
-in a fresh subprocess; the pairs alternate their order (old-new, new-old, ...) so a
-drift in the machine's load falls on both trees alike. Per run: wall time, CPU time
-(user + system of the child, resource.getrusage(RUSAGE_CHILDREN) deltas), the
-1-minute load average before and after, and the diagnostics the CLI printed; then the
-new/old ratios per pair, of wall and of CPU time.
+in a fresh subprocess; each round runs every tree once, the order rotated from round
+to round (old-new, new-old, ...) so a drift in the machine's load falls on all trees
+alike. Per run: wall time, CPU time (user + system of the child,
+resource.getrusage(RUSAGE_CHILDREN) deltas), the 1-minute load average before and
+after, and the diagnostics the CLI printed; then each tree's ratios to the first tree
+per round, of wall and of CPU time, and of the totals.
 
-    python benchmarks/fit_time.py --old ../old-afa9c2e --new . \\
-        --campaign-old /tmp/c_old --campaign-new /tmp/c_new --pairs 3
+    python benchmarks/fit_time.py --tree old ../old-afa9c2e /tmp/c_old \\
+        --tree new . /tmp/c_new --rounds 3
 """
 
 from __future__ import annotations
@@ -85,19 +86,23 @@ def timed_calibrate(python: str, tree: Path, campaign: Path, out: Path) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--old", type=Path, required=True, help="the old source tree")
-    ap.add_argument("--new", type=Path, required=True, help="the new source tree")
-    ap.add_argument("--campaign-old", type=Path, required=True)
-    ap.add_argument("--campaign-new", type=Path, required=True)
-    ap.add_argument("--pairs", type=int, default=3)
+    ap.add_argument("--tree", nargs=3, action="append", required=True,
+                    metavar=("NAME", "TREE", "CAMPAIGN"),
+                    help="a source tree and its own campaign copy; the first is the baseline "
+                         "of the ratios (give it 2 or more times)")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="rounds: each runs every tree once, the order rotated a round")
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/fit_time"))
     args = ap.parse_args(argv)
-    if args.campaign_old.resolve() == args.campaign_new.resolve():
-        raise SystemExit("each tree needs its own copy of the campaign (its feature cache)")
+    trees = {name: (Path(tree).resolve(), Path(camp).resolve()) for name, tree, camp in args.tree}
+    if len(trees) < 2 or len({c for _, c in trees.values()}) < len(trees):
+        raise SystemExit("give 2 or more trees, each with its own copy of the campaign "
+                         "(its feature cache)")
     args.workdir.mkdir(parents=True, exist_ok=True)
-    trees = {"old": (args.old.resolve(), args.campaign_old.resolve()),
-             "new": (args.new.resolve(), args.campaign_new.resolve())}
+    names = list(trees)
+    base = names[0]
+    print(f"python {args.python}; load average at start {os.getloadavg()}")
     for name, (tree, camp) in trees.items():
         rev = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"],
                              capture_output=True, text=True).stdout.strip()
@@ -108,30 +113,31 @@ def main(argv=None) -> int:
         subprocess.run([args.python, "-c", _CACHE_FEATURES, str(camp)], env=_env(tree),
                        check=True, capture_output=True)
         print(f"  features cached ({time.perf_counter() - t:.1f} s, untimed)", flush=True)
-    print(f"{'run':>3} {'tree':>4} {'wall_s':>7} {'cpu_s':>7} {'load_before':>11} "
+    print(f"{'run':>3} {'tree':>10} {'wall_s':>7} {'cpu_s':>7} {'load_before':>11} "
           f"{'load_after':>10}  diagnostics")
-    rows = []
+    rounds = []
     k = 0
-    for pair in range(args.pairs):
-        order = ("old", "new") if pair % 2 == 0 else ("new", "old")
+    for rnd in range(args.rounds):
+        order = names[rnd % len(names):] + names[:rnd % len(names)]
         res = {}
         for name in order:
             k += 1
             tree, camp = trees[name]
             r = timed_calibrate(args.python, tree, camp, args.workdir / f"{name}.nc")
             res[name] = r
-            print(f"{k:>3} {name:>4} {r['wall']:>7.1f} {r['cpu']:>7.1f} {r['load0']:>11.2f} "
+            print(f"{k:>3} {name:>10} {r['wall']:>7.1f} {r['cpu']:>7.1f} {r['load0']:>11.2f} "
                   f"{r['load1']:>10.2f}  {r['diag']}", flush=True)
-        rows.append(res)
-    print("pair  new/old wall  new/old cpu  mean load")
-    for i, res in enumerate(rows):
-        load = sum(r[x] for r in res.values() for x in ("load0", "load1")) / 4
-        print(f"{i + 1:>4} {res['new']['wall'] / res['old']['wall']:>13.3f} "
-              f"{res['new']['cpu'] / res['old']['cpu']:>12.3f} {load:>10.2f}")
+        rounds.append(res)
+    for name in names[1:]:
+        print(f"round  {name}/{base} wall  {name}/{base} cpu  mean load of the round")
+        for i, res in enumerate(rounds):
+            load = sum(r[x] for r in res.values() for x in ("load0", "load1")) / (2 * len(res))
+            print(f"{i + 1:>5} {res[name]['wall'] / res[base]['wall']:>14.3f} "
+                  f"{res[name]['cpu'] / res[base]['cpu']:>13.3f} {load:>10.2f}")
     for what in ("wall", "cpu"):
-        old = sum(r["old"][what] for r in rows)
-        new = sum(r["new"][what] for r in rows)
-        print(f"total {what}: old {old:.1f} s, new {new:.1f} s, new/old {new / old:.3f}")
+        tot = {n: sum(r[n][what] for r in rounds) for n in names}
+        print(f"total {what}: " + ", ".join(f"{n} {tot[n]:.1f} s" for n in names) + "; "
+              + ", ".join(f"{n}/{base} {tot[n] / tot[base]:.3f}" for n in names[1:]))
     return 0
 
 
