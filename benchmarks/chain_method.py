@@ -1,9 +1,9 @@
 """numpyro MCMC chain_method, sequential against vectorized, on one campaign's features.
 
 Per method, alternately: a first fit (compile included, no persistent cache when
-ENDOSTATE_NO_JAX_CACHE=1) and a second fit, on the reused sampler for sequential
-(sampling only; fit_features refuses to reuse a vectorized one, so its second fit
-compiles again), 4 chains x 1000 draws after 1000 warmup (fit_features' defaults).
+ENDOSTATE_NO_JAX_CACHE=1) and later fits on the reused sampler (sampling only),
+4 chains x 1000 draws after 1000 warmup (fit_features' defaults). Fresh-process
+timings of the whole `endostate calibrate`: benchmarks/fit_time.py.
 
     ENDOSTATE_NO_JAX_CACHE=1 python benchmarks/chain_method.py CAMPAIGN [--method ukf]
 """
@@ -37,8 +37,7 @@ def main(argv=None) -> int:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 idata, _, _ = fit_features(
-                    feats, model, seed=rep, chain_method=m,
-                    samplers=samplers[m] if m == "sequential" else None)
+                    feats, model, seed=rep, chain_method=m, samplers=samplers[m])
             wall = time.perf_counter() - t
             d = diagnostics_table(idata)
             print(f"{m} fit {rep + 1}: {wall:.1f} s, max R-hat {d.r_hat_max.max():.4f}, "

@@ -45,9 +45,8 @@ POSTERIOR_FORMAT = "endostate-removal-posterior/1"
 RHAT_MAX = 1.01
 ESS_MIN = 400.0
 BFMI_MIN = 0.3
-#: NUTS chains on CPU (numpyro's MCMC chain_method), measured on the 2-core box
-#: (BENCHMARKS.md, issue 10): "vectorized" initialises all chains in one
-#: compiled program, where "sequential" compiles each chain's initialisation.
+#: NUTS chains on CPU (:class:`NutsSampler`'s chain_method), measured on the 2-core
+#: box (BENCHMARKS.md, issue 10, "fit_time").
 CHAIN_METHOD = "vectorized"
 #: The chain methods :class:`NutsSampler` runs.
 CHAIN_METHODS = ("vectorized", "sequential")
@@ -170,10 +169,10 @@ class NutsSampler:
     ``max(draws, 500)`` draws of :func:`.model.removal_model` with observe=False,
     (draws, ...). The whole fit runs under one ``jax.jit``: numpyro's
     initialisation (init_to_uniform's search for valid parameters, the step-size
-    search, under a vmap over the chains), warmup, sampling, the constrained values
-    and the prior draws. Called eagerly, numpyro's MCMC runs the initialisation
-    op by op and compiles it apart from the sampling loop, seconds a fit
-    (BENCHMARKS.md, issue 10). A fresh ``MCMC`` is built inside each trace, so
+    search), warmup, sampling, the constrained values and the prior draws. Called
+    eagerly, numpyro's MCMC runs the initialisation outside jit (each of its
+    while loops and the ops between them compiled or dispatched apart from the
+    sampling loop), seconds a fresh fit (BENCHMARKS.md, issue 10). A fresh ``MCMC`` is built inside each trace, so
     one sampler serves data of every shape (jax compiles once per shape) and
     holds no state between calls but its compiled programs.
 
