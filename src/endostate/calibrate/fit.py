@@ -45,9 +45,11 @@ POSTERIOR_FORMAT = "endostate-removal-posterior/1"
 RHAT_MAX = 1.01
 ESS_MIN = 400.0
 BFMI_MIN = 0.3
-#: NUTS chains on CPU (:class:`NutsSampler`'s chain_method), measured on the 2-core
-#: box (BENCHMARKS.md, issue 10, "fit_time").
-CHAIN_METHOD = "vectorized"
+#: NUTS chains on CPU (:class:`NutsSampler`'s chain_method): "sequential" (a lax.map
+#: over the chains) took less CPU time than "vectorized" (every chain waits for the
+#: deepest tree) and than afa9c2e's driver, fresh process, 2-core box
+#: (BENCHMARKS.md, issue 10, "2026-12-17").
+CHAIN_METHOD = "sequential"
 #: The chain methods :class:`NutsSampler` runs.
 CHAIN_METHODS = ("vectorized", "sequential")
 #: NUTS target acceptance (dual averaging of the step size).
