@@ -174,9 +174,10 @@ class NutsSampler:
     search), warmup, sampling, the constrained values and the prior draws. Called
     eagerly, numpyro's MCMC runs the initialisation outside jit (each of its
     while loops and the ops between them compiled or dispatched apart from the
-    sampling loop), seconds a fresh fit (BENCHMARKS.md, issue 10). A fresh ``MCMC`` is built inside each trace, so
-    one sampler serves data of every shape (jax compiles once per shape) and
-    holds no state between calls but its compiled programs.
+    sampling loop), seconds a fresh fit (BENCHMARKS.md, issue 10). A fresh
+    ``MCMC`` is built inside each trace, so one sampler serves data of every
+    shape (jax compiles once per shape) and holds no state between calls but
+    its compiled programs.
 
     NUTS settings: target acceptance TARGET_ACCEPT, maximum tree depth
     MAX_TREE_DEPTH, step size and mass matrix adapted over the warmup
