@@ -9,7 +9,8 @@ compilation cache: ENDOSTATE_NO_JAX_CACHE=1), NUTS with the CLI defaults (4 chai
 1000 draws after 1000 warmup, seed 0), the InferenceData, the diagnostics, the file.
 Each timed run is
 
-    ENDOSTATE_NO_JAX_CACHE=1 PYTHONPATH=TREE/src PYTHON -m endostate calibrate COPY --out X.nc --quiet
+    ENDOSTATE_NO_JAX_CACHE=1 PYTHONPATH=TREE/src PYTHON -m endostate calibrate COPY \\
+        --out X.nc --quiet
 
 in a fresh subprocess; each round runs every tree once, the order rotated from round
 to round (old-new, new-old, ...) so a drift in the machine's load falls on all trees
