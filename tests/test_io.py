@@ -295,3 +295,73 @@ def test_spectrum_resampling_grid_grows_with_samples_not_time_span():
     t2 = np.r_[t, 100.0 + np.arange(10) * 1e-3]                       # 96 s more
     with pytest.raises(EndostateInputError, match=r"run 3: the log's gaps would need"):
         features._uniform(t2, np.ones_like(t2), where="run 3")
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return a.shape == b.shape and bool(np.all((a.view(np.int64) == b.view(np.int64))
+                                             | (np.isnan(a) & np.isnan(b))))
+
+
+def test_numeric_csv_reads_back_bit_for_bit(tmp_path):
+    """The fast (Arrow) CSV writer of number-only tables: every float64 (random
+    over 600 decades, subnormals, -0.0, +-inf, NaN, integral values) reads back
+    through read_table with the same bits, every column keeps its dtype, and
+    NaN is an empty cell as pandas writes it."""
+    rng = np.random.default_rng(12)
+    n = 5000
+    wide = rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(-310, 308, n)
+    raw = rng.integers(0, 2 ** 63, n, dtype=np.uint64).view(np.float64)  # any bit pattern
+    special = np.resize([0.0, -0.0, np.inf, -np.inf, np.nan, 5e-324, 2.2250738585072014e-308,
+                         1.7976931348623157e308, 0.1, 1e16, 2.0 ** 53 + 2, 123456789012345680.0],
+                        n)
+    df = pd.DataFrame({"t_s": np.arange(n) * 1e-3, "wide": wide, "raw": raw,
+                       "special": special, "integral": np.round(rng.normal(0, 1e3, n)),
+                       "zeros": np.zeros(n), "count": rng.integers(-10 ** 12, 10 ** 12, n)})
+    assert io._numeric_csv_table(df) is not None  # the fast path is the one under test
+    back = io.read_table(io.write_table(df, tmp_path / "t.csv"))
+    assert list(back.columns) == list(df.columns)
+    assert list(back.dtypes) == list(df.dtypes)
+    for c in df.columns:
+        if df[c].dtype == np.float64:
+            assert _same_bits(back[c], df[c]), c
+        else:
+            assert np.array_equal(back[c], df[c]), c
+    lines = (tmp_path / "t.csv").read_text().splitlines()
+    assert lines[0] == ",".join(df.columns)
+    assert lines[5].split(",")[3] == ""  # special[4] is NaN: an empty cell
+    assert lines[1].split(",")[5] == "0.0"  # an all-integral float column keeps its point
+
+
+def test_numeric_csv_same_values_as_pandas_writer(tmp_path):
+    """A DESIGN-7 filter-output-like table: the fast writer's file parses to the
+    same frame as pandas' to_csv of it (bit for bit), with an empty table too."""
+    rng = np.random.default_rng(3)
+    cols = {"t_s": np.arange(300) * 1e-3}
+    for k in range(30):
+        cols[f"c{k}_mm"] = rng.normal(0, 10.0 ** rng.integers(-20, 20), 300)
+    cols["c3_mm"][::7] = np.nan
+    df = pd.DataFrame(cols)
+    for frame in (df, df.iloc[:0]):
+        frame.to_csv(tmp_path / "pandas.csv", index=False)
+        a = pd.read_csv(tmp_path / "pandas.csv")
+        b = pd.read_csv(io.write_table(frame, tmp_path / "fast.csv"))
+        assert list(a.columns) == list(b.columns) and list(a.dtypes) == list(b.dtypes)
+        assert len(b) == len(frame)
+        assert all(_same_bits(a[c], b[c]) for c in a.columns)
+
+
+@pytest.mark.parametrize("frame", [
+    pd.DataFrame({"run_id": ["=1+2", "r,2"], "x": [1.5, 2.5]}),  # text: escaped, quoted
+    pd.DataFrame({"a,b": [1.5, 2.5]}),  # a header that needs quoting
+    pd.DataFrame({"flag": [True, False], "x": [1.5, 2.5]}),  # bool: pandas' True/False
+    pd.DataFrame({"x": pd.array([1, None], dtype="Int64")}),  # a nullable extension type
+])
+def test_tables_other_than_numbers_keep_the_pandas_writer(tmp_path, frame):
+    """Tables with text, bool or extension columns, or a header needing quotes, are
+    written by pandas as before (DESIGN 10 escaping): the same bytes."""
+    assert io._numeric_csv_table(frame) is None
+    path = io.write_table(frame, tmp_path / "t.csv")
+    assert path.read_text() == io.csv_safe(frame).to_csv(index=False)
+    if "run_id" in frame:
+        assert "'=1+2" in path.read_text() and '"r,2"' in path.read_text()

@@ -33,6 +33,8 @@ from typing import Iterator, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from endostate.errors import EndostateInputError
@@ -195,7 +197,10 @@ def write_table(df: pd.DataFrame, path: str | Path) -> Path:
     """Write a table atomically as CSV or Parquet (chosen by the suffix).
 
     In a CSV, text cells that a spreadsheet would run as a formula (starting
-    with ``= + - @``) get a leading apostrophe (:func:`csv_safe`).
+    with ``= + - @``) get a leading apostrophe (:func:`csv_safe`). A table of
+    numbers only (float64 and integer columns) is written by Arrow's CSV writer
+    (an order of magnitude faster than pandas; BENCHMARKS.md), every float64 as
+    a decimal that reads back bit for bit (:func:`_numeric_csv_table`).
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -204,10 +209,54 @@ def write_table(df: pd.DataFrame, path: str | Path) -> Path:
                                         f"(expected one of {', '.join(TABLE_SUFFIXES)})")
     with atomic_path(path) as tmp:
         if suffix == ".csv":
-            csv_safe(df).to_csv(tmp, index=False)
+            fast = _numeric_csv_table(df)
+            if fast is not None:
+                pacsv.write_csv(fast, tmp, _NUMERIC_CSV_OPTIONS)
+            else:
+                csv_safe(df).to_csv(tmp, index=False)
         else:
             df.to_parquet(tmp, index=False)
     return path
+
+
+#: Characters that would need quoting in a CSV header or cell (RFC 4180).
+_CSV_STRUCTURAL = re.compile(r'[,"\r\n]')
+_NUMERIC_CSV_OPTIONS = pacsv.WriteOptions(quoting_style="none", quoting_header="none")
+
+
+def _numeric_csv_table(df: pd.DataFrame) -> "pa.Table | None":
+    """The table as an Arrow table for the fast CSV writer, or None to use pandas.
+
+    Only tables of float64 and integer columns with plain, unique string names
+    take this path (they have no text cells, so nothing to escape); any other
+    table is written by pandas as before. Arrow writes each float64 as its
+    shortest round-tripping decimal (``0.001``, ``1e-300``, ``inf``) and NaN
+    as an empty cell, as pandas does; pandas reads every value back bit for bit
+    (tests/test_io.py). Arrow writes an integral float without a fraction
+    (``3``), so a float column whose values are all finite integers is
+    written with numpy's repr instead (``3.0``): read back, it stays float64.
+    """
+    names = list(df.columns)
+    if not names or len(set(names)) != len(names):
+        return None
+    arrays = []
+    for name in names:
+        if not isinstance(name, str) or not name or _CSV_STRUCTURAL.search(name):
+            return None
+        dtype = df[name].dtype
+        if not isinstance(dtype, np.dtype):  # pandas extension types (nullable, categorical)
+            return None
+        values = df[name].to_numpy()
+        if dtype == np.float64:
+            if values.size and np.all(np.isfinite(values)) and np.all(values == np.trunc(values)):
+                arrays.append(pa.array(values.astype(str)))
+            else:
+                arrays.append(pa.array(values, from_pandas=True))  # NaN -> empty cell
+        elif dtype.kind in "iu":
+            arrays.append(pa.array(values))
+        else:
+            return None
+    return pa.Table.from_arrays(arrays, names=names)
 
 
 def log_frame(log: SensorLog, camera: bool = True) -> pd.DataFrame:
