@@ -170,6 +170,56 @@ def filter_table(log: SensorLog, model: Model, method: str = "ukf") -> tuple[pd.
                           output_stride=est.CAMPAIGN_STRIDE).table, method
 
 
+class WindowFeatures(NamedTuple):
+    """The window integrals of one run (:func:`window_features`); J, s, rad as named."""
+
+    e_tot_j: jax.Array  #: int_W mu F v dt
+    e_tot_force_sd_j: jax.Array  #: int_W |mu| v sd_F dt
+    e_tot_dtheta_j_per_rad: jax.Array  #: int_W dmu/dgamma F v dt
+    theta_sd_int: jax.Array  #: int_W sd_theta dt (deg s)
+    theta_int: jax.Array  #: int_W theta dt (deg s)
+    force_int: jax.Array  #: int_W F dt (N s)
+    e_t_j: jax.Array  #: int_W P_t(theta) dt, the paper's transmission energy
+    weights: jax.Array  #: (T,) per-sample weights of the window integral (s)
+    p_cell: jax.Array  #: the paper's chatter fraction
+    mass_mg: jax.Array  #: the paper's removed mass
+
+
+@jax.jit
+def window_features(t_s, theta_deg, force_n, force_sd_n, theta_sd_deg, start_s, end_s,
+                    spindle_rpm, tool_diameter_mm, mu_amplitude, mu_phase_rad,
+                    transmission_alpha_w, transmission_beta_deg, band_powers_n2,
+                    chatter_lambda, kappa_mg_per_j) -> WindowFeatures:
+    """What :func:`run_features` integrates over the window, as one compiled
+    program (compiled once per table length: the window, speeds and model
+    numbers are traced, so a campaign of equal-length logs compiles it once;
+    evaluated op by op, as before, it was some 56 small kernels compiled per
+    length and as many host round trips). Arguments: the table's t_s,
+    tip_theta_deg, force_n and their sds (NaN sds as 0), the window, the
+    spindle rpm used, the tool diameter, the model's removal numbers, the
+    run's band powers. Every formula is the eager one's, in the same order
+    (tests/test_calibrate.py compares the two bit for bit)."""
+    th = jnp.deg2rad(theta_deg)
+    v = rm.surface_speed_m_per_s(spindle_rpm, tool_diameter_mm)
+    gamma = rm.grinding_angle_rad(th)
+    mu = rm.force_ratio(gamma, mu_amplitude, mu_phase_rad)
+    dmu = -mu_amplitude * jnp.sin(gamma - mu_phase_rad)
+
+    def integ(vals):
+        return rm.window_integral(t_s, vals, start_s, end_s)
+
+    e_tot = integ(mu * force_n * v)
+    e_t = integ(rm.transmission_power_w(th, transmission_alpha_w, transmission_beta_deg))
+    p_cell = rm.chatter_fraction(band_powers_n2, chatter_lambda)
+    e_s = rm.useful_energy_j(e_tot, e_t, p_cell)
+    weights = jax.grad(lambda vals: integ(vals))(jnp.zeros_like(t_s))
+    return WindowFeatures(
+        e_tot_j=e_tot, e_tot_force_sd_j=integ(jnp.abs(mu) * v * force_sd_n),
+        e_tot_dtheta_j_per_rad=integ(dmu * force_n * v), theta_sd_int=integ(theta_sd_deg),
+        theta_int=integ(theta_deg), force_int=integ(force_n), e_t_j=e_t, weights=weights,
+        p_cell=p_cell, mass_mg=rm.removed_mass_mg(kappa_mg_per_j, e_s))
+
+
 def run_features(log: SensorLog, table: pd.DataFrame, run: Mapping, model: Model,
                  where: str = "runs.csv", n_points: int = N_THETA_POINTS) -> dict:
     """Features of one run (a dict of :func:`feature_columns` values, keys excepted).
@@ -204,29 +254,22 @@ def run_features(log: SensorLog, table: pd.DataFrame, run: Mapping, model: Model
     force = np.asarray(table["force_n"], float)
     sd_f = np.nan_to_num(np.asarray(table["force_n_sd"], float), nan=0.0)
     sd_th = np.nan_to_num(np.asarray(table["tip_theta_deg_sd"], float), nan=0.0)
-    th = jnp.deg2rad(jnp.asarray(theta_deg))
-    tj = jnp.asarray(t)
-    v = rm.surface_speed_m_per_s(rpm_used, dia)
-    gamma = rm.grinding_angle_rad(th)
-    mu = rm.force_ratio(gamma, p.mu_amplitude, p.mu_phase_rad)
-    dmu = -p.mu_amplitude * jnp.sin(gamma - p.mu_phase_rad)
-    integ = lambda vals: float(rm.window_integral(tj, jnp.asarray(vals), a, b))  # noqa: E731
+    core = jax.device_get(window_features(
+        t, theta_deg, force, sd_f, sd_th, a, b, rpm_used, dia, p.mu_amplitude,
+        p.mu_phase_rad, p.transmission_alpha_w, p.transmission_beta_deg,
+        bands.band_powers_n2, p.chatter_lambda, p.kappa_mg_per_j))
     duration = b - a
-    e_tot = integ(mu * force * v)
-    e_f = integ(jnp.abs(mu) * v * sd_f)
-    de_dth = integ(dmu * force * v) * np.pi / 180.0
-    th_sd = integ(sd_th) / duration
-    w = window_weights(t, a, b)
-    q = weighted_quantiles(theta_deg, w, n_points)
-
-    e_t = integ(rm.transmission_power_w(th, p.transmission_alpha_w, p.transmission_beta_deg))
-    p_cell = float(rm.chatter_fraction(bands.band_powers_n2, p.chatter_lambda))
-    e_s = float(rm.useful_energy_j(e_tot, e_t, p_cell))
+    e_tot, e_f = float(core.e_tot_j), float(core.e_tot_force_sd_j)
+    de_dth = float(core.e_tot_dtheta_j_per_rad) * np.pi / 180.0
+    th_sd = float(core.theta_sd_int) / duration
+    q = weighted_quantiles(theta_deg, np.asarray(core.weights), n_points)
+    e_t, p_cell = float(core.e_t_j), float(core.p_cell)
     out = {
         "duration_s": duration, "e_tot_j": e_tot, "e_tot_force_sd_j": e_f,
         "e_tot_dtheta_j_per_deg": de_dth, "theta_sd_deg": th_sd,
         "e_tot_sd_j": float(np.hypot(e_f, th_sd * de_dth)),
-        "theta_mean_deg": integ(theta_deg) / duration, "force_mean_n": integ(force) / duration,
+        "theta_mean_deg": float(core.theta_int) / duration,
+        "force_mean_n": float(core.force_int) / duration,
     }
     out.update(dict(zip(theta_columns(n_points), q.tolist())))
     names, ses = band_columns(p.n_harmonics)
@@ -235,7 +278,7 @@ def run_features(log: SensorLog, table: pd.DataFrame, run: Mapping, model: Model
     out.update({"fundamental_hz": float(bands.fundamental_hz), "spindle_rpm_used": rpm_used,
                 "n_segments": int(bands.n_segments), "resampled": bool(resampled),
                 "paper_e_t_j": e_t, "paper_p_cell": p_cell,
-                "paper_mass_mg": float(rm.removed_mass_mg(p.kappa_mg_per_j, e_s))})
+                "paper_mass_mg": float(core.mass_mg)})
     return out
 
 
