@@ -17,12 +17,15 @@ Tasks, all on the same inputs (simulated here, with this tree's simulator):
    sample. Then full_cov=True likewise.
 2. filter: ``estimate.run.filter_file`` of that log written as CSV (outputs at
    every sample, as ``endostate filter`` does): cold and steady, in the worker.
+   Also filter_log alone and write_table of its table (steady).
    Also ``python -m endostate filter LOG`` in a fresh process per tree (cold:
    import, compile, run, write), wall.
-3. campaign: ``demo.filter_campaign`` of a --campaign-runs, 3-batch simulated
-   campaign (27 runs of 35 s: the demo's full settings): every run smoothed, outputs at every
-   CAMPAIGN_STRIDE-th sample, run features; first call (cold) and a second
-   (steady).
+3. campaign: every run of a --campaign-runs, 3-batch simulated campaign (27
+   runs of 35 s: the demo's full settings) read, filtered by
+   ``features.filter_table`` (smoothed, outputs at every CAMPAIGN_STRIDE-th
+   sample) and reduced by ``features.run_features`` (what campaign_features
+   computes per run, without its cache); first pass (cold) and a second
+   (steady), each split into filter_table and run_features seconds.
 4. --demo: ``python -m endostate demo`` wall in a fresh process per tree
    (simulate, filter+features, NUTS fit, report), with its own step timings.
 
@@ -75,17 +78,39 @@ def filt(log_path, out_path):
     best = min(timed(lambda: R.filter_file(log_path, out_path=out_path)) for _ in range(REPS))
     log = read_log(log_path)
     compute = min(timed(lambda: R.filter_log(log, model)) for _ in range(REPS))
-    return {"cold_s": cold, "steady_s": best, "filter_log_s": compute}
+    from endostate.io import write_table
+    table = R.filter_log(log, model).table
+    write = min(timed(lambda: write_table(table, out_path)) for _ in range(REPS))
+    return {"cold_s": cold, "steady_s": best, "filter_log_s": compute, "write_table_s": write}
 
 def campaign(camp_dir):
-    from endostate.demo import filter_campaign
-    from endostate.io import read_campaign
+    # both trees: read each log, features.filter_table, features.run_features
+    # (what campaign_features computes per run, without its cache)
+    import pandas as pd
+    from endostate.calibrate import features as F
+    from endostate.io import read_campaign, read_log
     camp = read_campaign(camp_dir)
-    out = {}
-    cold = timed(lambda: out.__setitem__("f", filter_campaign(camp, model, "ukf")[0]))
-    steady = timed(lambda: filter_campaign(camp, model, "ukf"))
-    out["f"].to_csv(camp_dir + f"/../features.{TAG}.csv", index=False)
-    return {"cold_s": cold, "steady_s": steady, "runs": int(len(out["f"]))}
+
+    def once(split):
+        rows = []
+        for i in range(len(camp.runs)):
+            run = camp.runs.iloc[i]
+            log = read_log(camp.log_path(str(run["run_id"])))
+            t0 = time.perf_counter()
+            table, _ = F.filter_table(log, model, "ukf")
+            t1 = time.perf_counter()
+            rows.append({"run_id": str(run["run_id"]), **F.run_features(log, table, run, model)})
+            split["filter"] += t1 - t0
+            split["features"] += time.perf_counter() - t1
+        return pd.DataFrame(rows)
+
+    cold_split, steady_split = {"filter": 0.0, "features": 0.0}, {"filter": 0.0, "features": 0.0}
+    t0 = time.perf_counter(); feats = once(cold_split); cold = time.perf_counter() - t0
+    steady = timed(lambda: once(steady_split))
+    feats.to_csv(camp_dir + f"/../features.{TAG}.csv", index=False)
+    return {"cold_s": cold, "steady_s": steady, "runs": int(len(feats)),
+            "steady_filter_s": steady_split["filter"], "steady_features_s": steady_split["features"],
+            "cold_features_s": cold_split["features"]}
 
 TAG, REPS = sys.argv[1], int(sys.argv[2])
 print(json.dumps({"ready": True}), flush=True)
@@ -245,12 +270,20 @@ def report(res: dict, states: Path, work: Path, args, peak: dict) -> None:
     row("filter_file 35 s log, every sample, cold", f["old"]["cold_s"], f["new"]["cold_s"])
     row("  of it filter_log (no file reading/writing)", f["old"]["filter_log_s"],
         f["new"]["filter_log_s"])
+    row("  of it write_table of the 31-column CSV", f["old"]["write_table_s"],
+        f["new"]["write_table_s"])
     c = res["cli_filter"]
     row("endostate filter 35 s log, fresh process", c["old"]["cold_s"], c["new"]["cold_s"])
     if "campaign" in res:
         c = res["campaign"]
         row(f"{c['new']['runs']}-run campaign filter+features, steady", c["old"]["steady_s"], c["new"]["steady_s"])
         row(f"{c['new']['runs']}-run campaign filter+features, cold", c["old"]["cold_s"], c["new"]["cold_s"])
+        row("  of steady: filter_table (filter, smoother, outputs)", c["old"]["steady_filter_s"],
+            c["new"]["steady_filter_s"])
+        row("  of steady: run_features", c["old"]["steady_features_s"],
+            c["new"]["steady_features_s"])
+        row("  of cold: run_features (with its compiles)", c["old"]["cold_features_s"],
+            c["new"]["cold_features_s"])
         import pandas as pd
         fo, fn = (pd.read_csv(work / f"features.{t}.csv") for t in ("old", "new"))
         num = fo.select_dtypes("number").columns
