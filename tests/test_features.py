@@ -37,9 +37,10 @@ def test_window_features_equal_the_op_by_op_formulas(model):
     (op by op on the removal module's functions, copied here from commit
     7273c21): every output within 1e-13 relative. Not bit for bit: XLA fuses
     the elementwise chain into one loop, whose vectorised sin/cos may differ
-    from the single-op kernels in the last bit (measured: up to 4e-16 relative
-    on simulated campaign runs); 1e-13 leaves room for sums over 3,500 samples,
-    while a changed formula moves an output by far more."""
+    from the single-op kernels in the last bit (measured on 27 simulated runs:
+    1,369 of 1,431 features bit for bit, the rest within 1.6e-14 relative, the
+    most where E_tot - E_t cancels digits); 1e-13 leaves room for that and for
+    sums over 3,500 samples, while a changed formula moves an output by far more."""
     p = model.removal
     t, theta, force, sd_f, sd_th = _table(3500, 0)
     a, b, rpm, dia = 1.2345, 31.987, 5030.0, 3.0
