@@ -28,10 +28,12 @@ from endostate.errors import EndostateInputError
 from endostate.params import load_model
 from endostate.report import Section, build_report, mape, predictive_draws, render_page
 from endostate.report.build import load_inputs, write_report
-from endostate.report.data import report_data
+from endostate.report.data import plot_method_of, report_data
+from endostate.report.predictive import new_batch_draws
 from endostate.report.page import fmt, pct
 from endostate.report.sections import REPORT_SECTIONS, summary_markdown
-from endostate.report.trust import (correlated_pairs, flags, predictive_pit, prior_ratios)
+from endostate.report.trust import (correlated_pairs, flags, new_batch_cost, new_batch_flag,
+                                    predictive_pit, prior_ratios)
 
 SECTIONS = {"intro", "runs", "energy", "mass", "posterior", "pairs", "diagnostics", "trust"}
 #: The headings of the report's sections before the templates (read from the page
@@ -154,8 +156,10 @@ def reported(tmp_path_factory):
     inp = load_inputs(c, model, post, progress=False)
     pred = predictive_draws(inp.features, inp.idata, inp.attrs,
                             float(model.removal.scale_resolution_g), seed=0)
+    cmp = new_batch_draws(inp.features, inp.idata, inp.attrs,
+                          float(model.removal.scale_resolution_g), seed=0)
     data = report_data(c, inp.idata, inp.attrs, inp.features, inp.views, pred, inp.posterior,
-                       inp.plot_method, inp.notes, detail_runs=1)
+                       inp.plot_method, inp.notes, detail_runs=1, new_batch=cmp)
     out = root / "rep"
     page = write_report(data, out)
     sections = {s.anchor: s for s in (make(data) for make in REPORT_SECTIONS)}
@@ -224,7 +228,8 @@ def test_section_mass(reported):
     assert found["imgs"] == 1
     check_tables(sec["mass"], found)
     assert (f"calibration runs {pct(s.mape_calibrated)}, held-out runs {pct(s.mape_held_out)}; "
-            f"the paper's model {pct(s.mape_paper)}") in text
+            f"the paper's model with Table 3's printed numbers (their units are unclear: not a "
+            f"baseline) {pct(s.mape_paper)}") in text
     assert (f"calibration runs {pct(s.cover90_calibrated)}, held-out runs "
             f"{pct(s.cover90_held_out)}") in text
     r = d.runs
@@ -269,6 +274,64 @@ def test_section_trust(reported):
     for f in d.flags:
         assert _text(f"{'warning' if f.warning else 'ok'} ({f.kind}): {f.text}") in text
     assert any(not f.warning for f in d.flags) or found["warn"]
+
+
+def test_section_trust_states_the_new_batch_cost(reported):
+    """The new-batch statement's numbers come from the posterior through the one
+    predictive: recomputed here from the posterior file and the cached features."""
+    from endostate.calibrate.features import campaign_features
+    from endostate.calibrate.predict import read_posterior
+    from endostate.io import read_campaign
+
+    camp, post, out, _, d, _, p = reported
+    model = load_model()
+    idata, attrs = read_posterior(post, model.fingerprint, model.removal.n_harmonics)
+    feats = campaign_features(read_campaign(camp), model, method=str(attrs["method"]))
+    cmp = new_batch_draws(feats, idata, attrs, float(model.removal.scale_resolution_g), seed=0)
+    # every run of the fixture's campaign is in a calibrated batch (2 batches)
+    assert cmp.seen_mg.shape == cmp.new_mg.shape == (200, 4) and cmp.batches == 2
+    cost = new_batch_cost(cmp.seen_mg, cmp.new_mg, cmp.batches, cmp.batch_sd)
+    assert d.new_batch == cost
+    assert cost.ratio > 1 and cost.rel_width_new > cost.rel_width_seen  # the batch spread adds
+    flag = new_batch_flag(cost)
+    assert flag in d.flags and flag.warning  # 2 < 3 batches: the spread is mostly prior
+    text = _text(p.sections["trust"]["text"])
+    assert _text(flag.text) in text
+    assert (f"{cost.ratio:.1f} times as wide" in text and "informed by 2 batches" in text)
+    assert _text(flag.text) in (out / "summary.md").read_text()
+
+
+def test_new_batch_cost_of_known_spreads():
+    # log-normal predictives: run scatter 0.1 in a seen batch, plus a batch sd 0.2 in a
+    # new one; the 90 % interval of exp(N(0, s^2)) is 2 sinh(1.645 s) wide at median 1.
+    # 40,000 draws: the sample 5 % / 95 % quantiles are within about 0.5 % of the truth.
+    rng = np.random.default_rng(5)
+    z = rng.normal(size=(40_000, 3))
+    seen = 2.0 * np.exp(0.1 * z)
+    new = 2.0 * np.exp(np.hypot(0.1, 0.2) * rng.normal(size=(40_000, 3)))
+    cost = new_batch_cost(seen, new, batches=1, batch_sd=np.full(40_000, 0.2))
+    want_s = 2 * np.sinh(1.6449 * 0.1)
+    want_n = 2 * np.sinh(1.6449 * np.hypot(0.1, 0.2))
+    assert cost.runs == 3 and cost.level == 0.9
+    assert cost.rel_width_seen == pytest.approx(want_s, rel=0.02)
+    assert cost.rel_width_new == pytest.approx(want_n, rel=0.02)
+    assert cost.ratio == pytest.approx(want_n / want_s, rel=0.03)
+    assert cost.batch_sd == (0.2, 0.2, 0.2)
+    one = new_batch_flag(cost)
+    assert one.warning and one.kind == "new batch" and "informed by 1 batch:" in one.text
+    many = new_batch_flag(cost._replace(batches=4))
+    assert not many.warning and "informed by 4 batches." in many.text
+
+
+def test_plot_method_of_refuses_an_unknown_method():
+    assert plot_method_of(None, "ukf") == ("ukf", ())
+    method, notes = plot_method_of("paper", "ukf")
+    assert method == "paper" and "no 2-sd bands" in notes[0]
+    with pytest.raises(EndostateInputError, match="--method: filter method 'ekf' is not "
+                                                  "available here"):
+        plot_method_of("ekf", "ukf")
+    with pytest.raises(EndostateInputError, match="posterior attribute 'method'.*'ekf'.*--method"):
+        plot_method_of(None, "ekf")
 
 
 def test_summary_markdown(reported):

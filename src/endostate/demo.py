@@ -4,19 +4,31 @@
 
 1. simulate a campaign (27 runs in 3 batches of 9, :func:`endostate.sim.world.simulate_campaign`)
    into ``OUT/campaign/`` (every run weighed, truth in ``truth/``);
-2. filter every log (smoothed UKF) and reduce it to run features
-   (:func:`endostate.calibrate.features.campaign_features`, cached in the
-   campaign's ``.endostate_cache/``);
-3. calibrate the removal model on the first batch only: the weighings of the
-   other batches are hidden from the fit (the campaign's runs.csv is not
-   changed) and written to ``OUT/posterior.nc``;
+2. filter every log once (smoothed UKF, :func:`endostate.report.runs.filter_run`)
+   and keep both what the report's run figures need and the run features
+   (:func:`endostate.calibrate.features.run_features`), the features written to the
+   campaign's feature cache (``.endostate_cache/``) as ``endostate features`` would;
+3. calibrate the removal model on the first batch (the paper's protocol), less
+   every third run of that batch in runs.csv order (:func:`held_in_batch`): the
+   weighings of those runs and of the other batches are hidden from the fit (the
+   campaign's runs.csv is not changed); the posterior goes to ``OUT/posterior.nc``;
 4. predict every run and build the report (:func:`endostate.report.build_report`,
-   ``OUT/report.html``, ``OUT/summary.md``, ``OUT/predictions.csv``; it filters
-   each log again for the run figures): the runs of the other batches are
-   predicted as runs of batches the calibration never saw;
-5. compare the predictions of the held-out runs with their weighings: mean
-   absolute percentage error of the median and the share inside the 50 % and 90 %
-   predictive intervals, beside the paper's deterministic model.
+   ``OUT/report.html``, ``OUT/summary.md``, ``OUT/predictions.csv``) from the
+   filter results of step 2 (no log is filtered twice): the runs of the other
+   batches are predicted as runs of batches the calibration never saw;
+5. compare the predictions of the held-out runs with their weighings, in two
+   splits (:class:`Split`): runs of the calibrated batch (held out of its fit)
+   and runs of a new batch; each with the number of runs and of independent
+   batches behind it (runs of one batch share its kappa, so a split rests on as
+   many independent draws as it has batches), the mean absolute percentage error
+   of the median and the runs inside the 50 % and 90 % predictive intervals,
+   beside a baseline: the paper's deterministic model (DESIGN 5) refitted by
+   least squares on the same calibration runs
+   (:func:`endostate.calibrate.pointfit.fit_point_model`). Table 3's printed
+   coefficients are not a baseline (their units do not transfer, DESIGN 5).
+
+The world is whatever the seed gives: a calibration batch far from the
+population (seed 0's is 3.5 batch sds low) shows as poor new-batch numbers.
 
 ``quick=True`` is the reduced mode for CI: 6 short runs (duration scale 0.2) in 2
 batches, 2 chains of 150 draws; the numbers it prints mean little.
@@ -30,33 +42,83 @@ from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
 
-from endostate.calibrate.features import campaign_features
+from endostate.calibrate.features import (FEATURE_VERSION, KEY_COLUMNS, feature_columns,
+                                          file_sha256, run_cache_path, run_features,
+                                          write_cached_run)
 from endostate.calibrate.fit import fit_features, write_posterior
+from endostate.calibrate.pointfit import fit_point_model, predict_point
 from endostate.calibrate.predict import posterior_predictive
 from endostate.estimate.run import check_method
-from endostate.io import check_output_folder, read_campaign
-from endostate.params import load_model
+from endostate.io import Campaign, check_output_folder, read_campaign, read_log
+from endostate.params import Model, load_model
 from endostate.report import build_report, mape
+from endostate.report.runs import RunView, filter_run, view_of
 from endostate.sim.world import WorldConfig, simulate_campaign
+
+#: Every HOLD_EVERY-th run of the calibration batch (runs.csv order) is held out of its fit.
+HOLD_EVERY = 3
+
+
+class Split(NamedTuple):
+    """Held-out runs of one kind against their weighings.
+
+    name: "runs of the calibrated batch" or "runs of a new batch"; runs, batches:
+    how many runs and independent batches; mape, mape_baseline: of the median
+    prediction and of the refitted paper model (fractions; NaN without runs);
+    inside50, inside90: runs inside the 50 % and 90 % predictive intervals.
+    """
+
+    name: str
+    runs: int
+    batches: int
+    mape: float
+    mape_baseline: float
+    inside50: int
+    inside90: int
+
+    def format(self) -> str:
+        """One line for a person."""
+        b = f"{self.batches} batch" + ("" if self.batches == 1 else "es")
+        head = f"demo: held-out {self.name} ({self.runs} runs, {b}): "
+        if not self.runs:
+            return head + "none"
+        return (head + f"MAPE of the median prediction {100 * self.mape:.1f} % (paper's model "
+                f"refitted on the same calibration runs {100 * self.mape_baseline:.1f} %); "
+                f"inside the 90 % interval {self.inside90} of {self.runs} "
+                f"({100 * self.inside90 / self.runs:.0f} %), inside the 50 % interval "
+                f"{self.inside50} of {self.runs} ({100 * self.inside50 / self.runs:.0f} %)")
 
 
 class DemoSummary(NamedTuple):
-    """Where the demo wrote things and how well it predicted the held-out runs."""
+    """Where the demo wrote things and how well it predicted the held-out runs.
+
+    seen: the held-out runs of the calibrated batch; new: the runs of the other
+    batches (:class:`Split`); calibrated_on: runs in the fit; calibration_batch:
+    its name; baseline: the refitted paper model
+    (:class:`~endostate.calibrate.pointfit.PointFit`).
+    """
 
     out: str
     report: str
     campaign: str
     posterior: str
     runs: int
+    batches: int
+    calibration_batch: str
     calibrated_on: int
-    held_out: int
-    mape_held_out: float
-    coverage50_held_out: float
-    coverage90_held_out: float
-    mape_paper_held_out: float
+    seen: Split
+    new: Split
+    baseline: object
     method: str
     seconds: dict
+
+    @property
+    def held_out(self) -> int:
+        """Runs not in the fit (both splits)."""
+        return self.seen.runs + self.new.runs
 
     @property
     def text(self) -> str:
@@ -67,13 +129,13 @@ class DemoSummary(NamedTuple):
         s = self.seconds
         return "\n".join([
             f"demo: report {self.report}",
-            f"demo: campaign {self.campaign} ({self.runs} runs; calibrated on "
-            f"{self.calibrated_on}, {self.held_out} held out), filter '{self.method}'",
-            f"demo: held-out runs: MAPE of the median prediction {100 * self.mape_held_out:.1f} % "
-            f"(paper's model {100 * self.mape_paper_held_out:.1f} %); inside the 90 % interval "
-            f"{100 * self.coverage90_held_out:.0f} %, inside the 50 % interval "
-            f"{100 * self.coverage50_held_out:.0f} % (runs of one batch share its kappa: "
-            "these are a few batch draws, not independent runs)",
+            f"demo: campaign {self.campaign} ({self.runs} runs in {self.batches} batches; "
+            f"calibrated on {self.calibrated_on} runs of batch {self.calibration_batch}, "
+            f"{self.held_out} held out), filter '{self.method}'",
+            self.seen.format(),
+            self.new.format(),
+            "demo: runs of one batch share its kappa: each split stands on as many "
+            "independent draws as it has batches, not runs",
             "demo: seconds " + ", ".join(f"{k} {v:.0f}" for k, v in s.items())])
 
 
@@ -96,6 +158,71 @@ QUICK = _Settings(n_runs=6, n_batches=2, duration_scale=0.2, chains=2, draws=150
 def _say(progress: bool, text: str) -> None:
     if progress:
         print(f"demo: {text}", file=sys.stderr, flush=True)
+
+
+def held_in_batch(batch, calibration_batch: str, every: int = HOLD_EVERY) -> np.ndarray:
+    """(R,) bool: the runs of ``calibration_batch`` held out of its fit: every
+    ``every``-th of them in runs.csv order (the 3rd, 6th, 9th, ... by default)."""
+    batch = np.asarray(batch).astype(str)
+    out = np.zeros(len(batch), bool)
+    out[np.flatnonzero(batch == str(calibration_batch))[every - 1::every]] = True
+    return out
+
+
+def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = False
+                    ) -> tuple[pd.DataFrame, list[RunView]]:
+    """Filter every log of the campaign once: the run features (as
+    :func:`endostate.calibrate.features.campaign_features` gives them, written to
+    the feature cache) and the report's run views, from the same filter result.
+
+    The report's filter (:func:`endostate.report.runs.filter_run`: smoothed "ukf",
+    unsmoothed "paper", a row every CAMPAIGN_STRIDE-th sample) is the features'
+    one for every method of :data:`endostate.estimate.run.METHODS`; the tests
+    compare the rows with a fresh :func:`~endostate.calibrate.features.compute_run_features`.
+    """
+    used = check_method(method)
+    cols = feature_columns(model.removal.n_harmonics)
+    recs, views = [], []
+    for i in tqdm(range(len(camp.runs)), desc="demo: filter runs", unit="run",
+                  disable=not progress):
+        run = camp.runs.iloc[i]
+        run_id = str(run["run_id"])
+        path = camp.log_path(run_id)
+        log = read_log(path)
+        result, codes = filter_run(log, model, used)
+        views.append(view_of(camp, i, log, result, used, codes))
+        spec = {k: float(run[k]) for k in ("grind_start_s", "grind_end_s", "spindle_rpm",
+                                           "tool_diameter_mm")}
+        rec = dict(zip(KEY_COLUMNS, (run_id, file_sha256(path), model.fingerprint, used,
+                                     FEATURE_VERSION, spec["grind_start_s"],
+                                     spec["grind_end_s"], spec["spindle_rpm"],
+                                     spec["tool_diameter_mm"])))
+        rec.update(run_features(log, result.table, spec, model,
+                                where=f"{camp.root / 'runs.csv'}: row {i + 1}, run '{run_id}'"))
+        rec["batch"] = str(run["batch"])
+        write_cached_run(run_cache_path(camp.root, tuple(rec[c] for c in KEY_COLUMNS)), rec,
+                         cols)
+        recs.append(rec)
+    features = pd.DataFrame(recs, columns=cols)
+    runs = camp.runs
+    features["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"]) * 1000.0).to_numpy()
+    return features, views
+
+
+def split_summary(name: str, mask: np.ndarray, draws: np.ndarray, measured: np.ndarray,
+                  baseline_mg: np.ndarray, batch: np.ndarray) -> Split:
+    """The :class:`Split` of the runs in ``mask`` (weighed ones only): draws (S, R)
+    predictive masses, measured (R,) weighings, baseline_mg (R,) the refitted paper
+    model, batch (R,) batch names."""
+    measured = np.asarray(measured, float)
+    mask = np.asarray(mask, bool) & np.isfinite(measured) & (measured > 0)
+    d, m = np.asarray(draws)[:, mask], measured[mask]
+    return Split(name=name, runs=int(mask.sum()),
+                 batches=len(set(np.asarray(batch).astype(str)[mask])),
+                 mape=mape(m, np.median(d, axis=0)) if mask.any() else float("nan"),
+                 mape_baseline=mape(m, np.asarray(baseline_mg)[mask]) if mask.any()
+                 else float("nan"),
+                 inside50=_inside(d, m, 0.5), inside90=_inside(d, m, 0.9))
 
 
 def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 0,
@@ -123,53 +250,58 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     seconds["simulate"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    _say(progress, f"[2/4] filter every run ('{method}') and compute run features")
+    _say(progress, f"[2/4] filter every run once ('{method}'): run features and figures")
     camp = read_campaign(camp_dir)
     model = load_model(model_path)
-    features = campaign_features(camp, model, method=method, progress=progress)
+    features, views = filter_campaign(camp, model, method, progress=progress)
     seconds["filter+features"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    batch = features["batch"].astype(str).to_numpy()
     first = str(camp.runs["batch"].iloc[0])
-    fit_on = features["batch"].astype(str).to_numpy() == first
+    held_seen = held_in_batch(batch, first)
+    fit_on = (batch == first) & ~held_seen
     masked = features.copy()
     masked.loc[~fit_on, "mass_obs_mg"] = np.nan
-    _say(progress, f"[3/4] calibrate on batch {first} ({int(fit_on.sum())} runs): "
-                   f"{cfg.chains} chains x {cfg.draws} draws")
+    _say(progress, f"[3/4] calibrate on batch {first} less every {HOLD_EVERY}rd run "
+                   f"({int(fit_on.sum())} runs): {cfg.chains} chains x {cfg.draws} draws")
     idata, _, _ = fit_features(masked, model, chains=cfg.chains, draws=cfg.draws,
                                warmup=cfg.warmup, seed=seed, progress=progress,
                                attrs={"method": method, "campaign": str(camp.root),
-                                      "calibrated_on": f"batch {first}"})
+                                      "calibrated_on": f"batch {first} less every "
+                                                       f"{HOLD_EVERY}rd run"})
     posterior = write_posterior(idata, out / "posterior.nc")
     seconds["calibrate"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    _say(progress, "[4/4] predict every run, filter each run for its figures, write the report")
+    _say(progress, "[4/4] predict every run and write the report")
     page = build_report(camp, posterior=posterior, out=out, model_path=model_path,
                         method=method, detail_runs=cfg.detail_runs, seed=seed,
-                        progress=progress, features=features)
+                        progress=progress, features=features, views=views)
     seconds["report"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t_all
 
     # held-out runs against their weighings, from the same predictive draws as the report
     pred = posterior_predictive(features, idata, dict(idata.posterior.attrs),
                                 float(model.removal.scale_resolution_g), seed=seed)
+    draws = np.asarray(pred.mass_mg)
     measured = features["mass_obs_mg"].to_numpy(float)
-    held = ~fit_on & np.isfinite(measured) & (measured > 0)
-    d, m = np.asarray(pred.mass_mg)[:, held], measured[held]
-    paper = features["paper_mass_mg"].to_numpy(float)[held]
-    summary = DemoSummary(
+    baseline = fit_point_model(features.loc[fit_on], model.removal.n_harmonics)
+    base_mg = predict_point(baseline, features)
+    return DemoSummary(
         out=str(out), report=str(page), campaign=str(camp_dir), posterior=str(posterior),
-        runs=len(features), calibrated_on=int(fit_on.sum()), held_out=int(held.sum()),
-        mape_held_out=mape(m, np.median(d, axis=0)), coverage50_held_out=_inside(d, m, 0.5),
-        coverage90_held_out=_inside(d, m, 0.9), mape_paper_held_out=mape(m, paper),
-        method=method, seconds=seconds)
-    return summary
+        runs=len(features), batches=len(set(batch)), calibration_batch=first,
+        calibrated_on=int(fit_on.sum()),
+        seen=split_summary("runs of calibrated batches", held_seen, draws, measured, base_mg,
+                           batch),
+        new=split_summary("runs of a new batch", batch != first, draws, measured, base_mg, batch),
+        baseline=baseline, method=method, seconds=seconds)
 
 
-def _inside(draws: np.ndarray, measured: np.ndarray, level: float) -> float:
-    """Share of measured masses inside their central predictive interval of ``level``."""
+def _inside(draws: np.ndarray, measured: np.ndarray, level: float) -> int:
+    """How many measured masses lie inside their central predictive interval of ``level``."""
     if not len(measured):
-        return float("nan")
-    lo, hi = np.quantile(draws, [(1 - level) / 2, (1 + level) / 2], axis=0)
-    return float(np.mean((measured >= lo) & (measured <= hi)))
+        return 0
+    # rounded: (1 - 0.9) / 2 is 0.04999999999999999 in floats; the prediction table's q05
+    lo, hi = np.quantile(draws, np.round([(1 - level) / 2, (1 + level) / 2], 12), axis=0)
+    return int(np.sum((measured >= lo) & (measured <= hi)))

@@ -5,7 +5,9 @@ figures embedded as PNG, opens offline), ``OUT/summary.md`` and
 ``OUT/predictions.csv`` (the DESIGN 7 prediction table, identical to
 ``endostate predict`` with the same seed). Its steps: read the posterior, the
 run features and the filtered runs (:func:`load_inputs`), draw the predictive
-(:func:`endostate.report.predictive.predictive_draws`), turn it all into data
+(:func:`endostate.report.predictive.predictive_draws`) and the runs of calibrated
+batches again as runs of a new batch (:func:`~endostate.report.predictive.new_batch_draws`),
+turn it all into data
 (:func:`endostate.report.data.report_data`), the data into sections
 (:data:`endostate.report.sections.REPORT_SECTIONS`), the sections into HTML
 and Markdown through the templates (:func:`write_report`).
@@ -37,7 +39,7 @@ from endostate.io import (Campaign, check_output_file, check_output_folder, read
 from endostate.params import load_model
 from endostate.report.data import ReportData, plot_method_of, report_data
 from endostate.report.page import render_page, write_page
-from endostate.report.predictive import predictive_draws
+from endostate.report.predictive import new_batch_draws, predictive_draws
 from endostate.report.runs import RunView, run_view
 from endostate.report.sections import REPORT_SECTIONS, summary_markdown
 
@@ -153,6 +155,8 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
                       n_workers)
     pred = predictive_draws(inp.features, inp.idata, inp.attrs,
                             float(model.removal.scale_resolution_g), seed=seed)
+    cmp = new_batch_draws(inp.features, inp.idata, inp.attrs,
+                          float(model.removal.scale_resolution_g), seed=seed)
     data = report_data(camp, inp.idata, inp.attrs, inp.features, inp.views, pred,
-                       inp.posterior, inp.plot_method, inp.notes, detail_runs)
+                       inp.posterior, inp.plot_method, inp.notes, detail_runs, new_batch=cmp)
     return write_report(data, out, t0)

@@ -24,12 +24,14 @@ from endostate.calibrate.fit import diagnostic_warnings, diagnostics_table
 from endostate.calibrate.predict import (PREDICTION_COLUMNS, check_finite_predictions,
                                          flag_predictions)
 from endostate.calibrate.model import summarize_draws
+from endostate.errors import EndostateInputError
 from endostate.estimate.run import METHODS
 from endostate.io import Campaign
 from endostate.report.parameters import parameter_draws
-from endostate.report.predictive import Predictive, energy_parts
+from endostate.report.predictive import BatchComparison, Predictive, energy_parts
 from endostate.report.runs import RunView
-from endostate.report.trust import PIT_TAIL, Flag, flags, predictive_pit
+from endostate.report.trust import (PIT_TAIL, Flag, NewBatchCost, flags, new_batch_cost,
+                                    new_batch_flag, predictive_pit)
 
 
 def mape(measured: np.ndarray, predicted: np.ndarray) -> float:
@@ -91,7 +93,9 @@ class ReportData(NamedTuple):
     table (PREDICTION_COLUMNS and flag); energy: name -> (S, R) J, the parts
     of :func:`~endostate.report.predictive.energy_parts`; post, prior: name ->
     (S,) parameter draws (prior empty when the posterior has none); detail:
-    indices of the runs shown in detail.
+    indices of the runs shown in detail; new_batch: what a run of a new batch
+    costs in interval width (:class:`~endostate.report.trust.NewBatchCost`; None
+    when no comparison was drawn).
     """
 
     name: str
@@ -111,18 +115,22 @@ class ReportData(NamedTuple):
     flags: tuple[Flag, ...]
     detail: tuple[int, ...]
     stats: ReportStats
+    new_batch: NewBatchCost | None = None
 
 
 def plot_method_of(method: str | None, feature_method: str) -> tuple[str, tuple[str, ...]]:
-    """The filter of the run figures (``method``, default the features' one; "paper"
-    where it is not available) and the notes the page states about it."""
+    """The filter of the run figures (``method``, default the features' one) and the
+    notes the page states about it. A method not in
+    :data:`endostate.estimate.run.METHODS` stops with one line
+    (:class:`~endostate.errors.EndostateInputError`) naming it and the methods there
+    are: the figures never silently show another filter than the one asked for."""
     notes = []
     plot_method = method or feature_method
     if plot_method not in METHODS:
-        notes.append(f"filter method '{plot_method}' is not available here (have "
-                     f"{', '.join(METHODS)}): the run figures use 'paper', which states no "
-                     "uncertainty (no bands)")
-        plot_method = "paper"
+        where = "--method" if method else "posterior attribute 'method'"
+        hint = "" if method else " (give the run figures' filter with --method)"
+        raise EndostateInputError(where, f"filter method '{plot_method}' is not available "
+                                         f"here (have {', '.join(METHODS)}){hint}")
     if plot_method == "paper":
         notes.append("the run figures use the paper's estimator, which states no uncertainty: "
                      "they show no 2-sd bands and no camera fusion")
@@ -193,7 +201,8 @@ def report_stats(runs: pd.DataFrame) -> ReportStats:
 
 def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
                 views: Sequence[RunView], pred: Predictive, posterior_path: str | Path,
-                plot_method: str, notes: Sequence[str] = (), detail_runs: int = 3) -> ReportData:
+                plot_method: str, notes: Sequence[str] = (), detail_runs: int = 3,
+                new_batch: BatchComparison | None = None) -> ReportData:
     """The report's data from what was computed before (no file read, nothing sampled).
 
     camp: the campaign (runs.csv for the prediction flags); idata, attrs: the
@@ -201,7 +210,10 @@ def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
     features: the run features (runs.csv order) the posterior's filter method
     gives; views: one per run, same order; pred: the predictive draws of those
     features; plot_method, notes: :func:`plot_method_of`; detail_runs: how many
-    runs get a detailed figure.
+    runs get a detailed figure; new_batch: the runs of calibrated batches predicted
+    in their batch and as runs of a new batch
+    (:func:`endostate.report.predictive.new_batch_draws`), for the "what to trust"
+    statement of what a new batch costs (none without it).
     """
     table = {"run_id": features["run_id"].astype(str).to_numpy()}
     table.update(summarize_draws(pred.mass_mg, "mass_"))
@@ -222,10 +234,15 @@ def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
         except KeyError:
             prior = {}
     sampler = sampler_report(idata)
+    cost = None if new_batch is None else new_batch_cost(
+        new_batch.seen_mg, new_batch.new_mg, new_batch.batches, new_batch.batch_sd)
+    found = flags(post, prior, runs, list(sampler.warnings))
+    if cost is not None:
+        found = sorted(found + [new_batch_flag(cost)], key=lambda f: not f.warning)
     return ReportData(
         name=camp.root.resolve().name, campaign=str(camp.root), posterior=str(posterior_path),
         feature_method=str(attrs.get("method", "paper")), plot_method=plot_method,
         notes=tuple(notes), views=tuple(views), runs=runs, predictions=predictions,
         predictive=pred, energy=energy_parts(pred), post=post, prior=prior, sampler=sampler,
-        flags=tuple(flags(post, prior, runs, list(sampler.warnings))),
-        detail=pick_detail(views, runs, detail_runs), stats=report_stats(runs))
+        flags=tuple(found), detail=pick_detail(views, runs, detail_runs),
+        stats=report_stats(runs), new_batch=cost)

@@ -11,7 +11,13 @@ Three kinds of problem, each a pure function of arrays:
   predictive interval, i.e. a predictive PIT below ``PIT_TAIL`` or above
   1 - ``PIT_TAIL``;
 - sampler diagnostics warnings (R-hat, ESS, divergences, E-BFMI), as
-  :func:`endostate.calibrate.fit.diagnostic_warnings` words them.
+  :func:`endostate.calibrate.fit.diagnostic_warnings` words them;
+
+and one statement of what a new batch costs (:func:`new_batch_cost`,
+:func:`new_batch_flag`): how much wider the predictive interval of a run is when
+its batch is one the calibration never saw, and how many batches informed the
+batch spread behind that (a warning below ``SPREAD_BATCHES_MIN`` batches: the
+spread, and so every new-batch interval, then rests mostly on its prior).
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ from endostate.report.parameters import analysis_scale, label
 CORRELATION_MAX = 0.8
 PRIOR_RATIO_MAX = 0.9
 PIT_TAIL = 0.005
+#: Fewer calibration batches than this: the batch spread rests mostly on its prior.
+SPREAD_BATCHES_MIN = 3
 
 
 class Flag(NamedTuple):
@@ -121,3 +129,57 @@ def flags(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndarray],
         out.append(Flag("ok", "the sampler diagnostics (R-hat, ESS, divergences, E-BFMI) "
                               "raise no warning.", warning=False))
     return sorted(out, key=lambda f: not f.warning)
+
+
+class NewBatchCost(NamedTuple):
+    """What predicting a run of a new batch costs, over the runs of calibrated batches.
+
+    level: of the central predictive interval; runs: how many runs were compared;
+    rel_width_seen, rel_width_new: median over runs of the interval's width over
+    its median (the run in its own batch; the same run in a new batch); ratio:
+    median over runs of width new / width seen; batches: calibration batches
+    (they informed the batch spread); batch_sd: posterior median and central 90 %
+    interval (low, high) of the batch sd of log kappa.
+    """
+
+    level: float
+    runs: int
+    rel_width_seen: float
+    rel_width_new: float
+    ratio: float
+    batches: int
+    batch_sd: tuple[float, float, float]
+
+
+def new_batch_cost(seen_mg: np.ndarray, new_mg: np.ndarray, batches: int,
+                   batch_sd: np.ndarray, level: float = 0.9) -> NewBatchCost:
+    """Interval widths of the same runs in their batch and in a new one: (S, R) draws
+    each, the same columns; batch_sd (S,) draws of the batch sd of log kappa."""
+    q = np.round([(1 - level) / 2, 0.5, (1 + level) / 2], 12)
+    lo_s, med_s, hi_s = np.quantile(np.asarray(seen_mg, float), q, axis=0)
+    lo_n, med_n, hi_n = np.quantile(np.asarray(new_mg, float), q, axis=0)
+    w_s, w_n = hi_s - lo_s, hi_n - lo_n
+    sd = np.quantile(np.asarray(batch_sd, float), [0.5, 0.05, 0.95])
+    return NewBatchCost(level=level, runs=int(w_s.shape[0]),
+                        rel_width_seen=float(np.median(w_s / med_s)),
+                        rel_width_new=float(np.median(w_n / med_n)),
+                        ratio=float(np.median(w_n / w_s)), batches=int(batches),
+                        batch_sd=(float(sd[0]), float(sd[1]), float(sd[2])))
+
+
+def new_batch_flag(cost: NewBatchCost, min_batches: int = SPREAD_BATCHES_MIN) -> Flag:
+    """The statement of :func:`new_batch_cost` in plain words; a warning when fewer
+    than ``min_batches`` batches informed the batch spread."""
+    pct = round(100 * cost.level)
+    med, lo, hi = cost.batch_sd
+    b = f"{cost.batches} batch" + ("" if cost.batches == 1 else "es")
+    text = (f"a run of a new batch (a new wheel, a new day's setup) gets a {pct} % predictive "
+            f"interval {cost.ratio:.1f} times as wide as the same run in a calibrated batch: "
+            f"{100 * cost.rel_width_new:.0f} % of its median against "
+            f"{100 * cost.rel_width_seen:.0f} % (medians over the {cost.runs} runs of "
+            f"calibrated batches). The batch spread behind it (sd of log kappa between "
+            f"batches, {med:.3f}, 90 % {lo:.3f}-{hi:.3f}) was informed by {b}")
+    warn = cost.batches < min_batches
+    text += (": with so few it rests mostly on its prior, and so does every new-batch "
+             "interval; calibrate on more batches to narrow it." if warn else ".")
+    return Flag("new batch", text, warning=warn)
