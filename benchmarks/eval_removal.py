@@ -225,7 +225,8 @@ def batch_level_lines(r: pd.DataFrame, what: str) -> list[str]:
     """The coverage of each LEVELS interval with its 95 % interval at n_eff = batches,
     and the batch-level PIT chi-square, for the rows ``r`` (one protocol, one kind)."""
     n_eff = batch_count(r)
-    out = [f"  batch level, {what}: {len(r)} runs in {n_eff} batches (n_eff = {n_eff}: runs "
+    out = [f"  batch level, {what}: {len(r)} runs in {n_eff} batch{'' if n_eff == 1 else 'es'} "
+           f"(n_eff = {n_eff}: runs "
            "of a batch share its kappa; Clopper-Pearson 95 % at n_eff)"]
     for level in LEVELS:
         c = level_coverage(r[f"in{round(100 * level)}"].to_numpy(), n_eff, level)

@@ -123,6 +123,8 @@ def test_summarise_splits_unseen_and_seen_batches_with_their_batch_counts():
     text0 = ev.summarise(unseen, fits)
     assert "2 campaigns, 36 held-out runs, 2 fits" in text0
     assert "36 runs in 4 batches (n_eff = 4" in text0
+    assert "in 1 batch (n_eff = 1" in ev.summarise(unseen.loc[unseen["batch"].eq("b2") &
+                                                           unseen["seed"].eq(100)], fits)
     c = ev.level_coverage(unseen["in80"].to_numpy(), 4, 0.8)
     assert (f"80 % interval: coverage {c['coverage']:.3f} ({int(unseen['in80'].sum())}/36), "
             f"95 % interval at n_eff 4: [{c['ci_low']:.3f}, {c['ci_high']:.3f}]") in text0

@@ -298,7 +298,9 @@ def test_section_trust_states_the_new_batch_cost(reported):
     text = _text(p.sections["trust"]["text"])
     assert _text(flag.text) in text
     assert (f"{cost.ratio:.1f} times as wide" in text and "informed by 2 batches" in text)
-    assert _text(flag.text) in (out / "summary.md").read_text()
+    summary = (out / "summary.md").read_text()  # Markdown-escaped: look for plain words
+    assert "times as wide as the same run in a calibrated batch" in summary
+    assert "informed by 2 batches" in summary
 
 
 def test_new_batch_cost_of_known_spreads():
