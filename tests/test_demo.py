@@ -22,7 +22,8 @@ def test_held_in_batch_is_every_third_run_of_the_batch():
 
 def _split_line(name, runs, batches, mape_model, mape_base, in90, in50):
     b = f"{batches} batch" + ("" if batches == 1 else "es")
-    return (f"demo: held-out {name} ({runs} runs, {b}): MAPE of the median prediction "
+    r = f"{runs} run" + ("" if runs == 1 else "s")
+    return (f"demo: held-out {name} ({r}, {b}): MAPE of the median prediction "
             f"{100 * mape_model:.1f} % (paper's model refitted on the same calibration runs "
             f"{100 * mape_base:.1f} %); inside the 90 % interval {in90} of {runs} "
             f"({100 * in90 / runs:.0f} %), inside the 50 % interval {in50} of {runs} "

@@ -82,7 +82,8 @@ class Split(NamedTuple):
     def format(self) -> str:
         """One line for a person."""
         b = f"{self.batches} batch" + ("" if self.batches == 1 else "es")
-        head = f"demo: held-out {self.name} ({self.runs} runs, {b}): "
+        r = f"{self.runs} run" + ("" if self.runs == 1 else "s")
+        head = f"demo: held-out {self.name} ({r}, {b}): "
         if not self.runs:
             return head + "none"
         return (head + f"MAPE of the median prediction {100 * self.mape:.1f} % (paper's model "
