@@ -280,15 +280,18 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
                         method=method, detail_runs=cfg.detail_runs, seed=seed,
                         progress=progress, features=features, views=views)
     seconds["report"] = time.perf_counter() - t
-    seconds["total"] = time.perf_counter() - t_all
 
-    # held-out runs against their weighings, from the same predictive draws as the report
+    # held-out runs against their weighings, from the same predictive draws as the report,
+    # beside the paper's model refitted on the same calibration runs
+    t = time.perf_counter()
     pred = posterior_predictive(features, idata, dict(idata.posterior.attrs),
                                 float(model.removal.scale_resolution_g), seed=seed)
     draws = np.asarray(pred.mass_mg)
     measured = features["mass_obs_mg"].to_numpy(float)
     baseline = fit_point_model(features.loc[fit_on], model.removal.n_harmonics)
     base_mg = predict_point(baseline, features)
+    seconds["baseline+summary"] = time.perf_counter() - t
+    seconds["total"] = time.perf_counter() - t_all
     return DemoSummary(
         out=str(out), report=str(page), campaign=str(camp_dir), posterior=str(posterior),
         runs=len(features), batches=len(set(batch)), calibration_batch=first,

@@ -22,6 +22,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 from scipy import optimize
@@ -56,6 +58,16 @@ class PointFit(NamedTuple):
     success: bool
 
 
+@jax.jit
+def _mass_mg(theta_rad, duration_s, bands_n2, e_tot_j, kappa_mg_per_j, chatter_lambda,
+             alpha_w, beta_deg):
+    p_t = rm.transmission_power_w(theta_rad, jnp.stack([alpha_w, 0.0 * alpha_w]),
+                                  jnp.stack([beta_deg, beta_deg]))
+    e_t = duration_s * p_t.mean(-1)
+    p_cell = rm.chatter_fraction(bands_n2, chatter_lambda)
+    return kappa_mg_per_j * rm.useful_energy_j(e_tot_j, e_t, p_cell)
+
+
 def point_mass_mg(features: pd.DataFrame, kappa_mg_per_j, chatter_lambda,
                   transmission_alpha_w: float, transmission_beta_deg: float) -> np.ndarray:
     """Deterministic DESIGN 5 mass (mg) of each run from its features: (R,).
@@ -64,17 +76,21 @@ def point_mass_mg(features: pd.DataFrame, kappa_mg_per_j, chatter_lambda,
     weights of the band powers ``band_power1_n2..H``; the transmission loss
     alpha_1 (theta - beta_1)+ (W) averaged over the run's angle quantiles
     times its grinding time (alpha_2 = 0); E_s = max(E_tot - E_t, 0) (1 - P_cell).
+    Jitted (one compile per number of runs and harmonics: the least squares
+    evaluates it hundreds of times).
     """
     lam = np.asarray(chatter_lambda, float)
-    th = np.deg2rad(features[theta_columns()].to_numpy(float))
-    p_t = np.asarray(rm.transmission_power_w(th, np.array([transmission_alpha_w, 0.0]),
-                                             np.array([transmission_beta_deg,
-                                                       transmission_beta_deg])))
-    e_t = features["duration_s"].to_numpy(float) * p_t.mean(-1)
-    bands = features[[f"band_power{h + 1}_n2" for h in range(len(lam))]].to_numpy(float)
-    p_cell = np.asarray(rm.chatter_fraction(bands, lam))
-    e_s = np.asarray(rm.useful_energy_j(features["e_tot_j"].to_numpy(float), e_t, p_cell))
-    return np.asarray(kappa_mg_per_j, float) * e_s
+    k = np.broadcast_to(np.asarray(kappa_mg_per_j, float), (len(features),))
+    return np.asarray(_mass_mg(*_arrays(features, len(lam)), k, lam, float(transmission_alpha_w),
+                               float(transmission_beta_deg)))
+
+
+def _arrays(features: pd.DataFrame, n_harmonics: int) -> tuple:
+    """theta (R, K) rad, duration (R,) s, band powers (R, H) N^2, E_tot (R,) J."""
+    return (np.deg2rad(features[theta_columns()].to_numpy(float)),
+            features["duration_s"].to_numpy(float),
+            features[[f"band_power{h + 1}_n2" for h in range(n_harmonics)]].to_numpy(float),
+            features["e_tot_j"].to_numpy(float))
 
 
 def _unpack(x: np.ndarray, n_harmonics: int):
@@ -97,9 +113,12 @@ def fit_point_model(calibration: pd.DataFrame, n_harmonics: int = 3) -> PointFit
     y = np.log(np.maximum(cal["mass_obs_mg"].to_numpy(float), MASS_FLOOR_MG))
     h = int(n_harmonics)
 
+    arrays = _arrays(cal, h)  # once: the residual runs hundreds of times
+
     def resid(x):
         k, lam, a1, b1 = _unpack(x, h)
-        return np.log(np.maximum(point_mass_mg(cal, k, lam, a1, b1), 1e-6)) - y
+        m = np.asarray(_mass_mg(*arrays, np.full(len(y), k), lam, a1, b1))
+        return np.log(np.maximum(m, 1e-6)) - y
 
     lam0 = [START[1]] + [START[2]] * (h - 2)
     x0 = np.log([START[0]] + lam0 + [START[3]]).tolist() + [START[4]]
