@@ -212,7 +212,6 @@ def test_output_paths_are_checked_before_any_work(base, tmp_path, capsys, monkey
     root = copy_campaign(root0, tmp_path / "camp")
     import endostate.calibrate.fit as fit
     import endostate.calibrate.predict as predict
-    import endostate.cli as cli
     import endostate.demo as demo
     import endostate.estimate.run as run
     import endostate.report.build as build
