@@ -46,8 +46,12 @@ reused when they exist, so a rerun skips the simulation and the features.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import os
+import pickle
 import shlex
+import subprocess
 import sys
 import tempfile
 import time
@@ -334,6 +338,41 @@ def plans(batch: np.ndarray, lobo: bool, hold_seen: int) -> list[tuple[str, np.n
     return [(p, cal & ~held_seen(batch, cal, hold_seen)) for p, cal in out]
 
 
+def child_argv(args, seed: int) -> list[str]:
+    """The options of one campaign's process under --isolate (every setting but the seeds)."""
+    out = ["--campaigns", "1", "--seed0", str(seed), "--runs", str(args.runs),
+           "--batches", str(args.batches), "--method", args.method, "--chains", str(args.chains),
+           "--draws", str(args.draws), "--warmup", str(args.warmup), "--workdir", args.workdir,
+           "--hold-seen", str(args.hold_seen), "--batches-param", args.batches_param,
+           "--chain-method", args.chain_method]
+    if args.model:
+        out += ["--model", args.model]
+    if args.no_lobo:
+        out.append("--no-lobo")
+    if args.tau_prior is not None:
+        out += ["--tau-prior", *map(str, args.tau_prior)]
+    return out
+
+
+def run_isolated(args) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """--isolate: one fresh process a campaign; parts named by seed and every other setting."""
+    parts = Path(args.workdir) / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    rows, fits = [], []
+    for k in range(args.campaigns):
+        seed = args.seed0 + k
+        argv = child_argv(args, seed)
+        key = hashlib.sha256(" ".join(argv[4:]).encode()).hexdigest()[:12]
+        part = parts / f"{seed}.{key}.pkl"
+        if not part.exists():
+            subprocess.run([sys.executable, __file__, *argv, "--part-out", str(part)], check=True)
+        with open(part, "rb") as f:
+            r, ft = pickle.load(f)
+        rows.append(r)
+        fits.append(ft)
+    return pd.concat(rows, ignore_index=True), pd.concat(fits, ignore_index=True)
+
+
 def timing(campaign_dir: str, args) -> None:
     camp = read_campaign(campaign_dir)
     model = load_model(args.model)
@@ -382,6 +421,11 @@ def main(argv=None) -> int:
                     choices=("sequential", "vectorized"),
                     help="numpyro's MCMC chain_method (sequential: the fits share compiled "
                          "samplers; vectorized: each fit compiles its own)")
+    ap.add_argument("--isolate", action="store_true",
+                    help="each campaign in a fresh process (a long study's one process grew to "
+                         "5.5 GB on the 2-core box and was OOM-killed), its rows and fits kept in "
+                         "WORKDIR/parts/ so a rerun resumes; needs --workdir")
+    ap.add_argument("--part-out", default=None, help=argparse.SUPPRESS)  # --isolate's children
     ap.add_argument("--timing", metavar="CAMPAIGN", default=None)
     ap.add_argument("--timing-reps", type=int, default=2)
     ap.add_argument("--out", default=None, help="CSV of every held-out prediction")
@@ -390,6 +434,18 @@ def main(argv=None) -> int:
     enable_compilation_cache()  # an entry point: as the endostate command does
     if args.timing:
         timing(args.timing, args)
+        return 0
+    if args.isolate:
+        if not args.workdir:
+            ap.error("--isolate needs --workdir (where the campaigns and their parts are kept)")
+        t_all = time.perf_counter()
+        rows, fits = run_isolated(args)
+        print(summarise(rows, fits))
+        print(f"\nworkdir {args.workdir}; total {time.perf_counter() - t_all:.0f} s (one process "
+              f"a campaign); method {args.method}; {args.chains} chains x {args.draws} draws after "
+              f"{args.warmup} warmup")
+        if args.out:
+            rows.to_csv(args.out, index=False)
         return 0
     model = load_model(args.model)
     workdir = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="eval_removal_"))
@@ -416,6 +472,12 @@ def main(argv=None) -> int:
               f"max R-hat {last['r_hat_max'].max():.3f})", flush=True)
     rows = pd.concat(rows, ignore_index=True)
     fits = pd.DataFrame(fits)
+    if args.part_out:  # a child of --isolate: its campaign's rows and fits, written atomically
+        tmp = Path(args.part_out + ".tmp")
+        with open(tmp, "wb") as f:
+            pickle.dump((rows, fits), f)
+        os.replace(tmp, args.part_out)
+        return 0
     print(summarise(rows, fits))
     print(f"\nworkdir {workdir}; total {time.perf_counter() - t_all:.0f} s; method {args.method}; "
           f"{args.chains} chains x {args.draws} draws after {args.warmup} warmup")
