@@ -3,6 +3,7 @@ in one line and exit 2, or in a finite (and, where implausible, flagged) result.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -127,14 +128,15 @@ def test_line_breaks_and_escapes_in_a_value_stay_on_one_line(base, tmp_path, cap
 # --- 2. writes that cannot leave a mixed campaign ---------------------------------
 
 def _tree(root: Path) -> dict:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
-            if p.is_file()}
+    """Every file under root by its relative path, as a digest (a failed comparison stays short)."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def _simulate_process(out: Path, seed: int) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=SRC, MPLBACKEND="Agg")
     return subprocess.Popen([sys.executable, "-m", "endostate", "simulate", str(out),
-                             "--runs", "3", "--batches", "1", "--seed", str(seed), "--quiet"],
+                             "--runs", "30", "--batches", "1", "--seed", str(seed), "--quiet"],
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
@@ -162,6 +164,9 @@ def test_simulate_killed_over_a_campaign_leaves_the_old_one(base, tmp_path, sig)
     before = _tree(camp)
     proc = _simulate_process(camp, seed=99)
     _wait_for_logs(tmp_path, proc, 2)
+    # 28 runs still to simulate: the signal lands while the new campaign is staged (with 3
+    # runs a quiet machine could finish, and replace the old campaign, before the signal)
+    assert proc.poll() is None, "simulate finished before it could be killed"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert _tree(camp) == before  # the old campaign, whole and unmixed
