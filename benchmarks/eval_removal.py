@@ -338,19 +338,28 @@ def plans(batch: np.ndarray, lobo: bool, hold_seen: int) -> list[tuple[str, np.n
     return [(p, cal & ~held_seen(batch, cal, hold_seen)) for p, cal in out]
 
 
+#: Options a child of --isolate does not get from its parent: it runs one campaign
+#: (--campaigns, --seed0 are set per child), in-process, and writes its part only.
+NOT_FORWARDED = ("help", "campaigns", "seed0", "isolate", "part_out", "timing", "timing_reps", "out")
+
+
 def child_argv(args, seed: int) -> list[str]:
-    """The options of one campaign's process under --isolate (every setting but the seeds)."""
-    out = ["--campaigns", "1", "--seed0", str(seed), "--runs", str(args.runs),
-           "--batches", str(args.batches), "--method", args.method, "--chains", str(args.chains),
-           "--draws", str(args.draws), "--warmup", str(args.warmup), "--workdir", args.workdir,
-           "--hold-seen", str(args.hold_seen), "--batches-param", args.batches_param,
-           "--chain-method", args.chain_method]
-    if args.model:
-        out += ["--model", args.model]
-    if args.no_lobo:
-        out.append("--no-lobo")
-    if args.tau_prior is not None:
-        out += ["--tau-prior", *map(str, args.tau_prior)]
+    """The options of one campaign's process under --isolate: every option of
+    :func:`parser` but :data:`NOT_FORWARDED`, in the parser's order, so an option
+    added to the parser reaches the children without a second list to keep."""
+    out = ["--campaigns", "1", "--seed0", str(seed)]
+    for action in parser()._actions:  # argparse has no public list of its actions
+        if action.dest in NOT_FORWARDED:
+            continue
+        value, flag = getattr(args, action.dest), action.option_strings[-1]
+        if action.nargs == 0:  # a flag (store_true)
+            out += [flag] if value else []
+        elif value is None:
+            continue
+        elif action.nargs is not None:
+            out += [flag, *map(str, value)]
+        else:
+            out += [flag, str(value)]
     return out
 
 
@@ -395,7 +404,8 @@ def timing(campaign_dir: str, args) -> None:
             print(f"  WARNING: {w}")
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The script's options (also what :func:`child_argv` forwards)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--campaigns", type=int, default=10)
     ap.add_argument("--seed0", type=int, default=100)
@@ -429,6 +439,11 @@ def main(argv=None) -> int:
     ap.add_argument("--timing", metavar="CAMPAIGN", default=None)
     ap.add_argument("--timing-reps", type=int, default=2)
     ap.add_argument("--out", default=None, help="CSV of every held-out prediction")
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
     print("$ python " + " ".join(shlex.quote(a) for a in [sys.argv[0]] + (argv or sys.argv[1:])))
     enable_compilation_cache()  # an entry point: as the endostate command does

@@ -137,3 +137,40 @@ def test_summarise_splits_unseen_and_seen_batches_with_their_batch_counts():
     assert "6 runs in 2 batches (n_eff = 2" in text1
     # the unseen block is the same with or without the seen rows, header aside
     assert text0.split("\n")[2:] == text1.split("\n")[2:len(text0.split("\n"))]
+
+
+def test_child_argv_forwards_every_option_but_the_per_child_ones():
+    """--isolate's children must run with the parent's settings: every option of the
+    parser set away from its default survives child_argv and a second parse."""
+    ap = ev.parser()
+    argv = ["--campaigns", "7", "--seed0", "300", "--runs", "12", "--batches", "4",
+            "--method", "ukf", "--chains", "3", "--draws", "50", "--warmup", "60",
+            "--workdir", "/tmp/w", "--model", "m.toml", "--no-lobo", "--hold-seen", "2",
+            "--tau-prior", "0.2", "0.4", "--batches-param", "centred",
+            "--chain-method", "vectorized", "--isolate", "--out", "o.csv"]
+    args = ap.parse_args(argv)
+    defaults = vars(ap.parse_args([]))
+    changed = {k for k, v in vars(args).items() if v != defaults[k]}
+    # the test itself sets every option but the hidden and timing ones
+    assert changed | {"part_out", "timing", "timing_reps"} == set(defaults)
+    child = vars(ap.parse_args(ev.child_argv(args, seed=305)))
+    for k, v in vars(args).items():
+        if k == "seed0":
+            assert child[k] == 305
+        elif k == "campaigns":
+            assert child[k] == 1
+        elif k in ev.NOT_FORWARDED:
+            assert child[k] == defaults[k], k
+        else:
+            assert child[k] == v, k
+
+
+def test_child_argv_of_default_settings_is_unchanged():
+    """The parts' file names hash the child's options: a default study's must stay
+    the same so its parts resume."""
+    args = ev.parser().parse_args(["--workdir", "/w", "--method", "ukf", "--isolate"])
+    assert ev.child_argv(args, 100) == [
+        "--campaigns", "1", "--seed0", "100", "--runs", "27", "--batches", "3",
+        "--method", "ukf", "--chains", "4", "--draws", "1000", "--warmup", "1000",
+        "--workdir", "/w", "--hold-seen", "0", "--batches-param", "default",
+        "--chain-method", "sequential"]
