@@ -614,3 +614,25 @@ def test_prior_ratio_and_pit_and_flags():
 def test_fmt():
     assert [fmt(True), fmt(np.int64(3)), fmt(1.23456), fmt(np.nan), fmt(np.inf), fmt("a")] == \
         ["yes", "3", "1.235", "", "inf", "a"]
+
+
+def test_figures_built_in_threads_equal_those_built_one_at_a_time():
+    """rcParams are process-global: figures built by several threads at once (a
+    thread pool of reports) must come out as when built alone, and leave the
+    caller's rcParams as they were."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import matplotlib
+
+    from endostate.report.figures import RunTrace, run_grid_figure
+
+    rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 10.0, 400)
+    traces = [[RunTrace(f"r{k}{j}", "b1", t, np.sin(t + k) + 0.1 * rng.standard_normal(400),
+                        np.full(400, 0.2), (2.0, 8.0)) for j in range(3)] for k in range(6)]
+    before = dict(matplotlib.rcParams)
+    alone = [run_grid_figure(tr, "force (N)") for tr in traces]
+    with ThreadPoolExecutor(6) as pool:
+        for _ in range(3):
+            assert list(pool.map(lambda tr: run_grid_figure(tr, "force (N)"), traces)) == alone
+    assert dict(matplotlib.rcParams) == before

@@ -5,13 +5,17 @@ quantised to a 256-colour palette and optimised, at ``DPI``), so the pages stay
 a few MB at most. Nothing here reads files or knows about campaigns. Figures
 are made with matplotlib's object API (:class:`matplotlib.figure.Figure` on an
 Agg canvas): no pyplot, no backend switch, no figure registry to close; the
-style is applied per figure with :func:`matplotlib.rc_context` (restored on
-exit). Text from the data is shown literally (no mathtext).
+style is applied per figure by :func:`styled`: matplotlib's rc_context, restored
+on exit, under a lock, since rcParams are process-global and two threads building
+figures at once would otherwise restore each other's style mid-figure.
+Text from the data is shown literally (no mathtext).
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
+import threading
 from typing import Mapping, NamedTuple, Sequence
 
 import matplotlib
@@ -34,6 +38,16 @@ BATCH_COLORS = [matplotlib.colors.to_hex(c) for c in matplotlib.colormaps["tab10
 _STYLE = {"font.size": 8, "axes.titlesize": 8, "axes.labelsize": 8, "legend.fontsize": 7,
           "xtick.labelsize": 7, "ytick.labelsize": 7, "axes.grid": True, "grid.alpha": 0.3}
 
+_STYLE_LOCK = threading.RLock()
+
+
+@contextlib.contextmanager
+def styled(extra: Mapping[str, object] | None = None):
+    """Build a figure in the report's style (``extra`` overrides some keys): one
+    thread at a time, the global rcParams restored on exit."""
+    with _STYLE_LOCK, matplotlib.rc_context({**_STYLE, **(extra or {})}):
+        yield
+
 
 def new_figure(nrows: int = 1, ncols: int = 1, figsize: tuple = (6.4, 4.8), **subplots):
     """A Figure on its own Agg canvas and its axes (as :meth:`Figure.subplots` returns
@@ -44,9 +58,11 @@ def new_figure(nrows: int = 1, ncols: int = 1, figsize: tuple = (6.4, 4.8), **su
 
 
 def png_bytes(fig: Figure, dpi: int = DPI) -> bytes:
-    """Render a figure to a palette PNG (256 colours, optimised)."""
+    """Render a figure to a palette PNG (256 colours, optimised). Rendering reads
+    the global rcParams too, so it takes :func:`styled`'s lock."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
+    with _STYLE_LOCK:
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
     buf.seek(0)
     img = Image.open(buf).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
     out = io.BytesIO()
@@ -89,7 +105,7 @@ def run_grid_figure(traces: Sequence[RunTrace], ylabel: str, ncols: int = 6) -> 
     n = len(traces)
     ncols = min(ncols, n)
     nrows = int(np.ceil(n / ncols))
-    with matplotlib.rc_context(_STYLE):
+    with styled():
         fig, axes = new_figure(nrows, ncols, figsize=(1.9 * ncols, 1.35 * nrows),
                                  sharex=True, squeeze=False)
         for ax, tr in zip(axes.flat, traces):
@@ -125,7 +141,7 @@ def run_detail_figure(run_id: str, table: pd.DataFrame, camera_t_s: np.ndarray,
             ("slack_mm", "cable slack (mm)", None)]
     t = table["t_s"].to_numpy(float)
     i = thin_index(len(t))
-    with matplotlib.rc_context(_STYLE):
+    with styled():
         fig, axes = new_figure(len(rows), 1, figsize=(8.5, 1.35 * len(rows)), sharex=True)
         for ax, (col, ylab, cam_col) in zip(axes, rows):
             ax.axvspan(*window, color="0.92", lw=0)
@@ -177,7 +193,7 @@ def energy_figure(run_ids: Sequence[str], parts: Mapping[str, np.ndarray],
     r = len(run_ids)
     x = np.arange(r)
     colors = ["C2", "C1", "C7"]
-    with matplotlib.rc_context(_STYLE):
+    with styled():
         fig, ax = new_figure(figsize=(max(6.0, 0.3 * r + 2), 3.0))
         bottom = np.zeros(r)
         for (name, vals), c in zip(parts.items(), colors):
@@ -205,7 +221,7 @@ def mass_figure(df: pd.DataFrame) -> bytes:
     """
     d = df.loc[np.isfinite(df["measured_mg"])]
     batches = list(dict.fromkeys(d["batch"].astype(str)))
-    with matplotlib.rc_context(_STYLE):
+    with styled():
         fig, ax = new_figure(figsize=(4.6, 4.2))
         top = float(np.nanmax(np.r_[d["measured_mg"], d["mass_q95_mg"], 1e-9])) * 1.08
         ax.plot([0, top], [0, top], color="0.5", lw=0.8, label="predicted = measured")
@@ -239,7 +255,7 @@ def marginals_figure(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndar
     positive parameters)."""
     names = list(post)
     nrows = int(np.ceil(len(names) / ncols))
-    with matplotlib.rc_context(_STYLE):
+    with styled():
         fig, axes = new_figure(nrows, ncols, figsize=(2.4 * ncols, 1.7 * nrows), squeeze=False)
         for ax, name in zip(axes.flat, names):
             p = np.asarray(post[name], float)
@@ -274,7 +290,7 @@ def pairs_figure(post: Mapping[str, np.ndarray], max_points: int = 800) -> bytes
     vals = {n: analysis_scale(n, post[n]) for n in names}
     s = len(next(iter(vals.values())))
     idx = np.linspace(0, s - 1, min(s, max_points)).astype(int)
-    with matplotlib.rc_context({**_STYLE, "axes.grid": False}):
+    with styled({"axes.grid": False}):
         fig, axes = new_figure(k, k, figsize=(1.15 * k, 1.15 * k))
         for i, a in enumerate(names):
             for j, b in enumerate(names):
@@ -311,7 +327,7 @@ def rank_histograms_figure(ranks: Mapping[str, np.ndarray], n_draws: int, bins: 
     items = [(n, np.asarray(r, float) / (n_draws + 1)) for n, r in ranks.items()]
     items += [(n, np.asarray(v, float)) for n, v in (pit or {}).items()]
     nrows = int(np.ceil(len(items) / ncols))
-    with matplotlib.rc_context(_STYLE):
+    with styled():
         fig, axes = new_figure(nrows, ncols, figsize=(2.4 * ncols, 1.6 * nrows), squeeze=False)
         for ax, (name, u) in zip(axes.flat, items):
             m = len(u)
@@ -330,7 +346,7 @@ def rank_histograms_figure(ranks: Mapping[str, np.ndarray], n_draws: int, bins: 
 
 def coverage_figure(levels: pd.DataFrame) -> bytes:
     """Empirical against nominal coverage with 95 % binomial intervals, per quantity."""
-    with matplotlib.rc_context(_STYLE):
+    with styled():
         fig, ax = new_figure(figsize=(4.6, 3.8))
         ax.plot([0.45, 1.0], [0.45, 1.0], color="0.5", lw=0.8, label="nominal")
         for k, (q, g) in enumerate(levels.groupby("quantity", sort=False)):
@@ -353,7 +369,7 @@ def filter_coverage_figure(filt: pd.DataFrame, band: tuple = (0.90, 0.98)) -> by
     cams = list(dict.fromkeys(filt["camera"]))
     x = np.arange(len(quantities))
     w = 0.8 / max(len(cams), 1)
-    with matplotlib.rc_context(_STYLE):
+    with styled():
         fig, ax = new_figure(figsize=(5.5, 2.8))
         ax.axhspan(*band, color="0.88", lw=0, label=f"target {band[0]:.2f}-{band[1]:.2f}")
         ax.axhline(0.9545, color="0.4", lw=0.8, ls="--", label="Gaussian 2 sd (0.954)")
