@@ -180,7 +180,8 @@ from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.params import EndoscopeParams, FilterParams, Model
 from endostate.physics.kinematics import tip_pose
 from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_jacobian,
-                                         equilibrium_residual, forced_joints, total_angle_rad)
+                                         equilibrium_residual, relaxed_joints,
+                                         total_angle_rad)
 
 __all__ = [
     "FIXED_POINT_ITERATIONS", "GAP_FACTOR", "KNOB_WINDOW_PERIODS", "I_FORCE", "I_SLACK", "I_CREEP", "I_EPS_A1",
@@ -492,9 +493,11 @@ def joints_rad(force_n: Array, slack_mm: Array, c: Array, delta_mm: Array,
     """Self-consistent joint angles (N,) rad for force, slack, log compliance c (N,), delta."""
     e = params.endoscope
     theta = total_angle_rad(delta_mm, slack_mm, e.ring_radius_mm)
-    scope = e._replace(stiffness_nmm_per_rad=e.stiffness_nmm_per_rad * jnp.exp(-c))
-    return forced_joints(theta, force_n, scope, self_consistent=True,
-                         iterations=FIXED_POINT_ITERATIONS)
+    # forced_joints(theta, F, K exp(-c), self_consistent=True, iterations=15), in
+    # the residual form: the same iterates up to rounding, a third of the cost
+    # (docs/decisions.md, "UKF step (issue 11/12)")
+    load = force_n / (e.stiffness_nmm_per_rad * jnp.exp(-c))
+    return relaxed_joints(theta, load, e.link_length_mm, e.psi, FIXED_POINT_ITERATIONS)
 
 
 def _pose(q: Array, params: EndoscopeModelParams) -> Array:

@@ -301,24 +301,40 @@ def _all_finite(*xs) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
 
 
+#: Columns of a Cholesky step (:func:`cholesky_lower`): the update of a block's
+#: columns by the columns left of it is one fused multiply-reduce, the columns
+#: inside the block follow elementwise. 6 was fastest of 1-18 at n = 18 on XLA
+#: CPU (docs/decisions.md, "UKF step (issue 11/12)").
+CHOLESKY_BLOCK = 6
+
+
 def cholesky_lower(A: Array) -> Array:
     """Lower Cholesky factor of a symmetric A (n, n) in plain jnp ops.
 
-    Column by column (n static steps, left-looking), no LAPACK call, so it is
-    safe at any vmap batch size and from any number of threads (module doc).
+    Left-looking by blocks of CHOLESKY_BLOCK columns (n static steps in all),
+    no LAPACK call, so it is safe at any vmap batch size and from any number of
+    threads (module doc). The products with the columns already done are an
+    elementwise multiply and a sum (XLA fuses them into one loop), not a dot.
     NaN where A is not positive definite (a pivot <= 0 or not finite).
     """
     n = A.shape[-1]
     rows = jnp.arange(n)
-    cols = []
-    for j in range(n):
-        v = A[:, j]
-        if cols:
-            Lp = jnp.stack(cols, axis=1)
-            v = v - Lp @ Lp[j]
-        ljj = jnp.sqrt(jnp.where(v[j] > 0, v[j], jnp.nan))
-        cols.append(jnp.where(rows > j, v / ljj, jnp.where(rows == j, ljj, 0.0)))
-    return jnp.stack(cols, axis=1)
+    L = jnp.zeros_like(A)
+    for j0 in range(0, n, CHOLESKY_BLOCK):
+        j1 = min(j0 + CHOLESKY_BLOCK, n)
+        V = A[:, j0:j1]
+        if j0:
+            V = V - jnp.sum(L[:, None, :j0] * L[None, j0:j1, :j0], axis=2)
+        cols = []
+        for i in range(j1 - j0):
+            j = j0 + i
+            v = V[:, i]
+            for c in cols:
+                v = v - c * c[j]
+            ljj = jnp.sqrt(jnp.where(v[j] > 0, v[j], jnp.nan))
+            cols.append(jnp.where(rows > j, v / ljj, jnp.where(rows == j, ljj, 0.0)))
+        L = L.at[:, j0:j1].set(jnp.stack(cols, axis=1))
+    return L
 
 
 def solve_lower(L: Array, B: Array) -> Array:

@@ -109,6 +109,43 @@ def static_force_estimate_n(fcell_n: Array, delta_mm: Array, params: EndoscopePa
     return (fcell_n - intrinsic_force_n(delta_mm, params)) / params.force_gain
 
 
+def _cumsum_matrix(n: int, dtype) -> Array:
+    """U (n, n) upper triangular ones: x @ U = cumsum(x) along the last axis (a
+    small matmul; cheaper on XLA CPU than a cumsum under vmap and scan)."""
+    return jnp.asarray(np.triu(np.ones((n, n))), dtype)
+
+
+def relaxed_joints(theta_rad: Array, load_rad_per_mm: Array, link_length_mm: Array,
+                   psi: Array, iterations: int,
+                   relaxation: float = SELF_CONSISTENT_RELAXATION) -> Array:
+    """:func:`forced_joints` with ``self_consistent=True``, in the residual form.
+
+    The same start (the arms of the free shape) and the same ``iterations``
+    relaxed steps q <- (1 - w) q + w target(q), with target(q) = theta/N -
+    redistribute(load * d(q)) and the arms d_i = L sum_(k >= i) cos(theta -
+    phi_k) of :func:`equilibrium_residual` (one cos per link, no chain points;
+    equal to :func:`moment_arms_mm` at every iterate, because every iterate
+    keeps sum(q) = theta). So it returns forced_joints' iterate up to rounding
+    (tests/test_mechanics.py, tests/test_endoscope.py), at a fraction of the
+    cost. theta_rad (...), load_rad_per_mm (..., N) = F / K_i, psi (N, N).
+    Returns (..., N) rad.
+    """
+    n = load_rad_per_mm.shape[-1]
+    dtype = jnp.result_type(theta_rad, load_rad_per_mm, float)
+    up = _cumsum_matrix(n, dtype)
+    off = psi * (1.0 - jnp.eye(n, dtype=psi.dtype))
+    red = (jnp.eye(n, dtype=psi.dtype) - off).T       # x @ red = redistribute(x)
+    theta = jnp.asarray(theta_rad, dtype)[..., None]
+
+    def target(q):
+        arms = link_length_mm * (jnp.cos(theta - q @ up) @ up.T)
+        return theta / n - (load_rad_per_mm * arms) @ red
+
+    q = target(jnp.broadcast_to(theta / n, load_rad_per_mm.shape))
+    w = relaxation
+    return jax.lax.fori_loop(0, iterations, lambda _, q: (1.0 - w) * q + w * target(q), q)
+
+
 def equilibrium_residual(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
                          link_length_mm: Array, psi: Array) -> Array:
     """Residual r(q) = q - theta/N + redistribute(load * d(q)) of the self-consistent arms.
