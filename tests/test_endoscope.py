@@ -110,6 +110,42 @@ def test_fixed_point_iterations_reach_the_tip_within_1e3_mm(model):
     assert np.max(np.abs(tip(E.FIXED_POINT_ITERATIONS) - tip(300))) < 1e-3
 
 
+def test_camera_model_equals_forced_joints_15_iterations_to_rounding(model):
+    # joints_rad (the camera model) runs forced_joints' 15 relaxed steps in the residual
+    # form (mechanics.relaxed_joints): the same iterates, so the same tip up to rounding.
+    # Bound 1e-10 rad / mm / deg: rounding of 16 steps of ~10 terms (~1e-13 measured),
+    # against tip sds of 0.1 mm and the 15 iterations' own error of up to 3e-4 mm.
+    e = model.endoscope
+    p = E.model_params(model)
+    rng = np.random.default_rng(11)
+    th, f, k = np.meshgrid(np.deg2rad(np.linspace(80, 160, 5)), np.linspace(0, 7, 5),
+                           [0.7, 1.0, 1.3])
+    th, f, k = th.ravel(), f.ravel(), k.ravel()
+    c = -np.log(k)[:, None] + rng.normal(0.0, 0.15, (k.size, e.n_links))
+    slack = rng.normal(0.0, 0.3, k.size)
+    delta = th * float(e.ring_radius_mm) + slack
+
+    def old(force, b, ci, d):
+        theta = (d - b) / e.ring_radius_mm
+        scope = e._replace(stiffness_nmm_per_rad=e.stiffness_nmm_per_rad * jnp.exp(-ci))
+        return forced_joints(theta, force, scope, True, E.FIXED_POINT_ITERATIONS)
+
+    args = tuple(jnp.asarray(a) for a in (f, slack, c, delta))
+    q_old = jax.vmap(old)(*args)
+    q_new = jax.vmap(lambda a, b, ci, d: E.joints_rad(a, b, ci, d, p))(*args)
+    assert np.max(np.abs(np.asarray(q_new - q_old))) < 1e-10
+    pose = lambda q: jax.vmap(lambda qq: E._pose(qq, p))(q)  # noqa: E731
+    assert np.max(np.abs(np.asarray(pose(q_new) - pose(q_old)))) < 1e-10
+    # and through camera_h at a state (force through eps_g, the discrepancy added)
+    n = E.N_EXTRA + e.n_links + E.N_POSE
+    x = jnp.zeros(n).at[E.I_FORCE].set(4.0).at[E.I_EPS_G].set(0.03).at[E.I_SLACK].set(0.2)
+    x = x.at[E.I_C:E.I_C + e.n_links].set(jnp.asarray(c[7])).at[n - 2:].set(jnp.array([0.3, -0.2]))
+    u = E.StepInputs(*(jnp.asarray(v) for v in (float(delta[7]), 0.0, 0.0, 0.0, 1.0, 1.0)))
+    q = old(4.0 / 1.03, 0.2, jnp.asarray(c[7]), jnp.asarray(float(delta[7])))
+    want = E._pose(q, p) + E.pose_discrepancy(jnp.asarray(4.0 / 1.03), jnp.array([0.3, -0.2]), p)
+    np.testing.assert_allclose(np.asarray(E.camera_h(x, u, p)), np.asarray(want), rtol=0, atol=1e-10)
+
+
 def _reference_moments(mean, cov, delta_mm, params, iterations=300):
     """The output transform's mean and sd, written out directly: the unscented
     transform of z = (f, eps_g, b + e_delta, c, d) with every sigma point's chain

@@ -283,7 +283,8 @@ def test_cholesky_repair_jitter_and_modified_cholesky():
 
 def test_plain_jnp_linear_algebra_matches_lapack():
     rng = np.random.default_rng(3)
-    for n in (1, 3, 16):
+    # n around and above CHOLESKY_BLOCK: the blocked factor and solves (and a padded last block)
+    for n in (1, 3, 6, 7, 13, 16, 18):
         M = rng.normal(size=(n, n))
         P = M @ M.T / n + 0.05 * np.eye(n)
         L = np.asarray(U.cholesky_lower(jnp.asarray(P)))
@@ -295,6 +296,12 @@ def test_plain_jnp_linear_algebra_matches_lapack():
                                    np.linalg.solve(L.T, B[:, 0]), rtol=1e-9, atol=1e-11)
         np.testing.assert_allclose(np.asarray(U.cho_solve_lower(jnp.asarray(L), jnp.asarray(B))),
                                    np.linalg.solve(P, B), rtol=1e-8, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(U.inv_lower(jnp.asarray(L))), np.linalg.inv(L),
+                                   rtol=1e-9, atol=1e-11)
+        # a NaN pivot poisons the factor (so safe_sqrt's finiteness test sees it)
+        bad = P.copy()
+        bad[n // 2, n // 2] = -1.0
+        assert not np.all(np.isfinite(np.asarray(U.cholesky_lower(jnp.asarray(bad)))))
     # a well-conditioned indefinite matrix with off-diagonal terms: a finite root of P + E,
     # E a non-negative diagonal, bounded by GMW's rule (no blow-up of the later pivots)
     A = np.array([[1.0, 0.9, 0.0], [0.9, 1.0, 0.9], [0.0, 0.9, 1.0]])   # eigenvalues 1 +- 1.27, 1
@@ -315,6 +322,12 @@ def test_linear_algebra_has_no_lapack_call():
                                   U.UKFInputs(inputs.dt, inputs.u, inputs.ys, (None,) * len(inputs.ys)),
                                   None, U.SigmaPointParams(), True, 1)
     assert "custom_call" not in lowered.as_text()
+    out = U.ukf_filter(LIN_PROCESS, LIN_MEAS, LIN_M0, LIN_P0, inputs)
+    for cross, health in ((out.predicted_cross_covs, out.predict_root_health), (None, None)):
+        lowered = U._ukf_smoother.lower(LIN_PROCESS, out.filtered_means, out.filtered_covs,
+                                        out.predicted_means, out.predicted_covs, inputs.dt,
+                                        inputs.u, None, U.SigmaPointParams(), 1, cross, health)
+        assert "custom_call" not in lowered.as_text()
 
 
 def test_nonfinite_inputs_keep_estimate_and_flag():
@@ -507,6 +520,37 @@ def test_smoother_cross_check_filterpy_constant_dt():
     # smoothing helps: smaller variances than filtering everywhere but the last step
     assert np.all(np.diagonal(np.asarray(sm.covs[:-1]), axis1=1, axis2=2)
                   <= np.diagonal(np.asarray(out.filtered_covs[:-1]), axis1=1, axis2=2) * (1 + 1e-9))
+
+
+def test_smoother_reusing_the_filters_cross_covariance_equals_recomputing_it():
+    # ukf_smoother takes C_k from the filter's predict of step k+1 (the same sigma points of
+    # N(m_k, P_k) through the same f): the same numbers as pushing them through f again, up
+    # to rounding (the same operations in two programs: 1e-12 relative, i.e. ~1e4 ulp).
+    T, sp = 600, U.SigmaPointParams()
+    dt, ytip, ycam, mcam = chain_log(5, T, camera=True)
+    inputs = U.UKFInputs(jnp.asarray(dt), None, (jnp.asarray(ytip), jnp.asarray(ycam)),
+                         (None, jnp.asarray(mcam)))
+    out = U.ukf_filter(CHAIN_PROCESS, CHAIN_MEAS, CHAIN_M0, CHAIN_P0, inputs, sigma_params=sp)
+    assert out.predicted_cross_covs.shape == out.predicted_covs.shape
+    assert out.predict_root_health.shape == (T,)
+    reused = U.ukf_smoother(CHAIN_PROCESS, out, inputs, sigma_params=sp)
+    again = U.ukf_smoother(CHAIN_PROCESS, out, inputs, sigma_params=sp, reuse_predict=False)
+    # a filter output without the cross covariances (e.g. built by hand) takes the same path
+    bare = U.ukf_smoother(CHAIN_PROCESS, out._replace(predicted_cross_covs=None), inputs,
+                          sigma_params=sp)
+    np.testing.assert_array_equal(np.asarray(bare.means), np.asarray(again.means))
+    sd = np.sqrt(np.diagonal(np.asarray(again.covs), axis1=1, axis2=2))
+    assert np.max(np.abs(np.asarray(reused.means - again.means)) / sd) < 1e-12
+    scale = sd[:, :, None] * sd[:, None, :]
+    assert np.max(np.abs(np.asarray(reused.covs - again.covs)) / scale) < 1e-12
+    np.testing.assert_array_equal(np.asarray(reused.health), np.asarray(again.health))
+    # the cross covariance itself: C_k = sum wc (X_i - m_(k-1)) (f(X_i) - m^-_k)'
+    k = 17
+    pts, wm, wc, _, _ = U.sigma_points(out.filtered_means[k - 1], out.filtered_covs[k - 1], sp)
+    fx = jax.vmap(CHAIN_PROCESS.f, in_axes=(0, None, None, None))(pts, None, inputs.dt[k], None)
+    C = ((pts - out.filtered_means[k - 1]).T * wc) @ (fx - wm @ fx)
+    np.testing.assert_allclose(np.asarray(out.predicted_cross_covs[k]), np.asarray(C),
+                               rtol=1e-12, atol=1e-15 * float(np.max(np.abs(C))))
 
 
 def test_log_likelihood_gradient_wrt_params_matches_finite_difference():

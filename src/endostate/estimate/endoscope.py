@@ -229,12 +229,13 @@ _FLAG_NAMES = {HEALTH_TIME_GAP: "time_gap", HEALTH_FCELL_MISSING: "fcell_missing
                HEALTH_CAMERA_REFUSED: "camera_refused"}
 #: Most memory a filter call may take, estimated as T x n^2 x 8 bytes x
 #: COV_ARRAYS (the (T, n, n) covariances: filtered; with the smoother also
-#: predicted and smoothed, and the output transform's copies). Measured with
-#: the smoother at n = 16 and output stride 1 (benchmarks/bench_memory.py,
-#: 10,000-50,000 samples, BENCHMARKS.md): 6.4 such arrays per sample; 8 is
-#: 25 % above. Checked before any allocation.
+#: predicted, the predict's cross covariances and smoothed, and the output
+#: transform's copies). Measured with the smoother at n = 18 and output stride
+#: 1 (benchmarks/bench_memory.py, BENCHMARKS.md): 7.2 such arrays per sample
+#: before the filter kept its cross covariances for the smoother (one more
+#: array: 9 = 8 + 1, issue 11/12 UKF step). Checked before any allocation.
 MAX_FILTER_BYTES = 8 * 2 ** 30
-COV_ARRAYS = 8
+COV_ARRAYS = 9
 #: A channel stops the log (max_refused_share) only with at least this many
 #: refused samples: one bad fix of three is a fault, not a wrong file.
 MIN_REFUSED_TO_STOP = 10

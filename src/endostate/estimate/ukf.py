@@ -124,6 +124,7 @@ __all__ = [
     "solve_lower",
     "solve_lower_t",
     "cho_solve_lower",
+    "inv_lower",
     "sigma_points",
     "unscented_transform",
     "ukf_predict",
@@ -234,6 +235,12 @@ class UKFOutput(NamedTuple):
     filtered_means (T, n), filtered_covs (T, n, n): after step k's updates.
     predicted_means (T, n), predicted_covs (T, n, n): after step k's predict
     (None with ``store_predicted=False``; the smoother needs them).
+    predicted_cross_covs (T, n, n): C_k = sum wc (X_i - m_(k-1)) (f(X_i) -
+    m^-_k)', the cross covariance of step k's predict between the state before
+    it (the sigma points X_i of step k-1's posterior) and after it, and
+    predict_root_health (T,) int32: the HEALTH_* bits of that predict's
+    square root; both with ``store_predicted=True`` (None otherwise), so the
+    smoother need not push the sigma points through f again.
     log_likelihood (): sum of log_likelihoods (T,), each the Gaussian log
     density of the used observed innovations of that step.
     health (T,) int32: HEALTH_* bit flags. sensor_status (T, S) int8:
@@ -251,6 +258,8 @@ class UKFOutput(NamedTuple):
     sensor_status: Array
     nis: Array
     n_observed: Array
+    predicted_cross_covs: Optional[Array] = None
+    predict_root_health: Optional[Array] = None
 
 
 class UpdateResult(NamedTuple):
@@ -337,11 +346,54 @@ def cholesky_lower(A: Array) -> Array:
     return L
 
 
+def _diagonal_block_inverses(L: Array):
+    """Inverses of L's diagonal blocks of CHOLESKY_BLOCK (the last padded with the
+    identity), all blocks at once: CHOLESKY_BLOCK forward-substitution steps on
+    (blocks, b) rows. Returns (Dinv (blocks, b, b), Lp (m, m) L padded with the
+    identity to m = blocks * b)."""
+    n, b = L.shape[-1], CHOLESKY_BLOCK
+    nb = -(-n // b)
+    m = nb * b
+    Lp = L if m == n else jnp.eye(m, dtype=L.dtype).at[:n, :n].set(L)
+    D = jnp.stack([Lp[k * b:(k + 1) * b, k * b:(k + 1) * b] for k in range(nb)])
+    eye = jnp.eye(b, dtype=L.dtype)
+    X = []
+    for i in range(b):
+        r = jnp.broadcast_to(eye[i], (nb, b))
+        if X:
+            r = r - jnp.sum(D[:, i, :i, None] * jnp.stack(X, axis=1), axis=1)
+        X.append(r / D[:, i, i][:, None])
+    return jnp.stack(X, axis=1), Lp
+
+
+def _pad_rows(B: Array, m: int) -> Array:
+    n = B.shape[0]
+    return B if m == n else jnp.concatenate([B, jnp.zeros((m - n,) + B.shape[1:], B.dtype)])
+
+
+def _blocked(L: Array) -> bool:
+    return L.shape[-1] > CHOLESKY_BLOCK
+
+
 def solve_lower(L: Array, B: Array) -> Array:
     """X with L X = B: L (n, n) lower triangular, B (n,) or (n, k); plain jnp
-    forward substitution (no LAPACK call)."""
+    forward substitution (no LAPACK call). For n > CHOLESKY_BLOCK by blocks: the
+    diagonal blocks' inverses (all at once, :func:`_diagonal_block_inverses`),
+    then one matmul pair a block row."""
     n = L.shape[-1]
     B2 = B[:, None] if B.ndim == 1 else B
+    if _blocked(L):
+        b = CHOLESKY_BLOCK
+        Dinv, Lp = _diagonal_block_inverses(L)
+        Bp = _pad_rows(B2, Lp.shape[-1])
+        xs = []
+        for k in range(Dinv.shape[0]):
+            r = Bp[k * b:(k + 1) * b]
+            if xs:
+                r = r - Lp[k * b:(k + 1) * b, :k * b] @ jnp.concatenate(xs)
+            xs.append(Dinv[k] @ r)
+        X = jnp.concatenate(xs)[:n]
+        return X[:, 0] if B.ndim == 1 else X
     xs = []
     for j in range(n):
         r = B2[j]
@@ -354,9 +406,23 @@ def solve_lower(L: Array, B: Array) -> Array:
 
 def solve_lower_t(L: Array, B: Array) -> Array:
     """X with L' X = B: L (n, n) lower triangular, B (n,) or (n, k); plain jnp
-    back substitution (no LAPACK call)."""
+    back substitution (no LAPACK call; by blocks for n > CHOLESKY_BLOCK, as
+    :func:`solve_lower`)."""
     n = L.shape[-1]
     B2 = B[:, None] if B.ndim == 1 else B
+    if _blocked(L):
+        b = CHOLESKY_BLOCK
+        Dinv, Lp = _diagonal_block_inverses(L)
+        Bp = _pad_rows(B2, Lp.shape[-1])
+        nb = Dinv.shape[0]
+        xs = [None] * nb
+        for k in range(nb - 1, -1, -1):
+            r = Bp[k * b:(k + 1) * b]
+            if k < nb - 1:
+                r = r - Lp[(k + 1) * b:, k * b:(k + 1) * b].T @ jnp.concatenate(xs[k + 1:])
+            xs[k] = Dinv[k].T @ r
+        X = jnp.concatenate(xs)[:n]
+        return X[:, 0] if B.ndim == 1 else X
     xs = [None] * n
     for j in range(n - 1, -1, -1):
         r = B2[j]
@@ -365,6 +431,13 @@ def solve_lower_t(L: Array, B: Array) -> Array:
         xs[j] = r / L[j, j]
     X = jnp.stack(xs)
     return X[:, 0] if B.ndim == 1 else X
+
+
+def inv_lower(L: Array) -> Array:
+    """L^-1 (n, n) of a lower triangular L, plain jnp (:func:`solve_lower` of the
+    identity). Used where many right-hand sides share one factor: the RTS gain
+    C P^-1 = (C L^-T) L^-1 is then two matmuls."""
+    return solve_lower(L, jnp.eye(L.shape[-1], dtype=L.dtype))
 
 
 def cho_solve_lower(L: Array, B: Array) -> Array:
@@ -475,6 +548,19 @@ def _inputs_finite(u, dt) -> Array:
     return _all_finite(jnp.asarray(dt), *leaves)
 
 
+def _predict(mean, cov, u, dt, process, params, sigma_params):
+    # ukf_predict, plus the cross covariance C and the square root's health bits
+    pts, wm, wc, cov_used, root_health = sigma_points(mean, cov, sigma_params)
+    fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u, dt, params)
+    m, P, d = _moments(fx, wm, wc)
+    C = ((pts - mean).T * wc) @ d
+    P = _sym(P + process.Q(mean, u, dt, params))
+    ok = _all_finite(m, P)
+    health = root_health | jnp.where(_inputs_finite(u, dt), 0, HEALTH_BAD_INPUT).astype(jnp.int32)
+    health = health | jnp.where(ok, 0, HEALTH_PREDICT_FAILED).astype(jnp.int32)
+    return jnp.where(ok, m, mean), jnp.where(ok, P, _sym(cov)), health, C, root_health
+
+
 def ukf_predict(mean: Array, cov: Array, u: Any, dt: Array, process: ProcessModel,
                 params: Any = None, sigma_params: SigmaPointParams = SigmaPointParams()):
     """Predict N(mean, cov) over dt seconds with input u.
@@ -482,14 +568,7 @@ def ukf_predict(mean: Array, cov: Array, u: Any, dt: Array, process: ProcessMode
     Returns (mean (n,), cov (n, n), health int32). On a non-finite result the
     input mean and covariance are returned with HEALTH_PREDICT_FAILED.
     """
-    pts, wm, wc, cov_used, health = sigma_points(mean, cov, sigma_params)
-    fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u, dt, params)
-    m, P, _ = _moments(fx, wm, wc)
-    P = _sym(P + process.Q(mean, u, dt, params))
-    ok = _all_finite(m, P)
-    health = health | jnp.where(_inputs_finite(u, dt), 0, HEALTH_BAD_INPUT).astype(jnp.int32)
-    health = health | jnp.where(ok, 0, HEALTH_PREDICT_FAILED).astype(jnp.int32)
-    return jnp.where(ok, m, mean), jnp.where(ok, P, _sym(cov)), health
+    return _predict(mean, cov, u, dt, process, params, sigma_params)[:3]
 
 
 def _chi2_table(gate_prob: Optional[float], m: int) -> Optional[np.ndarray]:
@@ -638,13 +717,15 @@ def ukf_step(carry: tuple, xs: tuple, process: ProcessModel,
     carry: (mean (n,), cov (n, n), refused (S,) int32: consecutive gate
     refusals per sensor; start from zeros). xs: (dt (), u, ys tuple of (m_i,),
     masks tuple of (m_i,) bool). measurements: a tuple of MeasurementModel.
-    Returns (carry, (mean, cov, (pm, pc) or None, log_likelihood, health,
-    status (S,), nis (S,), n_observed (S,))). Scanning it over a log gives
-    exactly :func:`ukf_filter`.
+    Returns (carry, (mean, cov, pred, log_likelihood, health, status (S,),
+    nis (S,), n_observed (S,))), pred = (pm, pc, cross_cov, root_health) of
+    the predict (:class:`UKFOutput`) with store_predicted, else None.
+    Scanning it over a log gives exactly :func:`ukf_filter`.
     """
     mean, cov, refused = carry
     dt, u, ys, masks = xs
-    mean, cov, health = ukf_predict(mean, cov, u, dt, process, params, sigma_params)
+    mean, cov, health, cross, root_health = _predict(mean, cov, u, dt, process, params,
+                                                     sigma_params)
     pm, pc = mean, cov
     ll = jnp.zeros((), mean.dtype)
     stats = []
@@ -667,7 +748,8 @@ def ukf_step(carry: tuple, xs: tuple, process: ProcessModel,
     status = jnp.stack([s[0] for s in stats]) if stats else jnp.zeros(0, jnp.int8)
     nis = jnp.stack([s[1] for s in stats]) if stats else jnp.zeros(0)
     nobs = jnp.stack([s[2] for s in stats]) if stats else jnp.zeros(0, jnp.int32)
-    out = (mean, cov, (pm, pc) if store_predicted else None, ll, health, status, nis, nobs)
+    pred = (pm, pc, cross, root_health) if store_predicted else None
+    out = (mean, cov, pred, ll, health, status, nis, nobs)
     return (mean, cov, refused), out
 
 
@@ -682,44 +764,61 @@ def _ukf_filter(process, measurements, init_mean, init_cov, inputs, params,
     refused0 = jnp.zeros(len(measurements), jnp.int32)
     _, (fm, fc, pred, lls, health, status, nis, nobs) = lax.scan(
         step, (init_mean, _sym(init_cov), refused0), xs, unroll=unroll)
-    pm, pc = pred if store_predicted else (None, None)
-    return UKFOutput(fm, fc, pm, pc, jnp.sum(lls), lls, health, status, nis, nobs)
+    pm, pc, cross, root_health = pred if store_predicted else (None,) * 4
+    return UKFOutput(fm, fc, pm, pc, jnp.sum(lls), lls, health, status, nis, nobs,
+                     cross, root_health)
 
 
 def ukf_smoother(process: ProcessModel, filtered: UKFOutput, inputs: UKFInputs,
                  params: Any = None, sigma_params: SigmaPointParams = SigmaPointParams(),
-                 unroll: int = 1) -> SmootherOutput:
+                 unroll: int = 1, reuse_predict: bool = True) -> SmootherOutput:
     """Unscented RTS smoother over a :func:`ukf_filter` output (backward scan).
 
     For k = T-2..0: sigma points of the filtered N(m_k, P_k) go through
     f(., u[k+1], dt[k+1]); C = sum wc (X_i - m_k)(f(X_i) - fbar)', the gain
-    G = C P^-_{k+1}^-1 (Cholesky solve with the stored predicted covariance),
+    G = C P^-_{k+1}^-1 (with the Cholesky factor L of the stored predicted
+    covariance: G = (C L^-T) L^-1, :func:`inv_lower`),
     m^s_k = m_k + G (m^s_{k+1} - m^-_{k+1}),
     P^s_k = P_k + G (P^s_{k+1} - P^-_{k+1}) G'. Step T-1 is the filtered one.
     inputs, params and sigma_params must be those given to the filter.
+
+    reuse_predict (default): C and the square root's health are those the
+    filter's predict of step k+1 computed from the same sigma points and kept
+    (``predicted_cross_covs``, ``predict_root_health``), so the smoother's
+    step is one Cholesky, one triangular inverse and a few matmuls. False, or
+    a filter output without them, pushes the sigma points through f again
+    (the same numbers up to rounding: tests/test_ukf.py).
     """
     if filtered.predicted_means is None or filtered.predicted_covs is None:
         raise ValueError("ukf_smoother needs the predicted moments: run ukf_filter "
                          "with store_predicted=True")
+    cross = filtered.predicted_cross_covs
+    root_health = filtered.predict_root_health
+    if not reuse_predict or cross is None or root_health is None:
+        cross = root_health = None
     return _ukf_smoother(process, filtered.filtered_means, filtered.filtered_covs,
                          filtered.predicted_means, filtered.predicted_covs,
                          jnp.asarray(inputs.dt, jnp.float64), inputs.u, params,
-                         SigmaPointParams(*sigma_params), unroll)
+                         SigmaPointParams(*sigma_params), unroll, cross, root_health)
 
 
 @partial(jax.jit, static_argnums=(0, 9))
-def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll):
+def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll,
+                  cross=None, root_health=None):
     u_next = jax.tree_util.tree_map(lambda a: a[1:], u)
+    reuse = cross is not None
 
     def step(carry, xs):
         ms_next, Ps_next = carry
-        m, P, mp, Pp, dt1, u1 = xs
-        pts, wm, wc, _, health = sigma_points(m, P, sigma_params)
-        fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u1, dt1, params)
-        fbar = wm @ fx
-        C = ((pts - m).T * wc) @ (fx - fbar)
-        Lp = _chol(_sym(Pp))
-        G = cho_solve_lower(Lp, C.T).T
+        if reuse:
+            m, P, mp, Pp, C, health = xs
+        else:
+            m, P, mp, Pp, dt1, u1 = xs
+            pts, wm, wc, _, health = sigma_points(m, P, sigma_params)
+            fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u1, dt1, params)
+            C = ((pts - m).T * wc) @ (fx - wm @ fx)
+        Li = inv_lower(_chol(_sym(Pp)))
+        G = (C @ Li.T) @ Li
         ms = m + G @ (ms_next - mp)
         Ps = _sym(P + G @ (Ps_next - Pp) @ G.T)
         ok = _all_finite(ms, Ps)
@@ -727,7 +826,10 @@ def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll):
         ms, Ps = jnp.where(ok, ms, m), jnp.where(ok, Ps, P)
         return (ms, Ps), (ms, Ps, health)
 
-    xs = (fm[:-1], fc[:-1], pm[1:], pc[1:], dt[1:], u_next)
+    if reuse:
+        xs = (fm[:-1], fc[:-1], pm[1:], pc[1:], cross[1:], root_health[1:])
+    else:
+        xs = (fm[:-1], fc[:-1], pm[1:], pc[1:], dt[1:], u_next)
     _, (ms, Ps, health) = lax.scan(step, (fm[-1], fc[-1]), xs, reverse=True, unroll=unroll)
     means = jnp.concatenate([ms, fm[-1:]], axis=0)
     covs = jnp.concatenate([Ps, fc[-1:]], axis=0)
