@@ -20,6 +20,13 @@ Pieces (one log, ``lax.scan`` over all T samples, steady state):
   camera_upd    one camera update per camera fix (a scan over the fixes only),
                 reported per fix
   cholesky      cholesky_lower of every filtered covariance (n x n)
+  filter_file   ``estimate.run.filter_file`` of LOG, every sample, CSV written
+                (what ``endostate filter LOG`` does after its compiles), seconds
+  filter_table  ``calibrate.features.filter_table`` (filter + smoother + outputs
+                at every CAMPAIGN_STRIDE-th sample: a campaign run's filtering),
+                seconds
+  cli_filter    ``python -m endostate filter LOG --out ...`` in a fresh process
+                (import, compile, run, write; ENDOSTATE_NO_JAX_CACHE=1), seconds
 Run it with ``taskset -c 0`` for one core.
 """
 from __future__ import annotations
@@ -40,7 +47,6 @@ def worker(log_path: str, reps: int, out_npz: str) -> dict:
     import numpy as np
     import endostate  # noqa: F401  (float64 on)
     import jax
-    import jax.numpy as jnp
     from jax import lax
     from endostate.estimate import endoscope as E
     from endostate.estimate import ukf as U
@@ -95,6 +101,13 @@ def worker(log_path: str, reps: int, out_npz: str) -> dict:
     def chol_scan(P):
         return lax.scan(lambda c, p: (c, U.cholesky_lower(p)), 0.0, P)[1]
     res["cholesky"] = best(lambda: chol_scan(out.filtered_covs)) / T
+    from endostate.calibrate import features as F
+    from endostate.estimate import run as R
+    model = load_model(None)
+    log = read_log(log_path)
+    csv = out_npz + ".csv"
+    res["filter_file"] = best(lambda: R.filter_file(log_path, out_path=csv))
+    res["filter_table"] = best(lambda: F.filter_table(log, model, "ukf"))
     cu = cam_scan(fm, fc, uc, yc)
     np.savez(out_npz, fm=np.asarray(out.filtered_means), fc=np.asarray(out.filtered_covs),
              pm=np.asarray(out.predicted_means), pc=np.asarray(out.predicted_covs),
@@ -105,6 +118,7 @@ def worker(log_path: str, reps: int, out_npz: str) -> dict:
 
 
 PIECES = ("filter", "filter_pred", "smoother", "both", "camera_upd", "cholesky")
+SECONDS = ("filter_file", "filter_table", "cli_filter")
 
 
 def main() -> None:
@@ -132,8 +146,15 @@ def main() -> None:
                                 "--reps", str(a.reps), "--worker", "--npz", npz],
                                env=env, capture_output=True, text=True, check=True)
             runs[tree].append(json.loads(p.stdout.strip().splitlines()[-1]))
+            env["ENDOSTATE_NO_JAX_CACHE"] = "1"
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "endostate", "filter", a.log, "--out",
+                            os.path.join(tmp, f"{tree}_cli.csv")], env=env, check=True,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            runs[tree][-1]["cli_filter"] = time.perf_counter() - t0
             print(f"round {r} {tree}: " + " ".join(f"{k}={runs[tree][-1][k] * 1e6:.2f}us"
-                                                   for k in PIECES), flush=True)
+                                                   for k in PIECES)
+                  + " " + " ".join(f"{k}={runs[tree][-1][k]:.3f}s" for k in SECONDS), flush=True)
     load1 = os.getloadavg()
     T, n = runs["new"][0]["T"], runs["new"][0]["n"]
     print(f"log {a.log}: T={T} samples, n={n} states, "
@@ -145,6 +166,10 @@ def main() -> None:
         o = float(np.median([x[k] for x in runs["old"]])) * 1e6
         w = float(np.median([x[k] for x in runs["new"]])) * 1e6
         print(f"{k:14s} {o:10.2f} {w:10.2f} {o / w:8.2f}")
+    for k in SECONDS:
+        o = float(np.median([x[k] for x in runs["old"]]))
+        w = float(np.median([x[k] for x in runs["new"]]))
+        print(f"{k:14s} {o:9.3f}s {w:9.3f}s {o / w:8.2f}")
     old, new = np.load(os.path.join(tmp, "old.npz")), np.load(os.path.join(tmp, "new.npz"))
     for k in ("fm", "fc", "pm", "pc", "sm", "sc", "cm", "cc"):
         d = np.abs(new[k] - old[k])
@@ -153,10 +178,12 @@ def main() -> None:
         if k in ("fm", "pm", "sm", "cm"):
             cov = old[{"fm": "fc", "pm": "pc", "sm": "sc", "cm": "cc"}[k]]
             sd = np.sqrt(np.diagonal(cov, axis1=-2, axis2=-1))
-        rel = np.max(d / np.maximum(np.max(np.abs(old[k]), axis=0, keepdims=True), 1e-300))
-        msg = f"{k}: max |new - old| {np.max(d):.2e}, relative to the column's max |old| {rel:.2e}"
+        msg = f"{k}: max |new - old| {np.max(d):.2e}"
         if sd is not None:
             msg += f", in sd {np.max(d / sd):.2e}"
+        else:
+            s2 = np.sqrt(np.diagonal(old[k], axis1=-2, axis2=-1))
+            msg += f", in sd_i sd_j {np.max(d / (s2[..., :, None] * s2[..., None, :])):.2e}"
         print(msg)
         del scale
     print(f"log_likelihood: old {float(old['ll']):.10f} new {float(new['ll']):.10f}")

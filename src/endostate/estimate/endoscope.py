@@ -88,7 +88,9 @@ Sensors:
   rejected fixes are counted.
 
 Self-consistent arms in the camera model: ``forced_joints(...,
-iterations=FIXED_POINT_ITERATIONS)`` with 15 iterations; over F in [0, 7] N,
+iterations=FIXED_POINT_ITERATIONS)`` with 15 iterations, computed in the
+residual form (:func:`~endostate.physics.mechanics.relaxed_joints`: the same
+iterates up to rounding, 1e-10 tested, about a third of the cost); over F in [0, 7] N,
 bends 80-160 deg and stiffness down to 0.7 of the model's (+-15 % alternating,
 beyond the widest sigma point) the tip is then within 3e-4 mm of the
 300-iteration solution (1e-7 mm at the model's stiffness), against tip sds of

@@ -88,6 +88,17 @@ jnp ops compile into XLA's own loops and never wait on the pool, so every
 function here is safe under vmap and from many threads. Measured on one log
 (BENCHMARKS.md): the endoscope filter's scan about 15 % slower than with
 LAPACK, the output transform faster (it no longer runs an eigh per sample).
+The factor and the solves go by blocks of CHOLESKY_BLOCK columns (fused
+multiply-reduce updates, the diagonal blocks' inverses all at once), which
+shortens the chain of small sequential XLA operations that is their cost at
+n ~ 18 (docs/decisions.md, "UKF step (issue 11/12)").
+
+Smoother: the filter's predict of step k+1 already pushes the sigma points of
+N(m_k, P_k) through f with u[k+1], dt[k+1], exactly what the RTS step at k
+needs; with ``store_predicted=True`` it keeps their cross covariance C_k and
+the square root's health bits, and :func:`ukf_smoother` uses them, so its
+step is one Cholesky of the predicted covariance, one triangular inverse and
+a few matmuls (``reuse_predict=False`` recomputes them, for a check).
 
 Speed: one ``lax.scan`` over the log, no host sync inside; a sensor with no
 observed element in a step is skipped by a ``lax.cond`` (on one log its sigma
