@@ -126,7 +126,9 @@ def main() -> None:
     ap.add_argument("log")
     ap.add_argument("--old-src", required=True)
     ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--cli-rounds", type=int, default=1,
+                    help="rounds (the first ones) that also time the fresh-process CLI")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--npz", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -146,12 +148,14 @@ def main() -> None:
                                 "--reps", str(a.reps), "--worker", "--npz", npz],
                                env=env, capture_output=True, text=True, check=True)
             runs[tree].append(json.loads(p.stdout.strip().splitlines()[-1]))
-            env["ENDOSTATE_NO_JAX_CACHE"] = "1"
-            t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "endostate", "filter", a.log, "--out",
-                            os.path.join(tmp, f"{tree}_cli.csv")], env=env, check=True,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            runs[tree][-1]["cli_filter"] = time.perf_counter() - t0
+            runs[tree][-1]["cli_filter"] = np.nan
+            if r < a.cli_rounds:
+                env["ENDOSTATE_NO_JAX_CACHE"] = "1"
+                t0 = time.perf_counter()
+                subprocess.run([sys.executable, "-m", "endostate", "filter", a.log, "--out",
+                                os.path.join(tmp, f"{tree}_cli.csv")], env=env, check=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                runs[tree][-1]["cli_filter"] = time.perf_counter() - t0
             print(f"round {r} {tree}: " + " ".join(f"{k}={runs[tree][-1][k] * 1e6:.2f}us"
                                                    for k in PIECES)
                   + " " + " ".join(f"{k}={runs[tree][-1][k]:.3f}s" for k in SECONDS), flush=True)
@@ -160,15 +164,16 @@ def main() -> None:
     print(f"log {a.log}: T={T} samples, n={n} states, "
           f"{runs['new'][0]['camera_fixes']} camera fixes; load average "
           f"{load0[0]:.2f} at start, {load1[0]:.2f} at end")
-    print(f"{'piece':14s} {'old us':>10s} {'new us':>10s} {'old/new':>8s}   (best of {a.reps}, "
-          f"median over {a.rounds} rounds; per sample, camera_upd per fix)")
+    # best over rounds too: on a shared machine other jobs only ever add time
+    print(f"{'piece':14s} {'old us':>10s} {'new us':>10s} {'old/new':>8s}   (best of {a.reps} "
+          f"calls x {a.rounds} rounds; per sample, camera_upd per fix)")
     for k in PIECES:
-        o = float(np.median([x[k] for x in runs["old"]])) * 1e6
-        w = float(np.median([x[k] for x in runs["new"]])) * 1e6
+        o = float(np.min([x[k] for x in runs["old"]])) * 1e6
+        w = float(np.min([x[k] for x in runs["new"]])) * 1e6
         print(f"{k:14s} {o:10.2f} {w:10.2f} {o / w:8.2f}")
     for k in SECONDS:
-        o = float(np.median([x[k] for x in runs["old"]]))
-        w = float(np.median([x[k] for x in runs["new"]]))
+        o = float(np.nanmin([x[k] for x in runs["old"]]))
+        w = float(np.nanmin([x[k] for x in runs["new"]]))
         print(f"{k:14s} {o:9.3f}s {w:9.3f}s {o / w:8.2f}")
     old, new = np.load(os.path.join(tmp, "old.npz")), np.load(os.path.join(tmp, "new.npz"))
     for k in ("fm", "fc", "pm", "pc", "sm", "sc", "cm", "cc"):
