@@ -88,7 +88,9 @@ Sensors:
   rejected fixes are counted.
 
 Self-consistent arms in the camera model: ``forced_joints(...,
-iterations=FIXED_POINT_ITERATIONS)`` with 15 iterations; over F in [0, 7] N,
+iterations=FIXED_POINT_ITERATIONS)`` with 15 iterations, computed in the
+residual form (:func:`~endostate.physics.mechanics.relaxed_joints`: the same
+iterates up to rounding, 1e-10 tested, about a third of the cost); over F in [0, 7] N,
 bends 80-160 deg and stiffness down to 0.7 of the model's (+-15 % alternating,
 beyond the widest sigma point) the tip is then within 3e-4 mm of the
 300-iteration solution (1e-7 mm at the model's stiffness), against tip sds of
@@ -180,7 +182,8 @@ from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.params import EndoscopeParams, FilterParams, Model
 from endostate.physics.kinematics import tip_pose
 from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_jacobian,
-                                         equilibrium_residual, forced_joints, total_angle_rad)
+                                         equilibrium_residual, relaxed_joints,
+                                         total_angle_rad)
 
 __all__ = [
     "FIXED_POINT_ITERATIONS", "GAP_FACTOR", "KNOB_WINDOW_PERIODS", "I_FORCE", "I_SLACK", "I_CREEP", "I_EPS_A1",
@@ -228,12 +231,13 @@ _FLAG_NAMES = {HEALTH_TIME_GAP: "time_gap", HEALTH_FCELL_MISSING: "fcell_missing
                HEALTH_CAMERA_REFUSED: "camera_refused"}
 #: Most memory a filter call may take, estimated as T x n^2 x 8 bytes x
 #: COV_ARRAYS (the (T, n, n) covariances: filtered; with the smoother also
-#: predicted and smoothed, and the output transform's copies). Measured with
-#: the smoother at n = 16 and output stride 1 (benchmarks/bench_memory.py,
-#: 10,000-50,000 samples, BENCHMARKS.md): 6.4 such arrays per sample; 8 is
-#: 25 % above. Checked before any allocation.
+#: predicted, the predict's cross covariances and smoothed, and the output
+#: transform's copies). Measured with the smoother at n = 18 and output stride
+#: 1 (benchmarks/bench_memory.py, BENCHMARKS.md): 7.2 such arrays per sample
+#: before the filter kept its cross covariances for the smoother (one more
+#: array: 9 = 8 + 1, issue 11/12 UKF step). Checked before any allocation.
 MAX_FILTER_BYTES = 8 * 2 ** 30
-COV_ARRAYS = 8
+COV_ARRAYS = 9
 #: A channel stops the log (max_refused_share) only with at least this many
 #: refused samples: one bad fix of three is a fault, not a wrong file.
 MIN_REFUSED_TO_STOP = 10
@@ -492,9 +496,11 @@ def joints_rad(force_n: Array, slack_mm: Array, c: Array, delta_mm: Array,
     """Self-consistent joint angles (N,) rad for force, slack, log compliance c (N,), delta."""
     e = params.endoscope
     theta = total_angle_rad(delta_mm, slack_mm, e.ring_radius_mm)
-    scope = e._replace(stiffness_nmm_per_rad=e.stiffness_nmm_per_rad * jnp.exp(-c))
-    return forced_joints(theta, force_n, scope, self_consistent=True,
-                         iterations=FIXED_POINT_ITERATIONS)
+    # forced_joints(theta, F, K exp(-c), self_consistent=True, iterations=15), in
+    # the residual form: the same iterates up to rounding, a third of the cost
+    # (docs/decisions.md, "UKF step (issue 11/12)")
+    load = force_n / (e.stiffness_nmm_per_rad * jnp.exp(-c))
+    return relaxed_joints(theta, load, e.link_length_mm, e.psi, FIXED_POINT_ITERATIONS)
 
 
 def _pose(q: Array, params: EndoscopeModelParams) -> Array:
