@@ -250,7 +250,26 @@ def batch_level_lines(r: pd.DataFrame, what: str) -> list[str]:
                f"level {t['stat']:.2f} on {t['df']} df (run level {t['stat_run']:.2f} / design "
                f"effect {t['n'] / max(t['n_eff'], 1):.1f}), p = {t['p']:.3f}  "
                f"[flat at 5 %: {'PASS' if t['p'] >= 0.05 else 'FAIL'}]{note}")
+    f = first_run_pit_test(r)
+    out.append(f"    PIT of each batch's first run (independent across batches), {f['bins']} bins: "
+               f"{' '.join(map(str, f['counts']))}; chi-square {f['stat']:.2f} on {f['bins'] - 1} "
+               f"df, p = {f['p']:.3f}  [flat at 5 %: {'PASS' if f['p'] >= 0.05 else 'FAIL'}]")
     return out
+
+
+def first_run_pit_test(r: pd.DataFrame) -> dict:
+    """Chi-square test of flatness on the PIT of each batch's first run (rows in
+    ``r``'s order; a batch is a (seed, batch) pair). One value a batch, so the values
+    are independent and the chi-square needs no design effect (unlike
+    :func:`pit_chi2_batch`, which divides by the largest one and so is conservative),
+    at the price of using 1 run in m. Bins: one per 5 batches, 2 to 10, so that
+    each expects at least 5."""
+    first = r.groupby(["seed", "batch"], sort=False)["pit"].first().to_numpy()
+    bins = int(min(10, max(2, len(first) // 5)))
+    counts = np.histogram(first, bins=bins, range=(0, 1))[0]
+    stat, p = stats.chisquare(counts) if len(first) else (float("nan"), float("nan"))
+    return {"bins": bins, "counts": counts, "stat": float(stat), "p": float(p),
+            "batches": len(first)}
 
 
 def _accuracy_lines(r: pd.DataFrame, f: pd.DataFrame) -> list[str]:

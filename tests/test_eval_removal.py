@@ -174,3 +174,19 @@ def test_child_argv_of_default_settings_is_unchanged():
         "--method", "ukf", "--chains", "4", "--draws", "1000", "--warmup", "1000",
         "--workdir", "/w", "--hold-seen", "0", "--batches-param", "default",
         "--chain-method", "sequential"]
+
+
+def test_first_run_pit_test_takes_one_run_a_batch_and_detects_a_skew():
+    """Flat PITs pass and PITs skewed low fail, at the test's 5 % level (fixed seed;
+    with 80 batches a skew of PIT^2 has power near 1, so the check is not marginal)."""
+    rng = np.random.default_rng(3)
+    seeds, batches = np.repeat(np.arange(40), 18), np.tile(np.repeat(["b2", "b3"], 9), 40)
+    flat = pd.DataFrame({"seed": seeds, "batch": batches, "pit": rng.uniform(size=720)})
+    f = ev.first_run_pit_test(flat)
+    assert (f["batches"], f["bins"], f["counts"].sum()) == (80, 10, 80)
+    # the first run of each batch, not the others
+    first = flat.groupby(["seed", "batch"], sort=False)["pit"].first().to_numpy()
+    np.testing.assert_array_equal(f["counts"], np.histogram(first, bins=10, range=(0, 1))[0])
+    assert f["p"] >= 0.05
+    skew = flat.assign(pit=flat["pit"] ** 2)
+    assert ev.first_run_pit_test(skew)["p"] < 0.05
