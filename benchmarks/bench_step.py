@@ -43,6 +43,20 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 
+def best(fn, reps: int) -> float:
+    """Best of ``reps`` timed calls of ``fn`` (seconds), after one untimed call that
+    compiles; every call waits for its result (jax.block_until_ready)."""
+    import jax
+
+    jax.block_until_ready(fn())
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return min(ts)
+
+
 def worker(log_path: str, reps: int, out_npz: str) -> dict:
     import numpy as np
     import endostate  # noqa: F401  (float64 on)
@@ -58,27 +72,18 @@ def worker(log_path: str, reps: int, out_npz: str) -> dict:
     ss = E.state_space(params)
     T = int(inp.dt.shape[0])
 
-    def best(fn):
-        jax.block_until_ready(fn())
-        ts = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            ts.append(time.perf_counter() - t0)
-        return min(ts)
-
     def filt(store):
         return U.ukf_filter(ss.process, ss.measurements, ss.init_mean, ss.init_cov, inp,
                             params, ss.sigma_params, store_predicted=store)
 
     res = {"T": T, "n": int(ss.init_mean.shape[0])}
-    res["filter"] = best(lambda: filt(False)) / T
-    res["filter_pred"] = best(lambda: filt(True)) / T
+    res["filter"] = best(lambda: filt(False), reps) / T
+    res["filter_pred"] = best(lambda: filt(True), reps) / T
     out = filt(True)
     smooth = lambda: U.ukf_smoother(ss.process, out, inp, params, ss.sigma_params)  # noqa: E731
-    res["smoother"] = best(smooth) / T
+    res["smoother"] = best(smooth, reps) / T
     res["both"] = best(lambda: U.ukf_smoother(ss.process, filt(True), inp, params,
-                                              ss.sigma_params)) / T
+                                              ss.sigma_params), reps) / T
     sm = smooth()
 
     cam = np.flatnonzero(np.isfinite(np.asarray(inp.ys[1])).any(axis=1))
@@ -94,20 +99,20 @@ def worker(log_path: str, reps: int, out_npz: str) -> dict:
             r = U.ukf_update(m, P, y, None, u, meas, params, ss.sigma_params)
             return c, (r.mean, r.cov)
         return lax.scan(step, 0.0, (fm, fc, uc, yc))[1]
-    res["camera_upd"] = best(lambda: cam_scan(fm, fc, uc, yc)) / len(cam)
+    res["camera_upd"] = best(lambda: cam_scan(fm, fc, uc, yc), reps) / len(cam)
     res["camera_fixes"] = int(len(cam))
 
     @jax.jit
     def chol_scan(P):
         return lax.scan(lambda c, p: (c, U.cholesky_lower(p)), 0.0, P)[1]
-    res["cholesky"] = best(lambda: chol_scan(out.filtered_covs)) / T
+    res["cholesky"] = best(lambda: chol_scan(out.filtered_covs), reps) / T
     from endostate.calibrate import features as F
     from endostate.estimate import run as R
     model = load_model(None)
     log = read_log(log_path)
     csv = out_npz + ".csv"
-    res["filter_file"] = best(lambda: R.filter_file(log_path, out_path=csv))
-    res["filter_table"] = best(lambda: F.filter_table(log, model, "ukf"))
+    res["filter_file"] = best(lambda: R.filter_file(log_path, out_path=csv), reps)
+    res["filter_table"] = best(lambda: F.filter_table(log, model, "ukf"), reps)
     cu = cam_scan(fm, fc, uc, yc)
     np.savez(out_npz, fm=np.asarray(out.filtered_means), fc=np.asarray(out.filtered_covs),
              pm=np.asarray(out.predicted_means), pc=np.asarray(out.predicted_covs),

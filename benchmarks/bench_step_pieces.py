@@ -23,7 +23,6 @@ Runs on whichever endostate is on PYTHONPATH (the old tree: ``git archive main s
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
@@ -38,15 +37,7 @@ from endostate.io import read_log
 from endostate.params import load_model
 from endostate.physics.mechanics import forced_joints, total_angle_rad
 
-
-def best(fn, reps):
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return min(ts)
+from bench_step import best  # the timing loop both scripts use (a sibling script)
 
 
 def chol_old(A):
@@ -72,27 +63,6 @@ def chol_fused(A):
         v = A[:, j] - jnp.sum(L * L[j][None, :], axis=1)
         ljj = jnp.sqrt(jnp.where(v[j] > 0, v[j], jnp.nan))
         L = L.at[:, j].set(jnp.where(rows > j, v / ljj, jnp.where(rows == j, ljj, 0.0)))
-    return L
-
-
-def chol_blocks(A, b):
-    n = A.shape[-1]
-    rows = jnp.arange(n)
-    L = jnp.zeros_like(A)
-    for j0 in range(0, n, b):
-        j1 = min(j0 + b, n)
-        V = A[:, j0:j1]
-        if j0:
-            V = V - jnp.sum(L[:, None, :j0] * L[None, j0:j1, :j0], axis=2)
-        cols = []
-        for i in range(j1 - j0):
-            j = j0 + i
-            v = V[:, i]
-            for c in cols:
-                v = v - c * c[j]
-            ljj = jnp.sqrt(jnp.where(v[j] > 0, v[j], jnp.nan))
-            cols.append(jnp.where(rows > j, v / ljj, jnp.where(rows == j, ljj, 0.0)))
-        L = L.at[:, j0:j1].set(jnp.stack(cols, axis=1))
     return L
 
 
@@ -206,7 +176,7 @@ def main() -> None:
     ref = np.linalg.cholesky(P[:200])
     print(f"4. n = 18, median condition number {np.median(np.linalg.cond(P[:200])):.1e}")
     variants = {"old left-looking loop": chol_old, "fused multiply-reduce": chol_fused}
-    variants.update({f"blocks of {b}": (lambda b: lambda M: chol_blocks(M, b))(b)
+    variants.update({f"blocks of {b}": (lambda b: lambda M: U.cholesky_lower(M, block=b))(b)
                      for b in (2, 3, 6, 9, 18)})
     variants["this tree's cholesky_lower"] = U.cholesky_lower
     for k, f in variants.items():

@@ -328,10 +328,12 @@ def _all_finite(*xs) -> Array:
 CHOLESKY_BLOCK = 6
 
 
-def cholesky_lower(A: Array) -> Array:
+def cholesky_lower(A: Array, block: int = CHOLESKY_BLOCK) -> Array:
     """Lower Cholesky factor of a symmetric A (n, n) in plain jnp ops.
 
-    Left-looking by blocks of CHOLESKY_BLOCK columns (n static steps in all),
+    Left-looking by blocks of ``block`` columns (default CHOLESKY_BLOCK, the
+    size the filter uses; other sizes for benchmarks/bench_step_pieces.py), n
+    static steps in all,
     no LAPACK call, so it is safe at any vmap batch size and from any number of
     threads (module doc). The products with the columns already done are an
     elementwise multiply and a sum (XLA fuses them into one loop), not a dot.
@@ -340,8 +342,8 @@ def cholesky_lower(A: Array) -> Array:
     n = A.shape[-1]
     rows = jnp.arange(n)
     L = jnp.zeros_like(A)
-    for j0 in range(0, n, CHOLESKY_BLOCK):
-        j1 = min(j0 + CHOLESKY_BLOCK, n)
+    for j0 in range(0, n, block):
+        j1 = min(j0 + block, n)
         V = A[:, j0:j1]
         if j0:
             V = V - jnp.sum(L[:, None, :j0] * L[None, j0:j1, :j0], axis=2)
