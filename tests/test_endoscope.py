@@ -110,6 +110,81 @@ def test_fixed_point_iterations_reach_the_tip_within_1e3_mm(model):
     assert np.max(np.abs(tip(E.FIXED_POINT_ITERATIONS) - tip(300))) < 1e-3
 
 
+def _spd(rng, sd):
+    A = rng.normal(size=(sd.size, sd.size))
+    corr = 0.5 * np.corrcoef(A @ A.T) + 0.5 * np.eye(sd.size)   # well conditioned
+    return corr * np.outer(sd, sd)
+
+
+def test_process_moments_equal_the_unscented_predict(model):
+    # process_moments (the predict's closed form) against the sigma-point predict it
+    # replaced, over prior-wide beliefs, 1 kHz steps and a 0.5 s gap: the mean and
+    # Cov(x, f(x)) are exact in both (the unscented transform is exact for the mean of a
+    # quadratic and for odd moments), so they agree to rounding (bound 1e-10 in sds); the
+    # covariance differs only by the variance of the creep products, dt^2 (a1 delta)^2
+    # P_cc P_ee and the like, which the sigma points do not see (bound 1e-6 of sd_i sd_j),
+    # and by the sigma points' own rounding: they rebuild P through its Cholesky factor,
+    # exact to about eps |P| absolute, which is 1e-6 of the creep's variance (sd 2e-5
+    # mm/(N s) beside sds of 0.8): bound 1e-13 |P| more.
+    p = E.model_params(model)
+    m0, P0 = E.initial_belief(p)
+    sp = E.sigma_point_params(p)
+    ut = U.ProcessModel(E.process_f, E.process_Q)
+    rng = np.random.default_rng(3)
+    sd0 = np.sqrt(np.diag(np.asarray(P0)))
+    for dt in (1e-3, 1e-3, 0.5):
+        mean = np.asarray(m0) + rng.normal(size=m0.shape) * sd0
+        mean[E.I_FORCE], mean[E.I_CREEP], mean[E.I_BETA] = 3.0, 6e-4, 0.8
+        cov = _spd(rng, sd0 * rng.uniform(0.1, 1.0, sd0.size))
+        u = E.StepInputs(*[jnp.asarray(v) for v in rng.uniform(0.0, 0.05, len(E.StepInputs._fields))])
+        u = u._replace(delta_mm=jnp.asarray(12.0), knob_step_mm=jnp.asarray(0.01))
+        a = U._predict(jnp.asarray(mean), jnp.asarray(cov), u, jnp.asarray(dt), ut, p, sp)
+        b = U._predict(jnp.asarray(mean), jnp.asarray(cov), u, jnp.asarray(dt), E.PROCESS, p, sp)
+        assert int(a[4]) == 0             # the sigma points took P as it is (no repair)
+        sd = np.sqrt(np.diag(np.asarray(a[1])))
+        assert np.max(np.abs(np.asarray(a[0] - b[0])) / sd) < 1e-10
+        bound = 1e-6 * np.outer(sd, sd) + 1e-13 * np.max(np.abs(np.asarray(a[1])))
+        assert np.all(np.abs(np.asarray(a[1] - b[1])) < bound)
+        bound = (1e-10 * np.outer(np.sqrt(np.diag(cov)), sd)
+                 + 1e-13 * np.max(np.abs(np.asarray(a[1]))))
+        assert np.all(np.abs(np.asarray(a[3] - b[3])) < bound)
+        assert int(b[4]) == 0 and int(b[2]) == 0
+
+
+def test_process_moments_match_monte_carlo_where_the_products_dominate(model):
+    # the closed form's product variance (Isserlis), checked where it is most of the
+    # slack's variance: creep, eps_a1 and f uncertain and correlated, centred where the
+    # linear part vanishes (c = f = 0, eps_a1 = -1: a test of the formula, not a scope), a
+    # 200 s step. 400,000
+    # draws: the sample variance's relative sd is about sqrt(2 / 4e5) = 2.2e-3 (more with
+    # the kurtosis of the products); bound 2 %, and the mean to 5 Monte-Carlo sds.
+    p = E.model_params(model)
+    m0, _ = E.initial_belief(p)
+    n = m0.shape[0]
+    mean = np.asarray(m0).copy()
+    mean[E.I_FORCE], mean[E.I_CREEP], mean[E.I_EPS_A1], mean[E.I_BETA] = 0.0, 0.0, -1.0, 0.5
+    sd = np.full(n, 1e-3)
+    sd[E.I_FORCE], sd[E.I_CREEP], sd[E.I_EPS_A1] = 2.0, 4e-4, 0.2
+    cov = _spd(np.random.default_rng(5), sd)
+    u = E.StepInputs(*[jnp.asarray(0.0)] * len(E.StepInputs._fields))._replace(
+        delta_mm=jnp.asarray(15.0), knob_step_mm=jnp.asarray(0.02))
+    dt = 200.0
+    m, P, C = E.process_moments(jnp.asarray(mean), jnp.asarray(cov), u, jnp.asarray(dt), p)
+    x = np.random.default_rng(6).multivariate_normal(mean, cov, size=400_000)
+    fx = np.asarray(jax.vmap(E.process_f, in_axes=(0, None, None, None))(
+        jnp.asarray(x), u, jnp.asarray(dt), p))
+    i = E.I_SLACK
+    quad_share = 1.0 - float((np.asarray(C)[:, i] @ np.linalg.solve(cov, np.asarray(C)[:, i]))
+                             / float(P[i, i]))
+    assert quad_share > 0.9          # the products are most of the variance here
+    assert abs(fx[:, i].mean() - float(m[i])) < 5 * fx[:, i].std() / np.sqrt(len(x))
+    assert abs(fx[:, i].var() / float(P[i, i]) - 1.0) < 0.02
+    # Cov(x, f(x)_slack), each element to 5 Monte-Carlo sds (sqrt(var x_j var y / N))
+    xc, yc = x - x.mean(0), fx[:, i] - fx[:, i].mean()
+    se = np.sqrt(x.var(0) * yc.var() / len(x))
+    assert np.all(np.abs(xc.T @ yc / len(x) - np.asarray(C)[:, i]) < 5 * se)
+
+
 def test_camera_model_equals_forced_joints_15_iterations_to_rounding(model):
     # joints_rad (the camera model) runs forced_joints' 15 relaxed steps in the residual
     # form (mechanics.relaxed_joints): the same iterates, so the same tip up to rounding.

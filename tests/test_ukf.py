@@ -148,6 +148,45 @@ def test_linear_equals_exact_kalman_and_rts(sp):
     assert np.array_equal(np.asarray(out.n_observed[:, 0]), np.asarray(inputs.masks[0]).sum(1))
 
 
+def _lin_moments(m, P, u, dt, p):
+    # the exact moments of the linear process: what ProcessModel.moments gives the predict
+    F = jnp.array([[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    return _jf(m, u, dt, p), F @ P @ F.T, P @ F.T
+
+
+LIN_PROCESS_MOMENTS = U.ProcessModel(_jf, _jQ, _lin_moments)
+
+
+@pytest.mark.parametrize("stride", [1, 7])
+def test_process_moments_filter_and_strided_smoother_equal_exact_kalman_and_rts(stride):
+    # with moments the predict takes no square root; the filter need not keep its predicted
+    # moments (the smoother repeats the predict), and a strided smoother returns the rows
+    # 0, s, 2s, ... of the full one. Tolerance 1e-9 relative, as the UT's linear case above.
+    inputs = lin_log(0)
+    T = inputs.dt.shape[0]
+    out = U.ukf_filter(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, inputs,
+                       store_predicted=False)
+    assert out.predicted_covs is None
+    fm, fP, pm, pP, ll, sm, sP = numpy_kf(inputs)
+    mean_close(out.filtered_means, fm, fP, 1e-9)
+    cov_close(out.filtered_covs, fP, 1e-9)
+    np.testing.assert_allclose(out.log_likelihoods, ll, rtol=1e-9, atol=1e-9)
+    sm_out = U.ukf_smoother(LIN_PROCESS_MOMENTS, out, inputs, output_stride=stride)
+    rows = np.arange(0, T, stride)
+    assert sm_out.means.shape == (len(rows), 4) and sm_out.health.shape == (T,)
+    mean_close(sm_out.means, sm[rows], sP[rows], 1e-9)
+    cov_close(sm_out.covs, sP[rows], 1e-9)
+    # the same smoother from stored predicted moments (the reuse path) gives the same rows
+    kept = U.ukf_filter(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, inputs)
+    again = U.ukf_smoother(LIN_PROCESS_MOMENTS, kept, inputs, output_stride=stride)
+    np.testing.assert_allclose(np.asarray(again.means), np.asarray(sm_out.means),
+                               rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="output_stride"):
+        U.ukf_smoother(LIN_PROCESS_MOMENTS, out, inputs, output_stride=0)
+    with pytest.raises(ValueError, match="predicted moments"):
+        U.ukf_smoother(LIN_PROCESS, out, inputs)
+
+
 def test_all_masked_step_is_pure_predict():
     inputs = lin_log(1)
     out = U.ukf_filter(LIN_PROCESS, LIN_MEAS, LIN_M0, LIN_P0, inputs)

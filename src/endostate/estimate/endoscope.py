@@ -53,6 +53,13 @@ inside it. Why these states and not DESIGN 4's (q, F, b), why the walk is on
 f and why the force follows the knob: docs/decisions.md, "The endoscope
 filter's state".
 
+The process is x plus two products of states (creep x tension, knob force x
+knob step) and the load cell is linear in x, so the predict and the load
+cell's update use their closed-form Gaussian moments (:func:`process_moments`,
+:func:`loadcell_moments`) instead of sigma points; only the camera, through
+the chain, needs the unscented transform (docs/decisions.md, "Closed-form
+predict").
+
 Sensors:
 
 * LVDT: delta is a known input (not a measurement). Its noise (0.01 mm, 0.1
@@ -191,7 +198,7 @@ __all__ = [
     "HEALTH_PARTIAL_WINDOW", "HEALTH_LVDT_BRIDGED", "HEALTH_FCELL_REFUSED",
     "HEALTH_CAMERA_REFUSED", "MAX_FILTER_BYTES", "EndoscopeModelParams", "StepInputs", "StateSpace",
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
-    "output_names", "initial_belief", "process_f", "process_Q", "loadcell_h", "loadcell_R",
+    "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
     "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
@@ -462,6 +469,44 @@ def process_f(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) 
     return x.at[I_SLACK].add(creep).at[I_FORCE].add(x[I_BETA] * u.knob_step_mm)
 
 
+def process_moments(mean: Array, cov: Array, u: StepInputs, dt: Array,
+                    params: EndoscopeModelParams) -> tuple[Array, Array, Array]:
+    """Exact Gaussian moments of :func:`process_f` for x ~ N(mean (n,), cov (n, n)).
+
+    f is x plus two products of states, dt creep T(x) on the slack and beta
+    knob_step on the force, with T linear in (eps_a1, f), so its mean, its
+    covariance and Cov(x, f(x)) have closed forms (Isserlis: third moments
+    vanish, fourth are sums of products of covariances). Returns (mean' (n,),
+    cov' (n, n) without Q, cross (n, n) = Cov(x, f(x))): the unscented
+    transform's numbers where it is exact (mean, cross), and the exact variance
+    of the creep term where it is not. Costs two small matmuls, no square root.
+    """
+    e = params.endoscope
+    p = e.intrinsic_slope_n_per_mm * u.delta_mm          # dT / d eps_a1, N
+    g_n = e.force_gain                                     # dT / d f
+    c = mean[I_CREEP]
+    T = _tension_n(mean, u.delta_mm, e)
+    P = cov
+    # E[c T(x)] = c T(m) + p P_c,eps + G P_c,f; gradient of c T(x) at the mean
+    ct_mean = c * T + p * P[I_CREEP, I_EPS_A1] + g_n * P[I_CREEP, I_FORCE]
+    n = mean.shape[-1]
+    grad = (jnp.zeros(n, mean.dtype).at[I_CREEP].set(T).at[I_EPS_A1].set(p * c)
+            .at[I_FORCE].set(g_n * c))
+    A = (jnp.eye(n, dtype=mean.dtype).at[I_SLACK].add(dt * grad)
+         .at[I_FORCE, I_BETA].add(u.knob_step_mm))
+    new_mean = (mean.at[I_SLACK].add(dt * ct_mean)
+                .at[I_FORCE].add(mean[I_BETA] * u.knob_step_mm))
+    cross = P @ A.T
+    # variance of the quadratic part p dc deps + G dc df (Isserlis)
+    pcc = P[I_CREEP, I_CREEP]
+    quad = (p ** 2 * (pcc * P[I_EPS_A1, I_EPS_A1] + P[I_CREEP, I_EPS_A1] ** 2)
+            + g_n ** 2 * (pcc * P[I_FORCE, I_FORCE] + P[I_CREEP, I_FORCE] ** 2)
+            + 2.0 * p * g_n * (pcc * P[I_EPS_A1, I_FORCE]
+                               + P[I_CREEP, I_EPS_A1] * P[I_CREEP, I_FORCE]))
+    new_cov = (A @ cross).at[I_SLACK, I_SLACK].add(dt ** 2 * quad)
+    return new_mean, new_cov, cross
+
+
 def process_Q(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) -> Array:
     """Process noise over dt: force, knob-force and slack walks, none on the constants."""
     f = params.filter
@@ -477,6 +522,19 @@ def loadcell_h(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
     f_mean = x[I_FORCE] - x[I_BETA] * u.win_lag_mm
     return (e.intrinsic_slope_n_per_mm * (1.0 + x[I_EPS_A1]) * u.win_delta_mm
             + e.intrinsic_offset_n + e.force_gain * f_mean)[None]
+
+
+def loadcell_moments(mean: Array, cov: Array, u: StepInputs,
+                     params: EndoscopeModelParams) -> tuple[Array, Array, Array]:
+    """Exact moments of :func:`loadcell_h` (linear in x) for x ~ N(mean (n,), cov (n, n)):
+    (y_hat (1,), Pyy (1, 1), Pxy (n, 1)), N, N^2, N x state units."""
+    e = params.endoscope
+    H = (jnp.zeros(mean.shape[-1], mean.dtype)
+         .at[I_EPS_A1].set(e.intrinsic_slope_n_per_mm * u.win_delta_mm)
+         .at[I_FORCE].set(e.force_gain)
+         .at[I_BETA].set(-e.force_gain * u.win_lag_mm))
+    Pxy = cov @ H
+    return loadcell_h(mean, u, params), jnp.reshape(H @ Pxy, (1, 1)), Pxy[:, None]
 
 
 def loadcell_R(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
@@ -538,14 +596,14 @@ def camera_R(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
     return jnp.diag(sd ** 2) + f.lvdt_sd_mm ** 2 * jnp.outer(J, J)
 
 
-PROCESS = U.ProcessModel(process_f, process_Q)
+PROCESS = U.ProcessModel(process_f, process_Q, process_moments)
 
 
 @functools.lru_cache(maxsize=None)
 def _measurements(gate_prob: float, loadcell_gate: tuple = (None, None)) -> tuple:
     # one object per gate setting, so the core's jit (static models) compiles once;
     # loadcell_gate: (gate_prob, gate_reopen) of the load cell
-    return (U.MeasurementModel(loadcell_h, loadcell_R, *loadcell_gate),
+    return (U.MeasurementModel(loadcell_h, loadcell_R, *loadcell_gate, loadcell_moments),
             U.MeasurementModel(camera_h, camera_R, gate_prob))
 
 
@@ -980,7 +1038,7 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
     m0, P0 = initial_belief(params)
     sp = sigma_point_params(params)
     out = U.ukf_filter(PROCESS, _measurements(gate_prob, loadcell_gate), m0, P0, inputs, params, sp,
-                       store_predicted=smooth)
+                       store_predicted=smooth and PROCESS.moments is None)
     sel = slice(None, None, output_stride)
     delta = inputs.u.delta_mm[sel]
     res = {"smoothed": None, "smoother_health": None,
@@ -990,16 +1048,16 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
         res["filtered"] = moments_over_time(out.filtered_means[sel], out.filtered_covs[sel],
                                             delta, params, full_cov)
         return res
-    sm = U.ukf_smoother(PROCESS, out, inputs, params, sp)
+    sm = U.ukf_smoother(PROCESS, out, inputs, params, sp, output_stride=output_stride)
     res["smoother_health"] = sm.health
     if not filtered_outputs:
         res["filtered"] = None
-        res["smoothed"] = moments_over_time(sm.means[sel], sm.covs[sel], delta, params, full_cov)
+        res["smoothed"] = moments_over_time(sm.means, sm.covs, delta, params, full_cov)
         return res
     # one output transform over both
     T = delta.shape[0]
-    both = moments_over_time(jnp.concatenate([out.filtered_means[sel], sm.means[sel]]),
-                             jnp.concatenate([out.filtered_covs[sel], sm.covs[sel]]),
+    both = moments_over_time(jnp.concatenate([out.filtered_means[sel], sm.means]),
+                             jnp.concatenate([out.filtered_covs[sel], sm.covs]),
                              jnp.concatenate([delta, delta]), params, full_cov)
     res["filtered"] = jax.tree_util.tree_map(lambda a: a[:T], both)
     res["smoothed"] = jax.tree_util.tree_map(lambda a: a[T:], both)

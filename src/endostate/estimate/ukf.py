@@ -18,6 +18,14 @@ the sigma points)::
 
 ``u`` is the per-step input pytree (any structure, or None).
 
+Closed-form moments (optional, ``ProcessModel.moments``,
+``MeasurementModel.moments``): where f or h is linear or quadratic in x, the
+Gaussian moments it maps N(m, P) to have a closed form, and the model may give
+them; the predict or that sensor's update then uses them instead of sigma points
+(no square root: the cost of a step is a few small matmuls). The unscented
+transform gives the same mean and cross covariance for such functions, and the
+same covariance up to the fourth-moment terms it does not see.
+
 Timeline (the same as filterpy's ``batch_filter``): ``init_mean, init_cov`` is
 the belief just before the first sample; step k predicts over ``dt[k]`` with
 ``u[k]``, then updates with the sensors in the order of ``measurements``. Give
@@ -204,10 +212,18 @@ class SigmaPointParams(NamedTuple):
 
 
 class ProcessModel(NamedTuple):
-    """f(x, u, dt, params) -> x' and Q(x, u, dt, params) -> (n, n); see module doc."""
+    """f(x, u, dt, params) -> x' and Q(x, u, dt, params) -> (n, n); see module doc.
+
+    moments: None, or moments(mean, cov, u, dt, params) -> (mean' (n,), cov'
+    (n, n), cross (n, n)): the Gaussian moments of f(x) for x ~ N(mean, cov),
+    without Q, and Cov(x, f(x)). Given (f linear or quadratic in x, where they
+    have closed forms), the predict uses them instead of sigma points: no
+    square root, and exact where the unscented transform is approximate.
+    """
 
     f: Callable
     Q: Callable
+    moments: Optional[Callable] = None
 
 
 class MeasurementModel(NamedTuple):
@@ -217,12 +233,17 @@ class MeasurementModel(NamedTuple):
     probability below which the NIS of the observed elements must lie.
     gate_reopen: None (the gate never reopens) or a Python int K >= 1: after
     K consecutive refusals the gate is open until an update passes it again.
+    moments: None, or moments(mean, cov, u, params) -> (y_hat (m,), Pyy (m, m),
+    Pxy (n, m)), the Gaussian moments of h(x) without R, where they have a
+    closed form (a linear h: H m + c, H P H', P H'); the update then takes no
+    square root.
     """
 
     h: Callable
     R: Callable
     gate_prob: Optional[float] = None
     gate_reopen: Optional[int] = None
+    moments: Optional[Callable] = None
 
 
 class UKFInputs(NamedTuple):
@@ -563,10 +584,14 @@ def _inputs_finite(u, dt) -> Array:
 
 def _predict(mean, cov, u, dt, process, params, sigma_params):
     # ukf_predict, plus the cross covariance C and the square root's health bits
-    pts, wm, wc, cov_used, root_health = sigma_points(mean, cov, sigma_params)
-    fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u, dt, params)
-    m, P, d = _moments(fx, wm, wc)
-    C = ((pts - mean).T * wc) @ d
+    if process.moments is not None:
+        m, P, C = process.moments(mean, cov, u, dt, params)
+        root_health = jnp.zeros((), jnp.int32)
+    else:
+        pts, wm, wc, cov_used, root_health = sigma_points(mean, cov, sigma_params)
+        fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u, dt, params)
+        m, P, d = _moments(fx, wm, wc)
+        C = ((pts - mean).T * wc) @ d
     P = _sym(P + process.Q(mean, u, dt, params))
     ok = _all_finite(m, P)
     health = root_health | jnp.where(_inputs_finite(u, dt), 0, HEALTH_BAD_INPUT).astype(jnp.int32)
@@ -614,13 +639,20 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
     cov = _sym(cov)
 
     def observe(_):
-        pts, wm, wc, cov_used, health = sigma_points(mean, cov, sigma_params)
-        hy = jax.vmap(measurement.h, in_axes=(0, None, None))(pts, u, params)
-        if hy.shape != (pts.shape[0], m_dim):
-            raise ValueError(f"measurement h returns shape {hy.shape[1:]}, "
-                             f"but its data have {m_dim} elements per step")
-        y_hat, Pyy, dy = _moments(hy, wm, wc)
-        Pxy = ((pts - mean).T * wc) @ dy
+        if measurement.moments is not None:
+            y_hat, Pyy, Pxy = measurement.moments(mean, cov, u, params)
+            cov_used, health = cov, jnp.zeros((), jnp.int32)
+            if y_hat.shape != (m_dim,):
+                raise ValueError(f"measurement moments return y_hat of shape {y_hat.shape}, "
+                                 f"but its data have {m_dim} elements per step")
+        else:
+            pts, wm, wc, cov_used, health = sigma_points(mean, cov, sigma_params)
+            hy = jax.vmap(measurement.h, in_axes=(0, None, None))(pts, u, params)
+            if hy.shape != (pts.shape[0], m_dim):
+                raise ValueError(f"measurement h returns shape {hy.shape[1:]}, "
+                                 f"but its data have {m_dim} elements per step")
+            y_hat, Pyy, dy = _moments(hy, wm, wc)
+            Pxy = ((pts - mean).T * wc) @ dy
         S = Pyy + measurement.R(mean, u, params)
         # masked rows/columns: identity in S, zero in Pxy, zero innovation
         both = obs[:, None] & obs[None, :]
@@ -671,6 +703,9 @@ def _check_models(process, measurements, inputs):
     if not (callable(process.f) and callable(process.Q)):
         raise TypeError("ProcessModel f and Q must be callables (x, u, dt, params); "
                         "wrap a constant Q as lambda x, u, dt, p: Q")
+    if process.moments is not None and not callable(process.moments):
+        raise TypeError("ProcessModel moments must be None or a callable "
+                        "(mean, cov, u, dt, params) -> (mean, cov, cross)")
     measurements = tuple(measurements)
     for i, mm in enumerate(measurements):
         if not isinstance(mm, MeasurementModel):
@@ -682,6 +717,9 @@ def _check_models(process, measurements, inputs):
                                              and 0.0 < mm.gate_prob < 1.0):
             raise ValueError(f"measurements[{i}].gate_prob must be None or a Python "
                              f"float in (0, 1), got {mm.gate_prob!r}")
+        if mm.moments is not None and not callable(mm.moments):
+            raise TypeError(f"measurements[{i}].moments must be None or a callable "
+                            "(mean, cov, u, params) -> (y_hat, Pyy, Pxy)")
         if mm.gate_reopen is not None and not (type(mm.gate_reopen) is int
                                                and mm.gate_reopen >= 1):
             raise ValueError(f"measurements[{i}].gate_reopen must be None or a Python "
@@ -784,7 +822,8 @@ def _ukf_filter(process, measurements, init_mean, init_cov, inputs, params,
 
 def ukf_smoother(process: ProcessModel, filtered: UKFOutput, inputs: UKFInputs,
                  params: Any = None, sigma_params: SigmaPointParams = SigmaPointParams(),
-                 unroll: int = 1, reuse_predict: bool = True) -> SmootherOutput:
+                 unroll: int = 1, reuse_predict: bool = True,
+                 output_stride: int = 1) -> SmootherOutput:
     """Unscented RTS smoother over a :func:`ukf_filter` output (backward scan).
 
     For k = T-2..0: sigma points of the filtered N(m_k, P_k) go through
@@ -800,36 +839,65 @@ def ukf_smoother(process: ProcessModel, filtered: UKFOutput, inputs: UKFInputs,
     (``predicted_cross_covs``, ``predict_root_health``), so the smoother's
     step is one Cholesky, one triangular inverse and a few matmuls. False, or
     a filter output without them, pushes the sigma points through f again
-    (the same numbers up to rounding: tests/test_ukf.py).
+    (the same numbers up to rounding: tests/test_ukf.py). With
+    ``process.moments`` the filter need not store its predicted moments
+    (``store_predicted=False``): the smoother repeats the filter's predict of
+    step k+1 from (m_k, P_k), two small matmuls, cheaper than keeping three
+    (T, n, n) arrays.
+
+    output_stride s: means (K, n) and covs (K, n, n) at samples 0, s, 2s, ...
+    only (K = ceil(T / s)); the recursion still runs over every sample and
+    health stays (T,).
     """
-    if filtered.predicted_means is None or filtered.predicted_covs is None:
+    s = int(output_stride)
+    if s < 1:
+        raise ValueError(f"output_stride must be an int >= 1, got {output_stride!r}")
+    have_pred = filtered.predicted_means is not None and filtered.predicted_covs is not None
+    if not have_pred and process.moments is None:
         raise ValueError("ukf_smoother needs the predicted moments: run ukf_filter "
-                         "with store_predicted=True")
+                         "with store_predicted=True (or give the process its moments)")
     cross = filtered.predicted_cross_covs
     root_health = filtered.predict_root_health
     if not reuse_predict or cross is None or root_health is None:
         cross = root_health = None
-    return _ukf_smoother(process, filtered.filtered_means, filtered.filtered_covs,
-                         filtered.predicted_means, filtered.predicted_covs,
+    pm, pc = (filtered.predicted_means, filtered.predicted_covs) if have_pred else (None, None)
+    if cross is None and process.moments is not None:
+        pm = pc = None                    # repeat the filter's predict instead
+    return _ukf_smoother(process, filtered.filtered_means, filtered.filtered_covs, pm, pc,
                          jnp.asarray(inputs.dt, jnp.float64), inputs.u, params,
-                         SigmaPointParams(*sigma_params), unroll, cross, root_health)
+                         SigmaPointParams(*sigma_params), unroll, cross, root_health, s)
 
 
-@partial(jax.jit, static_argnums=(0, 9))
+@partial(jax.jit, static_argnums=(0, 9, 12))
 def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll,
-                  cross=None, root_health=None):
-    u_next = jax.tree_util.tree_map(lambda a: a[1:], u)
+                  cross=None, root_health=None, stride=1):
+    T = fm.shape[0]
     reuse = cross is not None
+    repeat = pm is None
 
-    def step(carry, xs):
+    def row(a, k):
+        return lax.dynamic_index_in_dim(a, k, 0, keepdims=False)
+
+    def step(carry, k):
+        # smoothed at k from smoothed at k + 1; k > T - 2 (padding) keeps the carry
         ms_next, Ps_next = carry
-        if reuse:
-            m, P, mp, Pp, C, health = xs
+        valid = k <= T - 2
+        kk = jnp.minimum(k, T - 2)
+        m, P = row(fm, kk), row(fc, kk)
+        if repeat:
+            u1 = jax.tree_util.tree_map(lambda a: row(a, kk + 1), u)
+            mp, Pp, _, C, health = _predict(m, P, u1, row(dt, kk + 1), process, params,
+                                            sigma_params)
         else:
-            m, P, mp, Pp, dt1, u1 = xs
-            pts, wm, wc, _, health = sigma_points(m, P, sigma_params)
-            fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u1, dt1, params)
-            C = ((pts - m).T * wc) @ (fx - wm @ fx)
+            mp, Pp = row(pm, kk + 1), row(pc, kk + 1)
+            if reuse:
+                C, health = row(cross, kk + 1), row(root_health, kk + 1)
+            else:
+                u1 = jax.tree_util.tree_map(lambda a: row(a, kk + 1), u)
+                pts, wm, wc, _, health = sigma_points(m, P, sigma_params)
+                fx = jax.vmap(process.f, in_axes=(0, None, None, None))(
+                    pts, u1, row(dt, kk + 1), params)
+                C = ((pts - m).T * wc) @ (fx - wm @ fx)
         Li = inv_lower(_chol(_sym(Pp)))
         G = (C @ Li.T) @ Li
         ms = m + G @ (ms_next - mp)
@@ -837,16 +905,30 @@ def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll,
         ok = _all_finite(ms, Ps)
         health = health | jnp.where(ok, 0, HEALTH_UPDATE_FAILED).astype(jnp.int32)
         ms, Ps = jnp.where(ok, ms, m), jnp.where(ok, Ps, P)
-        return (ms, Ps), (ms, Ps, health)
+        ms, Ps = jnp.where(valid, ms, ms_next), jnp.where(valid, Ps, Ps_next)
+        return (ms, Ps), jnp.where(valid, health, 0).astype(jnp.int32)
 
-    if reuse:
-        xs = (fm[:-1], fc[:-1], pm[1:], pc[1:], cross[1:], root_health[1:])
-    else:
-        xs = (fm[:-1], fc[:-1], pm[1:], pc[1:], dt[1:], u_next)
-    _, (ms, Ps, health) = lax.scan(step, (fm[-1], fc[-1]), xs, reverse=True, unroll=unroll)
-    means = jnp.concatenate([ms, fm[-1:]], axis=0)
-    covs = jnp.concatenate([Ps, fc[-1:]], axis=0)
-    health = jnp.concatenate([health, jnp.zeros(1, jnp.int32)])
+    n_out = -(-T // stride)
+    offsets = jnp.arange(stride - 1, -1, -1)
+
+    def block(carry, j):
+        # samples j s + stride - 1 .. j s, backwards; emit the smoothed at j s
+        carry, health = lax.scan(step, carry, j * stride + offsets, unroll=unroll)
+        return carry, (carry[0], carry[1], health[::-1])
+
+    if T < 2:
+        return SmootherOutput(fm, fc, jnp.zeros(T, jnp.int32))
+    if stride == 1:
+        def each(carry, k):
+            carry, health = step(carry, k)
+            return carry, (carry[0], carry[1], health)
+
+        _, (means, covs, health) = lax.scan(each, (fm[-1], fc[-1]), jnp.arange(T),
+                                            reverse=True, unroll=unroll)
+        return SmootherOutput(means, covs, health)
+    _, (means, covs, health) = lax.scan(block, (fm[-1], fc[-1]), jnp.arange(n_out),
+                                        reverse=True)
+    health = health.reshape(-1)[:T]
     return SmootherOutput(means, covs, health)
 
 
