@@ -185,6 +185,34 @@ def test_process_moments_match_monte_carlo_where_the_products_dominate(model):
     assert np.all(np.abs(xc.T @ yc / len(x) - np.asarray(C)[:, i]) < 5 * se)
 
 
+def test_filter_smoother_equals_filter_then_rts_smoother(model):
+    # the campaign path (ukf_filter_smoother: MBF, rows at the stride) against ukf_filter +
+    # ukf_smoother on a world log with camera fixes, gates and load-cell windows: the same
+    # numbers up to rounding (bound 1e-9 in sds: two orders of summation over 3,500 steps;
+    # about 1e-12 measured on a 35 s log), every health bit equal.
+    world, sim = _sim(2, 0.1)
+    p = E.model_params(model)
+    prep = E.prepare_inputs(sim.log, p, "log")
+    ss = E.state_space(p)
+    for stride in (1, 10):
+        f, sm = U.ukf_filter_smoother(ss.process, ss.measurements, ss.init_mean, ss.init_cov,
+                                      prep.inputs, p, ss.sigma_params, stride)
+        out = U.ukf_filter(ss.process, ss.measurements, ss.init_mean, ss.init_cov, prep.inputs,
+                           p, ss.sigma_params, store_predicted=False)
+        ref = U.ukf_smoother(ss.process, out, prep.inputs, p, ss.sigma_params,
+                             output_stride=stride)
+        assert int(np.sum(np.asarray(out.sensor_status)[:, 1] == U.SENSOR_USED)) > 10
+        np.testing.assert_array_equal(np.asarray(f.health), np.asarray(out.health))
+        np.testing.assert_array_equal(np.asarray(f.sensor_status), np.asarray(out.sensor_status))
+        np.testing.assert_array_equal(np.asarray(f.filtered_means),
+                                      np.asarray(out.filtered_means[::stride]))
+        sd = np.sqrt(np.diagonal(np.asarray(ref.covs), axis1=1, axis2=2))
+        assert np.max(np.abs(np.asarray(sm.means - ref.means)) / sd) < 1e-9
+        scale = sd[:, :, None] * sd[:, None, :]
+        assert np.max(np.abs(np.asarray(sm.covs - ref.covs)) / scale) < 1e-9
+        np.testing.assert_array_equal(np.asarray(sm.health), np.asarray(ref.health))
+
+
 def test_camera_model_equals_forced_joints_15_iterations_to_rounding(model):
     # joints_rad (the camera model) runs forced_joints' 15 relaxed steps in the residual
     # form (mechanics.relaxed_joints): the same iterates, so the same tip up to rounding.

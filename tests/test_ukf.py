@@ -187,6 +187,38 @@ def test_process_moments_filter_and_strided_smoother_equal_exact_kalman_and_rts(
         U.ukf_smoother(LIN_PROCESS, out, inputs)
 
 
+@pytest.mark.parametrize("stride", [1, 7])
+def test_filter_smoother_mbf_equals_exact_kalman_and_rts(stride):
+    # ukf_filter_smoother (modified Bryson-Frazier, no inverse in the backward pass) gives
+    # the exact filter and RTS smoother at the kept rows, 1e-9 relative as above; a step
+    # with a non-finite dt (predict failed, the posterior kept: the transition is I there)
+    # gives the same rows as ukf_filter + ukf_smoother.
+    inputs = lin_log(0)
+    T = inputs.dt.shape[0]
+    rows = np.arange(0, T, stride)
+    f, sm = U.ukf_filter_smoother(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, inputs,
+                                  output_stride=stride)
+    fm, fP, pm, pP, ll, smm, sP = numpy_kf(inputs)
+    assert f.filtered_means.shape == (len(rows), 4) and f.health.shape == (T,)
+    mean_close(f.filtered_means, fm[rows], fP[rows], 1e-9)
+    cov_close(f.filtered_covs, fP[rows], 1e-9)
+    np.testing.assert_allclose(f.log_likelihoods, ll, rtol=1e-9, atol=1e-9)
+    mean_close(sm.means, smm[rows], sP[rows], 1e-9)
+    cov_close(sm.covs, sP[rows], 1e-9)
+    bad = inputs._replace(dt=inputs.dt.at[40].set(jnp.nan))
+    f2, sm2 = U.ukf_filter_smoother(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, bad,
+                                    output_stride=stride)
+    out = U.ukf_filter(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, bad, store_predicted=False)
+    ref = U.ukf_smoother(LIN_PROCESS_MOMENTS, out, bad, output_stride=stride)
+    assert int(out.health[40]) & U.HEALTH_PREDICT_FAILED
+    np.testing.assert_array_equal(np.asarray(f2.health), np.asarray(out.health))
+    sd = np.sqrt(np.diagonal(np.asarray(ref.covs), axis1=1, axis2=2))
+    assert np.max(np.abs(np.asarray(sm2.means - ref.means)) / sd) < 1e-9
+    assert np.max(np.abs(np.asarray(sm2.covs - ref.covs)) / (sd[:, :, None] * sd[:, None, :])) < 1e-9
+    with pytest.raises(ValueError, match="moments"):
+        U.ukf_filter_smoother(LIN_PROCESS, LIN_MEAS, LIN_M0, LIN_P0, inputs)
+
+
 def test_all_masked_step_is_pure_predict():
     inputs = lin_log(1)
     out = U.ukf_filter(LIN_PROCESS, LIN_MEAS, LIN_M0, LIN_P0, inputs)

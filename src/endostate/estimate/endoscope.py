@@ -1037,18 +1037,24 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
     """
     m0, P0 = initial_belief(params)
     sp = sigma_point_params(params)
-    out = U.ukf_filter(PROCESS, _measurements(gate_prob, loadcell_gate), m0, P0, inputs, params, sp,
-                       store_predicted=smooth and PROCESS.moments is None)
+    meas = _measurements(gate_prob, loadcell_gate)
     sel = slice(None, None, output_stride)
     delta = inputs.u.delta_mm[sel]
+    if smooth:
+        # filter and smoother in one (the MBF recursion: ukf.ukf_filter_smoother), rows
+        # at the stride only; the same numbers as ukf_filter + ukf_smoother
+        out, sm = U.ukf_filter_smoother(PROCESS, meas, m0, P0, inputs, params, sp,
+                                        output_stride)
+        fm, fc = out.filtered_means, out.filtered_covs
+    else:
+        out = U.ukf_filter(PROCESS, meas, m0, P0, inputs, params, sp, store_predicted=False)
+        fm, fc = out.filtered_means[sel], out.filtered_covs[sel]
     res = {"smoothed": None, "smoother_health": None,
            "log_likelihood": out.log_likelihood, "health": out.health,
            "sensor_status": out.sensor_status, "nis": out.nis}
     if not smooth:
-        res["filtered"] = moments_over_time(out.filtered_means[sel], out.filtered_covs[sel],
-                                            delta, params, full_cov)
+        res["filtered"] = moments_over_time(fm, fc, delta, params, full_cov)
         return res
-    sm = U.ukf_smoother(PROCESS, out, inputs, params, sp, output_stride=output_stride)
     res["smoother_health"] = sm.health
     if not filtered_outputs:
         res["filtered"] = None
@@ -1056,8 +1062,8 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
         return res
     # one output transform over both
     T = delta.shape[0]
-    both = moments_over_time(jnp.concatenate([out.filtered_means[sel], sm.means]),
-                             jnp.concatenate([out.filtered_covs[sel], sm.covs]),
+    both = moments_over_time(jnp.concatenate([fm, sm.means]),
+                             jnp.concatenate([fc, sm.covs]),
                              jnp.concatenate([delta, delta]), params, full_cov)
     res["filtered"] = jax.tree_util.tree_map(lambda a: a[:T], both)
     res["smoothed"] = jax.tree_util.tree_map(lambda a: a[T:], both)

@@ -296,7 +296,14 @@ class UKFOutput(NamedTuple):
 
 class UpdateResult(NamedTuple):
     """One sensor update: posterior mean (n,), cov (n, n), log_likelihood (),
-    nis (), n_observed () int32, status () int8 SENSOR_*, health () int32."""
+    nis (), n_observed () int32, status () int8 SENSOR_*, health () int32.
+
+    linearisation (with ``ukf_update(..., linearise=True)``, else None): (W (m, n),
+    Hb (m, n), e (m,)) of the update as applied, in whitened form: S = Ls Ls',
+    W = Ls^-1 Pxy', e = Ls^-1 v and Hb = Ls^-1 H, H = Pxy' P^-1 the statistical
+    linearisation of h (its Jacobian for a linear h); zeros where no update
+    was applied. What :func:`ukf_filter_smoother`'s backward pass needs.
+    """
 
     mean: Array
     cov: Array
@@ -305,6 +312,7 @@ class UpdateResult(NamedTuple):
     n_observed: Array
     status: Array
     health: Array
+    linearisation: Any = None
 
 
 class SmootherOutput(NamedTuple):
@@ -332,6 +340,11 @@ def merwe_weights(n: int, sigma_params: SigmaPointParams = SigmaPointParams()):
     wm = jnp.full(2 * n + 1, w).at[0].set(lam / (n + lam))
     wc = wm.at[0].add(1.0 - alpha**2 + beta)
     return wm, wc, jnp.sqrt(n + lam)
+
+
+def _lambda(n: int, sigma_params: SigmaPointParams) -> Array:
+    alpha, _, kappa = (jnp.asarray(v, jnp.float64) for v in sigma_params)
+    return alpha**2 * (n + kappa) - n
 
 
 def _sym(P: Array) -> Array:
@@ -596,7 +609,9 @@ def _predict(mean, cov, u, dt, process, params, sigma_params):
     ok = _all_finite(m, P)
     health = root_health | jnp.where(_inputs_finite(u, dt), 0, HEALTH_BAD_INPUT).astype(jnp.int32)
     health = health | jnp.where(ok, 0, HEALTH_PREDICT_FAILED).astype(jnp.int32)
-    return jnp.where(ok, m, mean), jnp.where(ok, P, _sym(cov)), health, C, root_health
+    # a failed predict keeps the posterior: x' = x, so its cross covariance is P
+    return (jnp.where(ok, m, mean), jnp.where(ok, P, _sym(cov)), health,
+            jnp.where(ok, C, _sym(cov)), root_health)
 
 
 def ukf_predict(mean: Array, cov: Array, u: Any, dt: Array, process: ProcessModel,
@@ -620,7 +635,7 @@ def _chi2_table(gate_prob: Optional[float], m: int) -> Optional[np.ndarray]:
 def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
                measurement: MeasurementModel, params: Any = None,
                sigma_params: SigmaPointParams = SigmaPointParams(),
-               gate_open: Any = False) -> UpdateResult:
+               gate_open: Any = False, linearise: bool = False) -> UpdateResult:
     """Update N(mean, cov) with one sensor's measurement y (m,).
 
     mask: (m,) bool, True = present (None: all present); non-finite y elements
@@ -638,6 +653,8 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
     table = _chi2_table(measurement.gate_prob, m_dim)
     cov = _sym(cov)
 
+    n = mean.shape[-1]
+
     def observe(_):
         if measurement.moments is not None:
             y_hat, Pyy, Pxy = measurement.moments(mean, cov, u, params)
@@ -645,6 +662,8 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
             if y_hat.shape != (m_dim,):
                 raise ValueError(f"measurement moments return y_hat of shape {y_hat.shape}, "
                                  f"but its data have {m_dim} elements per step")
+            if linearise:   # a linear h: its Jacobian is the linearisation
+                H = jax.jacfwd(measurement.h)(mean, u, params)
         else:
             pts, wm, wc, cov_used, health = sigma_points(mean, cov, sigma_params)
             hy = jax.vmap(measurement.h, in_axes=(0, None, None))(pts, u, params)
@@ -653,6 +672,10 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
                                  f"but its data have {m_dim} elements per step")
             y_hat, Pyy, dy = _moments(hy, wm, wc)
             Pxy = ((pts - mean).T * wc) @ dy
+            if linearise:   # H = Pxy' P^-1 through the sigma points' own root
+                root = (pts[1:n + 1] - mean).T / jnp.sqrt(jnp.asarray(n, pts.dtype)
+                                                          + _lambda(n, sigma_params))
+                H = solve_lower_t(root, solve_lower(root, Pxy)).T
         S = Pyy + measurement.R(mean, u, params)
         # masked rows/columns: identity in S, zero in Pxy, zero innovation
         both = obs[:, None] & obs[None, :]
@@ -679,18 +702,28 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
         health = health | jnp.where(status == SENSOR_REOPENED, HEALTH_GATE_REOPENED,
                                     0).astype(jnp.int32)
         health = health | jnp.where(status == SENSOR_FAILED, HEALTH_UPDATE_FAILED, 0).astype(jnp.int32)
+        lin = ()
+        if linearise:
+            Hb = solve_lower(Ls, jnp.where(obs[:, None], H, 0.0))
+            lin = (jnp.where(apply, W, 0.0), jnp.where(apply, Hb, 0.0), jnp.where(apply, e, 0.0))
         return (jnp.where(apply, new_mean, mean), jnp.where(apply, new_cov, cov),
-                jnp.where(apply, loglik, 0.0), jnp.where(ok, nis, 0.0), status, health)
+                jnp.where(apply, loglik, 0.0), jnp.where(ok, nis, 0.0), status, health) + lin
 
     def skip(_):
         zero = jnp.zeros((), mean.dtype)
-        return mean, cov, zero, zero, jnp.int8(SENSOR_MISSING), jnp.int32(0)
+        lin = ()
+        if linearise:
+            lin = (jnp.zeros((m_dim, n), mean.dtype), jnp.zeros((m_dim, n), mean.dtype),
+                   jnp.zeros(m_dim, mean.dtype))
+        return (mean, cov, zero, zero, jnp.int8(SENSOR_MISSING), jnp.int32(0)) + lin
 
     # nothing observed: skip the sigma points and solves (lax.cond, so on one log
     # the work is not done; under vmap both branches run and are selected)
-    new_mean, new_cov, loglik, nis, status, health = lax.cond(n_obs > 0, observe, skip, None)
+    res = lax.cond(n_obs > 0, observe, skip, None)
+    new_mean, new_cov, loglik, nis, status, health = res[:6]
     return UpdateResult(mean=new_mean, cov=new_cov, log_likelihood=loglik, nis=nis,
-                        n_observed=n_obs, status=status, health=health | nan_flag)
+                        n_observed=n_obs, status=status, health=health | nan_flag,
+                        linearisation=res[6:] if linearise else None)
 
 
 # ---------------------------------------------------------------------------
@@ -762,7 +795,7 @@ def ukf_filter(process: ProcessModel, measurements: Sequence[MeasurementModel],
 def ukf_step(carry: tuple, xs: tuple, process: ProcessModel,
              measurements: Sequence[MeasurementModel], params: Any = None,
              sigma_params: SigmaPointParams = SigmaPointParams(),
-             store_predicted: bool = False) -> tuple:
+             store_predicted: bool = False, linearise: bool = False) -> tuple:
     """One step of :func:`ukf_filter` (its scan body), for streaming use.
 
     carry: (mean (n,), cov (n, n), refused (S,) int32: consecutive gate
@@ -770,7 +803,8 @@ def ukf_step(carry: tuple, xs: tuple, process: ProcessModel,
     masks tuple of (m_i,) bool). measurements: a tuple of MeasurementModel.
     Returns (carry, (mean, cov, pred, log_likelihood, health, status (S,),
     nis (S,), n_observed (S,))), pred = (pm, pc, cross_cov, root_health) of
-    the predict (:class:`UKFOutput`) with store_predicted, else None.
+    the predict (:class:`UKFOutput`) with store_predicted, else None. With
+    linearise, a ninth element: each sensor's :attr:`UpdateResult.linearisation`.
     Scanning it over a log gives exactly :func:`ukf_filter`.
     """
     mean, cov, refused = carry
@@ -781,10 +815,12 @@ def ukf_step(carry: tuple, xs: tuple, process: ProcessModel,
     ll = jnp.zeros((), mean.dtype)
     stats = []
     new_refused = []
+    lins = []
     for i, (mm, y, mk) in enumerate(zip(measurements, ys, masks)):
         gate_open = (False if mm.gate_reopen is None
                      else refused[i] >= mm.gate_reopen)
-        r = ukf_update(mean, cov, y, mk, u, mm, params, sigma_params, gate_open)
+        r = ukf_update(mean, cov, y, mk, u, mm, params, sigma_params, gate_open, linearise)
+        lins.append(r.linearisation)
         mean, cov = r.mean, r.cov
         ll = ll + r.log_likelihood
         health = health | r.health
@@ -801,6 +837,8 @@ def ukf_step(carry: tuple, xs: tuple, process: ProcessModel,
     nobs = jnp.stack([s[2] for s in stats]) if stats else jnp.zeros(0, jnp.int32)
     pred = (pm, pc, cross, root_health) if store_predicted else None
     out = (mean, cov, pred, ll, health, status, nis, nobs)
+    if linearise:
+        out = out + (tuple(lins),)
     return (mean, cov, refused), out
 
 
@@ -930,6 +968,127 @@ def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll,
                                         reverse=True)
     health = health.reshape(-1)[:T]
     return SmootherOutput(means, covs, health)
+
+
+def ukf_filter_smoother(process: ProcessModel, measurements: Sequence[MeasurementModel],
+                        init_mean: Array, init_cov: Array, inputs: UKFInputs,
+                        params: Any = None,
+                        sigma_params: SigmaPointParams = SigmaPointParams(),
+                        output_stride: int = 1) -> tuple[UKFOutput, SmootherOutput]:
+    """The filter and the smoother of one log, with rows at samples 0, s, 2s, ... only.
+
+    The same numbers as :func:`ukf_filter` then :func:`ukf_smoother` (up to
+    rounding; tests/test_ukf.py), by the modified Bryson-Frazier recursion: the
+    forward pass keeps, per step, the filtered mean and each update's whitened
+    linearisation (:attr:`UpdateResult.linearisation`, a few (m, n) rows) instead
+    of (T, n, n) covariances; the backward pass carries the adjoint (lambda
+    (n,), Lambda (n, n)) through the updates (rank-m corrections where a sensor
+    was applied) and through each predict's transition A = df/dx at the
+    filtered mean (two n x n matmuls), with no inverse; the smoothed row at k is
+    m_k - P_k lambda_k, P_k - P_k Lambda_k P_k. Needs ``process.moments``
+    whose cross covariance is P A' (f linear or quadratic in x, as the moments
+    are exact only then) and, for measurements with ``moments``, a linear h.
+
+    Returns (UKFOutput with filtered_means (K, n), filtered_covs (K, n, n) at
+    the K = ceil(T / s) kept rows, no predicted moments, the per-step fields as
+    in :func:`ukf_filter`; SmootherOutput at the same rows, health (T,)).
+    """
+    if process.moments is None:
+        raise ValueError("ukf_filter_smoother needs process.moments (a process whose "
+                         "Gaussian moments have a closed form); use ukf_filter and "
+                         "ukf_smoother")
+    s = int(output_stride)
+    if s < 1:
+        raise ValueError(f"output_stride must be an int >= 1, got {output_stride!r}")
+    measurements, inputs = _check_models(process, measurements, inputs)
+    return _ukf_filter_smoother(process, measurements, jnp.asarray(init_mean, jnp.float64),
+                                jnp.asarray(init_cov, jnp.float64), inputs, params,
+                                SigmaPointParams(*sigma_params), s)
+
+
+@partial(jax.jit, static_argnums=(0, 1, 7))
+def _ukf_filter_smoother(process, measurements, init_mean, init_cov, inputs, params,
+                         sigma_params, stride):
+    dt = jnp.asarray(inputs.dt, jnp.float64)
+    T = dt.shape[0]
+    n = init_mean.shape[-1]
+    n_out = -(-T // stride)
+    n_pad = n_out * stride
+    xs_all = (dt, inputs.u, inputs.ys, inputs.masks)
+
+    def at(k):
+        return jax.tree_util.tree_map(lambda a: lax.dynamic_index_in_dim(a, k, 0, False),
+                                      xs_all)
+
+    # forward: blocks of `stride` steps; a block keeps the posterior of its first step
+    def fstep(carry, k):
+        state, kept = carry
+        valid = k < T
+        new_state, out = ukf_step(state, at(jnp.minimum(k, T - 1)), process, measurements,
+                                  params, sigma_params, False, True)
+        state = jax.tree_util.tree_map(lambda a, b: jnp.where(valid, a, b), new_state, state)
+        first = (k % stride) == 0
+        kept = (jnp.where(first, state[0], kept[0]), jnp.where(first, state[1], kept[1]))
+        _, _, _, ll, health, status, nis, nobs, lins = out
+        return (state, kept), (state[0], ll, health, status, nis, nobs, lins)
+
+    def fblock(carry, j):
+        carry, per = lax.scan(fstep, carry, j * stride + jnp.arange(stride))
+        return carry, (carry[1], per)
+
+    state0 = (init_mean, _sym(init_cov), jnp.zeros(len(measurements), jnp.int32))
+    _, ((km, kc), per) = lax.scan(fblock, (state0, (init_mean, init_cov)),
+                                  jnp.arange(n_out))
+    per = jax.tree_util.tree_map(lambda a: a.reshape((n_pad,) + a.shape[2:])[:T], per)
+    fm, lls, health, status, nis, nobs, lins = per
+
+    # backward: the adjoint after step k's updates (lambda_k, Lambda_k), from T-1 down
+    eye = jnp.eye(n, dtype=init_mean.dtype)
+
+    def undo_updates(lam, Lam, lin_k):
+        for W, Hb, e in reversed(lin_k):           # the last sensor applied first
+            def correct(args):
+                lam, Lam = args
+                M = eye - W.T @ Hb                    # I - K H
+                return (M.T @ lam - Hb.T @ e, M.T @ Lam @ M + Hb.T @ Hb)
+            lam, Lam = lax.cond(jnp.any(W != 0.0), correct, lambda a: a, (lam, Lam))
+        return lam, Lam
+
+    def bstep(carry, k):
+        # in: the adjoint after step k+1's updates; out: after step k's
+        lam, Lam = carry
+        valid = k <= T - 2
+        kk = jnp.minimum(k, T - 2)
+        lin = jax.tree_util.tree_map(lambda a: lax.dynamic_index_in_dim(a, kk + 1, 0, False),
+                                     lins)
+        lam1, Lam1 = undo_updates(lam, Lam, lin)       # before step k+1's updates
+        dt1, u1, _, _ = at(kk + 1)
+        m_k = lax.dynamic_index_in_dim(fm, kk, 0, False)
+        A = jax.jacfwd(process.f)(m_k, u1, dt1, params)
+        failed = (lax.dynamic_index_in_dim(health, kk + 1, 0, False)
+                  & HEALTH_PREDICT_FAILED) != 0
+        A = jnp.where(failed, eye, A)
+        lam_k, Lam_k = A.T @ lam1, A.T @ Lam1 @ A
+        return (jnp.where(valid, lam_k, lam), jnp.where(valid, Lam_k, Lam)), None
+
+    def bblock(carry, j):
+        carry, _ = lax.scan(bstep, carry, j * stride + jnp.arange(stride - 1, -1, -1))
+        return carry, carry
+
+    lam0 = (jnp.zeros(n, init_mean.dtype), jnp.zeros((n, n), init_mean.dtype))
+    _, (lam_rows, Lam_rows) = lax.scan(bblock, lam0, jnp.arange(n_out), reverse=True)
+
+    def row(m, P, lam, Lam):
+        ms = m - P @ lam
+        Ps = _sym(P - P @ Lam @ P)
+        ok = _all_finite(ms, Ps)
+        return (jnp.where(ok, ms, m), jnp.where(ok, Ps, P),
+                jnp.where(ok, 0, HEALTH_UPDATE_FAILED).astype(jnp.int32))
+
+    sm, sc, row_health = jax.vmap(row)(km, kc, lam_rows, Lam_rows)
+    sm_health = jnp.zeros(n_pad, jnp.int32).at[jnp.arange(n_out) * stride].set(row_health)[:T]
+    filtered = UKFOutput(km, kc, None, None, jnp.sum(lls), lls, health, status, nis, nobs)
+    return filtered, SmootherOutput(sm, sc, sm_health)
 
 
 def describe_health(flags: int) -> list[str]:
