@@ -16,7 +16,11 @@ Pieces (one log, ``lax.scan`` over all T samples, steady state):
                 ``endostate filter``'s scan)
   filter_pred   ukf_filter, store_predicted=True (what the smoother needs)
   smoother      ukf_smoother on that output
-  both          filter_pred + smoother (a campaign run's scans)
+  both          filter_pred + smoother (a campaign run's scans before
+                ``ukf_filter_smoother``)
+  campaign      a campaign run's scans as the tree does them: ``ukf_filter_smoother``
+                with rows every CAMPAIGN_STRIDE-th sample where the tree has it,
+                else filter_pred + smoother
   camera_upd    one camera update per camera fix (a scan over the fixes only),
                 reported per fix
   cholesky      cholesky_lower of every filtered covariance (n x n)
@@ -85,6 +89,13 @@ def worker(log_path: str, reps: int, out_npz: str) -> dict:
     res["both"] = best(lambda: U.ukf_smoother(ss.process, filt(True), inp, params,
                                               ss.sigma_params), reps) / T
     sm = smooth()
+    if hasattr(U, "ukf_filter_smoother"):
+        from endostate.estimate.run import CAMPAIGN_STRIDE
+        res["campaign"] = best(lambda: U.ukf_filter_smoother(
+            ss.process, ss.measurements, ss.init_mean, ss.init_cov, inp, params,
+            ss.sigma_params, CAMPAIGN_STRIDE), reps) / T
+    else:
+        res["campaign"] = res["both"]
 
     cam = np.flatnonzero(np.isfinite(np.asarray(inp.ys[1])).any(axis=1))
     fm, fc = out.filtered_means[cam - 1], out.filtered_covs[cam - 1]
@@ -122,7 +133,7 @@ def worker(log_path: str, reps: int, out_npz: str) -> dict:
     return res
 
 
-PIECES = ("filter", "filter_pred", "smoother", "both", "camera_upd", "cholesky")
+PIECES = ("filter", "filter_pred", "smoother", "both", "campaign", "camera_upd", "cholesky")
 SECONDS = ("filter_file", "filter_table", "cli_filter")
 
 
