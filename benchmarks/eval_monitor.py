@@ -570,9 +570,20 @@ def print_coupon_comparison(d: pd.DataFrame) -> None:
             print(f"| {r.statistic} | {r.measured:.1f} | [{r.measured_lo:.1f}, "
                   f"{r.measured_hi:.1f}] | {r.plan:.1f} | {r.paired:.1f} | [{r.paired_lo:.1f}, "
                   f"{r.paired_hi:.1f}] | {'yes' if r.paired_lo <= 0 <= r.paired_hi else 'NO'} |")
-    tau = d.groupby("campaign")[["tau_true", "tau_post_mean"]].first()
-    print("batch sd tau per campaign (true, posterior mean): "
-          + ", ".join(f"{a:.3f}/{b:.3f}" for a, b in tau.to_numpy()))
+    print("\nper campaign: batch sd tau true / posterior mean; new-batch runs reaching the "
+          "target without / with the coupon; shrink (diff of medians, points) measured / "
+          "plan's simulated worlds")
+    print("| campaign | tau true / posterior | reached without / with | shrink measured | "
+          "plan |")
+    print("|---|---|---|---|---|")
+    for c, g in d.groupby("campaign"):
+        swo = np.concatenate(list(g["plan_sim_without"]))
+        sw = np.concatenate(list(g["plan_sim_with"]))
+        ok = np.isfinite(swo) & np.isfinite(sw)
+        print(f"| {c} | {g['tau_true'].iloc[0]:.3f} / {g['tau_post_mean'].iloc[0]:.3f} | "
+              f"{g['reached'].mean():.2f} / {g['coupon_reached'].mean():.2f} | "
+              f"{100 * (g['overshoot'].median() - g['coupon_overshoot'].median()):.1f} | "
+              f"{100 * (np.median(swo[ok]) - np.median(sw[ok])):.1f} |")
 
 if __name__ == "__main__":
     main()
