@@ -415,11 +415,13 @@ def main():
                          "(no calibration: with --truth prior, a check of the machinery)")
     ap.add_argument("--full-runs", type=int, default=0,
                     help="only: the streaming monitor on this many full world runs")
-    ap.add_argument("--tables", default=None,
-                    help="only: print the tables of a finished or partial study (its --out .pkl)")
+    ap.add_argument("--tables", default=None, nargs="+",
+                    help="only: print the tables of finished or partial studies (their --out "
+                         ".pkl files, pooled: e.g. two --seed0 ranges)")
     args = ap.parse_args()
     if args.tables:
-        return tables(pd.read_pickle(args.tables), args)
+        return tables(pd.concat([pd.read_pickle(f) for f in args.tables], ignore_index=True),
+                      args)
     model = load_model()
     if args.full_runs:
         d = full_runs(model, args.full_runs, args.draws)
