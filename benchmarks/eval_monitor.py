@@ -491,11 +491,14 @@ def tables(df: pd.DataFrame, args) -> None:
           f"{100 * d['overshoot'].median():.1f} %), 90th pct "
           f"{100 * d['coupon_overshoot'].quantile(0.9):.1f} %; mean weights' ESS "
           f"{d['coupon_ess'].mean():.0f}; plan's stop-time interval shrink "
-          f"{100 * d['plan_shrink'].mean():.0f} %")
-    fin = np.isfinite(d["overshoot"]) & np.isfinite(d["coupon_overshoot"])
+          f"{100 * d['plan_shrink'][np.isfinite(d['plan_shrink'])].mean():.0f} % (mean over "
+          f"the {int(np.isfinite(d['plan_shrink']).sum())} runs where it is finite)")
+    fin = (np.isfinite(d["overshoot"]) & np.isfinite(d["coupon_overshoot"])
+           & np.isfinite(d["plan_overshoot_without"]) & np.isfinite(d["plan_overshoot_with"]))
     if not fin.all():
-        print(f"({int((~fin).sum())} new-batch runs without a finite stop left out: the "
-              "predictive's rate is 0 there)")
+        print(f"({int((~fin).sum())} new-batch runs left out of the comparison: no finite stop "
+              "or no finite plan overshoot there (a share of the draws' rate is 0, so some "
+              "simulated stops are infinite))")
     print_coupon_comparison(d[fin])
 
 
