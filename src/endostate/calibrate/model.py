@@ -240,9 +240,18 @@ class RemovalDraw(NamedTuple):
     sigma_run: Array
 
 
+def softplus_forward(x: Array) -> Array:
+    """log(1 + e^x) as max(x, 0) + log1p(exp(-|x|)): the values of
+    ``jax.nn.softplus`` (the same operations but its NaN select; tested equal,
+    bit for bit), without its custom derivative, and twice as fast on CPU. For
+    a predictive that is not differentiated (the live monitor's status)."""
+    return jnp.maximum(x, 0.0) + jnp.log1p(jnp.exp(-jnp.abs(x)))
+
+
 def energies(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
              z_force: Array | None = None, z_theta: Array | None = None,
-             z_band: Array | None = None, use_alpha2: bool = True) -> tuple[Array, Array, Array]:
+             z_band: Array | None = None, use_alpha2: bool = True,
+             softplus=jax.nn.softplus) -> tuple[Array, Array, Array]:
     """(E_tot, E_t, P_cell) per run for one parameter draw; z's are the latent errors (R,), (R,H).
 
     E_t uses the hinge smoothed over HINGE_WIDTH_DEG = 0.5 deg
@@ -250,7 +259,8 @@ def energies(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
     angle is nearly constant over its window, so the exact hinge makes E_t(beta)
     kink at each run's angle, and NUTS diverges there. The smoothing adds at
     most 0.35 deg x alpha_1 (< 0.015 W, under 1 % of the grinding power) and is
-    well inside the filter's angle uncertainty.
+    well inside the filter's angle uncertainty. softplus: the hinge's function
+    (:func:`softplus_forward` gives the same values where no gradient is taken).
     """
     e_tot = data.e_tot_j
     theta = data.theta_deg
@@ -264,10 +274,10 @@ def energies(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
     # transmission_power_smooth_w (written out: integer powers, and the i = 2
     # term only where alpha_2 is on, keep the gradient cheap)
     w = HINGE_WIDTH_DEG
-    hinge1 = w * jax.nn.softplus((theta - beta_deg[0]) / w)
+    hinge1 = w * softplus((theta - beta_deg[0]) / w)
     e_t = alpha_w[0] * jnp.mean(hinge1, axis=-1)
     if use_alpha2:
-        hinge2 = w * jax.nn.softplus((theta - beta_deg[1]) / w)
+        hinge2 = w * softplus((theta - beta_deg[1]) / w)
         e_t = e_t + alpha_w[1] * jnp.mean(hinge2 * hinge2, axis=-1)
     e_t = data.duration_s * e_t
     bands = data.band_powers_n2
@@ -311,16 +321,18 @@ class RunRemoval(NamedTuple):
 
 def run_removal(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
                 log_kappa_run: Array, sigma_run: Array, latents: RunLatents,
-                use_alpha2: bool = True) -> RunRemoval:
+                use_alpha2: bool = True, softplus=jax.nn.softplus) -> RunRemoval:
     """The generative story of the module docstring for one parameter draw, given its latents.
 
     lam: (H,); alpha_w, beta_deg: (2,) (W/deg^i, deg); log_kappa_run: (R,) the
     log kappa (mg/J) of each run's batch; sigma_run: (). The model
     (:func:`removal_model`), the predictive (:func:`predict_draws`) and so the
     feature-level simulator all compute runs through this one function.
+    softplus: the hinge's (:func:`energies`).
     """
     e_tot, e_t, p_cell = energies(data, lam, alpha_w, beta_deg, latents.energy_force_z,
-                                  latents.energy_theta_z, latents.band_z, use_alpha2=use_alpha2)
+                                  latents.energy_theta_z, latents.band_z, use_alpha2=use_alpha2,
+                                  softplus=softplus)
     e_s = rm.useful_energy_j(e_tot, e_t, p_cell)
     kappa = jnp.exp(log_kappa_run)
     median = rm.removed_mass_mg(kappa, e_s)
@@ -479,6 +491,65 @@ class MassDraws(NamedTuple):
     log_run_scatter: Array
 
 
+class PredictLatents(NamedTuple):
+    """The predictive's draws that do not depend on the runs' features (S draws, R runs).
+
+    latents: :class:`RunLatents`, each (S, R) or (S, R, H); log_kappa_run: (S, R)
+    the log kappa (mg/J) of each run's batch (a fresh batch's for an unseen one);
+    mean_kappa_mg_per_j: (S, R) kappa's mean over the batch spread (the seen
+    batch's kappa; exp(log kappa_pop + tau^2 / 2) for an unseen one).
+    """
+
+    latents: RunLatents
+    log_kappa_run: Array
+    mean_kappa_mg_per_j: Array
+
+
+def predict_latents(rng_key: Array, draw: RemovalDraw, batch_index: Array, config: ModelConfig,
+                    new_batch_ids: Array | None = None) -> PredictLatents:
+    """The first half of :func:`predict_draws`: its fresh latents and batch kappas
+    for R runs of batches ``batch_index`` (R,) (-1: unseen), from ``rng_key``
+    (the same draws :func:`predict_draws` takes with that key). Pure, traceable."""
+    s = draw.sigma_run.shape[0]
+    r = batch_index.shape[0]
+    h = config.n_harmonics
+    kf, kt, kp, kb, kr = jax.random.split(rng_key, 5)
+    zeros = jnp.zeros((s, r))
+    latents = RunLatents(
+        energy_force_z=jax.random.normal(kf, (s, r)) if config.energy_uncertainty else zeros,
+        energy_theta_z=jax.random.normal(kt, (s, r)) if config.energy_uncertainty else zeros,
+        band_z=(jax.random.normal(kp, (s, r, h)) if config.band_uncertainty
+                else jnp.zeros((s, r, h))),
+        mass_z=jax.random.normal(kr, (s, r)))
+    seen = batch_index >= 0
+    if new_batch_ids is None:
+        new_batch_ids = jnp.where(seen, 0, jnp.arange(r))
+    z_new = jax.random.normal(kb, (s, r))[:, jnp.clip(jnp.asarray(new_batch_ids), 0, r - 1)]
+    tau = draw.batch_sd_log_kappa[:, None]
+    log_k_seen = draw.log_kappa_batch[:, jnp.clip(batch_index, 0, None)]
+    log_k = jnp.where(seen, log_k_seen, draw.log_kappa_pop[:, None] + tau * z_new)
+    mean_kappa = jnp.where(seen, jnp.exp(log_k_seen),
+                           jnp.exp(draw.log_kappa_pop[:, None] + 0.5 * tau ** 2))
+    return PredictLatents(latents=latents, log_kappa_run=log_k, mean_kappa_mg_per_j=mean_kappa)
+
+
+def predict_given_latents(draw: RemovalDraw, data: ModelData, config: ModelConfig,
+                          latents: PredictLatents, softplus=jax.nn.softplus) -> MassDraws:
+    """The second half of :func:`predict_draws`: each draw's runs through
+    :func:`run_removal` given :func:`predict_latents`' draws (S, R). Pure,
+    traceable. softplus: the hinge's (:func:`softplus_forward`: the same values)."""
+    run = jax.vmap(lambda lam, a, b, lk, sig, z: run_removal(
+        data, lam, a, b, lk, sig, z, use_alpha2=config.use_alpha2, softplus=softplus))(
+            draw.chatter_lambda, draw.transmission_alpha_w, draw.transmission_beta_deg,
+            latents.log_kappa_run, draw.sigma_run, latents.latents)
+    sigma = draw.sigma_run[:, None]
+    return MassDraws(mass_mg=run.mass_mg,
+                     expected_mass_mg=(jnp.exp(0.5 * sigma ** 2) * latents.mean_kappa_mg_per_j
+                                       * run.e_s_j),
+                     e_tot_j=run.e_tot_j, e_t_j=run.e_t_j, p_cell=run.p_cell, e_s_j=run.e_s_j,
+                     kappa_mg_per_j=run.kappa_mg_per_j, log_run_scatter=run.log_run_scatter)
+
+
 @partial(jax.jit, static_argnames=("config",))
 def predict_draws(rng_key: Array, draw: RemovalDraw, data: ModelData,
                   config: ModelConfig, new_batch_ids: Array | None = None) -> MassDraws:
@@ -496,37 +567,13 @@ def predict_draws(rng_key: Array, draw: RemovalDraw, data: ModelData,
 
     expected_mass_mg = kappa E_s exp(sigma^2/2) for a seen batch and
     kappa_pop E_s exp(sigma^2/2) exp(tau^2/2) for an unseen one.
-    Jitted (``config`` static); deterministic in ``rng_key``.
+    Jitted (``config`` static); deterministic in ``rng_key``. It is
+    :func:`predict_latents` (what does not depend on the features) then
+    :func:`predict_given_latents`, so a caller predicting the same runs again
+    and again (the live monitor) draws the latents once.
     """
-    s = draw.sigma_run.shape[0]
-    r = data.n_runs
-    h = config.n_harmonics
-    kf, kt, kp, kb, kr = jax.random.split(rng_key, 5)
-    zeros = jnp.zeros((s, r))
-    latents = RunLatents(
-        energy_force_z=jax.random.normal(kf, (s, r)) if config.energy_uncertainty else zeros,
-        energy_theta_z=jax.random.normal(kt, (s, r)) if config.energy_uncertainty else zeros,
-        band_z=(jax.random.normal(kp, (s, r, h)) if config.band_uncertainty
-                else jnp.zeros((s, r, h))),
-        mass_z=jax.random.normal(kr, (s, r)))
-    seen = data.batch_index >= 0
-    if new_batch_ids is None:
-        new_batch_ids = jnp.where(seen, 0, jnp.arange(r))
-    z_new = jax.random.normal(kb, (s, r))[:, jnp.clip(jnp.asarray(new_batch_ids), 0, r - 1)]
-    tau = draw.batch_sd_log_kappa[:, None]
-    log_k_seen = draw.log_kappa_batch[:, jnp.clip(data.batch_index, 0, None)]
-    log_k = jnp.where(seen, log_k_seen, draw.log_kappa_pop[:, None] + tau * z_new)
-    run = jax.vmap(lambda lam, a, b, lk, sig, z: run_removal(
-        data, lam, a, b, lk, sig, z, use_alpha2=config.use_alpha2))(
-            draw.chatter_lambda, draw.transmission_alpha_w, draw.transmission_beta_deg,
-            log_k, draw.sigma_run, latents)
-    sigma = draw.sigma_run[:, None]
-    mean_kappa = jnp.where(seen, jnp.exp(log_k_seen),
-                           jnp.exp(draw.log_kappa_pop[:, None] + 0.5 * tau ** 2))
-    return MassDraws(mass_mg=run.mass_mg,
-                     expected_mass_mg=jnp.exp(0.5 * sigma ** 2) * mean_kappa * run.e_s_j,
-                     e_tot_j=run.e_tot_j, e_t_j=run.e_t_j, p_cell=run.p_cell, e_s_j=run.e_s_j,
-                     kappa_mg_per_j=run.kappa_mg_per_j, log_run_scatter=run.log_run_scatter)
+    return predict_given_latents(draw, data, config, predict_latents(
+        rng_key, draw, data.batch_index, config, new_batch_ids))
 
 
 def summarize_draws(draws: np.ndarray, prefix: str) -> dict[str, np.ndarray]:

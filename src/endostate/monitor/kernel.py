@@ -72,8 +72,9 @@ import numpy as np
 from jax import Array, lax
 
 from endostate.calibrate.features import N_THETA_POINTS, UNIFORM_TOLERANCE
-from endostate.calibrate.model import (ModelConfig, ModelData, RemovalDraw, draw_from_posterior,
-                                       predict_draws, reading_sd_mg)
+from endostate.calibrate.model import (ModelConfig, ModelData, PredictLatents, RemovalDraw,
+                                       draw_from_posterior, predict_draws, predict_given_latents,
+                                       predict_latents, reading_sd_mg, softplus_forward)
 from endostate.calibrate.predict import read_posterior
 from endostate.estimate import endoscope as E
 from endostate.estimate import ukf as U
@@ -112,7 +113,9 @@ class MonitorParams(NamedTuple):
     """Arrays of a monitored run: the endoscope model, the posterior draws (S
     leading), the run's settings (rpm, tool diameter mm, nominal step s),
     target (mg), confidence, batch index (-1: a batch the calibration never
-    saw), grind start (s; NaN: detect), the predictive's key."""
+    saw), grind start (s; NaN: detect), the predictive's key; latents: the
+    predictive's feature-free draws for this run (:func:`status_latents`; None
+    until :func:`init_state` draws them)."""
 
     endo: E.EndoscopeModelParams
     draw: RemovalDraw
@@ -128,6 +131,7 @@ class MonitorParams(NamedTuple):
     reading_sd_mg: Array
     grind_start_s: Array
     rng_key: Array
+    latents: PredictLatents | None = None
 
 
 class MonitorState(NamedTuple):
@@ -142,7 +146,9 @@ class MonitorState(NamedTuple):
     t_ring (nperseg + stride,); last_bad_fc, last_bad_dt: last sample index with a
     non-finite load cell / an uneven step; psd_sum (nperseg // 2 + 1,),
     n_segments, segments_skipped; pending_seg0 (its first sample), pending_t_s,
-    pending_ok, pending: a completed segment waiting for the next stride sample; health:
+    pending_ok, pending: a completed segment waiting for the next stride sample; bands: the
+    chatter bands of the spectrum so far (:func:`spectrum_bands`, updated as a segment
+    joins); health:
     OR of the samples' health bits, flagged: samples with any bit; stop_s
     (NaN until the stop rule fires)."""
 
@@ -171,6 +177,7 @@ class MonitorState(NamedTuple):
     pending_t_s: Array
     pending_ok: Array
     pending: Array
+    bands: rm.ChatterBands
     health: Array
     flagged: Array
     stop_s: Array
@@ -260,7 +267,10 @@ def monitor_init(model, posterior: Posterior, target_mg: float, dt_s: float, *,
 
 
 def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
-    """The state before the first sample (the filter's prior, empty sums). Pure."""
+    """The state before the first sample (the filter's prior, empty sums; the
+    status's latents drawn, :func:`status_latents`, where ``params`` has none). Pure."""
+    if params.latents is None:
+        params = params._replace(latents=status_latents(params, config.model_config))
     p = params.endo
     m0, P0 = E.initial_belief(p)
     L = config.nperseg
@@ -276,12 +286,13 @@ def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
         knob_mm=jnp.zeros((), f), knob_ring=jnp.zeros(CONTACT_STILL_OUTPUTS, f),
         out_t_s=jnp.asarray(-jnp.inf, f), out_vals=jnp.zeros(6, f),
         out_theta_deg=jnp.zeros((), f), integrals=jnp.zeros(4, f),
-        theta_hist=jnp.zeros(config.n_bins, f), fc_ring=jnp.zeros(R, f),
+        theta_hist=jnp.zeros(hist_size(config.n_bins), f), fc_ring=jnp.zeros(R, f),
         t_ring=jnp.zeros(R, f), last_bad_fc=jnp.asarray(-1, jnp.int64),
         last_bad_dt=jnp.asarray(-1, jnp.int64), psd_sum=jnp.zeros(K, f),
         n_segments=jnp.zeros((), jnp.int64), segments_skipped=jnp.zeros((), jnp.int64),
         pending_seg0=jnp.zeros((), jnp.int64), pending_t_s=jnp.zeros((), f),
         pending_ok=jnp.zeros((), bool), pending=jnp.zeros((), bool),
+        bands=spectrum_bands(jnp.zeros(K, f), jnp.zeros((), jnp.int64), params, config),
         health=jnp.zeros((), jnp.int32), flagged=jnp.zeros((), jnp.int64),
         stop_s=jnp.asarray(jnp.nan, f))
 
@@ -291,61 +302,130 @@ def _bin(theta_deg: Array, n_bins: int) -> Array:
     return jnp.clip(i, 0, n_bins - 1)
 
 
+#: Levels of :func:`hist_quantiles`' search (blocks of blocks of bins).
+HIST_LEVELS = 3
+
+
+def hist_size(n_bins: int) -> int:
+    """Length of the state's angle histogram: ``n_bins`` padded with empty bins to
+    b^3, b = ceil(n_bins^(1/3)) (:func:`hist_quantiles` searches it in three levels)."""
+    return _hist_base(n_bins) ** HIST_LEVELS
+
+
+def _hist_base(n: int) -> int:
+    b = max(2, int(round(n ** (1.0 / HIST_LEVELS))))
+    while b ** HIST_LEVELS < n:
+        b += 1
+    return b
+
+
 def hist_quantiles(hist: Array, n_points: int) -> Array:
     """Time-weighted quantiles (deg) at (k + 0.5) / n_points from the angle histogram,
-    the mass spread evenly within each bin. hist: (n_bins,) -> (n_points,)."""
-    c = jnp.cumsum(hist)
-    total = c[-1]
-    target = (jnp.arange(n_points) + 0.5) / n_points * total
-    idx = jnp.clip(jnp.searchsorted(c, target, side="left"), 0, hist.shape[0] - 1)
+    the mass spread evenly within each bin. hist: (n_bins,) -> (n_points,).
+
+    The bin holding each quantile is found without a cumulative sum over all
+    the bins: the histogram (padded with empty bins to b^3 where it is shorter,
+    :func:`hist_size`; b = 42 at 70,000 bins) is searched in :data:`HIST_LEVELS`
+    levels of b blocks; at each level the cumulative sum of the b block sums
+    picks the first block whose cumulative weight reaches the target, the
+    weight before it carried down. The same bin and fraction as a cumulative
+    sum's ``searchsorted`` up to the order of the additions (tested).
+    """
+    n = hist.shape[0]
+    b = _hist_base(n)
+    h = hist if n == b ** HIST_LEVELS else jnp.pad(hist, (0, b ** HIST_LEVELS - n))
+    target = (jnp.arange(n_points) + 0.5) / n_points * jnp.sum(h)
+    earlier = np.triu(np.ones((b, b), bool), 1)     # [i, j]: block i before block j
+    before = jnp.zeros(n_points)
+    idx = jnp.zeros(n_points, jnp.int64)
+    for level in range(HIST_LEVELS):
+        size = b ** (HIST_LEVELS - 1 - level)        # bins in one block of this level
+        if level == 0:                               # one block, the same for every target
+            sums = jnp.broadcast_to(h.reshape(b, size).sum(-1), (n_points, b))
+        else:                                        # the block each target is in
+            rows = jax.vmap(lambda s0: lax.dynamic_slice(h, (s0,), (b * size,)))(idx * (b * size))
+            sums = rows.reshape(n_points, b, size).sum(-1)       # (n_points, b)
+        excl = jnp.sum(jnp.where(earlier, sums[:, :, None], 0.0), axis=1)  # weight before
+        j = jnp.clip(jnp.sum(excl + sums < (target - before)[:, None], axis=1), 0, b - 1)
+        before = before + jnp.take_along_axis(excl, j[:, None], 1)[:, 0]
+        idx = idx * b + j
+    idx = jnp.minimum(idx, n - 1)
     w = hist[idx]
-    frac = jnp.where(w > 0, (target - (c[idx] - w)) / jnp.where(w > 0, w, 1.0), 0.5)
+    frac = jnp.where(w > 0, (target - before) / jnp.where(w > 0, w, 1.0), 0.5)
     return THETA_GRID_DEG[0] + (idx + frac) * THETA_BIN_DEG
 
 
-def _sample(c: MonitorState, x, par: MonitorParams, cfg: MonitorConfig) -> MonitorState:
-    """One slot of a block: the UKF step and the Welch bookkeeping (a padded slot,
-    valid False, changes nothing). No output transform here (:func:`_output`)."""
+def _block(c: MonitorState, xb, par: MonitorParams, cfg: MonitorConfig) -> MonitorState:
+    """One block of ``stride`` slots: the UKF steps (an inner scan carrying the
+    filter's own mean and covariance only; a padded slot, valid False, keeps
+    them), then the block's bookkeeping as vectors over its slots: sample
+    indices, the load-cell ring, the last bad samples, a completed Welch
+    segment (at most one a block: stride <= hop), health. No output transform
+    here (:func:`_output`)."""
     p = par.endo
     L, hop, R = cfg.nperseg, max(cfg.nperseg // 2, 1), _ring(cfg)
-    t, dt, u, y_lc, cam, fc_raw, flags, valid = x
+    if cfg.stride > hop:
+        raise ValueError("the stride must not exceed the Welch hop")
+    t, dt, u, y_lc, cam, fc_raw, flags, valid = xb
     meas = cfg.measurements
-    masks = (jnp.isfinite(y_lc), jnp.isfinite(cam))
+    sp = E.sigma_point_params(p)
 
-    def ukf(m):
-        m, out = U.ukf_step(m, (dt, u, (y_lc, cam), masks), E.PROCESS, meas, p,
-                            E.sigma_point_params(p))
-        return m, out[4].astype(jnp.int32)
+    def ukf(m, x):
+        dt_i, u_i, y_i, cam_i, ok = x
+        masks = (jnp.isfinite(y_i), jnp.isfinite(cam_i))
+        def step(m):
+            m, out = U.ukf_step(m, (dt_i, u_i, (y_i, cam_i), masks), E.PROCESS, meas, p, sp)
+            return m, out[4].astype(jnp.int32)
+        return lax.cond(ok, step, lambda m: (m, jnp.zeros((), jnp.int32)), m)
 
-    # only the filter's own small carry goes through the branch
-    (mean, cov, refused), h = lax.cond(valid, ukf, lambda m: (m, jnp.zeros((), jnp.int32)),
-                                       (c.mean, c.cov, c.refused))
+    (mean, cov, refused), h = lax.scan(ukf, (c.mean, c.cov, c.refused),
+                                       (dt, u, y_lc, cam, valid))
+    vi = valid.astype(jnp.int64)
+    kk = c.k + jnp.cumsum(vi) - vi                  # each slot's sample index
     health = jnp.where(valid, h | flags, 0)
-    k = c.k
-    pos = k % R
-    fc_ring = c.fc_ring.at[pos].set(jnp.where(valid, fc_raw, c.fc_ring[pos]))
-    t_ring = c.t_ring.at[pos].set(jnp.where(valid, t, c.t_ring[pos]))
-    last_bad_fc = jnp.where(valid & ~jnp.isfinite(fc_raw), k, c.last_bad_fc)
-    uneven = valid & (k > 0) & (jnp.abs(dt / par.dt_s - 1.0) > UNIFORM_TOLERANCE)
-    last_bad_dt = jnp.where(uneven, k, c.last_bad_dt)
+    pos = jnp.where(valid, kk % R, R)               # a padded slot writes nothing
+    fc_ring = c.fc_ring.at[pos].set(fc_raw, mode="drop")
+    t_ring = c.t_ring.at[pos].set(t, mode="drop")
+    # the last bad sample up to each slot
+    bad_fc = jnp.maximum(c.last_bad_fc,
+                         lax.cummax(jnp.where(valid & ~jnp.isfinite(fc_raw), kk, -1)))
+    uneven = valid & (kk > 0) & (jnp.abs(dt / par.dt_s - 1.0) > UNIFORM_TOLERANCE)
+    bad_dt = jnp.maximum(c.last_bad_dt, lax.cummax(jnp.where(uneven, kk, -1)))
     # a Welch segment completes at its last sample (hop nperseg / 2 from the first)
-    seg0 = k - L + 1
+    seg0 = kk - L + 1
     complete = valid & (seg0 >= 0) & (seg0 % hop == 0)
-    ok = (last_bad_fc < seg0) & (last_bad_dt <= seg0)
+    ok = (bad_fc < seg0) & (bad_dt <= seg0)
+    done = jnp.any(complete)
+    j = jnp.argmax(complete)
+    knob = c.knob_mm
+    for i in range(cfg.stride):                     # in slot order, as the sum of the steps
+        knob = knob + jnp.where(valid[i], u.knob_step_mm[i], 0.0)
     return c._replace(
-        k=k + valid, mean=mean, cov=cov, refused=refused,
-        knob_mm=c.knob_mm + jnp.where(valid, u.knob_step_mm, 0.0), fc_ring=fc_ring,
-        t_ring=t_ring, last_bad_fc=last_bad_fc, last_bad_dt=last_bad_dt,
-        pending_seg0=jnp.where(complete, seg0, c.pending_seg0),
-        pending_t_s=jnp.where(complete, t_ring[seg0 % R], c.pending_t_s),
-        pending_ok=jnp.where(complete, ok, c.pending_ok), pending=c.pending | complete,
-        health=c.health | health, flagged=c.flagged + (health != 0))
+        k=c.k + jnp.sum(vi), mean=mean, cov=cov, refused=refused, knob_mm=knob,
+        fc_ring=fc_ring, t_ring=t_ring, last_bad_fc=bad_fc[-1], last_bad_dt=bad_dt[-1],
+        pending_seg0=jnp.where(done, seg0[j], c.pending_seg0),
+        pending_t_s=jnp.where(done, t_ring[seg0[j] % R], c.pending_t_s),
+        pending_ok=jnp.where(done, ok[j], c.pending_ok), pending=c.pending | done,
+        health=c.health | lax.reduce(health, jnp.int32(0), lax.bitwise_or, (0,)),
+        flagged=c.flagged + jnp.sum(health != 0))
+
+
+def spectrum_bands(psd_sum: Array, n_segments: Array, par: MonitorParams,
+                   cfg: MonitorConfig) -> rm.ChatterBands:
+    """The chatter bands (:func:`endostate.physics.removal.bands_from_psd`) of the
+    mean of ``n_segments`` periodograms summing to ``psd_sum`` (zeros where none)."""
+    L = cfg.nperseg
+    freq = jnp.arange(L // 2 + 1) * (1.0 / par.dt_s) / L
+    psd = psd_sum / jnp.maximum(n_segments, 1)
+    return rm.bands_from_psd(freq, psd, n_segments, par.spindle_rpm, par.band_halfwidth_hz,
+                             cfg.model_config.n_harmonics)
 
 
 def _output(s: MonitorState, x, par: MonitorParams, cfg: MonitorConfig):
     """The output transform at a stride sample (the last slot of a block, just
     stepped): contact rule, the features' trapezoids, the angle's histogram
-    weights, a completed segment's periodogram joining the spectrum."""
+    weights, a completed segment's periodogram joining the spectrum (and the
+    spectrum's bands then recomputed)."""
     p = par.endo
     L, R = cfg.nperseg, _ring(cfg)
     t, u = x[0], x[2]
@@ -383,15 +463,17 @@ def _output(s: MonitorState, x, par: MonitorParams, cfg: MonitorConfig):
     # periodogram computed here, once a segment: the ring holds nperseg + stride samples)
     use = s.pending & s.pending_ok & (s.pending_t_s >= start)
     skip = s.pending & ~s.pending_ok & (s.pending_t_s >= start)
+    n_seg = s.n_segments + use
 
-    def join(psd):
+    def join(a):
         frame = s.fc_ring[(s.pending_seg0 + jnp.arange(L)) % R]
-        return psd + rm.segment_periodograms(frame, 1.0 / par.dt_s)
+        psd = a[0] + rm.segment_periodograms(frame, 1.0 / par.dt_s)
+        return psd, spectrum_bands(psd, n_seg, par, cfg)
 
-    psd_sum = lax.cond(use, join, lambda psd: psd, s.psd_sum)
+    psd_sum, bands = lax.cond(use, join, lambda a: a, (s.psd_sum, s.bands))
     s = s._replace(
         grind_start_s=start, knob_ring=ring, out_t_s=t, out_vals=v1, out_theta_deg=th_deg,
-        integrals=s.integrals + area[:4], psd_sum=psd_sum, n_segments=s.n_segments + use,
+        integrals=s.integrals + area[:4], psd_sum=psd_sum, bands=bands, n_segments=n_seg,
         segments_skipped=s.segments_skipped + skip, pending=jnp.zeros((), bool))
     return s, (bins, jnp.stack([w0, w1]))
 
@@ -405,51 +487,88 @@ def _no_output(s):
     return s, (jnp.zeros(2, jnp.int64), jnp.zeros(2))
 
 
-@jax.jit
-def _advance(params: MonitorParams, s: MonitorState, chunk: MonitorChunk) -> MonitorState:
+def _advance_impl(params: MonitorParams, s: MonitorState, chunk: MonitorChunk) -> MonitorState:
     cfg = s.config
     n = cfg.stride
     xs = (chunk.t_s, chunk.dt_s, chunk.u, chunk.y_loadcell, chunk.camera, chunk.fcell_raw_n,
           chunk.flags, chunk.valid)
     blocks = jax.tree_util.tree_map(lambda a: a.reshape((-1, n) + a.shape[1:]), xs)
+    nb = chunk.valid.shape[0] // n
+    # the blocks up to the last that holds a sample (the padding after it costs nothing)
+    slots = jnp.arange(chunk.valid.shape[0])
+    used = (jnp.max(jnp.where(chunk.valid, slots, -1)) + n) // n
 
-    def block(c, xb):
-        c, _ = lax.scan(lambda c, x: (_sample(c, x, params, cfg), None), c, xb)
+    def block(b, carry):
+        c, bins, weights = carry
+        xb = jax.tree_util.tree_map(lambda a: lax.dynamic_index_in_dim(a, b, keepdims=False),
+                                    blocks)
+        c = _block(c, xb, params, cfg)
         last = jax.tree_util.tree_map(lambda a: a[-1], xb)
-        return lax.cond(last[-1], lambda c: _output(c, last, params, cfg), _no_output, c)
+        c, (bi, wi) = lax.cond(last[-1], lambda c: _output(c, last, params, cfg), _no_output, c)
+        return c, bins.at[b].set(bi), weights.at[b].set(wi)
 
-    # the histogram stays out of the per-block carry (so no branch copies it)
+    # the histogram stays out of the loop's carry (its weights are added after)
     hist = s.theta_hist
-    s, (bins, weights) = lax.scan(block, s._replace(theta_hist=jnp.zeros(0)), blocks)
+    init = (s._replace(theta_hist=jnp.zeros(0)), jnp.zeros((nb, 2), jnp.int64),
+            jnp.zeros((nb, 2)))
+    s, bins, weights = lax.fori_loop(0, used, block, init)
     return s._replace(theta_hist=hist.at[bins.reshape(-1)].add(weights.reshape(-1)))
 
 
-def monitor_advance(state: MonitorState, chunk: MonitorChunk) -> MonitorState:
+#: The state's large arrays, which :func:`monitor_advance` can hand to the new state.
+_LARGE = ("theta_hist", "fc_ring", "t_ring", "psd_sum")
+
+
+def _advance_parts(params, s, large, chunk):
+    return _advance_impl(params, s._replace(**dict(zip(_LARGE, large))), chunk)
+
+
+_advance = jax.jit(_advance_parts)
+# the same program, the large arrays' buffers given to the result (no copy of
+# the histogram and rings a chunk): for a caller that drops the old state.
+# Only these: a status never returns them, so none of its arrays shares them.
+_advance_donated = jax.jit(_advance_parts, donate_argnums=2)
+
+
+def monitor_advance(state: MonitorState, chunk: MonitorChunk, *,
+                    donate: bool = False) -> MonitorState:
     """Advance the monitor over one chunk (:func:`pad_chunk`: whole blocks of
     ``stride`` slots, a block's last slot its stride sample); no status.
 
     Padded slots (valid False) leave the state as it is, so the result depends
-    on the samples only, not on how they were chunked. Jitted (the posterior
-    draws and the model are loop constants, outside the scan's carry).
+    on the samples only, not on how they were chunked; the blocks after the
+    last one holding a sample are not stepped at all. Jitted (the posterior
+    draws and the model are loop constants, outside the loop's carry).
+    donate: the old state's large arrays (the angle histogram, the load-cell
+    rings, the spectrum sum) become the new state's, and the old state must not
+    be used again (the live :class:`endostate.monitor.run.Monitor` does this: no
+    copy of the 74,088-bin histogram a chunk); the same numbers.
     """
-    out = _advance(state.params, state._replace(params=None), chunk)
+    fn = _advance_donated if donate else _advance
+    large = tuple(getattr(state, k) for k in _LARGE)
+    out = fn(state.params, state._replace(params=None, **{k: None for k in _LARGE}), large,
+             chunk)
     return out._replace(params=state.params)
+
+
+def status_latents(params: MonitorParams, model_config: ModelConfig) -> PredictLatents:
+    """The predictive's draws that do not depend on the features, for this run
+    (:func:`endostate.calibrate.model.predict_latents` with the status's key, the
+    run's batch, one new batch): those :func:`predict_mass` takes with that key, drawn
+    once a run (:func:`init_state`) instead of at every status."""
+    return predict_latents(params.rng_key, params.draw, params.batch_index[None], model_config,
+                           new_batch_ids=jnp.zeros(1, jnp.int64))
 
 
 def _status(state: MonitorState) -> MonitorStatus:
     cfg, par = state.config, state.params
     mc = cfg.model_config
-    L = cfg.nperseg
-    fs = 1.0 / par.dt_s
     b = state.out_t_s
     start = state.grind_start_s
     n_seg = state.n_segments
     started = jnp.isfinite(start) & jnp.isfinite(b) & (b > start) & (n_seg >= 1)
     duration = jnp.where(started, b - start, 1.0)
-    freq = jnp.arange(L // 2 + 1) * fs / L
-    psd = state.psd_sum / jnp.maximum(n_seg, 1)
-    bands = rm.bands_from_psd(freq, psd, n_seg, par.spindle_rpm, par.band_halfwidth_hz,
-                              mc.n_harmonics)
+    bands = state.bands
     rpm_used = jnp.where(bands.band_powers_n2[0] > 0, 60.0 * bands.fundamental_hz,
                          par.spindle_rpm)
     v = rm.surface_speed_m_per_s(rpm_used, par.tool_diameter_mm)
@@ -462,7 +581,10 @@ def _status(state: MonitorState) -> MonitorStatus:
         theta_deg=hist_quantiles(state.theta_hist, cfg.n_points)[None],
         band_powers_n2=bands.band_powers_n2[None], band_powers_se_n2=bands.band_powers_se_n2[None],
         mass_obs_mg=jnp.full(1, jnp.nan), reading_sd_mg=par.reading_sd_mg)
-    mass = predict_mass_draws(par.rng_key, par.draw, data, mc)
+    # the one predictive, its feature-free draws taken once a run (status_latents)
+    latents = status_latents(par, mc) if par.latents is None else par.latents
+    mass = predict_given_latents(par.draw, data, mc, latents,
+                                 softplus=softplus_forward).mass_mg[:, 0]
     nan = jnp.asarray(jnp.nan)
     q = jnp.quantile(mass, jnp.asarray([0.05, 0.5, 0.95]))
     p_reach = jnp.where(started, jnp.mean((mass >= par.target_mg).astype(jnp.float64)), 0.0)
@@ -479,11 +601,14 @@ def _status(state: MonitorState) -> MonitorStatus:
         fundamental_hz=bands.fundamental_hz, spindle_rpm_used=rpm_used, n_segments=n_seg)
 
 
-@jax.jit
+_status_jit = jax.jit(_status)
+
+
 def monitor_status(state: MonitorState) -> tuple[MonitorState, MonitorStatus]:
     """The status now (module doc) and the state with the stop rule applied
-    (the first status with P(M >= target) >= confidence latches stop_s). Jitted."""
-    status = _status(state)
+    (the first status with P(M >= target) >= confidence latches stop_s). The
+    status is jitted; the state is not copied (only its stop_s is new)."""
+    status = _status_jit(state)
     return state._replace(stop_s=status.stop_s), status
 
 

@@ -122,7 +122,9 @@ class Monitor:
             lead = K.block_lead(self.stepped)
             hi = min(samples.n, lo + self.chunk - lead)
             part = slice_samples(samples, lo, hi)
-            self.state = K.monitor_advance(self.state, K.pad_chunk(part, self.chunk, lead))
+            # the old state is dropped: its buffers become the new one's
+            self.state = K.monitor_advance(self.state, K.pad_chunk(part, self.chunk, lead),
+                                           donate=True)
             self.stepped += part.n
             lo = hi
 
