@@ -7,7 +7,10 @@ acquisition would deliver them): once to compile, then --repeats times timed.
 Also timed apart (each best of --repeats, in the same process, so their
 ratios to the monitor hold on a loaded machine): the streaming preparation
 alone, the batch filter's scan over the same log and its output transform at
-every 10th sample, and the statuses alone (one a report row).
+every 10th sample, the statuses alone (one a report row), and the kernel's
+advance alone over the prepared samples in rows of 100 (as the Monitor steps
+them at 1 kHz). Each also in process CPU time (``time.process_time``), less
+disturbed than wall time where other jobs share the core.
 
     python benchmarks/bench_monitor.py [--duration-scale 1.0] [--chunk 100]
 """
@@ -75,11 +78,12 @@ def main():
     t0 = time.perf_counter()
     rows = run_once()
     first = time.perf_counter() - t0
-    times = []
+    times, cpus = [], []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run_once()
         times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     best = min(times)
     # the status alone (what a report row costs beyond the scan), on the last state
     st = run_once.mon.state
@@ -88,10 +92,11 @@ def main():
 
     jax_block = jax.block_until_ready
     jax_block(K.monitor_status(st))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(rows):
         jax_block(K.monitor_status(st))
     status_s = time.perf_counter() - t0
+    status_cpu = time.process_time() - c0
 
     params = E.model_params(model)
 
@@ -113,6 +118,38 @@ def main():
 
     prep_s = best_of(prep_once)
 
+    # the kernel's advance alone: the prepared samples in rows of 100 (sample 0
+    # alone first), each a chunk of K.CHUNK_SAMPLES slots, as the Monitor steps them
+    from endostate.monitor.prep import concat_samples, slice_samples
+
+    sp = StreamPrep(params)
+    samples = concat_samples([sp.push(log.t_s, log.delta_mm, log.fcell_n, log.camera),
+                              sp.finish()])
+    s0 = run_once.mon.state
+    bounds = [(0, 1)] + [(i, min(samples.n, i + 100)) for i in range(1, samples.n, 100)]
+    chunks = [K.pad_chunk(slice_samples(samples, a, b), K.CHUNK_SAMPLES, K.block_lead(a))
+              for a, b in bounds]
+    # as the Monitor calls it (the old state's large arrays donated, where the
+    # tree has that option)
+    import inspect
+
+    kw = {"donate": True} if "donate" in inspect.signature(K.monitor_advance).parameters else {}
+
+    def advance_once(s):
+        for ch in chunks:
+            s = K.monitor_advance(s, ch, **kw)
+        jax.block_until_ready(s.mean)
+
+    advance_once(K.init_state(s0.config, s0.params))
+    adv, adv_cpu = [], []
+    for _ in range(args.repeats):
+        s = jax.block_until_ready(K.init_state(s0.config, s0.params))
+        t0, c0 = time.perf_counter(), time.process_time()
+        advance_once(s)
+        adv.append(time.perf_counter() - t0)
+        adv_cpu.append(time.process_time() - c0)
+    advance_s, advance_cpu = min(adv), min(adv_cpu)
+
     # the batch filter on the same log, same process: scan alone, and with the
     # output transform at every 10th sample (what the monitor computes)
     from endostate.estimate import ukf as U
@@ -126,6 +163,9 @@ def main():
     out = scan()
     jax.block_until_ready(out.filtered_means)
     scan_s = best_of(lambda: jax.block_until_ready(scan().filtered_means))
+    c0 = time.process_time()
+    jax.block_until_ready(scan().filtered_means)
+    scan_cpu = time.process_time() - c0
     sel = slice(None, None, CAMPAIGN_STRIDE)
     mom = jax.jit(lambda m, P, d: E.moments_over_time(m, P, d, params))
     args3 = (out.filtered_means[sel], out.filtered_covs[sel], prep.inputs.u.delta_mm[sel])
@@ -139,11 +179,18 @@ def main():
     print(f"steady state: {best:.2f} s (best of {args.repeats}: "
           f"{', '.join(f'{t:.2f}' for t in times)}) -> {n / best:,.0f} samples/s, "
           f"real-time factor {span / best:.1f}x")
+    print(f"  process CPU time of the passes: {', '.join(f'{t:.2f}' for t in cpus)} s -> "
+          f"real-time factor {span / min(cpus):.1f}x by CPU time")
     print(f"  streaming preparation alone: {prep_s:.2f} s ({span / prep_s:.0f}x)")
+    print(f"  kernel advance alone (rows of 100 samples): {advance_s:.2f} s, "
+          f"{1e6 * advance_s / n:.1f} us a sample (CPU {1e6 * advance_cpu / n:.1f} us)")
     print(f"  batch filter scan alone: {scan_s:.2f} s ({span / scan_s:.0f}x); output transform "
           f"every {CAMPAIGN_STRIDE}th sample: {mom_s:.2f} s; together {span / (scan_s + mom_s):.1f}x")
     print(f"  statuses alone ({rows}, one a row): {status_s:.3f} s "
-          f"({1e3 * status_s / rows:.2f} ms each)")
+          f"({1e3 * status_s / rows:.2f} ms each; CPU {1e3 * status_cpu / rows:.2f} ms)")
+    print(f"  per sample: advance {1e6 * advance_s / n:.1f} us, batch filter scan "
+          f"{1e6 * scan_s / n:.1f} us (CPU {1e6 * scan_cpu / n:.1f} us), outputs "
+          f"{1e6 * mom_s / n:.1f} us; advance / (scan + outputs) {advance_s / (scan_s + mom_s):.2f}")
     print(f"  monitor / (batch scan + outputs): {best / (scan_s + mom_s):.2f}; monitor / batch "
           f"scan: {best / scan_s:.2f}")
     # interleaved pairs (a monitor pass, then the batch scan + outputs): on a machine whose
