@@ -170,6 +170,9 @@ def test_status_equals_the_one_predictive_and_the_bands_their_spectrum(stepped):
     np.testing.assert_allclose([float(st.mass_q05_mg), float(st.mass_q50_mg),
                                 float(st.mass_q95_mg)], q, rtol=1e-13)
     assert float(st.p_reach) == float(np.mean(mass >= 0.3))
+    fields = [st.t_s, st.mass_mean_mg, st.mass_q05_mg, st.mass_q50_mg, st.mass_q95_mg,
+              st.p_reach, st.p_overshoot20, st.stop]
+    assert np.array_equal(np.asarray(st.row), np.array([float(x) for x in fields]))
     L = s.config.nperseg
     freq = jnp.arange(L // 2 + 1) / float(par.dt_s) / L
     b = rm.bands_from_psd(freq, s.psd_sum / s.n_segments, s.n_segments, par.spindle_rpm,

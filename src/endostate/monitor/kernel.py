@@ -8,11 +8,14 @@ chunk of prepared samples (:class:`MonitorChunk`: a fixed number of slots with a
 (:class:`endostate.monitor.run.Monitor`) advances chunk by chunk and takes a
 status once a report row. The slots come in blocks of ``stride`` that end at
 a stride sample (sample 0 alone, then samples stride j + 1 .. stride (j + 1)):
-a ``lax.scan`` over blocks, each an inner scan of the per-sample work (1, 4)
-and then, at its last slot, the per-stride-sample work (2, 3 and the
-spectrum of 4), so no per-sample branch carries more than the filter's own
-mean and covariance, and the posterior draws and the model are loop
-constants, outside the carry. Per sample:
+a loop over the blocks up to the last that holds a sample (the padding after
+it is not stepped), each an inner scan of the UKF steps (1) alone, carrying
+the filter's own mean and covariance only (a padded slot skips its step in a
+``lax.cond``, which XLA CPU runs faster than a plain step or a select of its
+result: docs/decisions.md), then the block's bookkeeping of 4 as vectors over
+its slots, then, at its last slot, the per-stride-sample work (2, 3 and the
+spectrum of 4); the posterior draws and the model are loop constants, outside
+the carry. Per sample:
 
 1. the UKF step (:func:`endostate.estimate.ukf.ukf_step` with the endoscope's
    model, the scan body of the batch filter);
@@ -26,8 +29,9 @@ constants, outside the carry. Per sample:
    surface speed v is a constant factor, applied when the status is taken,
    because it follows the located spindle fundamental);
 3. the tip angle's time weights go to a fixed histogram (:data:`THETA_GRID_DEG`,
-   :data:`THETA_BIN_DEG` bins), from which the K time-weighted angle quantiles
-   of the features are read: exact to within one bin (0.002 deg) where the
+   :data:`THETA_BIN_DEG` bins, padded to :func:`hist_size`), from which the K
+   time-weighted angle quantiles of the features are read
+   (:func:`hist_quantiles`, a three-level search): exact to within one bin (0.002 deg) where the
    angle fills its range densely, as it does while grinding (a sample each
    10 ms); angles outside the grid fall in its edge bins;
 4. the raw load cell goes to a ring buffer of one Welch segment plus one
@@ -46,7 +50,15 @@ features (the same numbers :func:`endostate.calibrate.features.run_features`
 computes for the window [grind_start, t], t the last stride sample) and
 takes the removed mass through the one predictive
 (:func:`endostate.calibrate.model.predict_draws`) with a fixed key, so a
-posterior draw's mass rises smoothly with time; stop rule: the first status
+posterior draw's mass rises smoothly with time: its draws that do not depend
+on the features (latent errors, run scatter, the batch's kappa) are drawn
+once a run (:func:`status_latents`, in :func:`init_state`), and each status
+runs :func:`endostate.calibrate.model.predict_given_latents` on them (with
+:func:`endostate.calibrate.model.softplus_forward`, the hinge's values without
+the derivative; tests/test_monitor_status.py checks the masses against
+:func:`predict_mass` to 1e-13 relative); the spectrum's chatter bands are
+recomputed only when a segment joins (:func:`spectrum_bands`, kept in the
+state); stop rule: the first status
 with P(mass >= target) >= confidence (latched in the state). The status
 uses :data:`STATUS_DRAWS` posterior draws (evenly thinned, :func:`thin_draws`;
 all of them where there are fewer): its P(M >= target) has a Monte-Carlo sd
@@ -204,7 +216,9 @@ class MonitorStatus(NamedTuple):
     masses are NaN and the probabilities 0); p_reach = P(M >= target),
     p_overshoot20 = P(M > 1.2 target); stop: the stop rule has fired (at
     stop_s); features: the run's ModelData over [grind_start_s, t_s] (R = 1);
-    fundamental_hz, spindle_rpm_used."""
+    fundamental_hz, spindle_rpm_used; row: (8,) float64, the DESIGN 9 row's
+    values (t_s, mass mean, q05, q50, q95, p_reach, p_overshoot20, stop) in one
+    array, so a row is one transfer from the device."""
 
     t_s: Array
     grind_start_s: Array
@@ -221,6 +235,7 @@ class MonitorStatus(NamedTuple):
     fundamental_hz: Array
     spindle_rpm_used: Array
     n_segments: Array
+    row: Array | None = None
 
 
 class Posterior(NamedTuple):
@@ -270,7 +285,7 @@ def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
     """The state before the first sample (the filter's prior, empty sums; the
     status's latents drawn, :func:`status_latents`, where ``params`` has none). Pure."""
     if params.latents is None:
-        params = params._replace(latents=status_latents(params, config.model_config))
+        params = params._replace(latents=_status_latents_jit(params, config.model_config))
     p = params.endo
     m0, P0 = E.initial_belief(p)
     L = config.nperseg
@@ -292,7 +307,7 @@ def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
         n_segments=jnp.zeros((), jnp.int64), segments_skipped=jnp.zeros((), jnp.int64),
         pending_seg0=jnp.zeros((), jnp.int64), pending_t_s=jnp.zeros((), f),
         pending_ok=jnp.zeros((), bool), pending=jnp.zeros((), bool),
-        bands=spectrum_bands(jnp.zeros(K, f), jnp.zeros((), jnp.int64), params, config),
+        bands=_spectrum_bands_jit(jnp.zeros(K, f), jnp.zeros((), jnp.int64), params, config),
         health=jnp.zeros((), jnp.int32), flagged=jnp.zeros((), jnp.int64),
         stop_s=jnp.asarray(jnp.nan, f))
 
@@ -560,6 +575,11 @@ def status_latents(params: MonitorParams, model_config: ModelConfig) -> PredictL
                            new_batch_ids=jnp.zeros(1, jnp.int64))
 
 
+# compiled once each, so building a run's state costs no op-by-op dispatch
+_status_latents_jit = jax.jit(status_latents, static_argnums=1)
+_spectrum_bands_jit = jax.jit(spectrum_bands)
+
+
 def _status(state: MonitorState) -> MonitorStatus:
     cfg, par = state.config, state.params
     mc = cfg.model_config
@@ -592,13 +612,15 @@ def _status(state: MonitorState) -> MonitorStatus:
                        0.0)
     fire = jnp.isnan(state.stop_s) & (p_reach >= par.confidence)
     stop_s = jnp.where(fire, b, state.stop_s)
+    mean = jnp.where(started, jnp.mean(mass), nan)
+    q05, q50, q95 = (jnp.where(started, q[i], nan) for i in range(3))
+    stop = ~jnp.isnan(stop_s)
     return MonitorStatus(
-        t_s=b, grind_start_s=start, started=started,
-        mass_mean_mg=jnp.where(started, jnp.mean(mass), nan),
-        mass_q05_mg=jnp.where(started, q[0], nan), mass_q50_mg=jnp.where(started, q[1], nan),
-        mass_q95_mg=jnp.where(started, q[2], nan), p_reach=p_reach, p_overshoot20=p_over,
-        stop=~jnp.isnan(stop_s), stop_s=stop_s, features=data,
-        fundamental_hz=bands.fundamental_hz, spindle_rpm_used=rpm_used, n_segments=n_seg)
+        t_s=b, grind_start_s=start, started=started, mass_mean_mg=mean, mass_q05_mg=q05,
+        mass_q50_mg=q50, mass_q95_mg=q95, p_reach=p_reach, p_overshoot20=p_over,
+        stop=stop, stop_s=stop_s, features=data,
+        fundamental_hz=bands.fundamental_hz, spindle_rpm_used=rpm_used, n_segments=n_seg,
+        row=jnp.stack([b, mean, q05, q50, q95, p_reach, p_over, stop.astype(jnp.float64)]))
 
 
 _status_jit = jax.jit(_status)

@@ -58,9 +58,10 @@ load_posterior = K.load_posterior
 
 
 def status_row(st: K.MonitorStatus) -> dict:
-    """A DESIGN 9 row (floats) from a status."""
-    g = jax.device_get((st.t_s, st.mass_mean_mg, st.mass_q05_mg, st.mass_q50_mg,
-                        st.mass_q95_mg, st.p_reach, st.p_overshoot20, st.stop))
+    """A DESIGN 9 row (floats) from a status (its ``row``: one transfer)."""
+    g = (np.asarray(st.row) if st.row is not None else
+         jax.device_get((st.t_s, st.mass_mean_mg, st.mass_q05_mg, st.mass_q50_mg,
+                         st.mass_q95_mg, st.p_reach, st.p_overshoot20, st.stop)))
     row = dict(zip(MONITOR_COLUMNS, (float(x) for x in g)))
     row["stop"] = int(row["stop"])
     return row
