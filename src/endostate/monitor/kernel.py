@@ -344,7 +344,11 @@ def hist_quantiles(hist: Array, n_points: int) -> Array:
     levels of b blocks; at each level the cumulative sum of the b block sums
     picks the first block whose cumulative weight reaches the target, the
     weight before it carried down. The same bin and fraction as a cumulative
-    sum's ``searchsorted`` up to the order of the additions (tested).
+    sum's ``searchsorted`` up to the order of the additions (tested), except
+    where a target falls, to rounding, on the edge of a run of empty bins (the
+    distribution flat there): then either end of the run, both quantiles to
+    rounding (on a 5 s simulated log, 3 of 53 rows had one of 32 quantiles 1-5
+    bins from the former cumulative sum's; masses moved by 8e-7 relative).
     """
     n = hist.shape[0]
     b = _hist_base(n)
