@@ -913,38 +913,59 @@ def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll,
     reuse = cross is not None
     repeat = pm is None
 
-    def row(a, k):
-        return lax.dynamic_index_in_dim(a, k, 0, keepdims=False)
-
-    def step(carry, k):
-        # smoothed at k from smoothed at k + 1; k > T - 2 (padding) keeps the carry
+    def smooth_one(carry, m, P, dt1, u1, mp, Pp, C, health):
+        # smoothed at k (filtered m, P) from smoothed at k + 1 (the carry)
         ms_next, Ps_next = carry
-        valid = k <= T - 2
-        kk = jnp.minimum(k, T - 2)
-        m, P = row(fm, kk), row(fc, kk)
         if repeat:
-            u1 = jax.tree_util.tree_map(lambda a: row(a, kk + 1), u)
-            mp, Pp, _, C, health = _predict(m, P, u1, row(dt, kk + 1), process, params,
-                                            sigma_params)
-        else:
-            mp, Pp = row(pm, kk + 1), row(pc, kk + 1)
-            if reuse:
-                C, health = row(cross, kk + 1), row(root_health, kk + 1)
-            else:
-                u1 = jax.tree_util.tree_map(lambda a: row(a, kk + 1), u)
-                pts, wm, wc, _, health = sigma_points(m, P, sigma_params)
-                fx = jax.vmap(process.f, in_axes=(0, None, None, None))(
-                    pts, u1, row(dt, kk + 1), params)
-                C = ((pts - m).T * wc) @ (fx - wm @ fx)
+            mp, Pp, _, C, health = _predict(m, P, u1, dt1, process, params, sigma_params)
+        elif not reuse:
+            pts, wm, wc, _, health = sigma_points(m, P, sigma_params)
+            fx = jax.vmap(process.f, in_axes=(0, None, None, None))(pts, u1, dt1, params)
+            C = ((pts - m).T * wc) @ (fx - wm @ fx)
         Li = inv_lower(_chol(_sym(Pp)))
         G = (C @ Li.T) @ Li
         ms = m + G @ (ms_next - mp)
         Ps = _sym(P + G @ (Ps_next - Pp) @ G.T)
         ok = _all_finite(ms, Ps)
         health = health | jnp.where(ok, 0, HEALTH_UPDATE_FAILED).astype(jnp.int32)
-        ms, Ps = jnp.where(ok, ms, m), jnp.where(ok, Ps, P)
-        ms, Ps = jnp.where(valid, ms, ms_next), jnp.where(valid, Ps, Ps_next)
-        return (ms, Ps), jnp.where(valid, health, 0).astype(jnp.int32)
+        return jnp.where(ok, ms, m), jnp.where(ok, Ps, P), health
+
+    def pick(k):
+        # the step's arrays: filtered at k, inputs and predicted moments of step k + 1
+        def r(a):
+            return None if a is None else lax.dynamic_index_in_dim(a, k, 0, keepdims=False)
+        u1 = jax.tree_util.tree_map(lambda a: r(a), u_next)
+        return (r(fm), r(fc), r(dt[1:]), u1, r(pm1), r(pc1), r(cross1), r(rh1))
+
+    u_next = jax.tree_util.tree_map(lambda a: a[1:], u)
+    pm1, pc1 = (None, None) if repeat else (pm[1:], pc[1:])
+    cross1, rh1 = (cross[1:], root_health[1:]) if reuse else (None, None)
+    zero_health = jnp.zeros((), jnp.int32)
+    if T < 2:
+        return SmootherOutput(fm, fc, jnp.zeros(T, jnp.int32))
+    if stride == 1:
+        # scan over the step arrays themselves (slices read at no cost)
+        def each(carry, xs):
+            m, P, dt1, u1, mp, Pp, C, health = xs
+            ms, Ps, health = smooth_one(carry, m, P, dt1, u1, mp, Pp, C,
+                                        zero_health if health is None else health)
+            return (ms, Ps), (ms, Ps, health)
+
+        xs = (fm[:-1], fc[:-1], dt[1:], u_next, pm1, pc1, cross1, rh1)
+        _, (ms, Ps, health) = lax.scan(each, (fm[-1], fc[-1]), xs, reverse=True,
+                                       unroll=unroll)
+        return SmootherOutput(jnp.concatenate([ms, fm[-1:]], axis=0),
+                              jnp.concatenate([Ps, fc[-1:]], axis=0),
+                              jnp.concatenate([health, jnp.zeros(1, jnp.int32)]))
+
+    def step(carry, k):
+        # k > T - 2 (a block's padding) keeps the carry
+        valid = k <= T - 2
+        m, P, dt1, u1, mp, Pp, C, health = pick(jnp.minimum(k, T - 2))
+        ms, Ps, health = smooth_one(carry, m, P, dt1, u1, mp, Pp, C,
+                                    zero_health if health is None else health)
+        new = (jnp.where(valid, ms, carry[0]), jnp.where(valid, Ps, carry[1]))
+        return new, jnp.where(valid, health, 0).astype(jnp.int32)
 
     n_out = -(-T // stride)
     offsets = jnp.arange(stride - 1, -1, -1)
@@ -954,16 +975,6 @@ def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll,
         carry, health = lax.scan(step, carry, j * stride + offsets, unroll=unroll)
         return carry, (carry[0], carry[1], health[::-1])
 
-    if T < 2:
-        return SmootherOutput(fm, fc, jnp.zeros(T, jnp.int32))
-    if stride == 1:
-        def each(carry, k):
-            carry, health = step(carry, k)
-            return carry, (carry[0], carry[1], health)
-
-        _, (means, covs, health) = lax.scan(each, (fm[-1], fc[-1]), jnp.arange(T),
-                                            reverse=True, unroll=unroll)
-        return SmootherOutput(means, covs, health)
     _, (means, covs, health) = lax.scan(block, (fm[-1], fc[-1]), jnp.arange(n_out),
                                         reverse=True)
     health = health.reshape(-1)[:T]
