@@ -242,7 +242,10 @@ _FLAG_NAMES = {HEALTH_TIME_GAP: "time_gap", HEALTH_FCELL_MISSING: "fcell_missing
 #: transform's copies). Measured with the smoother at n = 18 and output stride
 #: 1 (benchmarks/bench_memory.py, BENCHMARKS.md): 7.2 such arrays per sample
 #: before the filter kept its cross covariances for the smoother (one more
-#: array: 9 = 8 + 1, issue 11/12 UKF step). Checked before any allocation.
+#: array: 9 = 8 + 1, issue 11/12 UKF step). Since smoothing runs
+#: ukf.ukf_filter_smoother (no predicted or cross covariances kept, smoothed
+#: rows at the stride only) 9 is an upper bound, not remeasured. Checked
+#: before any allocation.
 MAX_FILTER_BYTES = 8 * 2 ** 30
 COV_ARRAYS = 9
 #: A channel stops the log (max_refused_share) only with at least this many
