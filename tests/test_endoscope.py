@@ -199,8 +199,8 @@ def test_filter_smoother_equals_filter_then_rts_smoother(model):
                                       prep.inputs, p, ss.sigma_params, stride)
         out = U.ukf_filter(ss.process, ss.measurements, ss.init_mean, ss.init_cov, prep.inputs,
                            p, ss.sigma_params, store_predicted=False)
-        ref = U.ukf_smoother(ss.process, out, prep.inputs, p, ss.sigma_params,
-                             output_stride=stride)
+        full = U.ukf_smoother(ss.process, out, prep.inputs, p, ss.sigma_params)
+        ref = full._replace(means=full.means[::stride], covs=full.covs[::stride])
         assert int(np.sum(np.asarray(out.sensor_status)[:, 1] == U.SENSOR_USED)) > 10
         np.testing.assert_array_equal(np.asarray(f.health), np.asarray(out.health))
         np.testing.assert_array_equal(np.asarray(f.sensor_status), np.asarray(out.sensor_status))

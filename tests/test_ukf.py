@@ -157,11 +157,10 @@ def _lin_moments(m, P, u, dt, p):
 LIN_PROCESS_MOMENTS = U.ProcessModel(_jf, _jQ, _lin_moments)
 
 
-@pytest.mark.parametrize("stride", [1, 7])
-def test_process_moments_filter_and_strided_smoother_equal_exact_kalman_and_rts(stride):
-    # with moments the predict takes no square root; the filter need not keep its predicted
-    # moments (the smoother repeats the predict), and a strided smoother returns the rows
-    # 0, s, 2s, ... of the full one. Tolerance 1e-9 relative, as the UT's linear case above.
+def test_process_moments_filter_and_smoother_equal_exact_kalman_and_rts():
+    # with moments the predict takes no square root, and the filter need not keep its
+    # predicted moments (the smoother repeats the predict). Tolerance 1e-9 relative, as the
+    # UT's linear case above.
     inputs = lin_log(0)
     T = inputs.dt.shape[0]
     out = U.ukf_filter(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, inputs,
@@ -171,18 +170,18 @@ def test_process_moments_filter_and_strided_smoother_equal_exact_kalman_and_rts(
     mean_close(out.filtered_means, fm, fP, 1e-9)
     cov_close(out.filtered_covs, fP, 1e-9)
     np.testing.assert_allclose(out.log_likelihoods, ll, rtol=1e-9, atol=1e-9)
-    sm_out = U.ukf_smoother(LIN_PROCESS_MOMENTS, out, inputs, output_stride=stride)
-    rows = np.arange(0, T, stride)
-    assert sm_out.means.shape == (len(rows), 4) and sm_out.health.shape == (T,)
-    mean_close(sm_out.means, sm[rows], sP[rows], 1e-9)
-    cov_close(sm_out.covs, sP[rows], 1e-9)
+    sm_out = U.ukf_smoother(LIN_PROCESS_MOMENTS, out, inputs)
+    assert sm_out.means.shape == (T, 4) and sm_out.health.shape == (T,)
+    mean_close(sm_out.means, sm, sP, 1e-9)
+    cov_close(sm_out.covs, sP, 1e-9)
     # the same smoother from stored predicted moments (the reuse path) gives the same rows
     kept = U.ukf_filter(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, inputs)
-    again = U.ukf_smoother(LIN_PROCESS_MOMENTS, kept, inputs, output_stride=stride)
+    again = U.ukf_smoother(LIN_PROCESS_MOMENTS, kept, inputs)
     np.testing.assert_allclose(np.asarray(again.means), np.asarray(sm_out.means),
                                rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="output_stride"):
-        U.ukf_smoother(LIN_PROCESS_MOMENTS, out, inputs, output_stride=0)
+        U.ukf_filter_smoother(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, inputs,
+                              output_stride=0)
     with pytest.raises(ValueError, match="predicted moments"):
         U.ukf_smoother(LIN_PROCESS, out, inputs)
 
@@ -209,12 +208,13 @@ def test_filter_smoother_mbf_equals_exact_kalman_and_rts(stride):
     f2, sm2 = U.ukf_filter_smoother(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, bad,
                                     output_stride=stride)
     out = U.ukf_filter(LIN_PROCESS_MOMENTS, LIN_MEAS, LIN_M0, LIN_P0, bad, store_predicted=False)
-    ref = U.ukf_smoother(LIN_PROCESS_MOMENTS, out, bad, output_stride=stride)
+    ref = U.ukf_smoother(LIN_PROCESS_MOMENTS, out, bad)
+    ref_m, ref_c = np.asarray(ref.means)[rows], np.asarray(ref.covs)[rows]
     assert int(out.health[40]) & U.HEALTH_PREDICT_FAILED
     np.testing.assert_array_equal(np.asarray(f2.health), np.asarray(out.health))
-    sd = np.sqrt(np.diagonal(np.asarray(ref.covs), axis1=1, axis2=2))
-    assert np.max(np.abs(np.asarray(sm2.means - ref.means)) / sd) < 1e-9
-    assert np.max(np.abs(np.asarray(sm2.covs - ref.covs)) / (sd[:, :, None] * sd[:, None, :])) < 1e-9
+    sd = np.sqrt(np.diagonal(ref_c, axis1=1, axis2=2))
+    assert np.max(np.abs(np.asarray(sm2.means) - ref_m) / sd) < 1e-9
+    assert np.max(np.abs(np.asarray(sm2.covs) - ref_c) / (sd[:, :, None] * sd[:, None, :])) < 1e-9
     with pytest.raises(ValueError, match="moments"):
         U.ukf_filter_smoother(LIN_PROCESS, LIN_MEAS, LIN_M0, LIN_P0, inputs)
 

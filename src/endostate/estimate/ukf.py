@@ -342,11 +342,6 @@ def merwe_weights(n: int, sigma_params: SigmaPointParams = SigmaPointParams()):
     return wm, wc, jnp.sqrt(n + lam)
 
 
-def _lambda(n: int, sigma_params: SigmaPointParams) -> Array:
-    alpha, _, kappa = (jnp.asarray(v, jnp.float64) for v in sigma_params)
-    return alpha**2 * (n + kappa) - n
-
-
 def _sym(P: Array) -> Array:
     return 0.5 * (P + P.T)
 
@@ -673,8 +668,7 @@ def ukf_update(mean: Array, cov: Array, y: Array, mask: Optional[Array], u: Any,
             y_hat, Pyy, dy = _moments(hy, wm, wc)
             Pxy = ((pts - mean).T * wc) @ dy
             if linearise:   # H = Pxy' P^-1 through the sigma points' own root
-                root = (pts[1:n + 1] - mean).T / jnp.sqrt(jnp.asarray(n, pts.dtype)
-                                                          + _lambda(n, sigma_params))
+                root = (pts[1:n + 1] - mean).T / merwe_weights(n, sigma_params)[2]
                 H = solve_lower_t(root, solve_lower(root, Pxy)).T
         S = Pyy + measurement.R(mean, u, params)
         # masked rows/columns: identity in S, zero in Pxy, zero innovation
@@ -860,8 +854,7 @@ def _ukf_filter(process, measurements, init_mean, init_cov, inputs, params,
 
 def ukf_smoother(process: ProcessModel, filtered: UKFOutput, inputs: UKFInputs,
                  params: Any = None, sigma_params: SigmaPointParams = SigmaPointParams(),
-                 unroll: int = 1, reuse_predict: bool = True,
-                 output_stride: int = 1) -> SmootherOutput:
+                 unroll: int = 1, reuse_predict: bool = True) -> SmootherOutput:
     """Unscented RTS smoother over a :func:`ukf_filter` output (backward scan).
 
     For k = T-2..0: sigma points of the filtered N(m_k, P_k) go through
@@ -881,15 +874,8 @@ def ukf_smoother(process: ProcessModel, filtered: UKFOutput, inputs: UKFInputs,
     ``process.moments`` the filter need not store its predicted moments
     (``store_predicted=False``): the smoother repeats the filter's predict of
     step k+1 from (m_k, P_k), two small matmuls, cheaper than keeping three
-    (T, n, n) arrays.
-
-    output_stride s: means (K, n) and covs (K, n, n) at samples 0, s, 2s, ...
-    only (K = ceil(T / s)); the recursion still runs over every sample and
-    health stays (T,).
+    (T, n, n) arrays. For rows at a stride only, :func:`ukf_filter_smoother`.
     """
-    s = int(output_stride)
-    if s < 1:
-        raise ValueError(f"output_stride must be an int >= 1, got {output_stride!r}")
     have_pred = filtered.predicted_means is not None and filtered.predicted_covs is not None
     if not have_pred and process.moments is None:
         raise ValueError("ukf_smoother needs the predicted moments: run ukf_filter "
@@ -903,13 +889,12 @@ def ukf_smoother(process: ProcessModel, filtered: UKFOutput, inputs: UKFInputs,
         pm = pc = None                    # repeat the filter's predict instead
     return _ukf_smoother(process, filtered.filtered_means, filtered.filtered_covs, pm, pc,
                          jnp.asarray(inputs.dt, jnp.float64), inputs.u, params,
-                         SigmaPointParams(*sigma_params), unroll, cross, root_health, s)
+                         SigmaPointParams(*sigma_params), unroll, cross, root_health)
 
 
-@partial(jax.jit, static_argnums=(0, 9, 12))
+@partial(jax.jit, static_argnums=(0, 9))
 def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll,
-                  cross=None, root_health=None, stride=1):
-    T = fm.shape[0]
+                  cross=None, root_health=None):
     reuse = cross is not None
     repeat = pm is None
 
@@ -930,55 +915,22 @@ def _ukf_smoother(process, fm, fc, pm, pc, dt, u, params, sigma_params, unroll,
         health = health | jnp.where(ok, 0, HEALTH_UPDATE_FAILED).astype(jnp.int32)
         return jnp.where(ok, ms, m), jnp.where(ok, Ps, P), health
 
-    def pick(k):
-        # the step's arrays: filtered at k, inputs and predicted moments of step k + 1
-        def r(a):
-            return None if a is None else lax.dynamic_index_in_dim(a, k, 0, keepdims=False)
-        u1 = jax.tree_util.tree_map(lambda a: r(a), u_next)
-        return (r(fm), r(fc), r(dt[1:]), u1, r(pm1), r(pc1), r(cross1), r(rh1))
-
     u_next = jax.tree_util.tree_map(lambda a: a[1:], u)
     pm1, pc1 = (None, None) if repeat else (pm[1:], pc[1:])
     cross1, rh1 = (cross[1:], root_health[1:]) if reuse else (None, None)
     zero_health = jnp.zeros((), jnp.int32)
-    if T < 2:
-        return SmootherOutput(fm, fc, jnp.zeros(T, jnp.int32))
-    if stride == 1:
-        # scan over the step arrays themselves (slices read at no cost)
-        def each(carry, xs):
-            m, P, dt1, u1, mp, Pp, C, health = xs
-            ms, Ps, health = smooth_one(carry, m, P, dt1, u1, mp, Pp, C,
-                                        zero_health if health is None else health)
-            return (ms, Ps), (ms, Ps, health)
 
-        xs = (fm[:-1], fc[:-1], dt[1:], u_next, pm1, pc1, cross1, rh1)
-        _, (ms, Ps, health) = lax.scan(each, (fm[-1], fc[-1]), xs, reverse=True,
-                                       unroll=unroll)
-        return SmootherOutput(jnp.concatenate([ms, fm[-1:]], axis=0),
-                              jnp.concatenate([Ps, fc[-1:]], axis=0),
-                              jnp.concatenate([health, jnp.zeros(1, jnp.int32)]))
-
-    def step(carry, k):
-        # k > T - 2 (a block's padding) keeps the carry
-        valid = k <= T - 2
-        m, P, dt1, u1, mp, Pp, C, health = pick(jnp.minimum(k, T - 2))
+    def each(carry, xs):
+        m, P, dt1, u1, mp, Pp, C, health = xs
         ms, Ps, health = smooth_one(carry, m, P, dt1, u1, mp, Pp, C,
                                     zero_health if health is None else health)
-        new = (jnp.where(valid, ms, carry[0]), jnp.where(valid, Ps, carry[1]))
-        return new, jnp.where(valid, health, 0).astype(jnp.int32)
+        return (ms, Ps), (ms, Ps, health)
 
-    n_out = -(-T // stride)
-    offsets = jnp.arange(stride - 1, -1, -1)
-
-    def block(carry, j):
-        # samples j s + stride - 1 .. j s, backwards; emit the smoothed at j s
-        carry, health = lax.scan(step, carry, j * stride + offsets, unroll=unroll)
-        return carry, (carry[0], carry[1], health[::-1])
-
-    _, (means, covs, health) = lax.scan(block, (fm[-1], fc[-1]), jnp.arange(n_out),
-                                        reverse=True)
-    health = health.reshape(-1)[:T]
-    return SmootherOutput(means, covs, health)
+    xs = (fm[:-1], fc[:-1], dt[1:], u_next, pm1, pc1, cross1, rh1)
+    _, (ms, Ps, health) = lax.scan(each, (fm[-1], fc[-1]), xs, reverse=True, unroll=unroll)
+    return SmootherOutput(jnp.concatenate([ms, fm[-1:]], axis=0),
+                          jnp.concatenate([Ps, fc[-1:]], axis=0),
+                          jnp.concatenate([health, jnp.zeros(1, jnp.int32)]))
 
 
 def ukf_filter_smoother(process: ProcessModel, measurements: Sequence[MeasurementModel],
