@@ -237,15 +237,19 @@ def test_camera_model_equals_forced_joints_15_iterations_to_rounding(model):
     q_old = jax.vmap(old)(*args)
     q_new = jax.vmap(lambda a, b, ci, d: E.joints_rad(a, b, ci, d, p))(*args)
     assert np.max(np.abs(np.asarray(q_new - q_old))) < 1e-10
-    pose = lambda q: jax.vmap(lambda qq: E._pose(qq, p))(q)  # noqa: E731
-    assert np.max(np.abs(np.asarray(pose(q_new) - pose(q_old)))) < 1e-10
+    def pose(q):   # DESIGN 3.1's tip pose, from kinematics (jnp's sin and cos)
+        t = tip_pose(q, e.link_length_mm)
+        return jnp.stack([t[0], t[1], jnp.rad2deg(t[2])])
+
+    poses_new = jax.vmap(lambda qq: E._poses(qq, p))(q_new)
+    assert np.max(np.abs(np.asarray(poses_new - jax.vmap(pose)(q_old)))) < 1e-10
     # and through camera_h at a state (force through eps_g, the discrepancy added)
     n = E.N_EXTRA + e.n_links + E.N_POSE
     x = jnp.zeros(n).at[E.I_FORCE].set(4.0).at[E.I_EPS_G].set(0.03).at[E.I_SLACK].set(0.2)
     x = x.at[E.I_C:E.I_C + e.n_links].set(jnp.asarray(c[7])).at[n - 2:].set(jnp.array([0.3, -0.2]))
     u = E.StepInputs(*(jnp.asarray(v) for v in (float(delta[7]), 0.0, 0.0, 0.0, 1.0, 1.0)))
     q = old(4.0 / 1.03, 0.2, jnp.asarray(c[7]), jnp.asarray(float(delta[7])))
-    want = E._pose(q, p) + E.pose_discrepancy(jnp.asarray(4.0 / 1.03), jnp.array([0.3, -0.2]), p)
+    want = pose(q) + E.pose_discrepancy(jnp.asarray(4.0 / 1.03), jnp.array([0.3, -0.2]), p)
     np.testing.assert_allclose(np.asarray(E.camera_h(x, u, p)), np.asarray(want), rtol=0, atol=1e-10)
 
 

@@ -187,7 +187,7 @@ from endostate.errors import EndostateInputError
 from endostate.estimate import ukf as U
 from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.params import EndoscopeParams, FilterParams, Model
-from endostate.physics.kinematics import tip_pose
+from endostate.physics import trig
 from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_jacobian,
                                          equilibrium_residual, relaxed_joints,
                                          total_angle_rad)
@@ -209,14 +209,17 @@ FIXED_POINT_ITERATIONS = 15
 GAP_FACTOR = 2.5
 #: Smoothed LVDT delta~: local quadratic fit over +- this many spindle periods.
 KNOB_WINDOW_PERIODS = 2.0
-#: Samples per chunk of the output transform: it bounds the transform's
+#: Most samples per chunk of the output transform: it bounds the transform's
 #: working memory (about 27 sigma points x a few (N,) and one (N, N) array per
-#: sample) and sets the vmap width; chunks run one after another.
-OUTPUT_CHUNK = 64
+#: sample, a few MB a chunk) and sets the vmap width; chunks run one after
+#: another, all of one size (T split evenly). Wide chunks spread XLA CPU's
+#: per-kernel cost over more samples (docs/decisions.md, "Output transform:
+#: wide chunks").
+OUTPUT_CHUNK = 1024
 #: The output transform's chain solve (module doc, "Output transform"):
 #: relaxed fixed-point steps on the centre sigma point, then chord steps at
 #: every sigma point with the centre's Jacobian.
-CENTRE_ITERATIONS = 20
+CENTRE_ITERATIONS = 8
 CHORD_STEPS = 3
 
 # state layout: the N_EXTRA head, c_1..c_N, then the N_POSE pose discrepancy
@@ -564,9 +567,14 @@ def joints_rad(force_n: Array, slack_mm: Array, c: Array, delta_mm: Array,
     return relaxed_joints(theta, load, e.link_length_mm, e.psi, FIXED_POINT_ITERATIONS)
 
 
-def _pose(q: Array, params: EndoscopeModelParams) -> Array:
-    p = tip_pose(q, params.endoscope.link_length_mm)
-    return jnp.stack([p[0], p[1], jnp.rad2deg(p[2])])
+def _poses(q_rad: Array, params: EndoscopeModelParams) -> Array:
+    """Tip pose (..., 3): x_mm, y_mm, theta_deg of joint angles (..., N): DESIGN 3.1's
+    (kinematics.tip_pose) with :func:`endostate.physics.trig.sincos`."""
+    phi = jnp.cumsum(q_rad, axis=-1)
+    s, c = trig.sincos(phi)
+    length = params.endoscope.link_length_mm
+    return jnp.stack([jnp.sum(length * s, -1), jnp.sum(length * c, -1),
+                      jnp.rad2deg(phi[..., -1])], axis=-1)
 
 
 def pose_discrepancy(force_n: Array, d_mm: Array, params: EndoscopeModelParams) -> Array:
@@ -581,7 +589,7 @@ def _camera_h_delta(x: Array, delta_mm: Array, params: EndoscopeModelParams) -> 
     n_links = _n_links(params)
     ip = _i_pose(n_links)
     q = joints_rad(force_n(x), x[I_SLACK], x[I_C:ip], delta_mm, params)
-    return _pose(q, params) + pose_discrepancy(force_n(x), x[ip:ip + N_POSE], params)
+    return _poses(q, params) + pose_discrepancy(force_n(x), x[ip:ip + N_POSE], params)
 
 
 def camera_h(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
@@ -902,14 +910,6 @@ def _chain_solve(theta_rad: Array, load_rad_per_mm: Array, params: EndoscopeMode
         q, theta_rad, load_rad_per_mm, *args) @ j_inv_t, q)
 
 
-def _poses(q_rad: Array, params: EndoscopeModelParams) -> Array:
-    """Tip pose (..., 3): x_mm, y_mm, theta_deg of joint angles (..., N) (as _pose)."""
-    phi = jnp.cumsum(q_rad, axis=-1)
-    length = params.endoscope.link_length_mm
-    return jnp.stack([jnp.sum(length * jnp.sin(phi), -1), jnp.sum(length * jnp.cos(phi), -1),
-                      jnp.rad2deg(phi[..., -1])], axis=-1)
-
-
 def _z_index(n_links: int) -> np.ndarray:
     """State elements the outputs depend on: z = (f, eps_g, b, c_1..c_N, d_x, d_y)."""
     return np.r_[I_FORCE, I_EPS_G, I_SLACK, np.arange(I_C, _i_pose(n_links) + N_POSE)]
@@ -950,19 +950,24 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     S = scale * root.T
     pts = jnp.concatenate([zm[None, :], zm[None, :] + S, zm[None, :] - S], axis=0)
     nc = nz - N_POSE                                           # columns that move the chain
-    rows = np.r_[0, 1:1 + nc, 1 + nz:1 + nz + nc]              # points with a chain of their own
-    where = np.zeros(2 * nz + 1, np.int64)
-    where[rows] = np.arange(rows.shape[0])                     # the others: the centre's (row 0)
+
+    def own(a):       # the points with a chain of their own: the centre, + and - along (f .. c)
+        return jnp.concatenate([a[:1 + nc], a[1 + nz:1 + nz + nc]])
+
+    def every(a):     # back to all 2 nz + 1 points: those along d have the centre's chain
+        centre = jnp.broadcast_to(a[:1], (N_POSE,) + a.shape[1:])
+        return jnp.concatenate([a[:1 + nc], centre, a[1 + nc:], centre])
+
     e = params.endoscope
     force = pts[:, 0] / (1.0 + pts[:, 1])
-    cp = pts[rows]
+    cp = own(pts)
     theta = total_angle_rad(delta_mm, cp[:, 2], e.ring_radius_mm)
-    load = force[rows][:, None] / (e.stiffness_nmm_per_rad * jnp.exp(-cp[:, 3:3 + n_links]))
+    load = own(force)[:, None] / (e.stiffness_nmm_per_rad * jnp.exp(-cp[:, 3:3 + n_links]))
     qc = _chain_solve(theta, load, params)
-    q, pose = qc[where], _poses(qc, params)[where]
+    q, pose = every(qc), every(_poses(qc, params))
     fp = jnp.maximum(force, 0.0)
     a = fp / (fp + params.filter.pose_discrepancy_force_n)
-    pose = pose.at[:, :2].add(a[:, None] * pts[:, 3 + n_links:])
+    pose = jnp.concatenate([pose[:, :2] + a[:, None] * pts[:, 3 + n_links:], pose[:, 2:]], axis=1)
     G = jnp.concatenate([force[:, None], pose, q], axis=1)
     gm = wm @ G
     dG = G - gm
@@ -1002,11 +1007,11 @@ def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: Endosc
 
     means (T, n), covs (T, n, n), delta_mm (T,) -> EndoscopeMoments.
     """
-    # Chunks of OUTPUT_CHUNK samples, padded with copies of the last sample (a
-    # scan over vmapped chunks, no remainder pass).
+    # Equal chunks of at most OUTPUT_CHUNK samples, the last padded with copies
+    # of the last sample (a scan over vmapped chunks, no remainder pass).
     T = means.shape[0]
-    chunk = min(OUTPUT_CHUNK, T)
-    n_chunks = -(-T // chunk)
+    n_chunks = -(-T // OUTPUT_CHUNK)
+    chunk = -(-T // n_chunks)
     pad = n_chunks * chunk - T
 
     def blocks(a):

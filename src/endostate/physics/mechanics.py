@@ -12,6 +12,7 @@ import numpy as np
 from jax import Array
 
 from endostate.params import EndoscopeParams
+from endostate.physics import trig
 from endostate.physics.kinematics import chain_points, tip_tangent
 
 #: Fixed-point iterations and relaxation for self-consistent arms. With the
@@ -132,18 +133,31 @@ def relaxed_joints(theta_rad: Array, load_rad_per_mm: Array, link_length_mm: Arr
     """
     n = load_rad_per_mm.shape[-1]
     dtype = jnp.result_type(theta_rad, load_rad_per_mm, float)
-    up = _cumsum_matrix(n, dtype)
-    off = psi * (1.0 - jnp.eye(n, dtype=psi.dtype))
-    red = (jnp.eye(n, dtype=psi.dtype) - off).T       # x @ red = redistribute(x)
     theta = jnp.asarray(theta_rad, dtype)[..., None]
+    red = _redistribution_matrix(psi)
 
     def target(q):
-        arms = link_length_mm * (jnp.cos(theta - q @ up) @ up.T)
-        return theta / n - (load_rad_per_mm * arms) @ red
+        return theta / n - _loaded_arms(q, theta, load_rad_per_mm, link_length_mm) @ red
 
     q = target(jnp.broadcast_to(theta / n, load_rad_per_mm.shape))
     w = relaxation
     return jax.lax.fori_loop(0, iterations, lambda _, q: (1.0 - w) * q + w * target(q), q)
+
+
+def _redistribution_matrix(psi: Array) -> Array:
+    """(I - off-diagonal Psi)': x @ it = redistribute(x) (Eq. 4-5)."""
+    eye = jnp.eye(psi.shape[-1], dtype=psi.dtype)
+    return (eye - psi * (1.0 - eye)).T
+
+
+def _loaded_arms(q_rad: Array, theta: Array, load_rad_per_mm: Array,
+                 link_length_mm: Array) -> Array:
+    """load * d(q), d_i = L sum_(k >= i) cos(theta - phi_k); theta (..., 1). The
+    prefix and suffix sums are products with a triangle of ones (one GEMM over
+    the batch, cheaper on XLA CPU than cumsum) and the cosine is
+    :func:`endostate.physics.trig.cos` (docs/decisions.md, "Fast sine and cosine")."""
+    up = _cumsum_matrix(q_rad.shape[-1], q_rad.dtype)
+    return load_rad_per_mm * (link_length_mm * (trig.cos(theta - q_rad @ up) @ up.T))
 
 
 def equilibrium_residual(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
@@ -154,16 +168,12 @@ def equilibrium_residual(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
     total bend, load_rad_per_mm (..., N) = F / K_i (rad per mm of arm),
     psi (N, N). The arms are d_i = L sum_(k >= i) cos(theta - phi_k) (the tip
     tangent taken at theta, which is sum(q) at every iterate that keeps the
-    sum, so r = 0 at exactly :func:`forced_joints`' fixed point). Returns
-    (..., N) rad.
+    sum, so r = 0 at exactly :func:`forced_joints`' fixed point); those of
+    :func:`relaxed_joints`. Returns (..., N) rad.
     """
-    n = q_rad.shape[-1]
-    phi = jnp.cumsum(q_rad, axis=-1)
-    arms = link_length_mm * jnp.flip(jnp.cumsum(jnp.flip(jnp.cos(theta_rad[..., None] - phi), -1),
-                                                axis=-1), -1)
-    dtheta = load_rad_per_mm * arms
-    off = psi * (1.0 - jnp.eye(n, dtype=psi.dtype))
-    return q_rad - theta_rad[..., None] / n + dtheta - dtheta @ off.T
+    theta = theta_rad[..., None]
+    return (q_rad - theta / q_rad.shape[-1]
+            + _loaded_arms(q_rad, theta, load_rad_per_mm, link_length_mm) @ _redistribution_matrix(psi))
 
 
 def equilibrium_jacobian(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
@@ -174,7 +184,7 @@ def equilibrium_jacobian(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
     """
     n = q_rad.shape[-1]
     phi = jnp.cumsum(q_rad, axis=-1)
-    tail = link_length_mm * jnp.flip(jnp.cumsum(jnp.flip(jnp.sin(theta_rad[..., None] - phi), -1),
+    tail = link_length_mm * jnp.flip(jnp.cumsum(jnp.flip(trig.sin(theta_rad[..., None] - phi), -1),
                                                 axis=-1), -1)
     i = np.arange(n)
     a = load_rad_per_mm[..., :, None] * tail[..., np.maximum(i[:, None], i[None, :])]
