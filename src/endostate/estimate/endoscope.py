@@ -102,6 +102,10 @@ bends 80-160 deg and stiffness down to 0.7 of the model's (+-15 % alternating,
 beyond the widest sigma point) the tip is then within 3e-4 mm of the
 300-iteration solution (1e-7 mm at the model's stiffness), against tip sds of
 0.1 mm and more (tests/test_endoscope.py checks 1e-3 mm over that range).
+The chain's sines and cosines, here and in the output transform, are
+:func:`endostate.physics.trig.sincos`'s: jnp's to rounding, and about ten
+times faster on XLA CPU, which evaluates float64 sin and cos one element at a
+time.
 
 Output transform (:func:`output_moments`, per kept sample): the unscented
 transform of z = (f, eps_g, b + e_delta, c, d), 2 n_z + 1 sigma points
