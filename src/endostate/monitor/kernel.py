@@ -74,6 +74,7 @@ at least 0.3 N while the smoothed LVDT has moved less than 0.01 mm over the last
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from typing import NamedTuple
@@ -114,6 +115,7 @@ class MonitorConfig(NamedTuple):
 
     model_config: ModelConfig
     nperseg: int
+    n_state: int
     stride: int = CAMPAIGN_STRIDE
     n_points: int = N_THETA_POINTS
     chunk: int = CHUNK_SAMPLES
@@ -146,8 +148,8 @@ class MonitorParams(NamedTuple):
     latents: PredictLatents | None = None
 
 
-class MonitorState(NamedTuple):
-    """Everything the monitor carries (fixed shapes; nothing grows with the run).
+class MonitorCarry(NamedTuple):
+    """Everything the monitor carries, unpacked (fixed shapes; nothing grows with the run).
 
     k: samples processed; mean (n,), cov (n, n), refused (2,): the UKF's;
     grind_start_s (inf until known); knob_mm: sum of delta~ steps, knob_ring
@@ -162,10 +164,9 @@ class MonitorState(NamedTuple):
     chatter bands of the spectrum so far (:func:`spectrum_bands`, updated as a segment
     joins); health:
     OR of the samples' health bits, flagged: samples with any bit; stop_s
-    (NaN until the stop rule fires)."""
+    (NaN until the stop rule fires). Inside the compiled programs only; what
+    is carried between them is :class:`MonitorState` (packed)."""
 
-    config: MonitorConfig
-    params: MonitorParams
     k: Array
     mean: Array
     cov: Array
@@ -195,10 +196,108 @@ class MonitorState(NamedTuple):
     stop_s: Array
 
 
-class MonitorChunk(NamedTuple):
-    """C prepared samples (:class:`endostate.monitor.prep.PreparedSamples`),
-    padded: valid (C,) bool marks the real ones."""
+def carry_spec(cfg: "MonitorConfig") -> MonitorCarry:
+    """Shapes and dtypes of the carry (jax.ShapeDtypeStruct leaves; theta_hist None)."""
+    S, f, i = jax.ShapeDtypeStruct, jnp.float64, jnp.int64
+    n, R, K, H = cfg.n_state, _ring(cfg), cfg.nperseg // 2 + 1, cfg.model_config.n_harmonics
+    b = S((), bool)
+    return MonitorCarry(
+        k=S((), i), mean=S((n,), f), cov=S((n, n), f), refused=S((2,), jnp.int32),
+        grind_start_s=S((), f), knob_mm=S((), f), knob_ring=S((CONTACT_STILL_OUTPUTS,), f),
+        out_t_s=S((), f), out_vals=S((6,), f), out_theta_deg=S((), f), integrals=S((4,), f),
+        theta_hist=None, fc_ring=S((R,), f), t_ring=S((R,), f), last_bad_fc=S((), i),
+        last_bad_dt=S((), i), psd_sum=S((K,), f), n_segments=S((), i),
+        segments_skipped=S((), i), pending_seg0=S((), i), pending_t_s=S((), f),
+        pending_ok=b, pending=b,
+        bands=rm.ChatterBands(S((H,), f), S((H,), f), S((H,), f), S((), f), S((), i)),
+        health=S((), jnp.int32), flagged=S((), i), stop_s=S((), f))
 
+
+@functools.lru_cache(maxsize=None)
+def _layout(cfg: "MonitorConfig"):
+    """Where each carry leaf lies in the packed state (a pure function of the
+    static config): (treedef, ((float?, offset, shape, dtype), ...), float size, int size)."""
+    leaves, tree = jax.tree_util.tree_flatten(carry_spec(cfg))
+    out, nf, ni = [], 0, 0
+    for a in leaves:
+        size = int(np.prod(a.shape, dtype=np.int64))
+        is_f = jnp.issubdtype(a.dtype, jnp.floating)
+        out.append((is_f, nf if is_f else ni, a.shape, a.dtype))
+        nf, ni = (nf + size, ni) if is_f else (nf, ni + size)
+    return tree, tuple(out), nf, ni
+
+
+def pack_carry(cfg: "MonitorConfig", c: MonitorCarry) -> tuple[Array, Array, Array]:
+    """(floats (nf,) float64, integers (ni,) int64, theta_hist): the carry as three
+    arrays (exact: bools and int32 widen to int64 and back)."""
+    tree, lay, _, _ = _layout(cfg)
+    leaves = tree.flatten_up_to(c._replace(theta_hist=None))
+    fl = [jnp.ravel(a).astype(jnp.float64) for a, (is_f, *_) in zip(leaves, lay) if is_f]
+    il = [jnp.ravel(a).astype(jnp.int64) for a, (is_f, *_) in zip(leaves, lay) if not is_f]
+    return jnp.concatenate(fl), jnp.concatenate(il), c.theta_hist
+
+
+def unpack_carry(cfg: "MonitorConfig", xf: Array, xi: Array, hist: Array) -> MonitorCarry:
+    """The inverse of :func:`pack_carry`."""
+    tree, lay, _, _ = _layout(cfg)
+    leaves = []
+    for is_f, off, shape, dtype in lay:
+        size = int(np.prod(shape, dtype=np.int64))
+        v = (xf if is_f else xi)[off:off + size]
+        leaves.append(v.reshape(shape).astype(dtype))
+    return jax.tree_util.tree_unflatten(tree, leaves)._replace(theta_hist=hist)
+
+
+class MonitorState(NamedTuple):
+    """What the monitor carries between steps: the static config, the run's
+    params, and the :class:`MonitorCarry` packed into three arrays
+    (:func:`pack_carry`: floats, integers, the angle histogram), so that a
+    compiled step takes and returns a handful of buffers, not ~30 (each
+    output buffer of a call costs a few microseconds of dispatch). The carry's
+    fields read as attributes (``state.mean``, ``state.k``, ...: unpacked on
+    access, host side; ``state.carry`` all of them)."""
+
+    config: MonitorConfig
+    params: MonitorParams
+    floats: Array
+    ints: Array
+    theta_hist: Array
+
+    @property
+    def carry(self) -> MonitorCarry:
+        return _unpack_jit(self.config, self.floats, self.ints, self.theta_hist)
+
+
+def _carry_field(name):
+    return property(lambda self: getattr(self.carry, name),
+                    doc=f"The carry's ``{name}`` (:class:`MonitorCarry`).")
+
+
+for _name in MonitorCarry._fields:
+    if _name not in MonitorState._fields:
+        setattr(MonitorState, _name, _carry_field(_name))
+del _name
+
+
+class MonitorChunk(NamedTuple):
+    """C prepared samples (:class:`endostate.monitor.prep.PreparedSamples`) as one
+    array: data (C, :data:`CHUNK_COLUMNS`) float64, slots lead .. lead + n - 1
+    the samples, the others padding (:func:`pad_chunk`)."""
+
+    data: Array
+    lead: Array
+    n: Array
+
+
+#: Columns of a chunk's data: t, dt, the StepInputs (6), the load cell (1), the camera (3),
+#: the raw load cell, the health flags (exact small integers).
+CHUNK_COLUMNS = 14
+#: A padded slot's values.
+_PAD_ROW = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, np.nan, np.nan, np.nan, np.nan,
+                     0.0, 0.0])
+
+
+class _Slots(NamedTuple):
     t_s: Array
     dt_s: Array
     u: E.StepInputs
@@ -207,6 +306,15 @@ class MonitorChunk(NamedTuple):
     fcell_raw_n: Array
     flags: Array
     valid: Array
+
+
+def _slots(chunk: MonitorChunk) -> _Slots:
+    d = chunk.data
+    i = jnp.arange(d.shape[0])
+    valid = (i >= chunk.lead) & (i < chunk.lead + chunk.n)
+    return _Slots(t_s=d[:, 0], dt_s=d[:, 1], u=E.StepInputs(*(d[:, j] for j in range(2, 8))),
+                  y_loadcell=d[:, 8:9], camera=d[:, 9:12], fcell_raw_n=d[:, 12],
+                  flags=d[:, 13].astype(jnp.int32), valid=valid)
 
 
 class MonitorStatus(NamedTuple):
@@ -283,18 +391,24 @@ def monitor_init(model, posterior: Posterior, target_mg: float, dt_s: float, *,
 
 def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
     """The state before the first sample (the filter's prior, empty sums; the
-    status's latents drawn, :func:`status_latents`, where ``params`` has none). Pure."""
-    if params.latents is None:
-        params = params._replace(latents=_status_latents_jit(params, config.model_config))
+    status's latents drawn, :func:`status_latents`, where ``params`` has none).
+    Pure; one compiled program."""
+    latents, floats, ints, hist = _init_jit(params, config)
+    return MonitorState(config=config, params=params._replace(latents=latents), floats=floats,
+                        ints=ints, theta_hist=hist)
+
+
+def init_carry(config: MonitorConfig, params: MonitorParams) -> MonitorCarry:
+    """The carry before the first sample (params with their latents). Traceable."""
     p = params.endo
     m0, P0 = E.initial_belief(p)
     L = config.nperseg
     K = L // 2 + 1
     R = _ring(config)
     f = jnp.float64
-    m0, P0 = jnp.array(m0), jnp.array(P0)
-    return MonitorState(
-        config=config, params=params, k=jnp.zeros((), jnp.int64), mean=m0,
+    m0, P0 = jnp.asarray(m0, f), jnp.asarray(P0, f)
+    return MonitorCarry(
+        k=jnp.zeros((), jnp.int64), mean=m0,
         cov=0.5 * (P0 + P0.T), refused=jnp.zeros(2, jnp.int32),
         grind_start_s=jnp.where(jnp.isnan(params.grind_start_s), jnp.inf,
                                 params.grind_start_s).astype(f),
@@ -307,9 +421,15 @@ def init_state(config: MonitorConfig, params: MonitorParams) -> MonitorState:
         n_segments=jnp.zeros((), jnp.int64), segments_skipped=jnp.zeros((), jnp.int64),
         pending_seg0=jnp.zeros((), jnp.int64), pending_t_s=jnp.zeros((), f),
         pending_ok=jnp.zeros((), bool), pending=jnp.zeros((), bool),
-        bands=_spectrum_bands_jit(jnp.zeros(K, f), jnp.zeros((), jnp.int64), params, config),
+        bands=spectrum_bands(jnp.zeros(K, f), jnp.zeros((), jnp.int64), params, config),
         health=jnp.zeros((), jnp.int32), flagged=jnp.zeros((), jnp.int64),
         stop_s=jnp.asarray(jnp.nan, f))
+
+
+def _init_impl(params: MonitorParams, config: MonitorConfig):
+    if params.latents is None:
+        params = params._replace(latents=status_latents(params, config.model_config))
+    return (params.latents,) + pack_carry(config, init_carry(config, params))
 
 
 def _bin(theta_deg: Array, n_bins: int) -> Array:
@@ -374,7 +494,7 @@ def hist_quantiles(hist: Array, n_points: int) -> Array:
     return THETA_GRID_DEG[0] + (idx + frac) * THETA_BIN_DEG
 
 
-def _block(c: MonitorState, xb, par: MonitorParams, cfg: MonitorConfig) -> MonitorState:
+def _block(c: MonitorCarry, xb, par: MonitorParams, cfg: MonitorConfig) -> MonitorCarry:
     """One block of ``stride`` slots: the UKF steps (an inner scan carrying the
     filter's own mean and covariance only; a padded slot, valid False, keeps
     them), then the block's bookkeeping as vectors over its slots: sample
@@ -440,7 +560,7 @@ def spectrum_bands(psd_sum: Array, n_segments: Array, par: MonitorParams,
                              cfg.model_config.n_harmonics)
 
 
-def _output(s: MonitorState, x, par: MonitorParams, cfg: MonitorConfig):
+def _output(s: MonitorCarry, x, par: MonitorParams, cfg: MonitorConfig):
     """The output transform at a stride sample (the last slot of a block, just
     stepped): contact rule, the features' trapezoids, the angle's histogram
     weights, a completed segment's periodogram joining the spectrum (and the
@@ -506,16 +626,14 @@ def _no_output(s):
     return s, (jnp.zeros(2, jnp.int64), jnp.zeros(2))
 
 
-def _advance_impl(params: MonitorParams, s: MonitorState, chunk: MonitorChunk) -> MonitorState:
-    cfg = s.config
+def _advance_carry(params: MonitorParams, cfg: MonitorConfig, s: MonitorCarry,
+                   chunk: MonitorChunk) -> MonitorCarry:
     n = cfg.stride
-    xs = (chunk.t_s, chunk.dt_s, chunk.u, chunk.y_loadcell, chunk.camera, chunk.fcell_raw_n,
-          chunk.flags, chunk.valid)
+    xs = tuple(_slots(chunk))
     blocks = jax.tree_util.tree_map(lambda a: a.reshape((-1, n) + a.shape[1:]), xs)
-    nb = chunk.valid.shape[0] // n
+    nb = chunk.data.shape[0] // n
     # the blocks up to the last that holds a sample (the padding after it costs nothing)
-    slots = jnp.arange(chunk.valid.shape[0])
-    used = (jnp.max(jnp.where(chunk.valid, slots, -1)) + n) // n
+    used = jnp.where(chunk.n > 0, (chunk.lead + chunk.n + n - 1) // n, 0)
 
     def block(b, carry):
         c, bins, weights = carry
@@ -534,19 +652,31 @@ def _advance_impl(params: MonitorParams, s: MonitorState, chunk: MonitorChunk) -
     return s._replace(theta_hist=hist.at[bins.reshape(-1)].add(weights.reshape(-1)))
 
 
-#: The state's large arrays, which :func:`monitor_advance` can hand to the new state.
-_LARGE = ("theta_hist", "fc_ring", "t_ring", "psd_sum")
+def _step_packed(params: MonitorParams, cfg: MonitorConfig, floats: Array, ints: Array,
+                 hist: Array, chunk: MonitorChunk, want_row: Array):
+    """Unpack, advance over the chunk, take the status's row if ``want_row``
+    (the stop rule applied), pack: (floats, ints, hist, row (8,); NaN without a row)."""
+    c = _advance_carry(params, cfg, unpack_carry(cfg, floats, ints, hist), chunk)
+
+    def row(c):
+        st = _status(c, params, cfg)
+        return st.row, st.stop_s
+
+    r, stop_s = lax.cond(want_row, row, lambda c: (jnp.full(8, jnp.nan), c.stop_s), c)
+    return pack_carry(cfg, c._replace(stop_s=stop_s)) + (r,)
 
 
-def _advance_parts(params, s, large, chunk):
-    return _advance_impl(params, s._replace(**dict(zip(_LARGE, large))), chunk)
+_step = jax.jit(_step_packed, static_argnums=1)
+# the same program, the state's buffers given to the result (no copy of the
+# 74,088-bin histogram a chunk): for a caller that drops the old state.
+_step_donated = jax.jit(_step_packed, static_argnums=1, donate_argnums=(2, 3, 4))
 
 
-_advance = jax.jit(_advance_parts)
-# the same program, the large arrays' buffers given to the result (no copy of
-# the histogram and rings a chunk): for a caller that drops the old state.
-# Only these: a status never returns them, so none of its arrays shares them.
-_advance_donated = jax.jit(_advance_parts, donate_argnums=2)
+def _run_step(state: MonitorState, chunk: MonitorChunk, want_row: bool, donate: bool):
+    fn = _step_donated if donate else _step
+    floats, ints, hist, row = fn(state.params, state.config, state.floats, state.ints,
+                                 state.theta_hist, chunk, np.bool_(want_row))
+    return state._replace(floats=floats, ints=ints, theta_hist=hist), row
 
 
 def monitor_advance(state: MonitorState, chunk: MonitorChunk, *,
@@ -554,20 +684,23 @@ def monitor_advance(state: MonitorState, chunk: MonitorChunk, *,
     """Advance the monitor over one chunk (:func:`pad_chunk`: whole blocks of
     ``stride`` slots, a block's last slot its stride sample); no status.
 
-    Padded slots (valid False) leave the state as it is, so the result depends
-    on the samples only, not on how they were chunked; the blocks after the
-    last one holding a sample are not stepped at all. Jitted (the posterior
-    draws and the model are loop constants, outside the loop's carry).
-    donate: the old state's large arrays (the angle histogram, the load-cell
-    rings, the spectrum sum) become the new state's, and the old state must not
-    be used again (the live :class:`endostate.monitor.run.Monitor` does this: no
-    copy of the 74,088-bin histogram a chunk); the same numbers.
+    Padded slots leave the state as it is, so the result depends on the
+    samples only, not on how they were chunked; the blocks after the last one
+    holding a sample are not stepped at all. Jitted (the posterior draws and
+    the model are loop constants, outside the loop's carry). donate: the old
+    state's arrays become the new state's, and the old state must not be used
+    again (the live :class:`endostate.monitor.run.Monitor` does this: no copy
+    of the 74,088-bin histogram a chunk); the same numbers.
     """
-    fn = _advance_donated if donate else _advance
-    large = tuple(getattr(state, k) for k in _LARGE)
-    out = fn(state.params, state._replace(params=None, **{k: None for k in _LARGE}), large,
-             chunk)
-    return out._replace(params=state.params)
+    return _run_step(state, chunk, False, donate)[0]
+
+
+def monitor_step_row(state: MonitorState, chunk: MonitorChunk, *,
+                     donate: bool = False) -> tuple[MonitorState, Array]:
+    """:func:`monitor_advance` then the status's ``row`` (:class:`MonitorStatus`),
+    the stop rule applied, in one compiled call (what the live Monitor runs once
+    a report row; the full status: :func:`monitor_status`)."""
+    return _run_step(state, chunk, True, donate)
 
 
 def status_latents(params: MonitorParams, model_config: ModelConfig) -> PredictLatents:
@@ -579,30 +712,28 @@ def status_latents(params: MonitorParams, model_config: ModelConfig) -> PredictL
                            new_batch_ids=jnp.zeros(1, jnp.int64))
 
 
-# compiled once each, so building a run's state costs no op-by-op dispatch
-_status_latents_jit = jax.jit(status_latents, static_argnums=1)
-_spectrum_bands_jit = jax.jit(spectrum_bands)
+_init_jit = jax.jit(_init_impl, static_argnums=1)
+_unpack_jit = jax.jit(unpack_carry, static_argnums=0)
 
 
-def _status(state: MonitorState) -> MonitorStatus:
-    cfg, par = state.config, state.params
+def _status(c: MonitorCarry, par: MonitorParams, cfg: MonitorConfig) -> MonitorStatus:
     mc = cfg.model_config
-    b = state.out_t_s
-    start = state.grind_start_s
-    n_seg = state.n_segments
+    b = c.out_t_s
+    start = c.grind_start_s
+    n_seg = c.n_segments
     started = jnp.isfinite(start) & jnp.isfinite(b) & (b > start) & (n_seg >= 1)
     duration = jnp.where(started, b - start, 1.0)
-    bands = state.bands
+    bands = c.bands
     rpm_used = jnp.where(bands.band_powers_n2[0] > 0, 60.0 * bands.fundamental_hz,
                          par.spindle_rpm)
     v = rm.surface_speed_m_per_s(rpm_used, par.tool_diameter_mm)
-    ints = state.integrals
+    ints = c.integrals
     data = ModelData(
         batch_index=par.batch_index[None], duration_s=duration[None],
         e_tot_j=(ints[0] * v)[None], e_tot_force_sd_j=(ints[1] * v)[None],
         e_tot_dtheta_j_per_deg=(ints[2] * v * jnp.pi / 180.0)[None],
         theta_sd_deg=(ints[3] / duration)[None],
-        theta_deg=hist_quantiles(state.theta_hist, cfg.n_points)[None],
+        theta_deg=hist_quantiles(c.theta_hist, cfg.n_points)[None],
         band_powers_n2=bands.band_powers_n2[None], band_powers_se_n2=bands.band_powers_se_n2[None],
         mass_obs_mg=jnp.full(1, jnp.nan), reading_sd_mg=par.reading_sd_mg)
     # the one predictive, its feature-free draws taken once a run (status_latents)
@@ -614,8 +745,8 @@ def _status(state: MonitorState) -> MonitorStatus:
     p_reach = jnp.where(started, jnp.mean((mass >= par.target_mg).astype(jnp.float64)), 0.0)
     p_over = jnp.where(started, jnp.mean((mass > 1.2 * par.target_mg).astype(jnp.float64)),
                        0.0)
-    fire = jnp.isnan(state.stop_s) & (p_reach >= par.confidence)
-    stop_s = jnp.where(fire, b, state.stop_s)
+    fire = jnp.isnan(c.stop_s) & (p_reach >= par.confidence)
+    stop_s = jnp.where(fire, b, c.stop_s)
     mean = jnp.where(started, jnp.mean(mass), nan)
     q05, q50, q95 = (jnp.where(started, q[i], nan) for i in range(3))
     stop = ~jnp.isnan(stop_s)
@@ -627,15 +758,23 @@ def _status(state: MonitorState) -> MonitorStatus:
         row=jnp.stack([b, mean, q05, q50, q95, p_reach, p_over, stop.astype(jnp.float64)]))
 
 
-_status_jit = jax.jit(_status)
+def _status_packed(params: MonitorParams, cfg: MonitorConfig, floats: Array, ints: Array,
+                   hist: Array):
+    c = unpack_carry(cfg, floats, ints, hist)
+    st = _status(c, params, cfg)
+    return pack_carry(cfg, c._replace(stop_s=st.stop_s))[0], st
+
+
+_status_jit = jax.jit(_status_packed, static_argnums=1)
 
 
 def monitor_status(state: MonitorState) -> tuple[MonitorState, MonitorStatus]:
     """The status now (module doc) and the state with the stop rule applied
-    (the first status with P(M >= target) >= confidence latches stop_s). The
-    status is jitted; the state is not copied (only its stop_s is new)."""
-    status = _status_jit(state)
-    return state._replace(stop_s=status.stop_s), status
+    (the first status with P(M >= target) >= confidence latches stop_s). Jitted;
+    of the state only its floats are new."""
+    floats, status = _status_jit(state.params, state.config, state.floats, state.ints,
+                                 state.theta_hist)
+    return state._replace(floats=floats), status
 
 
 def predict_mass(rng_key: Array, draw: RemovalDraw, data: ModelData, config: ModelConfig):
@@ -698,8 +837,9 @@ def make_config(model, model_config: ModelConfig, dt_s: float,
         raise ValueError("the stride must not exceed the Welch hop")
     if chunk % CAMPAIGN_STRIDE:
         raise ValueError(f"a chunk holds whole blocks of {CAMPAIGN_STRIDE} slots, got {chunk}")
-    return MonitorConfig(model_config=model_config, nperseg=nperseg, chunk=chunk,
-                         measurements=tuple(E.state_space(p).measurements))
+    n_state = int(jax.eval_shape(E.initial_belief, p)[0].shape[0])
+    return MonitorConfig(model_config=model_config, nperseg=nperseg, n_state=n_state,
+                         chunk=chunk, measurements=tuple(E.state_space(p).measurements))
 
 
 def block_lead(k: int, stride: int = CAMPAIGN_STRIDE) -> int:
@@ -714,20 +854,15 @@ def pad_chunk(samples, size: int, lead: int = 0) -> MonitorChunk:
     n = samples.n
     if lead + n > size:
         raise ValueError(f"{n} samples after {lead} padded slots do not fit a chunk of {size}")
-    pad = size - n - lead
-
-    def p(a, fill=0.0):
-        a = np.asarray(a)
-        if not pad and not lead:
-            return a
-        return np.concatenate([np.full((lead,) + a.shape[1:], fill, a.dtype), a,
-                               np.full((pad,) + a.shape[1:], fill, a.dtype)])
-
-    u = E.StepInputs(p(samples.delta_mm), p(samples.knob_step_mm), p(samples.win_delta_mm),
-                     p(samples.win_lag_mm), p(samples.win_inv_neff, 1.0),
-                     p(samples.win_coverage, 1.0))
-    return MonitorChunk(t_s=p(samples.t_s), dt_s=p(samples.dt_s), u=u,
-                        y_loadcell=p(samples.y_loadcell[:, None], np.nan),
-                        camera=p(samples.camera, np.nan), fcell_raw_n=p(samples.fcell_raw_n),
-                        flags=p(samples.flags.astype(np.int32), 0),
-                        valid=np.r_[np.zeros(lead, bool), np.ones(n, bool), np.zeros(pad, bool)])
+    data = np.empty((size, CHUNK_COLUMNS))
+    data[:lead] = _PAD_ROW
+    data[lead + n:] = _PAD_ROW
+    body = data[lead:lead + n]
+    for j, a in enumerate((samples.t_s, samples.dt_s, samples.delta_mm, samples.knob_step_mm,
+                           samples.win_delta_mm, samples.win_lag_mm, samples.win_inv_neff,
+                           samples.win_coverage, samples.y_loadcell)):
+        body[:, j] = a
+    body[:, 9:12] = samples.camera
+    body[:, 12] = samples.fcell_raw_n
+    body[:, 13] = samples.flags
+    return MonitorChunk(data=data, lead=np.int64(lead), n=np.int64(n))

@@ -57,12 +57,16 @@ Posterior = K.Posterior
 load_posterior = K.load_posterior
 
 
-def status_row(st: K.MonitorStatus) -> dict:
-    """A DESIGN 9 row (floats) from a status (its ``row``: one transfer)."""
-    g = (np.asarray(st.row) if st.row is not None else
-         jax.device_get((st.t_s, st.mass_mean_mg, st.mass_q05_mg, st.mass_q50_mg,
-                         st.mass_q95_mg, st.p_reach, st.p_overshoot20, st.stop)))
-    row = dict(zip(MONITOR_COLUMNS, (float(x) for x in g)))
+def status_row(st) -> dict:
+    """A DESIGN 9 row (floats) from a status (its ``row``: one transfer) or a row array (8,)."""
+    if isinstance(st, K.MonitorStatus):
+        g = (np.asarray(st.row) if st.row is not None else
+             np.asarray(jax.device_get((st.t_s, st.mass_mean_mg, st.mass_q05_mg,
+                                        st.mass_q50_mg, st.mass_q95_mg, st.p_reach,
+                                        st.p_overshoot20, st.stop)), float))
+    else:
+        g = np.asarray(st)
+    row = dict(zip(MONITOR_COLUMNS, g.tolist()))
     row["stop"] = int(row["stop"])
     return row
 
@@ -76,8 +80,8 @@ class Monitor:
     the contact rule of :mod:`.kernel`); spindle_rpm, tool_diameter_mm:
     default the model's; status_draws: posterior draws a status takes
     (:func:`.kernel.thin_draws`). ``push`` returns the new rows (dicts of
-    :data:`MONITOR_COLUMNS`); ``statuses`` keeps nothing: rows are returned,
-    and only the last status is held (``last_status``).
+    :data:`MONITOR_COLUMNS`); nothing is kept: rows are returned, and the
+    full status of the last row is taken again on request (``last_status``).
     """
 
     def __init__(self, model: Model, posterior, target_mg: float, batch: str | None = None,
@@ -105,7 +109,8 @@ class Monitor:
         self.state: K.MonitorState | None = None
         self.pending = empty_samples()
         self.next_report: float | None = None
-        self.last_status: K.MonitorStatus | None = None
+        self._stop_s = math.nan
+        self._row_at = -1         # samples stepped at the last row
         self.rows_out = 0
         self.samples_in = 0
         self.stepped = 0          # samples through the kernel
@@ -116,29 +121,35 @@ class Monitor:
             self.state = K.monitor_init(self.model, self.posterior, dt_s=self.prep.d,
                                         batch=self.batch, chunk=self.chunk, **self.settings)
 
-    def _step(self, samples) -> None:
-        """Samples through the kernel, in chunks of whole blocks (:func:`.kernel.pad_chunk`)."""
+    def _step(self, samples, row: bool = False) -> dict | None:
+        """Samples through the kernel, in chunks of whole blocks (:func:`.kernel.pad_chunk`),
+        the last chunk's call also taking the status's row if ``row`` (one compiled
+        call, :func:`.kernel.monitor_step_row`); returns that row."""
         lo = 0
-        while lo < samples.n:
+        while True:
             lead = K.block_lead(self.stepped)
             hi = min(samples.n, lo + self.chunk - lead)
-            part = slice_samples(samples, lo, hi)
+            chunk = K.pad_chunk(slice_samples(samples, lo, hi), self.chunk, lead)
+            self.stepped += hi - lo
             # the old state is dropped: its buffers become the new one's
-            self.state = K.monitor_advance(self.state, K.pad_chunk(part, self.chunk, lead),
-                                           donate=True)
-            self.stepped += part.n
+            if hi < samples.n or not row:
+                self.state = K.monitor_advance(self.state, chunk, donate=True)
+            else:
+                self.state, r = K.monitor_step_row(self.state, chunk, donate=True)
+                self._row_at = self.stepped
+                out = status_row(np.asarray(r))
+                if out["stop"] and math.isnan(self._stop_s):
+                    self._stop_s = out["t_s"]
+                return out
             lo = hi
+            if lo >= samples.n:
+                return None
 
     def _whole(self, n: int) -> int:
         """How many of the first n held samples fill whole blocks (end at a stride sample)."""
         last = self.stepped + n - 1
         g = last - last % self.state.config.stride
         return max(0, g - self.stepped + 1)
-
-    def _row(self) -> dict:
-        """The status now (the stop rule applied) as a row."""
-        self.state, self.last_status = K.monitor_status(self.state)
-        return status_row(self.last_status)
 
     def _advance(self, final: bool) -> list[dict]:
         rows = []
@@ -153,17 +164,15 @@ class Monitor:
                 # the status reads the stride samples only: step the whole blocks up
                 # to the report time, hold the rest of the last one
                 whole = self._whole(cut)
-                if whole:
-                    self._step(slice_samples(p, 0, whole))
+                if whole or self.stepped:
+                    r = self._step(slice_samples(p, 0, whole), row=True)
                     p = slice_samples(p, whole, p.n)
-                if self.stepped:
-                    rows.append(self._row())
+                    rows.append(r)
                 self.report_j += 1
                 self.next_report = self.t_first + self.report_j * self.period
                 continue
             if final:
-                self._step(p)
-                rows.append(self._row())
+                rows.append(self._step(p, row=True))
                 p = empty_samples()
                 break
             # hold them, but step whole blocks once a chunk is held (memory stays bounded;
@@ -200,9 +209,18 @@ class Monitor:
 
     @property
     def stop_s(self) -> float:
-        if self.state is None:
-            return math.nan
-        return float(self.state.stop_s)
+        """The stop time (s; NaN until the stop rule fires): the first row with stop 1."""
+        return self._stop_s
+
+    @property
+    def last_status(self) -> K.MonitorStatus | None:
+        """The full status (:class:`.kernel.MonitorStatus`) of the last row, computed
+        again from the state (:func:`.kernel.monitor_status`; the same numbers: the
+        row's call took it from this state); None before a row or once samples were
+        stepped after it."""
+        if self.state is None or self._row_at != self.stepped:
+            return None
+        return K.monitor_status(self.state)[1]
 
 
 # --- the command ----------------------------------------------------------------
