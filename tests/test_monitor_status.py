@@ -61,6 +61,47 @@ def test_hist_quantiles_equal_a_cumulative_sum_search(n_bins):
             np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9)
 
 
+def test_hist_quantiles_from_kept_block_sums_equal_summed_ones():
+    """The status reads the middle level from block sums the state adds up as
+    the bins are (theta_coarse): the same quantiles within 1e-9 deg as the sums
+    taken from the bins (the additions' order only), for weights added in many
+    small scatters as the monitor adds them."""
+    rng = np.random.default_rng(5)
+    n = 70000
+    b = round(K.hist_size(n) ** (1 / 3))
+    f = jax.jit(lambda h, c: K.hist_quantiles(h, 32, c))
+    g = jax.jit(lambda h: K.hist_quantiles(h, 32))
+    for _ in range(5):
+        h = jnp.zeros(K.hist_size(n))
+        c = jnp.zeros(b * b)
+        centre = rng.uniform(0, n)
+        for _ in range(40):
+            bins = np.clip(rng.normal(centre, rng.uniform(10, 5000), 32), 0, n - 1).astype(int)
+            w = rng.exponential(1e-3, 32)
+            h, c = h.at[bins].add(w), c.at[bins // b].add(w)
+        np.testing.assert_allclose(np.asarray(f(h, c)), np.asarray(g(h)), rtol=0, atol=1e-9)
+
+
+def test_sorted_quantiles_equal_jnp_quantile_bit_for_bit():
+    """The status's quantiles of the mass draws (a sort on int64 keys) are
+    jnp.quantile's bit for bit: signed zeros, tiny and huge values, ties, n = 1;
+    NaN where a draw is NaN."""
+    rng = np.random.default_rng(6)
+    qs = (0.05, 0.5, 0.95)
+    f = jax.jit(lambda x: K.sorted_quantiles(x, qs))
+    g = jax.jit(lambda x: jnp.quantile(x, jnp.asarray(qs)))
+    for n in (1, 2, 3, 10, 1000):
+        for _ in range(20):
+            x = rng.normal(0, 3, n) * rng.choice([1e-300, 1.0, 1e300], n)
+            x[rng.random(n) < 0.1] = 0.0
+            x[rng.random(n) < 0.05] = -0.0
+            x[rng.random(n) < 0.1] = 1.5
+            assert np.array_equal(np.asarray(f(x)), np.asarray(g(x)))
+    x = rng.normal(size=100)
+    x[7] = np.nan
+    assert np.isnan(np.asarray(f(x))).all()
+
+
 def test_softplus_forward_is_jax_softplus_bit_for_bit():
     """Element by element equal (NaN, infinities and the underflow ends
     included); fused into the hinge's mean, as the predictive computes it, the
@@ -198,3 +239,21 @@ def test_donated_advance_gives_the_same_state(stepped):
     for x, y in zip(jax.tree_util.tree_leaves(a._replace(params=None)),
                     jax.tree_util.tree_leaves(c._replace(params=None))):
         assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+
+
+def test_packed_state_round_trip_and_fields(stepped):
+    """The state's three arrays hold the carry exactly (pack then unpack: every
+    leaf equal, dtypes kept), the carry's shapes are carry_spec's, and the
+    fields read through the state are the carry's."""
+    post, samples, s0 = stepped
+    s = _run(s0, samples, donate=False)
+    c = s.carry
+    spec = K.carry_spec(s.config)
+    for a, sp in zip(jax.tree_util.tree_leaves(c._replace(theta_hist=None)),
+                     jax.tree_util.tree_leaves(spec)):
+        assert a.shape == sp.shape and a.dtype == sp.dtype
+    f, i, h = jax.jit(K.pack_carry, static_argnums=0)(s.config, c)
+    assert np.array_equal(np.asarray(f), np.asarray(s.floats), equal_nan=True)
+    assert np.array_equal(np.asarray(i), np.asarray(s.ints))
+    assert int(s.k) == samples.n and s.mean.shape == (s.config.n_state,)
+    assert np.array_equal(np.asarray(s.cov), np.asarray(c.cov))

@@ -156,7 +156,8 @@ class MonitorCarry(NamedTuple):
     (CONTACT_STILL_OUTPUTS,) its values at the last stride samples; out_t_s,
     out_vals (6,), out_theta_deg: the last stride sample (t, integrands, angle;
     out_t_s = -inf before the first); integrals (4,): int mu F, |mu| sd_F,
-    dmu F, sd_theta dt over the window; theta_hist (n_bins,) s; fc_ring,
+    dmu F, sd_theta dt over the window; theta_hist (:func:`hist_size`,) s, and
+    theta_coarse (its blocks' sums: :func:`hist_quantiles`' middle level); fc_ring,
     t_ring (nperseg + stride,); last_bad_fc, last_bad_dt: last sample index with a
     non-finite load cell / an uneven step; psd_sum (nperseg // 2 + 1,),
     n_segments, segments_skipped; pending_seg0 (its first sample), pending_t_s,
@@ -179,6 +180,7 @@ class MonitorCarry(NamedTuple):
     out_theta_deg: Array
     integrals: Array
     theta_hist: Array
+    theta_coarse: Array
     fc_ring: Array
     t_ring: Array
     last_bad_fc: Array
@@ -205,7 +207,8 @@ def carry_spec(cfg: "MonitorConfig") -> MonitorCarry:
         k=S((), i), mean=S((n,), f), cov=S((n, n), f), refused=S((2,), jnp.int32),
         grind_start_s=S((), f), knob_mm=S((), f), knob_ring=S((CONTACT_STILL_OUTPUTS,), f),
         out_t_s=S((), f), out_vals=S((6,), f), out_theta_deg=S((), f), integrals=S((4,), f),
-        theta_hist=None, fc_ring=S((R,), f), t_ring=S((R,), f), last_bad_fc=S((), i),
+        theta_hist=None, theta_coarse=S((_hist_base(cfg.n_bins) ** 2,), f),
+        fc_ring=S((R,), f), t_ring=S((R,), f), last_bad_fc=S((), i),
         last_bad_dt=S((), i), psd_sum=S((K,), f), n_segments=S((), i),
         segments_skipped=S((), i), pending_seg0=S((), i), pending_t_s=S((), f),
         pending_ok=b, pending=b,
@@ -415,7 +418,8 @@ def init_carry(config: MonitorConfig, params: MonitorParams) -> MonitorCarry:
         knob_mm=jnp.zeros((), f), knob_ring=jnp.zeros(CONTACT_STILL_OUTPUTS, f),
         out_t_s=jnp.asarray(-jnp.inf, f), out_vals=jnp.zeros(6, f),
         out_theta_deg=jnp.zeros((), f), integrals=jnp.zeros(4, f),
-        theta_hist=jnp.zeros(hist_size(config.n_bins), f), fc_ring=jnp.zeros(R, f),
+        theta_hist=jnp.zeros(hist_size(config.n_bins), f),
+        theta_coarse=jnp.zeros(_hist_base(config.n_bins) ** 2, f), fc_ring=jnp.zeros(R, f),
         t_ring=jnp.zeros(R, f), last_bad_fc=jnp.asarray(-1, jnp.int64),
         last_bad_dt=jnp.asarray(-1, jnp.int64), psd_sum=jnp.zeros(K, f),
         n_segments=jnp.zeros((), jnp.int64), segments_skipped=jnp.zeros((), jnp.int64),
@@ -454,7 +458,7 @@ def _hist_base(n: int) -> int:
     return b
 
 
-def hist_quantiles(hist: Array, n_points: int) -> Array:
+def hist_quantiles(hist: Array, n_points: int, coarse: Array | None = None) -> Array:
     """Time-weighted quantiles (deg) at (k + 0.5) / n_points from the angle histogram,
     the mass spread evenly within each bin. hist: (n_bins,) -> (n_points,).
 
@@ -463,7 +467,10 @@ def hist_quantiles(hist: Array, n_points: int) -> Array:
     :func:`hist_size`; b = 42 at 70,000 bins) is searched in :data:`HIST_LEVELS`
     levels of b blocks; at each level the cumulative sum of the b block sums
     picks the first block whose cumulative weight reaches the target, the
-    weight before it carried down. The same bin and fraction as a cumulative
+    weight before it carried down. coarse: the sums of the b^2 blocks of b bins
+    (the middle level), as the state keeps them (added as the bins are, so a
+    status reads 1764 sums and 32 x 2 rows of 42, not the 74,088 bins); None:
+    summed here. The same bin and fraction as a cumulative
     sum's ``searchsorted`` up to the order of the additions (tested), except
     where a target falls, to rounding, on the edge of a run of empty bins (the
     distribution flat there): then either end of the run, both quantiles to
@@ -473,18 +480,19 @@ def hist_quantiles(hist: Array, n_points: int) -> Array:
     n = hist.shape[0]
     b = _hist_base(n)
     h = hist if n == b ** HIST_LEVELS else jnp.pad(hist, (0, b ** HIST_LEVELS - n))
-    target = (jnp.arange(n_points) + 0.5) / n_points * jnp.sum(h)
-    earlier = np.triu(np.ones((b, b), bool), 1)     # [i, j]: block i before block j
-    before = jnp.zeros(n_points)
-    idx = jnp.zeros(n_points, jnp.int64)
-    for level in range(HIST_LEVELS):
-        size = b ** (HIST_LEVELS - 1 - level)        # bins in one block of this level
-        if level == 0:                               # one block, the same for every target
-            sums = jnp.broadcast_to(h.reshape(b, size).sum(-1), (n_points, b))
-        else:                                        # the block each target is in
-            rows = jax.vmap(lambda s0: lax.dynamic_slice(h, (s0,), (b * size,)))(idx * (b * size))
-            sums = rows.reshape(n_points, b, size).sum(-1)       # (n_points, b)
-        excl = jnp.sum(jnp.where(earlier, sums[:, :, None], 0.0), axis=1)  # weight before
+    if coarse is None:
+        coarse = h.reshape(b * b, b).sum(-1)
+    top = coarse.reshape(b, b).sum(-1)                   # the first level's b block sums
+    target = (jnp.arange(n_points) + 0.5) / n_points * jnp.sum(top)
+    earlier = jnp.asarray(np.triu(np.ones((b, b)), 1))   # [i, j]: block i before block j
+    # the first level: one row of blocks, the same for every target
+    excl = top @ earlier                                 # weight before each block
+    j = jnp.clip(jnp.sum((excl + top)[None, :] < target[:, None], axis=1), 0, b - 1)
+    before = excl[j]
+    idx = j
+    for level, src in ((1, coarse), (2, h)):             # the block each target is in
+        sums = jax.vmap(lambda s0: lax.dynamic_slice(src, (s0,), (b,)))(idx * b)  # (n_points, b)
+        excl = sums @ earlier
         j = jnp.clip(jnp.sum(excl + sums < (target - before)[:, None], axis=1), 0, b - 1)
         before = before + jnp.take_along_axis(excl, j[:, None], 1)[:, 0]
         idx = idx * b + j
@@ -492,6 +500,27 @@ def hist_quantiles(hist: Array, n_points: int) -> Array:
     w = hist[idx]
     frac = jnp.where(w > 0, (target - before) / jnp.where(w > 0, w, 1.0), 0.5)
     return THETA_GRID_DEG[0] + (idx + frac) * THETA_BIN_DEG
+
+
+def _sort_key(x: Array) -> Array:
+    """float64 -> int64 with the same order (the sign bit kept, the others flipped
+    for negative numbers; its own inverse)."""
+    i = lax.bitcast_convert_type(x, jnp.int64)
+    return i ^ ((i >> 63) & jnp.int64(0x7FFFFFFFFFFFFFFF))
+
+
+def sorted_quantiles(x: Array, qs) -> Array:
+    """``jnp.quantile(x, qs)`` (linear interpolation) of a 1-d array, its sort done
+    on int64 keys of the same order (XLA CPU sorts those 2.4 times faster than
+    float64 with its NaN-aware comparison); NaN where x holds one."""
+    srt = lax.bitcast_convert_type(_sort_key(lax.sort(_sort_key(x))), jnp.float64)
+    pos = jnp.asarray(qs, jnp.float64) * (x.shape[0] - 1)
+    lo = jnp.floor(pos)
+    hw = pos - lo
+    lo_i = jnp.clip(lo.astype(jnp.int64), 0, x.shape[0] - 1)
+    hi_i = jnp.clip(jnp.ceil(pos).astype(jnp.int64), 0, x.shape[0] - 1)
+    q = srt[lo_i] * (1.0 - hw) + srt[hi_i] * hw
+    return jnp.where(jnp.any(jnp.isnan(x)), jnp.nan, q)
 
 
 def _block(c: MonitorCarry, xb, par: MonitorParams, cfg: MonitorConfig) -> MonitorCarry:
@@ -649,7 +678,10 @@ def _advance_carry(params: MonitorParams, cfg: MonitorConfig, s: MonitorCarry,
     init = (s._replace(theta_hist=jnp.zeros(0)), jnp.zeros((nb, 2), jnp.int64),
             jnp.zeros((nb, 2)))
     s, bins, weights = lax.fori_loop(0, used, block, init)
-    return s._replace(theta_hist=hist.at[bins.reshape(-1)].add(weights.reshape(-1)))
+    bins, weights = bins.reshape(-1), weights.reshape(-1)
+    b = _hist_base(cfg.n_bins)
+    return s._replace(theta_hist=hist.at[bins].add(weights),
+                      theta_coarse=s.theta_coarse.at[bins // b].add(weights))
 
 
 def _step_packed(params: MonitorParams, cfg: MonitorConfig, floats: Array, ints: Array,
@@ -733,7 +765,7 @@ def _status(c: MonitorCarry, par: MonitorParams, cfg: MonitorConfig) -> MonitorS
         e_tot_j=(ints[0] * v)[None], e_tot_force_sd_j=(ints[1] * v)[None],
         e_tot_dtheta_j_per_deg=(ints[2] * v * jnp.pi / 180.0)[None],
         theta_sd_deg=(ints[3] / duration)[None],
-        theta_deg=hist_quantiles(c.theta_hist, cfg.n_points)[None],
+        theta_deg=hist_quantiles(c.theta_hist, cfg.n_points, c.theta_coarse)[None],
         band_powers_n2=bands.band_powers_n2[None], band_powers_se_n2=bands.band_powers_se_n2[None],
         mass_obs_mg=jnp.full(1, jnp.nan), reading_sd_mg=par.reading_sd_mg)
     # the one predictive, its feature-free draws taken once a run (status_latents)
@@ -741,7 +773,7 @@ def _status(c: MonitorCarry, par: MonitorParams, cfg: MonitorConfig) -> MonitorS
     mass = predict_given_latents(par.draw, data, mc, latents,
                                  softplus=softplus_forward).mass_mg[:, 0]
     nan = jnp.asarray(jnp.nan)
-    q = jnp.quantile(mass, jnp.asarray([0.05, 0.5, 0.95]))
+    q = sorted_quantiles(mass, (0.05, 0.5, 0.95))
     p_reach = jnp.where(started, jnp.mean((mass >= par.target_mg).astype(jnp.float64)), 0.0)
     p_over = jnp.where(started, jnp.mean((mass > 1.2 * par.target_mg).astype(jnp.float64)),
                        0.0)
