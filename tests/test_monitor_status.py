@@ -257,3 +257,25 @@ def test_packed_state_round_trip_and_fields(stepped):
     assert np.array_equal(np.asarray(i), np.asarray(s.ints))
     assert int(s.k) == samples.n and s.mean.shape == (s.config.n_state,)
     assert np.array_equal(np.asarray(s.cov), np.asarray(c.cov))
+
+
+def test_step_row_is_advance_then_status(stepped):
+    """monitor_step_row (one compiled call, the live Monitor's) = monitor_advance
+    then monitor_status: the same row and the same state, the stop rule's latch
+    included, bit for bit, donated or not; every row of a run, the stop firing."""
+    post, samples, s0 = stepped
+    a = K.init_state(s0.config, s0.params._replace(target_mg=jnp.asarray(0.05)))
+    b = K.init_state(a.config, a.params)
+    lo, fired = 0, False
+    while lo < samples.n:
+        hi = min(samples.n, lo + (1 if lo == 0 else 100))
+        ch = K.pad_chunk(slice_samples(samples, lo, hi), K.CHUNK_SAMPLES, K.block_lead(lo))
+        a, st = K.monitor_status(K.monitor_advance(a, ch))
+        b, row = K.monitor_step_row(b, ch, donate=lo % 200 == 1)
+        assert np.array_equal(np.asarray(st.row), np.asarray(row), equal_nan=True)
+        for x, y in zip(jax.tree_util.tree_leaves(a._replace(params=None)),
+                        jax.tree_util.tree_leaves(b._replace(params=None))):
+            assert np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+        fired = fired or bool(st.stop)
+        lo = hi
+    assert fired and np.isfinite(float(b.stop_s))

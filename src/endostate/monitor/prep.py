@@ -132,6 +132,10 @@ class StreamPrep:
         e = params.endoscope
         self._a1, self._a0, self._g = (float(e.intrinsic_slope_n_per_mm),
                                        float(e.intrinsic_offset_n), float(e.force_gain))
+        p = params.plausibility
+        if p is not None:   # the camera's plausible box (x, y, theta)
+            self._cam_lo = np.array([p.camera_x_min_mm, p.camera_y_min_mm, p.camera_theta_min_deg])
+            self._cam_hi = np.array([p.camera_x_max_mm, p.camera_y_max_mm, p.camera_theta_max_deg])
 
     # --- input --------------------------------------------------------------
 
@@ -149,7 +153,7 @@ class StreamPrep:
             i = int(np.flatnonzero(~np.isfinite(t))[0])
             raise EndostateInputError(self.where, f"row {row0 + i + 1}, column 't_s': expected "
                                                   "a finite time")
-        prev = np.r_[self.last_t if self.last_t is not None else -np.inf, t]
+        prev = np.concatenate([[self.last_t if self.last_t is not None else -np.inf], t])
         steps = np.diff(prev)
         if np.any(steps <= 0):
             i = int(np.flatnonzero(steps <= 0)[0])
@@ -167,9 +171,9 @@ class StreamPrep:
                     self.where, f"row {row0 + i + 1}, column 't_s': step of {steps[i]:.6g} s "
                                 f"after {prev[i]:.6g} s, above max_sample_interval_s "
                                 f"{p.max_sample_interval_s:g} s (a log is one run)")
-        self.t = np.r_[self.t, t]
-        self.delta = np.r_[self.delta, d]
-        self.fcell = np.r_[self.fcell, fc]
+        self.t = np.concatenate([self.t, t])
+        self.delta = np.concatenate([self.delta, d])
+        self.fcell = np.concatenate([self.fcell, fc])
         self.cam = np.concatenate([self.cam, cm])
         self.n_in += t.size
         self.last_t = float(t[-1])
@@ -270,7 +274,7 @@ class StreamPrep:
                           final)
         out = self._inputs(d_br, sd, bad_d, lo, hi, rec)
         self.n_out = upto
-        self._trim()
+        self._trim(bad_d)
         return out
 
     def _fcell_screened(self, lo: int, hi: int, d_br, bad_d) -> tuple[np.ndarray, np.ndarray]:
@@ -307,9 +311,14 @@ class StreamPrep:
             finite = np.isfinite(fc)
             fa, fb = np.where(finite, wa, 0.0), np.where(finite, wb, 0.0)
             f0 = np.where(finite, fc, 0.0)
-            dd, ss = d_br[i], sd[i]
-            va = np.stack([fa, fa ** 2, fa * f0, fa * dd, fa * ss], axis=1)
-            vb = np.stack([fb, fb ** 2, fb * f0, fb * dd, fb * ss], axis=1)
+            # (w, w^2, w F, w delta, w delta~) of each sample's a and b parts
+            z = np.empty((i.shape[0], 5))
+            z[:, 0] = 1.0
+            z[:, 2], z[:, 3], z[:, 4] = f0, d_br[i], sd[i]
+            z[:, 1] = fa
+            va = z * fa[:, None]
+            z[:, 1] = fb
+            vb = z * fb[:, None]
             j0 = int(ja.min())
             nw = int(jb.max()) - j0 + 1
             acc_a, acc_b = np.zeros((nw, 5)), np.zeros((nw, 5))
@@ -357,10 +366,9 @@ class StreamPrep:
         flags[(dt > E.GAP_FACTOR * self.d) & ~first] |= E.HEALTH_TIME_GAP
         cam = self.cam[lo:hi].copy()
         if p is not None:
-            clo = np.array([p.camera_x_min_mm, p.camera_y_min_mm, p.camera_theta_min_deg])
-            chi = np.array([p.camera_x_max_mm, p.camera_y_max_mm, p.camera_theta_max_deg])
-            with np.errstate(invalid="ignore"):
-                bad_cam = np.any(np.isfinite(cam) & ((cam < clo) | (cam > chi)), axis=1)
+            # (comparisons with NaN raise no floating-point warning)
+            bad_cam = np.any(np.isfinite(cam) & ((cam < self._cam_lo) | (cam > self._cam_hi)),
+                             axis=1)
             cam[bad_cam | bad_d[lo:hi]] = np.nan
             flags[bad_cam] |= E.HEALTH_CAMERA_REFUSED
         y = np.full(n, np.nan)
@@ -388,14 +396,14 @@ class StreamPrep:
                                win_coverage=cov, y_loadcell=y, camera=cam, fcell_raw_n=fraw,
                                flags=flags)
 
-    def _trim(self) -> None:
-        """Drop buffer samples no longer needed (keep 2m + 2 before the first unemitted)."""
+    def _trim(self, bad: np.ndarray) -> None:
+        """Drop buffer samples no longer needed (keep 2m + 2 before the first unemitted);
+        bad: the buffer's LVDT samples outside its travel (:meth:`_bad_delta`)."""
         keep_from = max(0, self.n_out - 2 * self.m - 2)
         # never drop the last valid LVDT sample before a bridged run
         cut = keep_from - self.base
         if cut <= 0:
             return
-        bad = self._bad_delta()
         good = np.flatnonzero(~bad)
         before = good[good < cut]
         cut = min(cut, int(before[-1])) if before.size else 0
