@@ -673,21 +673,26 @@ def _advance_carry(params: MonitorParams, cfg: MonitorConfig, s: MonitorCarry,
         c, (bi, wi) = lax.cond(last[-1], lambda c: _output(c, last, params, cfg), _no_output, c)
         return c, bins.at[b].set(bi), weights.at[b].set(wi)
 
-    # the histogram stays out of the loop's carry (its weights are added after)
-    hist = s.theta_hist
-    init = (s._replace(theta_hist=jnp.zeros(0)), jnp.zeros((nb, 2), jnp.int64),
-            jnp.zeros((nb, 2)))
+    # the histogram and its block sums stay out of the loop's carry (the weights are
+    # added after)
+    hist, coarse = s.theta_hist, s.theta_coarse
+    init = (s._replace(theta_hist=jnp.zeros(0), theta_coarse=jnp.zeros(0)),
+            jnp.zeros((nb, 2), jnp.int64), jnp.zeros((nb, 2)))
     s, bins, weights = lax.fori_loop(0, used, block, init)
     bins, weights = bins.reshape(-1), weights.reshape(-1)
     b = _hist_base(cfg.n_bins)
     return s._replace(theta_hist=hist.at[bins].add(weights),
-                      theta_coarse=s.theta_coarse.at[bins // b].add(weights))
+                      theta_coarse=coarse.at[bins // b].add(weights))
 
 
 def _step_packed(params: MonitorParams, cfg: MonitorConfig, floats: Array, ints: Array,
-                 hist: Array, chunk: MonitorChunk, want_row: Array):
-    """Unpack, advance over the chunk, take the status's row if ``want_row``
-    (the stop rule applied), pack: (floats, ints, hist, row (8,); NaN without a row)."""
+                 hist: Array, data: Array, meta: Array):
+    """Unpack, advance over the chunk (data; meta: lead, n), take the status's row
+    if meta[2] (the stop rule applied), pack: (floats, ints, hist, row (8,); NaN
+    without a row). (The chunk's counts and the switch in one array: one
+    host-to-device transfer instead of three.)"""
+    chunk = MonitorChunk(data, meta[0], meta[1])
+    want_row = meta[2] != 0
     c = _advance_carry(params, cfg, unpack_carry(cfg, floats, ints, hist), chunk)
 
     def row(c):
@@ -706,8 +711,9 @@ _step_donated = jax.jit(_step_packed, static_argnums=1, donate_argnums=(2, 3, 4)
 
 def _run_step(state: MonitorState, chunk: MonitorChunk, want_row: bool, donate: bool):
     fn = _step_donated if donate else _step
+    meta = np.array([chunk.lead, chunk.n, want_row], np.int64)
     floats, ints, hist, row = fn(state.params, state.config, state.floats, state.ints,
-                                 state.theta_hist, chunk, np.bool_(want_row))
+                                 state.theta_hist, chunk.data, meta)
     return state._replace(floats=floats, ints=ints, theta_hist=hist), row
 
 
@@ -869,9 +875,10 @@ def make_config(model, model_config: ModelConfig, dt_s: float,
         raise ValueError("the stride must not exceed the Welch hop")
     if chunk % CAMPAIGN_STRIDE:
         raise ValueError(f"a chunk holds whole blocks of {CAMPAIGN_STRIDE} slots, got {chunk}")
-    n_state = int(jax.eval_shape(E.initial_belief, p)[0].shape[0])
-    return MonitorConfig(model_config=model_config, nperseg=nperseg, n_state=n_state,
-                         chunk=chunk, measurements=tuple(E.state_space(p).measurements))
+    ss = E.state_space(p)
+    return MonitorConfig(model_config=model_config, nperseg=nperseg,
+                         n_state=int(ss.init_mean.shape[0]), chunk=chunk,
+                         measurements=tuple(ss.measurements))
 
 
 def block_lead(k: int, stride: int = CAMPAIGN_STRIDE) -> int:
