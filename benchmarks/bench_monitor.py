@@ -9,7 +9,9 @@ ratios to the monitor hold on a loaded machine): the streaming preparation
 alone, the batch filter's scan over the same log and its output transform at
 every 10th sample, the statuses alone (one a report row), and the kernel's
 advance alone over the prepared samples in rows of 100 (as the Monitor steps
-them at 1 kHz). Each also in process CPU time (``time.process_time``), less
+them at 1 kHz), and, where the tree has it, the advance and the row in one
+call (``monitor_step_row``, what the Monitor runs once a row). Each also in
+process CPU time (``time.process_time``), less
 disturbed than wall time where other jobs share the core.
 
     python benchmarks/bench_monitor.py [--duration-scale 1.0] [--chunk 100]
@@ -149,6 +151,25 @@ def main():
         adv.append(time.perf_counter() - t0)
         adv_cpu.append(time.process_time() - c0)
     advance_s, advance_cpu = min(adv), min(adv_cpu)
+    # the Monitor's own call a row where the tree has it: advance and the row in one
+    # (monitor_step_row), over the same chunks; its excess over the advance is what
+    # the rows cost
+    step_row_s = step_row_cpu = None
+    if hasattr(K, "monitor_step_row"):
+        def step_row_once(s):
+            for ch in chunks:
+                s, r = K.monitor_step_row(s, ch, donate=True)
+            jax.block_until_ready(r)
+
+        step_row_once(K.init_state(s0.config, s0.params))
+        sr, sr_cpu = [], []
+        for _ in range(args.repeats):
+            s = jax.block_until_ready(K.init_state(s0.config, s0.params))
+            t0, c0 = time.perf_counter(), time.process_time()
+            step_row_once(s)
+            sr.append(time.perf_counter() - t0)
+            sr_cpu.append(time.process_time() - c0)
+        step_row_s, step_row_cpu = min(sr), min(sr_cpu)
 
     # the batch filter on the same log, same process: scan alone, and with the
     # output transform at every 10th sample (what the monitor computes)
@@ -184,9 +205,13 @@ def main():
     print(f"  streaming preparation alone: {prep_s:.2f} s ({span / prep_s:.0f}x)")
     print(f"  kernel advance alone (rows of 100 samples): {advance_s:.2f} s, "
           f"{1e6 * advance_s / n:.1f} us a sample (CPU {1e6 * advance_cpu / n:.1f} us)")
+    if step_row_s is not None:
+        print(f"  kernel advance + row in one call (the Monitor's, rows of 100): {step_row_s:.2f} s"
+              f" (CPU {step_row_cpu:.2f} s); the rows' share: {step_row_s - advance_s:.3f} s "
+              f"({1e3 * (step_row_s - advance_s) / len(chunks):.2f} ms a row)")
     print(f"  batch filter scan alone: {scan_s:.2f} s ({span / scan_s:.0f}x); output transform "
           f"every {CAMPAIGN_STRIDE}th sample: {mom_s:.2f} s; together {span / (scan_s + mom_s):.1f}x")
-    print(f"  statuses alone ({rows}, one a row): {status_s:.3f} s "
+    print(f"  full statuses alone (monitor_status, {rows}, one a row): {status_s:.3f} s "
           f"({1e3 * status_s / rows:.2f} ms each; CPU {1e3 * status_cpu / rows:.2f} ms)")
     print(f"  per sample: advance {1e6 * advance_s / n:.1f} us, batch filter scan "
           f"{1e6 * scan_s / n:.1f} us (CPU {1e6 * scan_cpu / n:.1f} us), outputs "
