@@ -351,19 +351,23 @@ class StreamPrep:
         n = hi - lo
         p = self.params.plausibility
         t = self.t[lo:hi]
-        gidx = np.arange(self.base + lo, self.base + hi)
-        prev_i = np.maximum(np.arange(lo, hi) - 1, 0)
-        first = gidx == 0
-        dt = np.where(first, 0.0, t - self.t[prev_i])
+        # steps to the previous sample (0 at the log's first sample)
+        if lo > 0:
+            dt = t - self.t[lo - 1:hi - 1]
+            knob = sd[lo:hi] - sd[lo - 1:hi - 1]
+        else:       # the buffer's first sample has no previous one in it: the log's first
+            dt = np.concatenate([[0.0], t[1:] - t[:-1]])
+            knob = np.concatenate([[0.0], sd[lo + 1:hi] - sd[lo:hi - 1]])
         delta = d_br[lo:hi].copy()
-        knob = np.where(first, 0.0, sd[lo:hi] - sd[prev_i])
-        flags = np.zeros(n, np.int32)
         fraw = self.fcell[lo:hi].copy()
-        flags[~np.isfinite(fraw)] |= E.HEALTH_FCELL_MISSING
-        flags[bad_d[lo:hi]] |= E.HEALTH_LVDT_BRIDGED
         _, refused = self._fcell_screened(lo, hi, d_br, bad_d)
-        flags[refused] |= E.HEALTH_FCELL_REFUSED
-        flags[(dt > E.GAP_FACTOR * self.d) & ~first] |= E.HEALTH_TIME_GAP
+        gap = dt > E.GAP_FACTOR * self.d
+        if lo == 0:
+            gap[0] = False
+        flags = (np.where(np.isfinite(fraw), 0, E.HEALTH_FCELL_MISSING)
+                 | np.where(bad_d[lo:hi], E.HEALTH_LVDT_BRIDGED, 0)
+                 | np.where(refused, E.HEALTH_FCELL_REFUSED, 0)
+                 | np.where(gap, E.HEALTH_TIME_GAP, 0)).astype(np.int32)
         cam = self.cam[lo:hi].copy()
         if p is not None:
             # (comparisons with NaN raise no floating-point warning)
