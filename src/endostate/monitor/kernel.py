@@ -1,12 +1,14 @@
 """The streaming removal estimator: pure ``monitor_init`` / ``monitor_step`` (DESIGN 9).
 
-State (:class:`MonitorState`, a pytree of fixed shapes) and one step over a
-chunk of prepared samples (:class:`MonitorChunk`: a fixed number of slots with a
-``valid`` mask, so one compiled program serves every chunk).
-:func:`monitor_step` is :func:`monitor_advance` (the scan) then
-:func:`monitor_status` (the predictive); the live object
-(:class:`endostate.monitor.run.Monitor`) advances chunk by chunk and takes a
-status once a report row. The slots come in blocks of ``stride`` that end at
+State (:class:`MonitorState`: the carry, :class:`MonitorCarry`, of fixed shapes,
+packed into three arrays, so that a compiled call takes and returns a handful
+of buffers) and one step over a chunk of prepared samples (:class:`MonitorChunk`:
+a fixed number of slots in one array, the samples from ``lead`` on, so one
+compiled program serves every chunk). :func:`monitor_step` is
+:func:`monitor_advance` (the scan) then :func:`monitor_status` (the
+predictive); the live object (:class:`endostate.monitor.run.Monitor`) advances
+chunk by chunk and takes the status's row once a report row, both in one
+compiled call (:func:`monitor_step_row`). The slots come in blocks of ``stride`` that end at
 a stride sample (sample 0 alone, then samples stride j + 1 .. stride (j + 1)):
 a loop over the blocks up to the last that holds a sample (the padding after
 it is not stepped), each an inner scan of the UKF steps (1) alone, carrying

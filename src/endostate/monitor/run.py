@@ -4,11 +4,12 @@
 samples in chunks of any size, get status rows on a fixed report grid
 (every :data:`REPORT_PERIOD_S` from the log's first sample). The samples are
 prepared as they come (:class:`.prep.StreamPrep`, which holds back about 25 ms)
-and stepped (:func:`.kernel.monitor_advance`) in compiled chunks of whole
-blocks (a block ends at a stride sample, where the output transform runs);
-the status (:func:`.kernel.monitor_status`, the predictive) is taken once a
-row, after the blocks up to the report time. A status reads the stride
-samples only, so every row is the same whatever the chunking.
+and stepped in compiled chunks of whole blocks (a block ends at a stride
+sample, where the output transform runs); once a row, the blocks up to the
+report time and the status's row (the predictive) in one compiled call
+(:func:`.kernel.monitor_step_row`; blocks stepped between rows:
+:func:`.kernel.monitor_advance`). A status reads the stride samples only, so
+every row is the same whatever the chunking.
 
 :func:`monitor_log` is the command: replay a finished log, or follow a CSV
 being appended (``follow=True``), writing the DESIGN 9 rows to a CSV as they
