@@ -243,7 +243,7 @@ def pack_carry(cfg: "MonitorConfig", c: MonitorCarry) -> tuple[Array, Array, Arr
 
 
 def unpack_carry(cfg: "MonitorConfig", xf: Array, xi: Array, hist: Array) -> MonitorCarry:
-    """The inverse of :func:`pack_carry`."""
+    """The inverse of :func:`pack_carry` (traceable; on numpy arrays, numpy leaves)."""
     tree, lay, _, _ = _layout(cfg)
     leaves = []
     for is_f, off, shape, dtype in lay:
@@ -270,7 +270,9 @@ class MonitorState(NamedTuple):
 
     @property
     def carry(self) -> MonitorCarry:
-        return _unpack_jit(self.config, self.floats, self.ints, self.theta_hist)
+        """The carry, unpacked on the host (no compiled program; jax arrays)."""
+        c = unpack_carry(self.config, np.asarray(self.floats), np.asarray(self.ints), None)
+        return jax.tree_util.tree_map(jnp.asarray, c)._replace(theta_hist=self.theta_hist)
 
 
 def _carry_field(name):
@@ -753,7 +755,6 @@ def status_latents(params: MonitorParams, model_config: ModelConfig) -> PredictL
 
 
 _init_jit = jax.jit(_init_impl, static_argnums=1)
-_unpack_jit = jax.jit(unpack_carry, static_argnums=0)
 
 
 def _status(c: MonitorCarry, par: MonitorParams, cfg: MonitorConfig) -> MonitorStatus:
