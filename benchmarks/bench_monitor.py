@@ -42,6 +42,7 @@ def main():
         os.sched_setaffinity(0, {int(c) for c in args.cores.split(",")})
 
     import endostate  # noqa: F401  (float64)
+    import numpy as np
     from endostate.calibrate.model import ModelConfig
     from endostate.estimate import endoscope as E
     from endostate.monitor import kernel as K
@@ -57,6 +58,10 @@ def main():
     log = sim.log
     n = log.t_s.shape[0]
     span = float(log.t_s[-1] - log.t_s[0])
+    # the columns as an acquisition delivers them (SensorLog.camera stacks its three
+    # columns at every access: 70 us, once a push, were counted as the monitor's)
+    t_s, delta_mm, fcell_n = (np.asarray(a) for a in (log.t_s, log.delta_mm, log.fcell_n))
+    camera = np.asarray(log.camera)
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / "bench_monitor_posterior.nc"
     idata = posterior_dataset(chains=4, draws=1000)
     c = ModelConfig(**json.loads(idata.posterior.attrs["config"]))._replace(
@@ -71,8 +76,7 @@ def main():
         rows = 0
         for i in range(0, n, args.chunk):
             j = min(n, i + args.chunk)
-            rows += len(mon.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j],
-                                 log.camera[i:j]))
+            rows += len(mon.push(t_s[i:j], delta_mm[i:j], fcell_n[i:j], camera[i:j]))
         rows += len(mon.finish())
         run_once.mon = mon
         return rows
@@ -90,7 +94,6 @@ def main():
     # the status alone (what a report row costs beyond the scan), on the last state
     st = run_once.mon.state
     import jax
-    import numpy as np
 
     jax_block = jax.block_until_ready
     jax_block(K.monitor_status(st))
@@ -115,7 +118,7 @@ def main():
         sp = StreamPrep(params)
         for i in range(0, n, args.chunk):
             j = min(n, i + args.chunk)
-            sp.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j], log.camera[i:j])
+            sp.push(t_s[i:j], delta_mm[i:j], fcell_n[i:j], camera[i:j])
         sp.finish()
 
     prep_s = best_of(prep_once)
