@@ -9,7 +9,9 @@ ratios to the monitor hold on a loaded machine): the streaming preparation
 alone, the batch filter's scan over the same log and its output transform at
 every 10th sample, the statuses alone (one a report row), and the kernel's
 advance alone over the prepared samples in rows of 100 (as the Monitor steps
-them at 1 kHz). Each also in process CPU time (``time.process_time``), less
+them at 1 kHz), and, where the tree has it, the advance and the row in one
+call (``monitor_step_row``, what the Monitor runs once a row). Each also in
+process CPU time (``time.process_time``), less
 disturbed than wall time where other jobs share the core.
 
     python benchmarks/bench_monitor.py [--duration-scale 1.0] [--chunk 100]
@@ -40,6 +42,7 @@ def main():
         os.sched_setaffinity(0, {int(c) for c in args.cores.split(",")})
 
     import endostate  # noqa: F401  (float64)
+    import numpy as np
     from endostate.calibrate.model import ModelConfig
     from endostate.estimate import endoscope as E
     from endostate.monitor import kernel as K
@@ -55,6 +58,10 @@ def main():
     log = sim.log
     n = log.t_s.shape[0]
     span = float(log.t_s[-1] - log.t_s[0])
+    # the columns as an acquisition delivers them (SensorLog.camera stacks its three
+    # columns at every access: 70 us, once a push, were counted as the monitor's)
+    t_s, delta_mm, fcell_n = (np.asarray(a) for a in (log.t_s, log.delta_mm, log.fcell_n))
+    camera = np.asarray(log.camera)
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / "bench_monitor_posterior.nc"
     idata = posterior_dataset(chains=4, draws=1000)
     c = ModelConfig(**json.loads(idata.posterior.attrs["config"]))._replace(
@@ -69,8 +76,7 @@ def main():
         rows = 0
         for i in range(0, n, args.chunk):
             j = min(n, i + args.chunk)
-            rows += len(mon.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j],
-                                 log.camera[i:j]))
+            rows += len(mon.push(t_s[i:j], delta_mm[i:j], fcell_n[i:j], camera[i:j]))
         rows += len(mon.finish())
         run_once.mon = mon
         return rows
@@ -88,7 +94,6 @@ def main():
     # the status alone (what a report row costs beyond the scan), on the last state
     st = run_once.mon.state
     import jax
-    import numpy as np
 
     jax_block = jax.block_until_ready
     jax_block(K.monitor_status(st))
@@ -113,7 +118,7 @@ def main():
         sp = StreamPrep(params)
         for i in range(0, n, args.chunk):
             j = min(n, i + args.chunk)
-            sp.push(log.t_s[i:j], log.delta_mm[i:j], log.fcell_n[i:j], log.camera[i:j])
+            sp.push(t_s[i:j], delta_mm[i:j], fcell_n[i:j], camera[i:j])
         sp.finish()
 
     prep_s = best_of(prep_once)
@@ -149,6 +154,25 @@ def main():
         adv.append(time.perf_counter() - t0)
         adv_cpu.append(time.process_time() - c0)
     advance_s, advance_cpu = min(adv), min(adv_cpu)
+    # the Monitor's own call a row where the tree has it: advance and the row in one
+    # (monitor_step_row), over the same chunks; its excess over the advance is what
+    # the rows cost
+    step_row_s = step_row_cpu = None
+    if hasattr(K, "monitor_step_row"):
+        def step_row_once(s):
+            for ch in chunks:
+                s, r = K.monitor_step_row(s, ch, donate=True)
+            jax.block_until_ready(r)
+
+        step_row_once(K.init_state(s0.config, s0.params))
+        sr, sr_cpu = [], []
+        for _ in range(args.repeats):
+            s = jax.block_until_ready(K.init_state(s0.config, s0.params))
+            t0, c0 = time.perf_counter(), time.process_time()
+            step_row_once(s)
+            sr.append(time.perf_counter() - t0)
+            sr_cpu.append(time.process_time() - c0)
+        step_row_s, step_row_cpu = min(sr), min(sr_cpu)
 
     # the batch filter on the same log, same process: scan alone, and with the
     # output transform at every 10th sample (what the monitor computes)
@@ -184,9 +208,13 @@ def main():
     print(f"  streaming preparation alone: {prep_s:.2f} s ({span / prep_s:.0f}x)")
     print(f"  kernel advance alone (rows of 100 samples): {advance_s:.2f} s, "
           f"{1e6 * advance_s / n:.1f} us a sample (CPU {1e6 * advance_cpu / n:.1f} us)")
+    if step_row_s is not None:
+        print(f"  kernel advance + row in one call (the Monitor's, rows of 100): {step_row_s:.2f} s"
+              f" (CPU {step_row_cpu:.2f} s); the rows' share: {step_row_s - advance_s:.3f} s "
+              f"({1e3 * (step_row_s - advance_s) / len(chunks):.2f} ms a row)")
     print(f"  batch filter scan alone: {scan_s:.2f} s ({span / scan_s:.0f}x); output transform "
           f"every {CAMPAIGN_STRIDE}th sample: {mom_s:.2f} s; together {span / (scan_s + mom_s):.1f}x")
-    print(f"  statuses alone ({rows}, one a row): {status_s:.3f} s "
+    print(f"  full statuses alone (monitor_status, {rows}, one a row): {status_s:.3f} s "
           f"({1e3 * status_s / rows:.2f} ms each; CPU {1e3 * status_cpu / rows:.2f} ms)")
     print(f"  per sample: advance {1e6 * advance_s / n:.1f} us, batch filter scan "
           f"{1e6 * scan_s / n:.1f} us (CPU {1e6 * scan_cpu / n:.1f} us), outputs "
