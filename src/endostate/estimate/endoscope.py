@@ -192,7 +192,8 @@ from endostate.estimate import ukf as U
 from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.params import EndoscopeParams, FilterParams, Model
 from endostate.physics import trig
-from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_jacobian,
+from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_arms_mm,
+                                         equilibrium_jacobian,
                                          equilibrium_residual, relaxed_joints,
                                          total_angle_rad)
 
@@ -893,13 +894,18 @@ def _inverse(J: Array) -> Array:
     return lax.fori_loop(0, n, eliminate, jnp.concatenate([J.T @ J, J.T], axis=1))[:, n:]
 
 
-def _chain_solve(theta_rad: Array, load_rad_per_mm: Array, params: EndoscopeModelParams) -> Array:
+def _chain_solve(theta_rad: Array, load_rad_per_mm: Array, params: EndoscopeModelParams,
+                 n_bends: int | None = None) -> Array:
     """Self-consistent joint angles (P, N) rad at P sigma points, point 0 the centre.
 
     theta_rad (P,); load_rad_per_mm (P, N) = F / K_i. CENTRE_ITERATIONS relaxed
     fixed-point steps on the centre alone, then CHORD_STEPS chord (simplified
     Newton) steps at every point, q <- q - J0^-1 r(q), with J0 the closed-form
     Jacobian at the centre's solution (module doc, "Output transform").
+    n_bends: if given, only the first n_bends points (the centre among them)
+    may have a bend other than the centre's; the first chord step, taken from
+    the centre's q at every point, then reuses the centre's arms for the others
+    (the same numbers: the arms depend on q and theta only).
     """
     e = params.endoscope
     args = (e.link_length_mm, e.psi)
@@ -910,7 +916,13 @@ def _chain_solve(theta_rad: Array, load_rad_per_mm: Array, params: EndoscopeMode
                        * equilibrium_residual(q, th0, ld0, *args), q0)
     j_inv_t = _inverse(equilibrium_jacobian(q0, th0, ld0, *args)).T
     q = jnp.broadcast_to(q0, load_rad_per_mm.shape)
-    return lax.fori_loop(0, CHORD_STEPS, lambda _, q: q - equilibrium_residual(
+    steps = CHORD_STEPS
+    if n_bends is not None and steps:
+        own = equilibrium_arms_mm(q[:n_bends], theta_rad[:n_bends], e.link_length_mm)
+        arms = jnp.concatenate([own, jnp.broadcast_to(own[:1], (q.shape[0] - n_bends, n))])
+        q = q - equilibrium_residual(q, theta_rad, load_rad_per_mm, *args, arms_mm=arms) @ j_inv_t
+        steps -= 1
+    return lax.fori_loop(0, steps, lambda _, q: q - equilibrium_residual(
         q, theta_rad, load_rad_per_mm, *args) @ j_inv_t, q)
 
 
@@ -954,20 +966,26 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     S = scale * root.T
     pts = jnp.concatenate([zm[None, :], zm[None, :] + S, zm[None, :] - S], axis=0)
     nc = nz - N_POSE                                           # columns that move the chain
+    nb = 3                                                     # of them, those that move b
+    m = nc - nb
 
-    def own(a):       # the points with a chain of their own: the centre, + and - along (f .. c)
-        return jnp.concatenate([a[:1 + nc], a[1 + nz:1 + nz + nc]])
+    def own(a):
+        # the points with a chain of their own: the centre, + and - along (f, eps_g, b)
+        # (the bends of their own), then + and - along c
+        return jnp.concatenate([a[:1 + nb], a[1 + nz:1 + nz + nb], a[1 + nb:1 + nc],
+                                a[1 + nz + nb:1 + nz + nc]])
 
     def every(a):     # back to all 2 nz + 1 points: those along d have the centre's chain
         centre = jnp.broadcast_to(a[:1], (N_POSE,) + a.shape[1:])
-        return jnp.concatenate([a[:1 + nc], centre, a[1 + nc:], centre])
+        lo, hi = 1 + 2 * nb, 1 + 2 * nb + m
+        return jnp.concatenate([a[:1 + nb], a[lo:hi], centre, a[1 + nb:lo], a[hi:], centre])
 
     e = params.endoscope
     force = pts[:, 0] / (1.0 + pts[:, 1])
     cp = own(pts)
     theta = total_angle_rad(delta_mm, cp[:, 2], e.ring_radius_mm)
     load = own(force)[:, None] / (e.stiffness_nmm_per_rad * jnp.exp(-cp[:, 3:3 + n_links]))
-    qc = _chain_solve(theta, load, params)
+    qc = _chain_solve(theta, load, params, n_bends=1 + 2 * nb)
     q, pose = every(qc), every(_poses(qc, params))
     fp = jnp.maximum(force, 0.0)
     a = fp / (fp + params.filter.pose_discrepancy_force_n)
@@ -975,9 +993,9 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     G = jnp.concatenate([force[:, None], pose, q], axis=1)
     gm = wm @ G
     dG = G - gm
-    Pgg = (dG.T * wc) @ dG
+    Pgg = (dG.T * wc) @ dG if full_cov else None
     out_mean = jnp.concatenate([gm[:1], mean[I_SLACK][None], gm[1:]])
-    dgg = jnp.diag(Pgg)
+    dgg = jnp.diag(Pgg) if full_cov else wc @ (dG * dG)      # no (G, G) product for the sds
     out_var = jnp.concatenate([dgg[:1], cov[I_SLACK, I_SLACK][None], dgg[1:]])
     if not full_cov:
         return out_mean, out_var, None

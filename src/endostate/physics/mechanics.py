@@ -150,18 +150,26 @@ def _redistribution_matrix(psi: Array) -> Array:
     return (eye - psi * (1.0 - eye)).T
 
 
+def equilibrium_arms_mm(q_rad: Array, theta_rad: Array, link_length_mm: Array) -> Array:
+    """The self-consistent moment arms d_i = L sum_(k >= i) cos(theta - phi_k), mm.
+
+    q_rad (..., N), theta_rad (...) -> (..., N); equal to :func:`moment_arms_mm`
+    wherever sum(q) = theta. The prefix and suffix sums are products with a
+    triangle of ones (one GEMM over the batch, cheaper on XLA CPU than cumsum)
+    and the cosine is :func:`endostate.physics.trig.cos` (docs/decisions.md,
+    "Fast sine and cosine")."""
+    up = _cumsum_matrix(q_rad.shape[-1], q_rad.dtype)
+    return link_length_mm * (trig.cos(theta_rad[..., None] - q_rad @ up) @ up.T)
+
+
 def _loaded_arms(q_rad: Array, theta: Array, load_rad_per_mm: Array,
                  link_length_mm: Array) -> Array:
-    """load * d(q), d_i = L sum_(k >= i) cos(theta - phi_k); theta (..., 1). The
-    prefix and suffix sums are products with a triangle of ones (one GEMM over
-    the batch, cheaper on XLA CPU than cumsum) and the cosine is
-    :func:`endostate.physics.trig.cos` (docs/decisions.md, "Fast sine and cosine")."""
-    up = _cumsum_matrix(q_rad.shape[-1], q_rad.dtype)
-    return load_rad_per_mm * (link_length_mm * (trig.cos(theta - q_rad @ up) @ up.T))
+    """load * d(q) of :func:`equilibrium_arms_mm`; theta (..., 1)."""
+    return load_rad_per_mm * equilibrium_arms_mm(q_rad, theta[..., 0], link_length_mm)
 
 
 def equilibrium_residual(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
-                         link_length_mm: Array, psi: Array) -> Array:
+                         link_length_mm: Array, psi: Array, arms_mm: Array | None = None) -> Array:
     """Residual r(q) = q - theta/N + redistribute(load * d(q)) of the self-consistent arms.
 
     Batched over leading dimensions. q_rad (..., N) rad, theta_rad (...) the
@@ -169,11 +177,13 @@ def equilibrium_residual(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
     psi (N, N). The arms are d_i = L sum_(k >= i) cos(theta - phi_k) (the tip
     tangent taken at theta, which is sum(q) at every iterate that keeps the
     sum, so r = 0 at exactly :func:`forced_joints`' fixed point); those of
-    :func:`relaxed_joints`. Returns (..., N) rad.
+    :func:`relaxed_joints`. arms_mm: :func:`equilibrium_arms_mm` at (q, theta)
+    if already known. Returns (..., N) rad.
     """
-    theta = theta_rad[..., None]
-    return (q_rad - theta / q_rad.shape[-1]
-            + _loaded_arms(q_rad, theta, load_rad_per_mm, link_length_mm) @ _redistribution_matrix(psi))
+    if arms_mm is None:
+        arms_mm = equilibrium_arms_mm(q_rad, theta_rad, link_length_mm)
+    return (q_rad - theta_rad[..., None] / q_rad.shape[-1]
+            + (load_rad_per_mm * arms_mm) @ _redistribution_matrix(psi))
 
 
 def equilibrium_jacobian(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
