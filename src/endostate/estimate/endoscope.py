@@ -103,7 +103,7 @@ beyond the widest sigma point) the tip is then within 3e-4 mm of the
 300-iteration solution (1e-7 mm at the model's stiffness), against tip sds of
 0.1 mm and more (tests/test_endoscope.py checks 1e-3 mm over that range).
 The chain's sines and cosines, here and in the output transform, are
-:func:`endostate.physics.trig.sincos`'s: jnp's to rounding, and about ten
+:func:`endostate.physics.trig.sincos`'s: jnp's to rounding, and about eight
 times faster on XLA CPU, which evaluates float64 sin and cos one element at a
 time.
 
@@ -218,8 +218,8 @@ KNOB_WINDOW_PERIODS = 2.0
 #: working memory (about 27 sigma points x a few (N,) and one (N, N) array per
 #: sample, a few MB a chunk) and sets the vmap width; chunks run one after
 #: another, all of one size (T split evenly). Wide chunks spread XLA CPU's
-#: per-kernel cost over more samples (docs/decisions.md, "Output transform:
-#: wide chunks").
+#: per-kernel cost over more samples (docs/decisions.md, "Fast sine and
+#: cosine, wide output chunks").
 OUTPUT_CHUNK = 1024
 #: The output transform's chain solve (module doc, "Output transform"):
 #: relaxed fixed-point steps on the centre sigma point, then chord steps at

@@ -6,7 +6,7 @@ of their time there. :func:`sincos` is fdlibm's algorithm written in jnp: the
 argument reduced by multiples of pi/2 (Cody-Waite, pi/2 split in a 33-bit head
 and its tail), fdlibm's minimax polynomials (``__kernel_sin``,
 ``__kernel_cos``) on [-pi/4, pi/4] and the quadrant's signs, all elementwise
-arithmetic that XLA fuses and vectorises: about ten times faster
+arithmetic that XLA fuses and vectorises: about eight times faster
 (benchmarks/bench_trig.py; docs/decisions.md, "Fast sine and cosine").
 
 Accuracy: within 2.3e-16 of numpy's on [-10, 10] rad and within 3 ulp up to
