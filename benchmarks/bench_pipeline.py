@@ -25,7 +25,11 @@ Tasks, all on the same inputs (simulated here, with this tree's simulator):
    ``features.filter_table`` (smoothed, outputs at every CAMPAIGN_STRIDE-th
    sample) and reduced by ``features.run_features`` (what campaign_features
    computes per run, without its cache); first pass (cold) and a second
-   (steady), each split into filter_table and run_features seconds.
+   (steady), each split into filter_table and run_features seconds. Then, in
+   the new tree only, ``campaign_features(..., cache=False,
+   scheduler="threads", n_workers=--campaign-threads)`` (the path of
+   ``endostate calibrate`` and ``report``: hash, read, filter, features on a
+   pool of threads), best of --reps, against the old tree's steady pass.
 4. --demo: ``python -m endostate demo`` wall in a fresh process per tree
    (simulate, filter+features, NUTS fit, report), with its own step timings.
 
@@ -83,7 +87,7 @@ def filt(log_path, out_path):
     write = min(timed(lambda: write_table(table, out_path)) for _ in range(REPS))
     return {"cold_s": cold, "steady_s": best, "filter_log_s": compute, "write_table_s": write}
 
-def campaign(camp_dir):
+def campaign(camp_dir, threads=0):
     # both trees: read each log, features.filter_table, features.run_features
     # (what campaign_features computes per run, without its cache)
     import pandas as pd
@@ -108,9 +112,25 @@ def campaign(camp_dir):
     t0 = time.perf_counter(); feats = once(cold_split); cold = time.perf_counter() - t0
     steady = timed(lambda: once(steady_split))
     feats.to_csv(camp_dir + f"/../features.{TAG}.csv", index=False)
-    return {"cold_s": cold, "steady_s": steady, "runs": int(len(feats)),
-            "steady_filter_s": steady_split["filter"], "steady_features_s": steady_split["features"],
-            "cold_features_s": cold_split["features"]}
+    out = {"cold_s": cold, "steady_s": steady, "runs": int(len(feats)),
+           "steady_filter_s": steady_split["filter"], "steady_features_s": steady_split["features"],
+           "cold_features_s": cold_split["features"]}
+    import inspect
+    from endostate import parallel
+    if threads and '"threads"' in inspect.getsource(parallel.run_tasks):
+        # the product's path: campaign_features (hash, read, filter, features) on a
+        # pool of threads, no cache; best of REPS, after the passes above compiled
+        def pooled():
+            return F.campaign_features(camp, model, "ukf", cache=False, scheduler="threads",
+                                       n_workers=threads)
+        out["threads"] = threads
+        out["threads_steady_s"] = min(timed(pooled) for _ in range(REPS))
+        got = pooled()
+        key = [c for c in feats.columns if c in got.columns and c != "run_id"
+               and np.issubdtype(got[c].dtype, np.number)]
+        ref = feats.set_index("run_id")[key].loc[got["run_id"]].to_numpy()
+        out["threads_max_abs_diff"] = float(np.nanmax(np.abs(got[key].to_numpy() - ref)))
+    return out
 
 TAG, REPS = sys.argv[1], int(sys.argv[2])
 print(json.dumps({"ready": True}), flush=True)
@@ -202,6 +222,8 @@ def main(argv=None) -> None:
     ap.add_argument("--transform-samples", type=int, default=2048)
     ap.add_argument("--skip-campaign", action="store_true")
     ap.add_argument("--campaign-runs", type=int, default=27)
+    ap.add_argument("--campaign-threads", type=int, default=2,
+                    help="also the new tree's campaign_features on this many threads (0: not)")
     ap.add_argument("--demo", action="store_true")
     args = ap.parse_args(argv)
     print(f"machine: {platform.machine()} {os.cpu_count()} CPUs, python {platform.python_version()}; "
@@ -228,7 +250,7 @@ def main(argv=None) -> None:
         both("transform_full", task="transform", path=str(states), full=True)
         both("filter", task="filter", log_path=str(log_path), out_path=str(work / "f.csv"))
         if not args.skip_campaign:
-            both("campaign", task="campaign", camp_dir=str(camp))
+            both("campaign", task="campaign", camp_dir=str(camp), threads=args.campaign_threads)
         peak = {tag: w.do(task="transform", path=str(states), full=False)["peak_rss_mib"]
                 for tag, w in workers.items()}
         for w in workers.values():
@@ -284,6 +306,11 @@ def report(res: dict, states: Path, work: Path, args, peak: dict) -> None:
             c["new"]["steady_features_s"])
         row("  of cold: run_features (with its compiles)", c["old"]["cold_features_s"],
             c["new"]["cold_features_s"])
+        if "threads_steady_s" in c["new"]:
+            row(f"{c['new']['runs']}-run campaign, new in {c['new']['threads']} threads, steady",
+                c["old"]["steady_s"], c["new"]["threads_steady_s"])
+            print(f"{'':44s} threads - one after the other: max |diff| "
+                  f"{c['new']['threads_max_abs_diff']:.1e}")
         import pandas as pd
         fo, fn = (pd.read_csv(work / f"features.{t}.csv") for t in ("old", "new"))
         num = fo.select_dtypes("number").columns
@@ -295,7 +322,8 @@ def report(res: dict, states: Path, work: Path, args, peak: dict) -> None:
         row("endostate demo, fresh process", d["old"]["cold_s"], d["new"]["cold_s"])
     row("worker peak RSS", peak["old"], peak["new"], "MiB")
     speed = res["transform"]["old"]["steady_s"] / res["transform"]["new"]["steady_s"]
-    camp = res.get("campaign", {}).get("new", {}).get("steady_s", float("nan"))
+    cn = res.get("campaign", {}).get("new", {})
+    camp = cn.get("threads_steady_s", cn.get("steady_s", float("nan")))
     print(f"transform_speedup={speed:.1f} filter_steady_s={res['filter']['new']['steady_s']:.2f} "
           f"campaign_steady_s={camp:.2f}")
 

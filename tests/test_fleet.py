@@ -98,11 +98,57 @@ def cluster(tmp_path_factory):
 def test_run_tasks_on_a_local_cluster_and_in_process():
     """Tasks come back by name; a failure comes back as a record, not an exception."""
     tasks = [("a", pow, (2, 5)), ("b", pow, (3, 2)), ("c", pow, ("x", 2))]
-    for scheduler in ("synchronous", None):
+    for scheduler in ("synchronous", "threads", None):
         got = {}
         run_tasks(tasks, got.__setitem__, scheduler=scheduler, n_workers=1)
         assert got["a"] == 32 and got["b"] == 9, scheduler
         assert is_failure(got["c"]) and got["c"]["error"].startswith("TypeError"), scheduler
+
+
+def test_threads_run_tasks_at_once_and_an_on_result_error_stops_the_rest():
+    """Two threads: two tasks that wait for each other both finish (they ran at
+    once); an exception in on_result propagates and the tasks not yet started
+    never run."""
+    import threading
+
+    barrier = threading.Barrier(2, timeout=30)
+    got = {}
+    run_tasks([(n, barrier.wait, ()) for n in "ab"], got.__setitem__, scheduler="threads",
+              n_workers=2)
+    assert sorted(got) == ["a", "b"] and not any(is_failure(v) for v in got.values())
+
+    started = []
+
+    def task(i):
+        started.append(i)
+        time.sleep(0.05)
+        return i
+
+    def stop(name, result):
+        raise KeyError("stop")
+
+    with pytest.raises(KeyError):
+        run_tasks(((str(i), task, (i,)) for i in range(50)), stop, scheduler="threads",
+                  n_workers=2)
+    # at most the first IN_FLIGHT_PER_WORKER x 2 were submitted, no more started later
+    assert len(started) <= 4
+
+
+def test_ukf_features_in_threads_equal_one_after_the_other(tmp_path, model):
+    """The UKF's run features from two threads of this process equal the
+    one-after-the-other path bit for bit (the same programs on the same inputs)."""
+    import shutil
+
+    root = _campaign(tmp_path / "camp", 3, seed=23)
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    one = feat.campaign_features(io.read_campaign(root), model, method="ukf",
+                                 scheduler="synchronous")
+    two = feat.campaign_features(io.read_campaign(copy), model, method="ukf",
+                                 scheduler="threads", n_workers=2)
+    pd.testing.assert_frame_equal(one, two, check_exact=True)
+    assert sorted(p.name for p in feat.cache_folder(copy).glob("*.parquet")) == \
+        sorted(p.name for p in feat.cache_folder(root).glob("*.parquet"))
 
 
 def test_features_through_a_real_cluster_equal_the_single_process(cluster, tmp_path, capsys,

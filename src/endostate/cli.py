@@ -193,12 +193,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     def dask_options(parser: argparse.ArgumentParser, default: str | None, what: str) -> None:
         parser.add_argument("--scheduler", default=default, metavar="ADDRESS",
-                            help=f"Dask scheduler for {what}: an address (tcp://HOST:PORT), "
-                                 "'local' (a LocalCluster of --workers single-thread "
-                                 "processes) or 'synchronous' (this process); default: "
+                            help=f"where to run {what}: a Dask scheduler's address "
+                                 "(tcp://HOST:PORT), 'local' (a LocalCluster of --workers "
+                                 "single-thread processes), 'threads' (--workers threads of "
+                                 "this process) or 'synchronous' (this process, one run after "
+                                 "the other); default: "
                                  + ("local" if default is None else default))
         parser.add_argument("--workers", type=int, default=2, metavar="N",
-                            help="processes of the local cluster (default 2)")
+                            help="processes of the local cluster, or threads (default 2)")
 
     s = _command(sub, "simulate", _cmd_simulate,
                  "write a synthetic campaign (endostate.sim.world.simulate_campaign)",
@@ -254,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--chains", type=int, default=4)
     c.add_argument("--draws", type=int, default=1000)
     c.add_argument("--warmup", type=int, default=1000)
-    dask_options(c, "synchronous", "filtering the runs not in the feature cache")
+    dask_options(c, "threads", "filtering the runs not in the feature cache")
 
     r = _command(sub, "predict", _cmd_predict,
                  "predict removed mass with intervals "
@@ -274,7 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "calibrate` writes it; the report never calibrates: without a "
                         "posterior it says so and exits 2)")
 
-    dask_options(g, "synchronous", "filtering the runs not in the feature cache")
+    dask_options(g, "threads", "filtering the runs not in the feature cache")
 
     e = _command(sub, "features", _cmd_features,
                  "compute and cache the run features of campaigns, on a Dask cluster "

@@ -12,7 +12,14 @@ workers need endostate installed, not the caller's files). Where they run:
 - ``scheduler="tcp://host:port"`` (any address ``distributed.Client`` takes):
   an existing cluster;
 - ``scheduler="synchronous"``: one task after the other in this process (no
-  Dask, no worker set-up: the caller's JAX configuration is used).
+  Dask, no worker set-up: the caller's JAX configuration is used);
+- ``scheduler="threads"``: a pool of ``n_workers`` threads in this process
+  (no Dask, no set-up, the caller's JAX configuration; the results equal
+  "synchronous" bit for bit). JAX releases the GIL while a compiled program
+  runs, and the filter calls no kernel that re-enters XLA's thread pool
+  (BENCHMARKS.md, "The XLA CPU stall"), so on one machine this is the fastest
+  way (about 1.9x "synchronous" on 2 cores, with no cluster to start); JAX
+  compiles a program once when threads ask for it together.
 
 On a worker every task first calls :func:`enable_compilation_cache`, so all
 workers of a machine share one persistent JAX compilation cache (each program
@@ -29,6 +36,7 @@ from __future__ import annotations
 import logging
 import os
 import traceback
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from typing import Any, Callable, Iterable
 
 import jax
@@ -130,9 +138,40 @@ def run_tasks(tasks: Iterable[Task], on_result: Callable[[str, Any], None],
                 on_result(name, safe_call(fn, *args))
                 bar.update()
             return
+        if scheduler == "threads":
+            _run_threads(iter(tasks), on_result, int(n_workers), bar)
+            return
         _run_dask(iter(tasks), on_result, scheduler, int(n_workers), bar)
     finally:
         bar.close()
+
+
+def _run_threads(tasks, on_result, n_threads, bar) -> None:
+    """run_tasks on a pool of ``n_threads`` threads of this process: at most
+    IN_FLIGHT_PER_WORKER x n_threads tasks submitted, each result handed to
+    ``on_result`` in this thread as it finishes."""
+    names: dict = {}
+    pool = ThreadPoolExecutor(n_threads, thread_name_prefix="endostate-task")
+
+    def fill() -> None:
+        while len(names) < IN_FLIGHT_PER_WORKER * n_threads:
+            task = next(tasks, None)
+            if task is None:
+                return
+            name, fn, args = task
+            names[pool.submit(safe_call, fn, *args)] = name
+
+    try:
+        fill()
+        while names:
+            done, _ = wait(list(names), return_when=FIRST_COMPLETED)
+            for fut in done:
+                on_result(names.pop(fut), fut.result())
+                bar.update()
+            fill()
+    finally:
+        # on an exception, drop what has not started; what runs finishes first
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _run_dask(tasks, on_result, scheduler, n_workers, bar) -> None:

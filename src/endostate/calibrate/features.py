@@ -379,8 +379,8 @@ def fleet_features(campaigns: Sequence[Campaign], model: Model, method: str = "u
     """Features of every run of several campaigns, the runs not in their caches
     computed as independent tasks (:func:`endostate.parallel.run_tasks`).
 
-    scheduler: "synchronous" (this process, one run after the other), None or
-    "local" (a LocalCluster of ``n_workers`` single-thread processes, started
+    scheduler: "synchronous" (this process, one run after the other), "threads"
+    (``n_workers`` threads of this process), None or "local" (a LocalCluster of ``n_workers`` single-thread processes, started
     only if a run is missing), or a Dask scheduler address. This process reads
     each log when its task is submitted and ships it to a worker (workers need
     endostate, not the campaign folders); each result is written to its run's
@@ -487,7 +487,7 @@ def fill_feature_caches(campaigns: Sequence[str | Path | Campaign],
 
     campaigns: folders (or :class:`~endostate.io.Campaign`); scheduler: None (a
     LocalCluster of ``n_workers`` single-thread processes), a Dask scheduler
-    address, or "synchronous" (this process); see :func:`fleet_features`.
+    address, "threads" or "synchronous" (this process); see :func:`fleet_features`.
     """
     camps = [c if isinstance(c, Campaign) else read_campaign(c, logs_outside=logs_outside)
              for c in campaigns]
