@@ -116,8 +116,12 @@ def campaign(camp_dir, threads=0):
            "steady_filter_s": steady_split["filter"], "steady_features_s": steady_split["features"],
            "cold_features_s": cold_split["features"]}
     import inspect
-    from endostate import parallel
-    if threads and '"threads"' in inspect.getsource(parallel.run_tasks):
+    try:
+        from endostate import parallel
+        has_threads = '"threads"' in inspect.getsource(parallel.run_tasks)
+    except ImportError:  # a tree before endostate.parallel
+        has_threads = False
+    if threads and has_threads:
         # the product's path: campaign_features (hash, read, filter, features) on a
         # pool of threads, no cache; best of REPS, after the passes above compiled
         def pooled():
@@ -225,6 +229,8 @@ def main(argv=None) -> None:
     ap.add_argument("--campaign-threads", type=int, default=2,
                     help="also the new tree's campaign_features on this many threads (0: not)")
     ap.add_argument("--demo", action="store_true")
+    ap.add_argument("--campaign-only", action="store_true",
+                    help="only the campaign (and --demo): no transform, no filter_file")
     args = ap.parse_args(argv)
     print(f"machine: {platform.machine()} {os.cpu_count()} CPUs, python {platform.python_version()}; "
           f"command: {' '.join([Path(sys.argv[0]).name] + (argv or sys.argv[1:]))}")
@@ -246,18 +252,21 @@ def main(argv=None) -> None:
         def both(name, **task):
             res[name] = {tag: w.do(**task) for tag, w in workers.items()}
 
-        both("transform", task="transform", path=str(states), full=False)
-        both("transform_full", task="transform", path=str(states), full=True)
-        both("filter", task="filter", log_path=str(log_path), out_path=str(work / "f.csv"))
+        if not args.campaign_only:
+            both("transform", task="transform", path=str(states), full=False)
+            both("transform_full", task="transform", path=str(states), full=True)
+            both("filter", task="filter", log_path=str(log_path), out_path=str(work / "f.csv"))
         if not args.skip_campaign:
             both("campaign", task="campaign", camp_dir=str(camp), threads=args.campaign_threads)
         peak = {tag: w.do(task="transform", path=str(states), full=False)["peak_rss_mib"]
                 for tag, w in workers.items()}
         for w in workers.values():
             w.close()
-        res["cli_filter"] = {tag: {"cold_s": fresh_wall(tree, ["filter", str(log_path), "--out",
-                                                               str(work / f"cli_{tag}.csv")])}
-                             for tag, tree in trees.items()}
+        if not args.campaign_only:
+            res["cli_filter"] = {tag: {"cold_s": fresh_wall(tree, ["filter", str(log_path),
+                                                                   "--out",
+                                                                   str(work / f"cli_{tag}.csv")])}
+                                 for tag, tree in trees.items()}
         if args.demo:
             res["demo"] = {tag: {"cold_s": fresh_wall(tree, ["demo", "--out",
                                                              str(work / f"demo_{tag}")])}
@@ -269,6 +278,16 @@ def main(argv=None) -> None:
         shutil.rmtree(work, ignore_errors=True)
 
 
+def _filter_rows(row, f, cli) -> None:
+    row("filter_file 35 s log, every sample, steady", f["old"]["steady_s"], f["new"]["steady_s"])
+    row("filter_file 35 s log, every sample, cold", f["old"]["cold_s"], f["new"]["cold_s"])
+    row("  of it filter_log (no file reading/writing)", f["old"]["filter_log_s"],
+        f["new"]["filter_log_s"])
+    row("  of it write_table of the 31-column CSV", f["old"]["write_table_s"],
+        f["new"]["write_table_s"])
+    row("endostate filter 35 s log, fresh process", cli["old"]["cold_s"], cli["new"]["cold_s"])
+
+
 def report(res: dict, states: Path, work: Path, args, peak: dict) -> None:
     import numpy as np
 
@@ -278,6 +297,8 @@ def report(res: dict, states: Path, work: Path, args, peak: dict) -> None:
         print(f"{name:44s} {old:10.4g} {new:10.4g} {old / new:8.1f}   ({unit})")
 
     for key in ("transform", "transform_full"):
+        if key not in res:
+            continue
         o, n = res[key]["old"], res[key]["new"]
         T = o["samples"]
         label = "output transform" + (" full_cov" if key.endswith("full") else "")
@@ -287,15 +308,9 @@ def report(res: dict, states: Path, work: Path, args, peak: dict) -> None:
         rel = np.max(np.abs(a["new"]["mean"] - a["old"]["mean"]) / a["old"]["sd"])
         rsd = np.max(np.abs(a["new"]["sd"] - a["old"]["sd"]) / a["old"]["sd"])
         print(f"{'':44s} new - old: max |mean| {rel:.1e} sd, max |sd| {rsd:.1e} sd")
-    f = res["filter"]
-    row("filter_file 35 s log, every sample, steady", f["old"]["steady_s"], f["new"]["steady_s"])
-    row("filter_file 35 s log, every sample, cold", f["old"]["cold_s"], f["new"]["cold_s"])
-    row("  of it filter_log (no file reading/writing)", f["old"]["filter_log_s"],
-        f["new"]["filter_log_s"])
-    row("  of it write_table of the 31-column CSV", f["old"]["write_table_s"],
-        f["new"]["write_table_s"])
-    c = res["cli_filter"]
-    row("endostate filter 35 s log, fresh process", c["old"]["cold_s"], c["new"]["cold_s"])
+    f = res.get("filter")
+    if f is not None:
+        _filter_rows(row, f, res["cli_filter"])
     if "campaign" in res:
         c = res["campaign"]
         row(f"{c['new']['runs']}-run campaign filter+features, steady", c["old"]["steady_s"], c["new"]["steady_s"])
@@ -321,10 +336,12 @@ def report(res: dict, states: Path, work: Path, args, peak: dict) -> None:
         d = res["demo"]
         row("endostate demo, fresh process", d["old"]["cold_s"], d["new"]["cold_s"])
     row("worker peak RSS", peak["old"], peak["new"], "MiB")
-    speed = res["transform"]["old"]["steady_s"] / res["transform"]["new"]["steady_s"]
+    speed = (res["transform"]["old"]["steady_s"] / res["transform"]["new"]["steady_s"]
+             if "transform" in res else float("nan"))
     cn = res.get("campaign", {}).get("new", {})
     camp = cn.get("threads_steady_s", cn.get("steady_s", float("nan")))
-    print(f"transform_speedup={speed:.1f} filter_steady_s={res['filter']['new']['steady_s']:.2f} "
+    filt = res["filter"]["new"]["steady_s"] if "filter" in res else float("nan")
+    print(f"transform_speedup={speed:.1f} filter_steady_s={filt:.2f} "
           f"campaign_steady_s={camp:.2f}")
 
 

@@ -75,10 +75,17 @@ def test_run_is_deterministic_by_seed(world):
 
 
 def test_campaign_is_deterministic_by_seed(campaign, tmp_path, model):
+    """The same seed gives the same files, byte for byte, whatever the number of
+    threads (the fixture: one a CPU, up to the 4 runs; here 1 and 3)."""
     out, _ = campaign
     again = tmp_path / "again"
     simulate_campaign(again, n_runs=4, n_batches=2, seed=3, model_path=model, config=SHORT,
-                      progress=False)
+                      progress=False, threads=1)
+    three = tmp_path / "three"
+    simulate_campaign(three, n_runs=4, n_batches=2, seed=3, model_path=model, config=SHORT,
+                      progress=False, threads=3)
+    for rel in ("runs.csv", "logs/r02.parquet", "truth/r03.parquet", "truth/runs_truth.csv"):
+        assert (out / rel).read_bytes() == (three / rel).read_bytes(), rel
     for rel in ("runs.csv", "logs/r01.parquet", "logs/r04.parquet", "truth/r02.parquet",
                 "truth/runs_truth.csv", "truth/removal_params.json"):
         assert (out / rel).read_bytes() == (again / rel).read_bytes(), rel
@@ -361,6 +368,9 @@ def test_outdir_rules_and_bad_arguments(campaign, tmp_path, model):
     with pytest.raises(EndostateInputError, match="--batches"):
         simulate_campaign(tmp_path / "x", n_runs=2, n_batches=3, model_path=model, config=SHORT,
                           progress=False)
+    with pytest.raises(EndostateInputError, match="--threads"):
+        simulate_campaign(tmp_path / "x", n_runs=2, n_batches=1, model_path=model,
+                          config=SHORT, threads=0, progress=False)
     with pytest.raises(EndostateInputError, match="--runs"):
         simulate_campaign(tmp_path / "x", n_runs=0, model_path=model, config=SHORT,
                           progress=False)

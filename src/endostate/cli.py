@@ -46,7 +46,7 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     summary = simulate_campaign(args.outdir, n_runs=args.runs, n_batches=args.batches,
                                 seed=args.seed, model_path=args.model,
                                 camera=not args.no_camera, progress=not args.quiet,
-                                mismatch=args.mismatch)
+                                mismatch=args.mismatch, threads=args.threads)
     print(_one_line(summary))
 
 
@@ -209,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--runs", type=int, default=27)
     s.add_argument("--batches", type=int, default=3)
     s.add_argument("--no-camera", action="store_true", help="write no camera fixes")
+    s.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="runs simulated at once (default one per CPU; the files are the same "
+                        "for any number)")
     s.add_argument("--mismatch", default="", metavar="NAME[,NAME]",
                    help="mismatch scenarios to turn on (endostate.sim.world.MISMATCHES): "
                         "stiffness_profile, joint_friction, camera_calibration, "

@@ -3,15 +3,20 @@
 :func:`run_demo` follows the paper's protocol on a fresh synthetic campaign:
 
 1. simulate a campaign (27 runs in 3 batches of 9, :func:`endostate.sim.world.simulate_campaign`)
-   into ``OUT/campaign/`` (every run weighed, truth in ``truth/``);
-2. filter every log once (smoothed UKF, :func:`endostate.report.runs.filter_run`)
+   into ``OUT/campaign/`` (every run weighed, truth in ``truth/``), a run a CPU at once;
+2. filter every log once (smoothed UKF, :func:`endostate.report.runs.filter_run`), a
+   run a CPU at once,
    and keep both what the report's run figures need and the run features
    (:func:`endostate.calibrate.features.run_features`), the features written to the
    campaign's feature cache (``.endostate_cache/``) as ``endostate features`` would;
 3. calibrate the removal model on the first batch (the paper's protocol), less
    every third run of that batch in runs.csv order (:func:`held_in_batch`): the
    weighings of those runs and of the other batches are hidden from the fit (the
-   campaign's runs.csv is not changed); the posterior goes to ``OUT/posterior.nc``;
+   campaign's runs.csv is not changed); the posterior goes to ``OUT/posterior.nc``.
+   The calibration runs are filtered first and the fit starts, in a thread of its
+   own, as soon as they are done, while the other runs are filtered and the
+   report's run grids drawn (the NUTS program runs on one core; the results are
+   those of one step after the other);
 4. predict every run and build the report (:func:`endostate.report.build_report`,
    ``OUT/report.html``, ``OUT/summary.md``, ``OUT/predictions.csv``) from the
    filter results of step 2 (no log is filtered twice): the runs of the other
@@ -38,12 +43,12 @@ from __future__ import annotations
 
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 import pandas as pd
-from tqdm.auto import tqdm
 
 from endostate.calibrate.features import (FEATURE_VERSION, KEY_COLUMNS, feature_columns,
                                           file_sha256, run_cache_path, run_features,
@@ -53,9 +58,11 @@ from endostate.calibrate.pointfit import fit_point_model, predict_point
 from endostate.calibrate.predict import posterior_predictive
 from endostate.estimate.run import check_method
 from endostate.io import Campaign, check_output_folder, read_campaign, read_log
+from endostate.parallel import check_threads, is_failure, raise_failure, run_tasks
 from endostate.params import Model, load_model
 from endostate.report import build_report, mape
 from endostate.report.runs import RunView, filter_run, view_of
+from endostate.report.sections import run_grid_figures
 from endostate.sim.world import WorldConfig, simulate_campaign
 
 #: Every HOLD_EVERY-th run of the calibration batch (runs.csv order) is held out of its fit.
@@ -170,7 +177,9 @@ def held_in_batch(batch, calibration_batch: str, every: int = HOLD_EVERY) -> np.
     return out
 
 
-def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = False
+def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = False,
+                    threads: int | None = None, first: np.ndarray | None = None,
+                    on_first: Callable[[pd.DataFrame], None] | None = None,
                     ) -> tuple[pd.DataFrame, list[RunView]]:
     """Filter every log of the campaign once: the run features (as
     :func:`endostate.calibrate.features.campaign_features` gives them, written to
@@ -180,18 +189,26 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
     unsmoothed "paper", a row every CAMPAIGN_STRIDE-th sample) is the features'
     one for every method of :data:`endostate.estimate.run.METHODS`; the tests
     compare the rows with a fresh :func:`~endostate.calibrate.features.compute_run_features`.
+    threads: runs filtered at once (:func:`endostate.parallel.run_tasks`'s
+    "threads"; default one per CPU; the results do not depend on it). first:
+    (R,) bool, runs filtered before the others; ``on_first`` is called (in this
+    thread) with their features, in runs.csv order, as soon as they are all done,
+    while the others are still being filtered. Returns the features and views in
+    runs.csv order.
     """
     used = check_method(method)
     cols = feature_columns(model.removal.n_harmonics)
-    recs, views = [], []
-    for i in tqdm(range(len(camp.runs)), desc="demo: filter runs", unit="run",
-                  disable=not progress):
+    n = len(camp.runs)
+    first = np.zeros(n, bool) if first is None else np.asarray(first, bool)
+    order = [*np.flatnonzero(first), *np.flatnonzero(~first)]
+
+    def one(i: int) -> tuple[dict, RunView]:
         run = camp.runs.iloc[i]
         run_id = str(run["run_id"])
         path = camp.log_path(run_id)
         log = read_log(path)
         result, codes = filter_run(log, model, used)
-        views.append(view_of(camp, i, log, result, used, codes))
+        view = view_of(camp, i, log, result, used, codes)
         spec = {k: float(run[k]) for k in ("grind_start_s", "grind_end_s", "spindle_rpm",
                                            "tool_diameter_mm")}
         rec = dict(zip(KEY_COLUMNS, (run_id, file_sha256(path), model.fingerprint, used,
@@ -203,11 +220,33 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
         rec["batch"] = str(run["batch"])
         write_cached_run(run_cache_path(camp.root, tuple(rec[c] for c in KEY_COLUMNS)), rec,
                          cols)
-        recs.append(rec)
-    features = pd.DataFrame(recs, columns=cols)
-    runs = camp.runs
-    features["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"]) * 1000.0).to_numpy()
-    return features, views
+        return rec, view
+
+    done: dict[int, tuple[dict, RunView]] = {}
+    pending_first = set(np.flatnonzero(first).tolist())
+
+    def table(idx) -> pd.DataFrame:
+        df = pd.DataFrame([done[i][0] for i in idx], columns=cols)
+        runs = camp.runs.iloc[list(idx)]
+        df["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"]) * 1000.0).to_numpy()
+        return df
+
+    def keep(name: str, result) -> None:
+        if is_failure(result):
+            raise_failure(result)
+        i = int(name)
+        done[i] = result
+        if i in pending_first:
+            pending_first.discard(i)
+            if not pending_first and on_first is not None:
+                on_first(table(np.flatnonzero(first)))
+
+    if not pending_first and on_first is not None:
+        on_first(table([]))
+    run_tasks(((str(i), one, (i,)) for i in order), keep, scheduler="threads",
+              n_workers=check_threads(threads, n), progress=progress, total=n,
+              desc="demo: filter runs", unit="run")
+    return table(range(n)), [done[i][1] for i in range(n)]
 
 
 def split_summary(name: str, mask: np.ndarray, draws: np.ndarray, measured: np.ndarray,
@@ -251,34 +290,52 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     seconds["simulate"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    _say(progress, f"[2/4] filter every run once ('{method}'): run features and figures")
     camp = read_campaign(camp_dir)
     model = load_model(model_path)
-    features, views = filter_campaign(camp, model, method, progress=progress)
-    seconds["filter+features"] = time.perf_counter() - t
-
-    t = time.perf_counter()
-    batch = features["batch"].astype(str).to_numpy()
-    first = str(camp.runs["batch"].iloc[0])
+    batch = camp.runs["batch"].astype(str).to_numpy()
+    first = str(batch[0])
     held_seen = held_in_batch(batch, first)
     fit_on = (batch == first) & ~held_seen
-    masked = features.copy()
-    masked.loc[~fit_on, "mass_obs_mg"] = np.nan
-    _say(progress, f"[3/4] calibrate on batch {first} less every {HOLD_EVERY}rd run "
-                   f"({int(fit_on.sum())} runs): {cfg.chains} chains x {cfg.draws} draws")
-    idata, _, _ = fit_features(masked, model, chains=cfg.chains, draws=cfg.draws,
-                               warmup=cfg.warmup, seed=seed, progress=progress,
-                               attrs={"method": method, "campaign": str(camp.root),
-                                      "calibrated_on": f"batch {first} less every "
-                                                       f"{HOLD_EVERY}rd run"})
-    posterior = write_posterior(idata, out / "posterior.nc")
-    seconds["calibrate"] = time.perf_counter() - t
+    _say(progress, f"[2/4] filter every run once ('{method}'): run features and figures; "
+                   f"[3/4] calibrate on batch {first} less every {HOLD_EVERY}rd run "
+                   f"({int(fit_on.sum())} runs, {cfg.chains} chains x {cfg.draws} draws) as "
+                   "soon as those are filtered, beside the other runs' filtering")
+    attrs = {"method": method, "campaign": str(camp.root),
+             "calibrated_on": f"batch {first} less every {HOLD_EVERY}rd run"}
+    fit_started: list[float] = []
+
+    def calibrate(fit_features_table: pd.DataFrame) -> tuple[Path, object]:
+        # the fit's rows alone: fit_features keeps the weighed rows of a table, so the
+        # whole table with the other weighings hidden gives the same fit
+        idata, _, _ = fit_features(fit_features_table, model, chains=cfg.chains,
+                                   draws=cfg.draws, warmup=cfg.warmup, seed=seed,
+                                   progress=progress, attrs=attrs)
+        path = write_posterior(idata, out / "posterior.nc")
+        seconds["calibrate"] = time.perf_counter() - fit_started[0]
+        return path, idata
+
+    with ThreadPoolExecutor(1, thread_name_prefix="demo-calibrate") as fitter:
+        fit: list = []
+
+        def start_fit(table: pd.DataFrame) -> None:
+            fit_started.append(time.perf_counter())
+            fit.append(fitter.submit(calibrate, table))
+
+        features, views = filter_campaign(camp, model, method, progress=progress,
+                                          first=fit_on, on_first=start_fit)
+        seconds["filter+features"] = time.perf_counter() - t
+        # the report's run grids need the views alone: drawn while the sampler runs
+        t = time.perf_counter()
+        grids = run_grid_figures(views)
+        seconds["run grids"] = time.perf_counter() - t
+        posterior, idata = fit[0].result()
+    seconds["calibration wait"] = time.perf_counter() - t - seconds["run grids"]
 
     t = time.perf_counter()
     _say(progress, "[4/4] predict every run and write the report")
     page = build_report(camp, posterior=posterior, out=out, model_path=model_path,
                         method=method, detail_runs=cfg.detail_runs, seed=seed,
-                        progress=progress, features=features, views=views)
+                        progress=progress, features=features, views=views, run_grids=grids)
     seconds["report"] = time.perf_counter() - t
 
     # held-out runs against their weighings, from the same predictive draws as the report,

@@ -84,6 +84,16 @@ def enable_compilation_cache() -> str | None:
     return path
 
 
+def check_threads(threads: int | None, tasks: int) -> int:
+    """Threads for ``tasks`` tasks: ``threads`` (a whole number >= 1), or one per
+    CPU when None; never more than the tasks (and at least 1)."""
+    if threads is None:
+        threads = os.cpu_count() or 1
+    if isinstance(threads, bool) or int(threads) != threads or threads < 1:
+        raise EndostateInputError("--threads", f"expected a whole number >= 1, got {threads}")
+    return max(1, min(int(threads), int(tasks)))
+
+
 def safe_call(fn: Callable, *args) -> Any:
     """``fn(*args)``; an exception comes back as {"error": "Type: message", "traceback": ...}
     (and, for bad input, "input_error": [where, what] to raise it again in the caller)."""

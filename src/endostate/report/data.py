@@ -84,6 +84,15 @@ class SamplerReport(NamedTuple):
     warnings: tuple[str, ...]
 
 
+class RunGrids(NamedTuple):
+    """The two small-multiples figures of the runs section (PNG bytes), drawn from
+    the run views alone (:func:`endostate.report.sections.run_grid_figures`), so a
+    caller may draw them before the posterior exists."""
+
+    force_png: bytes
+    angle_png: bytes
+
+
 class ReportData(NamedTuple):
     """Everything the report shows, as data.
 
@@ -95,7 +104,8 @@ class ReportData(NamedTuple):
     (S,) parameter draws (prior empty when the posterior has none); detail:
     indices of the runs shown in detail; new_batch: what a run of a new batch
     costs in interval width (:class:`~endostate.report.trust.NewBatchCost`; None
-    when no comparison was drawn).
+    when no comparison was drawn); run_grids: the runs section's grids if drawn
+    beforehand (:class:`RunGrids`; None: drawn with the section).
     """
 
     name: str
@@ -116,6 +126,7 @@ class ReportData(NamedTuple):
     detail: tuple[int, ...]
     stats: ReportStats
     new_batch: NewBatchCost | None = None
+    run_grids: RunGrids | None = None
 
 
 def plot_method_of(method: str | None, feature_method: str) -> tuple[str, tuple[str, ...]]:
@@ -202,7 +213,8 @@ def report_stats(runs: pd.DataFrame) -> ReportStats:
 def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
                 views: Sequence[RunView], pred: Predictive, posterior_path: str | Path,
                 plot_method: str, notes: Sequence[str] = (), detail_runs: int = 3,
-                new_batch: BatchComparison | None = None) -> ReportData:
+                new_batch: BatchComparison | None = None,
+                run_grids: RunGrids | None = None) -> ReportData:
     """The report's data from what was computed before (no file read, nothing sampled).
 
     camp: the campaign (runs.csv for the prediction flags); idata, attrs: the
@@ -213,7 +225,9 @@ def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
     runs get a detailed figure; new_batch: the runs of calibrated batches predicted
     in their batch and as runs of a new batch
     (:func:`endostate.report.predictive.new_batch_draws`), for the "what to trust"
-    statement of what a new batch costs (none without it).
+    statement of what a new batch costs (none without it); run_grids: the runs
+    section's grids, drawn beforehand from the same views (:class:`RunGrids`), or
+    None to draw them with the section.
     """
     table = {"run_id": features["run_id"].astype(str).to_numpy()}
     table.update(summarize_draws(pred.mass_mg, "mass_"))
@@ -245,4 +259,4 @@ def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
         notes=tuple(notes), views=tuple(views), runs=runs, predictions=predictions,
         predictive=pred, energy=energy_parts(pred), post=post, prior=prior, sampler=sampler,
         flags=tuple(found), detail=pick_detail(views, runs, detail_runs),
-        stats=report_stats(runs), new_batch=cost)
+        stats=report_stats(runs), new_batch=cost, run_grids=run_grids)

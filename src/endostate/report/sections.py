@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from endostate.report import figures as fg
-from endostate.report.data import ReportData, interval
+from endostate.report.data import ReportData, RunGrids, interval
 from endostate.report.page import Figure, Section, Table, render_markdown
 from endostate.report.parameters import label, summary_table
 
@@ -29,11 +29,18 @@ def intro_section(d: ReportData) -> Section:
         "warnings": sum(f.warning for f in d.flags), "notes": list(d.notes)})
 
 
-def _traces(d: ReportData, col: str) -> list[fg.RunTrace]:
+def _traces(views, col: str) -> list[fg.RunTrace]:
     return [fg.RunTrace(v.run_id, v.batch, v.table["t_s"].to_numpy(), v.table[col].to_numpy(),
                         v.table[f"{col}_sd"].to_numpy(), v.window,
                         None if v.truth is None or col not in v.truth else
-                        v.truth[col].to_numpy()) for v in d.views]
+                        v.truth[col].to_numpy()) for v in views]
+
+
+def run_grid_figures(views) -> RunGrids:
+    """The runs section's two grids (force, tip angle: one panel a run) from the run
+    views (:class:`~endostate.report.runs.RunView`, runs.csv order) alone."""
+    return RunGrids(fg.run_grid_figure(_traces(views, "force_n"), "force (N)"),
+                    fg.run_grid_figure(_traces(views, "tip_theta_deg"), "angle (deg)"))
 
 
 def run_rows(d: ReportData) -> pd.DataFrame:
@@ -68,11 +75,12 @@ def runs_section(d: ReportData) -> Section:
         details.append(Figure(fg.run_detail_figure(v.run_id, v.table, v.camera_t_s, v.camera,
                                                    v.camera_status, v.window, v.truth),
                               f"run {v.run_id} in detail", caption))
+    grids = d.run_grids if d.run_grids is not None else run_grid_figures(d.views)
     return Section("runs", "Filtered runs: tip pose and force", "report/runs.html.j2", {
-        "force_grid": Figure(fg.run_grid_figure(_traces(d, "force_n"), "force (N)"),
-                             "tip force per run", "Tip force per run, 2-sd band."),
-        "angle_grid": Figure(fg.run_grid_figure(_traces(d, "tip_theta_deg"), "angle (deg)"),
-                             "tip angle per run", "Tip angle per run, 2-sd band."),
+        "force_grid": Figure(grids.force_png, "tip force per run",
+                             "Tip force per run, 2-sd band."),
+        "angle_grid": Figure(grids.angle_png, "tip angle per run",
+                             "Tip angle per run, 2-sd band."),
         "details": details, "table": Table(run_rows(d), caption="Per run")})
 
 

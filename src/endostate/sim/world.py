@@ -63,11 +63,11 @@ import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 from scipy.signal import lfilter
-from tqdm.auto import tqdm
 
 from endostate.errors import EndostateInputError
 from endostate.io import (SensorLog, log_frame, staged_folder, write_campaign_runs, write_log,
                           write_table, write_text)
+from endostate.parallel import check_threads, is_failure, raise_failure, run_tasks
 from endostate.params import EndoscopeParams, Model, load_model
 from endostate.physics import removal as rm
 from endostate.physics.kinematics import tip_pose
@@ -885,7 +885,8 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
                       model_path: str | Path | Model | None = None, camera: bool = True,
                       removal_truth: RemovalTruth | None = None,
                       config: WorldConfig = WorldConfig(), log_format: str = "parquet",
-                      progress: bool = True, mismatch=()) -> CampaignSummary:
+                      progress: bool = True, mismatch=(),
+                      threads: int | None = None) -> CampaignSummary:
     """Simulate a campaign and write it as DESIGN 7 says (``endostate simulate``).
 
     outdir: a new or empty folder, or an existing campaign (one with runs.csv).
@@ -899,7 +900,10 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
     of the data are the same as with the camera). removal_truth: fixed true
     removal parameters (default: drawn from the seed). mismatch: scenario names
     (MISMATCHES; "all"; a comma-separated string too), turned on in config;
-    truth/endoscope.json records them and their draws. Deterministic for a seed.
+    truth/endoscope.json records them and their draws. threads: runs simulated
+    at once on a pool of threads of this process (default one per CPU; each
+    run has its own seed, so the files are the same for any number).
+    Deterministic for a seed.
     """
     start = time.perf_counter()
     config = with_mismatch(config, mismatch)
@@ -916,6 +920,7 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
         raise EndostateInputError("removal_truth", f"has {len(removal_truth.kappa_batch_mg_per_j)}"
                                                    f" batch kappas, expected {n_batches}")
     config.check()
+    n_threads = check_threads(threads, n_runs)
     _check_outdir(outdir)
     model = model_path if isinstance(model_path, Model) else load_model(model_path)
     world = draw_world(seed, model, n_batches, config, removal_truth)
@@ -924,21 +929,36 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
 
     # into a staging folder swapped in whole at the end: never a mix of two campaigns
     with staged_folder(outdir) as stage:
-        rows, truth_rows = [], []
-        for i in tqdm(range(n_runs), desc="simulate", unit="run", disable=not progress):
+        (stage / "logs").mkdir()
+        (stage / "truth").mkdir()
+
+        def one(i: int) -> tuple[dict, dict]:
             run_id, batch = f"r{i + 1:0{width}d}", f"b{batches[i] + 1}"
             sim = simulate_run(np.random.default_rng(_child(seed, 2, i)), world,
                                int(batches[i]), config)
             log_rel = f"logs/{run_id}.{log_format}"
             write_log(sim.log, stage / log_rel, camera=camera)
             write_table(truth_frame(sim), stage / "truth" / f"{run_id}.{log_format}")
-            rows.append({"run_id": run_id, "batch": batch, "log": log_rel,
-                         "spindle_rpm": config.spindle_rpm,
-                         "tool_diameter_mm": config.tool_diameter_mm,
-                         "grind_start_s": sim.protocol.grind_start_s,
-                         "grind_end_s": sim.protocol.grind_end_s,
-                         "mass_before_g": sim.mass_before_g, "mass_after_g": sim.mass_after_g})
-            truth_rows.append(_truth_row(run_id, batch, sim))
+            return ({"run_id": run_id, "batch": batch, "log": log_rel,
+                     "spindle_rpm": config.spindle_rpm,
+                     "tool_diameter_mm": config.tool_diameter_mm,
+                     "grind_start_s": sim.protocol.grind_start_s,
+                     "grind_end_s": sim.protocol.grind_end_s,
+                     "mass_before_g": sim.mass_before_g, "mass_after_g": sim.mass_after_g},
+                    _truth_row(run_id, batch, sim))
+
+        done: dict[int, tuple[dict, dict]] = {}
+
+        def keep(name: str, result) -> None:
+            if is_failure(result):
+                raise_failure(result)
+            done[int(name)] = result
+
+        run_tasks(((str(i), one, (i,)) for i in range(n_runs)), keep, scheduler="threads",
+                  n_workers=n_threads, progress=progress, total=n_runs,
+                  desc="simulate", unit="run")
+        rows = [done[i][0] for i in range(n_runs)]
+        truth_rows = [done[i][1] for i in range(n_runs)]
 
         rem = world.removal.to_json_dict()
         rem["kappa_batch_mg_per_j"] = {f"b{b + 1}": v for b, v in
