@@ -636,3 +636,25 @@ def test_figures_built_in_threads_equal_those_built_one_at_a_time():
         for _ in range(3):
             assert list(pool.map(lambda tr: run_grid_figure(tr, "force (N)"), traces)) == alone
     assert dict(matplotlib.rcParams) == before
+
+
+def test_figures_drawn_ahead_are_the_ones_the_sections_draw(reported):
+    """draw_ahead's figures (what the demo draws while it samples) are byte for byte
+    the ones the sections draw, and a section takes a figure drawn ahead instead
+    of drawing it again."""
+    from endostate.report.sections import AHEAD, draw_ahead, pairs_section, runs_section
+
+    _, _, _, _, d, sec, _ = reported
+    ahead = draw_ahead(views=d.views, post=d.post, prior=d.prior)
+    assert sorted(ahead) == sorted(AHEAD)
+    runs = sec["runs"].data
+    assert ahead["force_grid"] == runs["force_grid"].png
+    assert ahead["angle_grid"] == runs["angle_grid"].png
+    assert ahead["marginals"] == sec["posterior"].data["figure"].png
+    assert ahead["pairs"] == sec["pairs"].data["figure"].png
+    marker = b"\x89PNG drawn ahead"
+    again = d._replace(drawn={"force_grid": marker, "pairs": marker})
+    assert runs_section(again).data["force_grid"].png == marker
+    assert runs_section(again).data["angle_grid"].png == runs["angle_grid"].png
+    assert pairs_section(again).data["figure"].png == marker
+    assert draw_ahead() == {}

@@ -49,6 +49,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
 from endostate.calibrate.features import (FEATURE_VERSION, KEY_COLUMNS, feature_columns,
                                           file_sha256, run_cache_path, run_features,
@@ -61,8 +62,8 @@ from endostate.io import Campaign, check_output_folder, read_campaign, read_log
 from endostate.parallel import check_threads, is_failure, raise_failure, run_tasks
 from endostate.params import Model, load_model
 from endostate.report import build_report, mape
-from endostate.report.runs import RunView, filter_run, view_of
-from endostate.report.sections import run_grid_figures
+from endostate.report.runs import RunView, compile_filter_run, filter_run, view_of
+from endostate.report.sections import draw_ahead
 from endostate.sim.world import WorldConfig, simulate_campaign
 
 #: Every HOLD_EVERY-th run of the calibration batch (runs.csv order) is held out of its fit.
@@ -192,15 +193,15 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
     threads: runs filtered at once (:func:`endostate.parallel.run_tasks`'s
     "threads"; default one per CPU; the results do not depend on it). first:
     (R,) bool, runs filtered before the others; ``on_first`` is called (in this
-    thread) with their features, in runs.csv order, as soon as they are all done,
-    while the others are still being filtered. Returns the features and views in
+    thread) with their features, in runs.csv order, as soon as they are all done;
+    the others are then filtered on one thread fewer (what on_first started,
+    the demo's fit, has a CPU of its own). Returns the features and views in
     runs.csv order.
     """
     used = check_method(method)
     cols = feature_columns(model.removal.n_harmonics)
     n = len(camp.runs)
     first = np.zeros(n, bool) if first is None else np.asarray(first, bool)
-    order = [*np.flatnonzero(first), *np.flatnonzero(~first)]
 
     def one(i: int) -> tuple[dict, RunView]:
         run = camp.runs.iloc[i]
@@ -231,11 +232,14 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
         df["mass_obs_mg"] = ((runs["mass_before_g"] - runs["mass_after_g"]) * 1000.0).to_numpy()
         return df
 
+    bar = tqdm(total=n, desc="demo: filter runs", unit="run", disable=not progress)
+
     def keep(name: str, result) -> None:
         if is_failure(result):
             raise_failure(result)
         i = int(name)
         done[i] = result
+        bar.update()
         if i in pending_first:
             pending_first.discard(i)
             if not pending_first and on_first is not None:
@@ -243,9 +247,15 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
 
     if not pending_first and on_first is not None:
         on_first(table([]))
-    run_tasks(((str(i), one, (i,)) for i in order), keep, scheduler="threads",
-              n_workers=check_threads(threads, n), progress=progress, total=n,
-              desc="demo: filter runs", unit="run")
+    n_threads = check_threads(threads, n)
+    try:
+        for part, k in ((np.flatnonzero(first), n_threads),
+                        # what on_first started takes a CPU of its own
+                        (np.flatnonzero(~first), max(1, n_threads - (on_first is not None)))):
+            run_tasks(((str(i), one, (i,)) for i in part), keep, scheduler="threads",
+                      n_workers=k, total=len(part))
+    finally:
+        bar.close()
     return table(range(n)), [done[i][1] for i in range(n)]
 
 
@@ -283,15 +293,23 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     t_all = time.perf_counter()
 
     t = time.perf_counter()
-    _say(progress, f"[1/4] simulate {cfg.n_runs} runs in {cfg.n_batches} batches -> {camp_dir}")
-    simulate_campaign(camp_dir, n_runs=cfg.n_runs, n_batches=cfg.n_batches, seed=seed,
-                      model_path=model_path, config=WorldConfig(duration_scale=cfg.duration_scale),
-                      progress=progress)
-    seconds["simulate"] = time.perf_counter() - t
+    model = load_model(model_path)
+    world = WorldConfig(duration_scale=cfg.duration_scale)
+    _say(progress, f"[1/4] simulate {cfg.n_runs} runs in {cfg.n_batches} batches -> {camp_dir}"
+                   f" (the filter compiles meanwhile)")
+    with ThreadPoolExecutor(1, thread_name_prefix="demo-compile") as compiler:
+        # the logs' length is the world's: the filter's program compiles beside the
+        # simulation (XLA compiles without the GIL), not after it
+        compiled = compiler.submit(compile_filter_run, world.n_samples, model, method)
+        simulate_campaign(camp_dir, n_runs=cfg.n_runs, n_batches=cfg.n_batches, seed=seed,
+                          model_path=model, config=world, progress=progress)
+        seconds["simulate"] = time.perf_counter() - t
+        compiled.result()
+    seconds["filter compile, after the simulation"] = time.perf_counter() - t - \
+        seconds["simulate"]
 
     t = time.perf_counter()
     camp = read_campaign(camp_dir)
-    model = load_model(model_path)
     batch = camp.runs["batch"].astype(str).to_numpy()
     first = str(batch[0])
     held_seen = held_in_batch(batch, first)
@@ -309,7 +327,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
         # whole table with the other weighings hidden gives the same fit
         idata, _, _ = fit_features(fit_features_table, model, chains=cfg.chains,
                                    draws=cfg.draws, warmup=cfg.warmup, seed=seed,
-                                   progress=progress, attrs=attrs)
+                                   progress=False, attrs=attrs)
         path = write_posterior(idata, out / "posterior.nc")
         seconds["calibrate"] = time.perf_counter() - fit_started[0]
         return path, idata
@@ -326,7 +344,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
         seconds["filter+features"] = time.perf_counter() - t
         # the report's run grids need the views alone: drawn while the sampler runs
         t = time.perf_counter()
-        grids = run_grid_figures(views)
+        grids = draw_ahead(views=views)
         seconds["run grids"] = time.perf_counter() - t
         posterior, idata = fit[0].result()
     seconds["calibration wait"] = time.perf_counter() - t - seconds["run grids"]
@@ -335,7 +353,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     _say(progress, "[4/4] predict every run and write the report")
     page = build_report(camp, posterior=posterior, out=out, model_path=model_path,
                         method=method, detail_runs=cfg.detail_runs, seed=seed,
-                        progress=progress, features=features, views=views, run_grids=grids)
+                        progress=progress, features=features, views=views, drawn=grids)
     seconds["report"] = time.perf_counter() - t
 
     # held-out runs against their weighings, from the same predictive draws as the report,

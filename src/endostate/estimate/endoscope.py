@@ -1149,11 +1149,46 @@ def filter_arrays(log: SensorLog, model: Model, smooth: bool = False,
     params = model_params(model, spindle_rpm)
     prep = prepare_inputs(log, params, where)
     stride = check_stride(output_stride)
-    res = _estimate_jit(prep.inputs, params, smooth=smooth, full_cov=full_cov,
-                        gate_prob=_gate(params), output_stride=stride,
-                        loadcell_gate=_loadcell_gate(params),
-                        filtered_outputs=bool(filtered_outputs) or not smooth)
+    res = _estimate_jit(prep.inputs, params,
+                        **_settings(params, smooth, full_cov, stride, filtered_outputs))
     return _to_estimate(res, prep, params, stride)
+
+
+def _settings(params: EndoscopeModelParams, smooth: bool, full_cov: bool, stride: int,
+              filtered_outputs: bool) -> dict:
+    """The static arguments of :func:`estimate_core` for filter_arrays' options."""
+    return dict(smooth=bool(smooth), full_cov=bool(full_cov), gate_prob=_gate(params),
+                output_stride=stride, loadcell_gate=_loadcell_gate(params),
+                filtered_outputs=bool(filtered_outputs) or not smooth)
+
+
+def compile_filter(n_samples: int, model: Model, smooth: bool = False,
+                   spindle_rpm: float | None = None, full_cov: bool = False,
+                   output_stride: int = 1, filtered_outputs: bool = True) -> None:
+    """Compile, ahead of time and without a log, the program that
+    :func:`filter_arrays` runs for a log of ``n_samples`` samples with these
+    options (the inputs' shapes depend on the number of samples alone): a
+    later call of that length and those options runs without compiling.
+
+    For work that knows its logs' length before it has them (the demo compiles
+    while it simulates, in another thread: XLA compiles without the GIL). JAX
+    compiles a program once when two threads ask for it at once, so a filter
+    call that comes before this one ends only waits for it.
+    """
+    n = int(n_samples)
+    if not 2 <= n <= MAX_LOG_SAMPLES:
+        raise EndostateInputError("n_samples", f"expected 2 to {MAX_LOG_SAMPLES}, got {n}")
+    params = model_params(model, spindle_rpm)
+    f8, b1 = jnp.float64, jnp.bool_
+
+    def vec(*shape, dtype=f8):
+        return jax.ShapeDtypeStruct((n, *shape), dtype)
+
+    inputs = U.UKFInputs(vec(), StepInputs(*(vec() for _ in StepInputs._fields)),
+                         (vec(1), vec(3)), (vec(1, dtype=b1), vec(3, dtype=b1)))
+    _estimate_jit.lower(inputs, params, **_settings(params, smooth, full_cov,
+                                                    check_stride(output_stride),
+                                                    filtered_outputs)).compile()
 
 
 def check_stride(output_stride) -> int:
@@ -1205,10 +1240,9 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
     fo = bool(filtered_outputs) or not smooth
 
     def single(p):
-        return _to_estimate(_estimate_jit(p.inputs, params, smooth=smooth, full_cov=full_cov,
-                                          gate_prob=gate, output_stride=stride,
-                                          loadcell_gate=_loadcell_gate(params),
-                                          filtered_outputs=fo), p, params, stride)
+        return _to_estimate(_estimate_jit(p.inputs, params,
+                                          **_settings(params, smooth, full_cov, stride, fo)),
+                            p, params, stride)
 
     if batching == "loop":
         return [single(p) for p in preps]

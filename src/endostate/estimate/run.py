@@ -19,8 +19,9 @@ import pandas as pd
 import xarray as xr
 
 from endostate.errors import EndostateInputError
-from endostate.estimate.endoscope import (check_stride, filter_arrays, model_params,
-                                          output_names, screen_log, state_names)
+from endostate.estimate.endoscope import (check_stride, compile_filter, filter_arrays,
+                                          model_params, output_names, screen_log,
+                                          state_names)
 from endostate.estimate.paper import paper_estimate
 from endostate.io import (TABLE_SUFFIXES, SensorLog, atomic_path, check_output_file,
                           check_path_text, read_log, write_table)
@@ -139,6 +140,20 @@ def filter_log(log: SensorLog, model: Model, method: str = "ukf", smooth: bool =
                                         check_stride(output_stride), where)
     summary["seconds"] = time.perf_counter() - start
     return FilterResult(table=table, summary=summary, estimate=estimate)
+
+
+def compile_filter_log(n_samples: int, model: Model, method: str = "ukf", smooth: bool = False,
+                       spindle_rpm: float | None = None, full_cov: bool = False,
+                       output_stride: int = 1) -> None:
+    """Compile ahead of time what :func:`filter_log` runs for a log of ``n_samples``
+    samples with these options (:func:`endostate.estimate.endoscope.compile_filter`;
+    "paper" has nothing to compile). A later filter_log call with that length and
+    those options does not compile."""
+    check_method(method)
+    if method == "ukf":
+        compile_filter(n_samples, model, smooth=smooth, spindle_rpm=spindle_rpm,
+                       full_cov=full_cov, output_stride=check_stride(output_stride),
+                       filtered_outputs=not smooth)
 
 
 def estimate_dataset(estimate, model: Model, smoothed: bool):

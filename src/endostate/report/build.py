@@ -26,7 +26,7 @@ from __future__ import annotations
 import datetime as dt
 import time
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import pandas as pd
 from tqdm.auto import tqdm
@@ -37,7 +37,7 @@ from endostate.errors import EndostateInputError
 from endostate.io import (Campaign, check_output_file, check_output_folder, read_campaign,
                           write_table, write_text)
 from endostate.params import load_model
-from endostate.report.data import ReportData, RunGrids, plot_method_of, report_data
+from endostate.report.data import ReportData, plot_method_of, report_data
 from endostate.report.page import render_page, write_page
 from endostate.report.predictive import new_batch_draws, predictive_draws
 from endostate.report.runs import RunView, run_view
@@ -126,7 +126,7 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
                  detail_runs: int = 3, seed: int = 0, progress: bool = True,
                  features: pd.DataFrame | None = None,
                  views: list[RunView] | None = None, scheduler: str | None = "synchronous",
-                 n_workers: int = 2, run_grids: RunGrids | None = None) -> Path:
+                 n_workers: int = 2, drawn: Mapping[str, bytes] | None = None) -> Path:
     """Write the campaign's report; return the path of report.html.
 
     campaign: folder or :class:`~endostate.io.Campaign`; posterior: NetCDF from
@@ -142,9 +142,9 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
     runs.csv order; then no log is filtered here. scheduler, n_workers: where the runs
     not in the feature cache are filtered for their features (this process by
     default; :func:`endostate.calibrate.features.fleet_features`); the run
-    figures are filtered here. run_grids: the runs section's grids, drawn from
-    the same ``views`` beforehand (:func:`endostate.report.sections.run_grid_figures`;
-    the demo draws them while it calibrates), or None to draw them here.
+    figures are filtered here. drawn: figures drawn ahead from the same views
+    and posterior (:func:`endostate.report.sections.draw_ahead`; the demo draws
+    the run grids while it samples).
     """
     t0 = time.perf_counter()
     camp = campaign if isinstance(campaign, Campaign) else read_campaign(campaign)
@@ -161,5 +161,5 @@ def build_report(campaign, posterior=None, out=None, model_path=None, method: st
                           float(model.removal.scale_resolution_g), seed=seed)
     data = report_data(camp, inp.idata, inp.attrs, inp.features, inp.views, pred,
                        inp.posterior, inp.plot_method, inp.notes, detail_runs, new_batch=cmp,
-                       run_grids=run_grids)
+                       drawn=drawn)
     return write_report(data, out, t0)

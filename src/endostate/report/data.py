@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import warnings
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import arviz as az
 import numpy as np
@@ -84,15 +84,6 @@ class SamplerReport(NamedTuple):
     warnings: tuple[str, ...]
 
 
-class RunGrids(NamedTuple):
-    """The two small-multiples figures of the runs section (PNG bytes), drawn from
-    the run views alone (:func:`endostate.report.sections.run_grid_figures`), so a
-    caller may draw them before the posterior exists."""
-
-    force_png: bytes
-    angle_png: bytes
-
-
 class ReportData(NamedTuple):
     """Everything the report shows, as data.
 
@@ -104,8 +95,9 @@ class ReportData(NamedTuple):
     (S,) parameter draws (prior empty when the posterior has none); detail:
     indices of the runs shown in detail; new_batch: what a run of a new batch
     costs in interval width (:class:`~endostate.report.trust.NewBatchCost`; None
-    when no comparison was drawn); run_grids: the runs section's grids if drawn
-    beforehand (:class:`RunGrids`; None: drawn with the section).
+    when no comparison was drawn); drawn: figures drawn ahead, by name (PNG
+    bytes; :func:`endostate.report.sections.draw_ahead`), used by their
+    sections instead of drawing them again.
     """
 
     name: str
@@ -126,7 +118,7 @@ class ReportData(NamedTuple):
     detail: tuple[int, ...]
     stats: ReportStats
     new_batch: NewBatchCost | None = None
-    run_grids: RunGrids | None = None
+    drawn: Mapping[str, bytes] = {}
 
 
 def plot_method_of(method: str | None, feature_method: str) -> tuple[str, tuple[str, ...]]:
@@ -210,11 +202,25 @@ def report_stats(runs: pd.DataFrame) -> ReportStats:
         mape_paper=mape(measured[weighed], runs["paper_mass_mg"].to_numpy(float)[weighed]))
 
 
+def posterior_and_prior(idata, attrs: dict) -> tuple[dict, dict]:
+    """The parameter draws the report shows (name -> (S,)): the posterior's and the
+    prior's (empty when the file has no prior group, or not every parameter)."""
+    batch_names = json.loads(attrs["batch_names"])
+    post = parameter_draws(idata.posterior, batch_names)
+    prior = {}
+    if "prior" in idata.groups():
+        try:
+            prior = parameter_draws(idata.prior, batch_names)
+        except KeyError:
+            prior = {}
+    return post, prior
+
+
 def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
                 views: Sequence[RunView], pred: Predictive, posterior_path: str | Path,
                 plot_method: str, notes: Sequence[str] = (), detail_runs: int = 3,
                 new_batch: BatchComparison | None = None,
-                run_grids: RunGrids | None = None) -> ReportData:
+                drawn: Mapping[str, bytes] | None = None) -> ReportData:
     """The report's data from what was computed before (no file read, nothing sampled).
 
     camp: the campaign (runs.csv for the prediction flags); idata, attrs: the
@@ -225,9 +231,9 @@ def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
     runs get a detailed figure; new_batch: the runs of calibrated batches predicted
     in their batch and as runs of a new batch
     (:func:`endostate.report.predictive.new_batch_draws`), for the "what to trust"
-    statement of what a new batch costs (none without it); run_grids: the runs
-    section's grids, drawn beforehand from the same views (:class:`RunGrids`), or
-    None to draw them with the section.
+    statement of what a new batch costs (none without it); drawn: figures drawn
+    ahead from the same views and posterior, by name
+    (:func:`endostate.report.sections.draw_ahead`).
     """
     table = {"run_id": features["run_id"].astype(str).to_numpy()}
     table.update(summarize_draws(pred.mass_mg, "mass_"))
@@ -239,14 +245,7 @@ def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
         if "constant_data" in idata.groups() else set()
     runs = run_table(features, predictions, pred, calibrated_ids)
 
-    batch_names = json.loads(attrs["batch_names"])
-    post = parameter_draws(idata.posterior, batch_names)
-    prior = {}
-    if "prior" in idata.groups():
-        try:
-            prior = parameter_draws(idata.prior, batch_names)
-        except KeyError:
-            prior = {}
+    post, prior = posterior_and_prior(idata, attrs)
     sampler = sampler_report(idata)
     cost = None if new_batch is None else new_batch_cost(
         new_batch.seen_mg, new_batch.new_mg, new_batch.batches, new_batch.batch_sd)
@@ -259,4 +258,4 @@ def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
         notes=tuple(notes), views=tuple(views), runs=runs, predictions=predictions,
         predictive=pred, energy=energy_parts(pred), post=post, prior=prior, sampler=sampler,
         flags=tuple(found), detail=pick_detail(views, runs, detail_runs),
-        stats=report_stats(runs), new_batch=cost, run_grids=run_grids)
+        stats=report_stats(runs), new_batch=cost, drawn=dict(drawn or {}))

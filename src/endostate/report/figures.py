@@ -57,12 +57,15 @@ def new_figure(nrows: int = 1, ncols: int = 1, figsize: tuple = (6.4, 4.8), **su
     return fig, fig.subplots(nrows, ncols, **subplots)
 
 
-def png_bytes(fig: Figure, dpi: int = DPI) -> bytes:
+def png_bytes(fig: Figure, dpi: int = DPI, tight: bool = True) -> bytes:
     """Render a figure to a palette PNG (256 colours, optimised). Rendering reads
-    the global rcParams too, so it takes :func:`styled`'s lock."""
+    the global rcParams too, so it takes :func:`styled`'s lock. tight: crop to
+    what is drawn (a second drawing pass); False for a figure laid out with
+    fixed margins."""
     buf = io.BytesIO()
     with _STYLE_LOCK:
-        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", facecolor="white")
+        fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight" if tight else None,
+                    facecolor="white")
     buf.seek(0)
     img = Image.open(buf).convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT)
     out = io.BytesIO()
@@ -100,29 +103,43 @@ class RunTrace(NamedTuple):
     truth: np.ndarray | None = None
 
 
+#: Fixed margins of the run grids (inches): left, right, bottom, top, between
+#: panels across and down. The style's 7-8 pt text fits; a fixed layout draws
+#: the figure once, where tight_layout and a tight crop drew its 27 panels
+#: three times (2.4 s a grid, most of the report's run section).
+GRID_MARGINS_IN = (0.62, 0.08, 0.42, 0.22, 0.42, 0.28)
+
+
 def run_grid_figure(traces: Sequence[RunTrace], ylabel: str, ncols: int = 6) -> bytes:
     """Small multiples: one panel a run, the mean with its 2-sd band, the window shaded."""
     n = len(traces)
     ncols = min(ncols, n)
     nrows = int(np.ceil(n / ncols))
+    left, right, bottom, top, across, down = GRID_MARGINS_IN
+    panel_w, panel_h = 1.9 - across * (ncols - 1) / ncols, 1.35 - down * (nrows - 1) / nrows
+    width = left + right + ncols * panel_w + (ncols - 1) * across
+    height = bottom + top + nrows * panel_h + (nrows - 1) * down
     with styled():
-        fig, axes = new_figure(nrows, ncols, figsize=(1.9 * ncols, 1.35 * nrows),
-                                 sharex=True, squeeze=False)
+        fig, axes = new_figure(nrows, ncols, figsize=(width, height), sharex=True,
+                               squeeze=False,
+                               gridspec_kw=dict(left=left / width, right=1 - right / width,
+                                                bottom=bottom / height, top=1 - top / height,
+                                                wspace=across / panel_w, hspace=down / panel_h))
         for ax, tr in zip(axes.flat, traces):
             i = thin_index(len(tr.t_s))
             ax.axvspan(*tr.window, color="0.9", lw=0)
             if tr.truth is not None:
                 ax.plot(tr.t_s[i], tr.truth[i], color="k", lw=0.6, ls="--")
             _band(ax, tr.t_s[i], tr.mean[i], tr.sd[i], "C0")
-            ax.set_title(_plain(f"{tr.run_id} ({tr.batch})"), pad=2)
+            # a fixed title position: matplotlib's automatic one measures the axis again
+            ax.set_title(_plain(f"{tr.run_id} ({tr.batch})"), pad=2, y=1.0)
         for ax in axes.flat[n:]:
             ax.set_visible(False)
         for ax in axes[-1]:
             ax.set_xlabel("t (s)")
         for ax in axes[:, 0]:
             ax.set_ylabel(ylabel)
-        fig.tight_layout(pad=0.4)
-    return png_bytes(fig)
+    return png_bytes(fig, tight=False)
 
 
 def run_detail_figure(run_id: str, table: pd.DataFrame, camera_t_s: np.ndarray,

@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from endostate.estimate import ukf
-from endostate.estimate.run import CAMPAIGN_STRIDE, filter_log
+from endostate.estimate.run import CAMPAIGN_STRIDE, compile_filter_log, filter_log
 from endostate.io import Campaign, read_log, read_table
 from endostate.report.figures import thin_index
 
@@ -50,6 +50,13 @@ def filter_run(log, model, method: str):
                         output_stride=CAMPAIGN_STRIDE)
     codes = None if result.estimate is None else np.asarray(result.estimate.camera_status)
     return result, codes
+
+
+def compile_filter_run(n_samples: int, model, method: str) -> None:
+    """Compile ahead of time what :func:`filter_run` runs for logs of ``n_samples``
+    samples (:func:`endostate.estimate.run.compile_filter_log`, the same options)."""
+    compile_filter_log(n_samples, model, method=method, smooth=method == "ukf",
+                       output_stride=CAMPAIGN_STRIDE)
 
 
 def camera_marks(codes: np.ndarray | None) -> np.ndarray | None:

@@ -14,7 +14,7 @@ import numpy as np
 import pandas as pd
 
 from endostate.report import figures as fg
-from endostate.report.data import ReportData, RunGrids, interval
+from endostate.report.data import ReportData, interval
 from endostate.report.page import Figure, Section, Table, render_markdown
 from endostate.report.parameters import label, summary_table
 
@@ -36,11 +36,35 @@ def _traces(views, col: str) -> list[fg.RunTrace]:
                         v.truth[col].to_numpy()) for v in views]
 
 
-def run_grid_figures(views) -> RunGrids:
-    """The runs section's two grids (force, tip angle: one panel a run) from the run
-    views (:class:`~endostate.report.runs.RunView`, runs.csv order) alone."""
-    return RunGrids(fg.run_grid_figure(_traces(views, "force_n"), "force (N)"),
-                    fg.run_grid_figure(_traces(views, "tip_theta_deg"), "angle (deg)"))
+#: The figures :func:`draw_ahead` can draw before the report's data exist, by name.
+AHEAD = ("force_grid", "angle_grid", "marginals", "pairs")
+
+
+def draw_ahead(views=None, post: dict | None = None, prior: dict | None = None
+               ) -> dict[str, bytes]:
+    """The report's figures that need only the run views (the runs section's two
+    grids: force and tip angle, one panel a run) or only the parameter draws (the
+    prior-posterior marginals and the pair plot), drawn ahead of the report's
+    data (PNG bytes by name, :data:`AHEAD`): a caller draws them while other work
+    runs (the demo while it samples, :func:`~endostate.report.build.build_report`
+    while the predictive draws are computed) and hands them to
+    :func:`~endostate.report.data.report_data` as ``drawn``. views: the run
+    views (runs.csv order), or None; post, prior: name -> (S,) draws
+    (:func:`~endostate.report.data.posterior_and_prior`), or None."""
+    out = {}
+    if views is not None:
+        out["force_grid"] = fg.run_grid_figure(_traces(views, "force_n"), "force (N)")
+        out["angle_grid"] = fg.run_grid_figure(_traces(views, "tip_theta_deg"), "angle (deg)")
+    if post is not None:
+        out["marginals"] = fg.marginals_figure(post, prior or {})
+        out["pairs"] = fg.pairs_figure(post)
+    return out
+
+
+def _drawn(d: ReportData, name: str, draw) -> bytes:
+    """The figure ``name`` drawn ahead (d.drawn), else ``draw()``."""
+    png = d.drawn.get(name)
+    return draw() if png is None else png
 
 
 def run_rows(d: ReportData) -> pd.DataFrame:
@@ -75,12 +99,13 @@ def runs_section(d: ReportData) -> Section:
         details.append(Figure(fg.run_detail_figure(v.run_id, v.table, v.camera_t_s, v.camera,
                                                    v.camera_status, v.window, v.truth),
                               f"run {v.run_id} in detail", caption))
-    grids = d.run_grids if d.run_grids is not None else run_grid_figures(d.views)
+    force = _drawn(d, "force_grid",
+                   lambda: fg.run_grid_figure(_traces(d.views, "force_n"), "force (N)"))
+    angle = _drawn(d, "angle_grid",
+                   lambda: fg.run_grid_figure(_traces(d.views, "tip_theta_deg"), "angle (deg)"))
     return Section("runs", "Filtered runs: tip pose and force", "report/runs.html.j2", {
-        "force_grid": Figure(grids.force_png, "tip force per run",
-                             "Tip force per run, 2-sd band."),
-        "angle_grid": Figure(grids.angle_png, "tip angle per run",
-                             "Tip angle per run, 2-sd band."),
+        "force_grid": Figure(force, "tip force per run", "Tip force per run, 2-sd band."),
+        "angle_grid": Figure(angle, "tip angle per run", "Tip angle per run, 2-sd band."),
         "details": details, "table": Table(run_rows(d), caption="Per run")})
 
 
@@ -128,7 +153,8 @@ def posterior_section(d: ReportData) -> Section:
     """Prior against posterior marginal of each parameter, and their summary."""
     return Section("posterior", "What the data taught the model: prior against posterior",
                    "report/posterior.html.j2", {
-                       "figure": Figure(fg.marginals_figure(d.post, d.prior),
+                       "figure": Figure(_drawn(d, "marginals",
+                                               lambda: fg.marginals_figure(d.post, d.prior)),
                                         "prior and posterior marginals"),
                        "table": Table(parameter_table(d))})
 
@@ -136,7 +162,8 @@ def posterior_section(d: ReportData) -> Section:
 def pairs_section(d: ReportData) -> Section:
     """The posterior's pair plot."""
     return Section("pairs", "How the parameters depend on each other", "report/pairs.html.j2", {
-        "figure": Figure(fg.pairs_figure(d.post), "pair plot of the posterior")})
+        "figure": Figure(_drawn(d, "pairs", lambda: fg.pairs_figure(d.post)),
+                         "pair plot of the posterior")})
 
 
 def diagnostics_section(d: ReportData) -> Section:
