@@ -165,8 +165,8 @@ QUICK = _Settings(n_runs=6, n_batches=2, duration_scale=0.2, chains=2, draws=150
 
 
 def _say(progress: bool, text: str) -> None:
-    if progress:
-        print(f"demo: {text}", file=sys.stderr, flush=True)
+    if progress:  # tqdm.write: a line from any thread, above a bar that is running
+        tqdm.write(f"demo: {text}", file=sys.stderr)
 
 
 def held_in_batch(batch, calibration_batch: str, every: int = HOLD_EVERY) -> np.ndarray:
@@ -324,12 +324,15 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
 
     def calibrate(fit_features_table: pd.DataFrame) -> tuple[Path, object]:
         # the fit's rows alone: fit_features keeps the weighed rows of a table, so the
-        # whole table with the other weighings hidden gives the same fit
+        # whole table with the other weighings hidden gives the same fit. No progress
+        # bar: its host callback at every iteration waits for the GIL, which the
+        # filtering and drawing threads hold (the fit took 35 s with it, 28 s without)
         idata, _, _ = fit_features(fit_features_table, model, chains=cfg.chains,
                                    draws=cfg.draws, warmup=cfg.warmup, seed=seed,
                                    progress=False, attrs=attrs)
         path = write_posterior(idata, out / "posterior.nc")
         seconds["calibrate"] = time.perf_counter() - fit_started[0]
+        _say(progress, f"[3/4] calibrated in {seconds['calibrate']:.0f} s -> {path}")
         return path, idata
 
     with ThreadPoolExecutor(1, thread_name_prefix="demo-calibrate") as fitter:
