@@ -300,9 +300,10 @@ def full_runs(model, n_runs: int, draws: int, seed: int = 0) -> pd.DataFrame:
         target = float(rng.uniform(0.3, 0.8) * sim.mass_true_mg)
         mon = Monitor(model, post, target, batch=batches[b] if b < SEEN_BATCHES else None)
         log, n = sim.log, sim.log.t_s.shape[0]
+        camera = log.camera  # (T, 3), stacked from the columns at each access: once here
         for lo in range(0, n, 1000):
             mon.push(log.t_s[lo:lo + 1000], log.delta_mm[lo:lo + 1000],
-                     log.fcell_n[lo:lo + 1000], log.camera[lo:lo + 1000])
+                     log.fcell_n[lo:lo + 1000], camera[lo:lo + 1000])
             if np.isfinite(mon.stop_s):
                 break
         stop = mon.stop_s

@@ -435,3 +435,19 @@ def test_status_draws_thinned_evenly_with_stated_monte_carlo_error(whole):
     for q in (0.05, 0.5, 0.95):
         share = np.mean(m_thin <= np.quantile(m_full, q))
         assert abs(share - q) <= bound(q), (q, share)
+
+
+def test_coupon_weights_leave_out_draws_that_remove_nothing():
+    """A coupon's importance weights: the lognormal likelihood of its mass per draw
+    (largest 1); a draw whose expected mass is 0 (the transmission loss eats its
+    energy) gets weight 0, not NaN; all zero when no draw removes anything."""
+    from endostate.monitor.plan import coupon_weights
+
+    expected = np.array([2.0, 0.0, 4.0, 2.0])
+    sigma = np.array([0.2, 0.2, 0.2, 0.4])
+    w = coupon_weights(2.0, expected, sigma)
+    assert np.all(np.isfinite(w)) and w[1] == 0.0 and w.max() == 1.0
+    mu = np.log(expected[[0, 2, 3]]) - 0.5 * sigma[[0, 2, 3]] ** 2
+    ref = np.exp(-0.5 * ((np.log(2.0) - mu) / sigma[[0, 2, 3]]) ** 2) / sigma[[0, 2, 3]]
+    np.testing.assert_allclose(w[[0, 2, 3]], ref / ref.max(), rtol=1e-12)
+    np.testing.assert_array_equal(coupon_weights(2.0, np.zeros(3), np.full(3, 0.2)), 0.0)

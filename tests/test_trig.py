@@ -28,6 +28,11 @@ def test_sincos_quadrants_exactly_and_nan_outside_its_range():
     np.testing.assert_allclose(np.asarray(c), np.cos(k * np.pi / 2), atol=1e-15)
     s, c = trig.sincos(jnp.array([np.nan, np.inf, -np.inf, 1e300, 2 * trig.MAX_ABS_RAD]))
     assert np.all(np.isnan(np.asarray(s))) and np.all(np.isnan(np.asarray(c)))
+    # signed zeros as numpy's: sin(-0) = -0, and tiny angles exactly
+    s, c = trig.sincos(jnp.array([-0.0, 0.0, -1e-300, 1e-300]))
+    np.testing.assert_array_equal(np.signbit(np.asarray(s)), [True, False, True, False])
+    np.testing.assert_array_equal(np.asarray(s), [-0.0, 0.0, -1e-300, 1e-300])
+    np.testing.assert_array_equal(np.asarray(c), 1.0)
     s, c = trig.sincos(jnp.array([trig.MAX_ABS_RAD]))
     np.testing.assert_allclose([float(s[0]), float(c[0])],
                                [np.sin(trig.MAX_ABS_RAD), np.cos(trig.MAX_ABS_RAD)], atol=1e-9)

@@ -105,7 +105,8 @@ class SensorLog(NamedTuple):
 
     @property
     def camera(self) -> np.ndarray:
-        """(T, 3) camera fixes (x mm, y mm, theta deg), NaN where there is none."""
+        """(T, 3) camera fixes (x mm, y mm, theta deg), NaN where there is none: a new
+        array stacked from the three columns at each access (keep it, in a loop)."""
         return np.stack([self.cam_x_mm, self.cam_y_mm, self.cam_theta_deg], axis=-1)
 
     @property

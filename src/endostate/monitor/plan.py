@@ -255,15 +255,35 @@ def new_batch_draw(posterior: Posterior, seed: int = 0):
                                                       axis=1))
 
 
+def coupon_weights(obs_mg: float, expected_mg: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Importance weights (S,) of the draws given a coupon weighed at ``obs_mg`` > 0:
+    the lognormal likelihood of the run scatter, log M ~ N(log E[M] - sigma^2 / 2,
+    sigma) per draw (expected_mg (S,) its expected mass, sigma (S,) its sigma_run),
+    scaled to a largest weight of 1. A draw that removes nothing (expected 0: the
+    transmission loss eats its energy) cannot give a positive mass: weight 0. All
+    zero when no draw can."""
+    expected_mg, sigma = np.asarray(expected_mg, float), np.asarray(sigma, float)
+    ok = expected_mg > 0
+    logw = np.full(expected_mg.shape, -np.inf)
+    mu = np.log(expected_mg[ok]) - 0.5 * sigma[ok] ** 2
+    logw[ok] = -0.5 * ((np.log(obs_mg) - mu) / sigma[ok]) ** 2 - np.log(sigma[ok])
+    if not ok.any():
+        return np.zeros_like(expected_mg)
+    return np.exp(logw - logw[ok].max())
+
+
 def coupon_value(model: Model, posterior: Posterior, setting: Setting, target_mg: float,
                  confidence: float, shares=None, n_coupons: int = N_COUPONS,
                  seed: int = 0) -> dict:
-    """The value of weighing one coupon of a new batch first (module doc)."""
+    """The value of weighing one coupon of a new batch first (module doc); None when the
+    target is out of reach at this setting (no coupon time)."""
     draw = new_batch_draw(posterior, seed)
     b = draw.log_kappa_batch.shape[1] - 1
     rate = rate_draws(model, posterior, [setting], b, shares, seed, draw=draw)[:, 0]
     base = rate_summary(rate, target_mg, confidence)
     t_c = base["time_q50_s"]
+    if not np.isfinite(t_c):   # the target is out of reach here: no coupon time to state
+        return None
     # the coupon: the same setting ground t_c seconds. Per draw, the predictive
     # gives its weighed mass (run scatter included) and its expected mass over
     # the scatter, kappa_b E_s exp(sigma^2 / 2) (the batch made explicit: seen)
@@ -271,7 +291,7 @@ def coupon_value(model: Model, posterior: Posterior, setting: Setting, target_mg
                        setting_data(model, [setting], t_c, b, shares), posterior.config)
     sigma = np.asarray(draw.sigma_run)
     coupon_mass = np.asarray(out.mass_mg)[:, 0]
-    exp_log = np.log(np.asarray(out.expected_mass_mg)[:, 0]) - 0.5 * sigma ** 2
+    expected = np.asarray(out.expected_mass_mg)[:, 0]
     rng = np.random.default_rng(seed + 2)
     read = reading_sd_mg(float(model.removal.scale_resolution_g))
     widths, overs, pover, stops, ess, real_with = [], [], [], [], [], []
@@ -279,9 +299,10 @@ def coupon_value(model: Model, posterior: Posterior, setting: Setting, target_mg
     for c in range(n_coupons):
         s_true = int(rng.integers(coupon_mass.shape[0]))
         obs = max(coupon_mass[s_true] + read * rng.standard_normal(), 1e-6)
-        logw = -0.5 * ((np.log(obs) - exp_log) / sigma) ** 2 - np.log(sigma)
-        w = np.exp(logw - logw.max())
+        w = coupon_weights(obs, expected, sigma)
         w[s_true] = 0.0           # the coupon's own draw is the truth, not evidence
+        if not w.sum() > 0:       # no other draw explains the coupon: it tells nothing
+            w = np.ones_like(w)
         ess.append(w.sum() ** 2 / np.sum(w ** 2))
         r = rate_summary(rate, target_mg, confidence, w)
         widths.append(r["time_width_s"])
@@ -358,6 +379,8 @@ def plan_grind(posterior_path, target_mg: float, *, bend_deg: float | None = Non
     coupon = None
     if bi < 0:
         coupon = coupon_value(model, post, setting, target_mg, confidence, sh, n_coupons, seed)
+        if coupon is None:
+            notes.append("no test coupon: the target is out of reach at this setting")
     res = PlanResult(setting=out, grid=grid, best=best, coupon=coupon,
                      plot_png=_plot(grid, setting), notes=notes)
     if table is not None:

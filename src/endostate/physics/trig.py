@@ -58,6 +58,7 @@ def _sincos(x: Array) -> tuple[Array, Array]:
     sin = jnp.where(swap, c, s)
     cos = jnp.where(swap, s, c)
     sin = jnp.where(quadrant >= 2, -sin, sin)
+    sin = jnp.where(x == 0, x, sin)                  # signed zero: sin(-0) = -0
     cos = jnp.where((quadrant == 1) | (quadrant == 2), -cos, cos)
     taken = jnp.abs(x) <= MAX_ABS_RAD
     return jnp.where(taken, sin, jnp.nan), jnp.where(taken, cos, jnp.nan)
