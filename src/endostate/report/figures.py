@@ -287,9 +287,13 @@ def marginals_figure(post: Mapping[str, np.ndarray], prior: Mapping[str, np.ndar
             else:
                 lo, hi = np.quantile(both, [0.005, 0.995])
                 bins = np.linspace(lo, hi, 40)
+            # stepfilled: one polygon a histogram, not a patch a bin (about 10x faster to
+            # lay out and draw, and the same picture: the bars have no edges)
             if q.size:
-                ax.hist(q, bins=bins, density=True, color="0.7", alpha=0.8, label="prior")
-            ax.hist(p, bins=bins, density=True, color="C0", alpha=0.7, label="posterior")
+                ax.hist(q, bins=bins, density=True, color="0.7", alpha=0.8, label="prior",
+                        histtype="stepfilled")
+            ax.hist(p, bins=bins, density=True, color="C0", alpha=0.7, label="posterior",
+                    histtype="stepfilled")
             ax.set_title(_plain(label(name)), pad=2)
             ax.set_yticks([])
         for ax in axes.flat[len(names):]:
@@ -315,7 +319,7 @@ def pairs_figure(post: Mapping[str, np.ndarray], max_points: int = 800) -> bytes
                 ax.set_xticks([])
                 ax.set_yticks([])
                 if i == j:
-                    ax.hist(vals[a], bins=30, color="C0")
+                    ax.hist(vals[a], bins=30, color="C0", histtype="stepfilled")
                 elif i > j:
                     ax.plot(vals[b][idx], vals[a][idx], ".", ms=1, color="C0", alpha=0.5)
                 else:
