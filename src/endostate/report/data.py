@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import warnings
 from pathlib import Path
+from types import MappingProxyType
 from typing import Mapping, NamedTuple, Sequence
 
 import arviz as az
@@ -118,7 +119,7 @@ class ReportData(NamedTuple):
     detail: tuple[int, ...]
     stats: ReportStats
     new_batch: NewBatchCost | None = None
-    drawn: Mapping[str, bytes] = {}
+    drawn: Mapping[str, bytes] = MappingProxyType({})
 
 
 def plot_method_of(method: str | None, feature_method: str) -> tuple[str, tuple[str, ...]]:
@@ -258,4 +259,4 @@ def report_data(camp: Campaign, idata, attrs: dict, features: pd.DataFrame,
         notes=tuple(notes), views=tuple(views), runs=runs, predictions=predictions,
         predictive=pred, energy=energy_parts(pred), post=post, prior=prior, sampler=sampler,
         flags=tuple(found), detail=pick_detail(views, runs, detail_runs),
-        stats=report_stats(runs), new_batch=cost, drawn=dict(drawn or {}))
+        stats=report_stats(runs), new_batch=cost, drawn=MappingProxyType(dict(drawn or {})))
