@@ -18,7 +18,7 @@ workers need endostate installed, not the caller's files). Where they run:
   "synchronous" bit for bit). JAX releases the GIL while a compiled program
   runs, and the filter calls no kernel that re-enters XLA's thread pool
   (BENCHMARKS.md, "The XLA CPU stall"), so on one machine this is the fastest
-  way (about 1.9x "synchronous" on 2 cores, with no cluster to start); JAX
+  way (1.7-1.9x "synchronous" on 2 cores, with no cluster to start); JAX
   compiles a program once when threads ask for it together.
 
 On a worker every task first calls :func:`enable_compilation_cache`, so all
