@@ -134,6 +134,27 @@ def test_threads_run_tasks_at_once_and_an_on_result_error_stops_the_rest():
     assert len(started) <= 4
 
 
+def test_thread_map_keeps_the_items_order_and_raises_a_tasks_error():
+    """Results in the items' order whatever order they finish in; on_each sees every
+    one as it arrives; a task's bad-input error comes back as its one line."""
+    from endostate.parallel import thread_map
+
+    def slow_first(x):
+        time.sleep(0.2 if x == 0 else 0.0)
+        return x * x
+
+    seen = []
+    assert thread_map(slow_first, [0, 1, 2, 3], 2, on_each=lambda k, r: seen.append(k)) \
+        == [0, 1, 4, 9]
+    assert sorted(seen) == [0, 1, 2, 3] and seen[0] != 0
+
+    def bad(x):
+        raise EndostateInputError("row 3", "expected a number")
+
+    with pytest.raises(EndostateInputError, match="row 3: expected a number"):
+        thread_map(bad, [1, 2], 2)
+
+
 def test_ukf_features_in_threads_equal_one_after_the_other(tmp_path, model):
     """The UKF's run features from two threads of this process equal the
     one-after-the-other path bit for bit (the same programs on the same inputs)."""

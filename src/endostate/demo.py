@@ -59,7 +59,7 @@ from endostate.calibrate.pointfit import fit_point_model, predict_point
 from endostate.calibrate.predict import posterior_predictive
 from endostate.estimate.run import check_method
 from endostate.io import Campaign, check_output_folder, read_campaign, read_log
-from endostate.parallel import check_threads, is_failure, raise_failure, run_tasks
+from endostate.parallel import check_threads, thread_map
 from endostate.params import Model, load_model
 from endostate.report import build_report, mape
 from endostate.report.runs import RunView, compile_filter_run, filter_run, view_of
@@ -234,16 +234,16 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
 
     bar = tqdm(total=n, desc="demo: filter runs", unit="run", disable=not progress)
 
-    def keep(name: str, result) -> None:
-        if is_failure(result):
-            raise_failure(result)
-        i = int(name)
-        done[i] = result
-        bar.update()
-        if i in pending_first:
-            pending_first.discard(i)
-            if not pending_first and on_first is not None:
-                on_first(table(np.flatnonzero(first)))
+    def keep(part: np.ndarray):
+        def on_each(k: int, result) -> None:
+            i = int(part[k])
+            done[i] = result
+            bar.update()
+            if i in pending_first:
+                pending_first.discard(i)
+                if not pending_first and on_first is not None:
+                    on_first(table(np.flatnonzero(first)))
+        return on_each
 
     if not pending_first and on_first is not None:
         on_first(table([]))
@@ -252,8 +252,7 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
         for part, k in ((np.flatnonzero(first), n_threads),
                         # what on_first started takes a CPU of its own
                         (np.flatnonzero(~first), max(1, n_threads - (on_first is not None)))):
-            run_tasks(((str(i), one, (i,)) for i in part), keep, scheduler="threads",
-                      n_workers=k, total=len(part))
+            thread_map(one, part.tolist(), k, on_each=keep(part))
     finally:
         bar.close()
     return table(range(n)), [done[i][1] for i in range(n)]

@@ -156,6 +156,30 @@ def run_tasks(tasks: Iterable[Task], on_result: Callable[[str, Any], None],
         bar.close()
 
 
+def thread_map(fn: Callable, items: Iterable, threads: int, *,
+               on_each: Callable[[int, Any], None] | None = None, progress: bool = False,
+               desc: str = "tasks", unit: str = "task") -> list:
+    """``[fn(x) for x in items]`` on ``threads`` threads of this process (run_tasks'
+    "threads"), in the items' order. The first task that raises stops the rest and
+    its error is raised here (bad input as its one line, :func:`raise_failure`).
+    on_each(k, result): called in this thread as each result arrives (k: the
+    item's position), in the order they finish."""
+    items = list(items)
+    done: dict[int, Any] = {}
+
+    def keep(name: str, result) -> None:
+        if is_failure(result):
+            raise_failure(result)
+        k = int(name)
+        done[k] = result
+        if on_each is not None:
+            on_each(k, result)
+
+    run_tasks(((str(k), fn, (x,)) for k, x in enumerate(items)), keep, scheduler="threads",
+              n_workers=threads, progress=progress, total=len(items), desc=desc, unit=unit)
+    return [done[k] for k in range(len(items))]
+
+
 def _run_threads(tasks, on_result, n_threads, bar) -> None:
     """run_tasks on a pool of ``n_threads`` threads of this process: at most
     IN_FLIGHT_PER_WORKER x n_threads tasks submitted, each result handed to

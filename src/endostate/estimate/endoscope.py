@@ -1235,14 +1235,11 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
     if len(lengths) != 1:
         raise EndostateInputError("logs", f"filter_batch needs logs of equal length, got "
                                           f"{sorted(lengths)} samples")
-    gate = _gate(params)
     stride = check_stride(output_stride)
-    fo = bool(filtered_outputs) or not smooth
+    settings = _settings(params, smooth, full_cov, stride, filtered_outputs)
 
     def single(p):
-        return _to_estimate(_estimate_jit(p.inputs, params,
-                                          **_settings(params, smooth, full_cov, stride, fo)),
-                            p, params, stride)
+        return _to_estimate(_estimate_jit(p.inputs, params, **settings), p, params, stride)
 
     if batching == "loop":
         return [single(p) for p in preps]
@@ -1251,9 +1248,7 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
         with ThreadPoolExecutor(n, thread_name_prefix="filter_batch") as pool:
             return list(pool.map(single, preps))
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p.inputs for p in preps])
-    res = _batch_jit(stacked, params, smooth=smooth, full_cov=full_cov, gate_prob=gate,
-                     output_stride=stride, batching=batching,
-                     loadcell_gate=_loadcell_gate(params), filtered_outputs=fo)
+    res = _batch_jit(stacked, params, batching=batching, **settings)
     out = []
     for i, p in enumerate(preps):
         ri = jax.tree_util.tree_map(lambda a: a[i], res)

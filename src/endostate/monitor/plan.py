@@ -264,11 +264,11 @@ def coupon_weights(obs_mg: float, expected_mg: np.ndarray, sigma: np.ndarray) ->
     zero when no draw can."""
     expected_mg, sigma = np.asarray(expected_mg, float), np.asarray(sigma, float)
     ok = expected_mg > 0
+    if not ok.any():
+        return np.zeros_like(expected_mg)
     logw = np.full(expected_mg.shape, -np.inf)
     mu = np.log(expected_mg[ok]) - 0.5 * sigma[ok] ** 2
     logw[ok] = -0.5 * ((np.log(obs_mg) - mu) / sigma[ok]) ** 2 - np.log(sigma[ok])
-    if not ok.any():
-        return np.zeros_like(expected_mg)
     return np.exp(logw - logw[ok].max())
 
 

@@ -67,7 +67,7 @@ from scipy.signal import lfilter
 from endostate.errors import EndostateInputError
 from endostate.io import (SensorLog, log_frame, staged_folder, write_campaign_runs, write_log,
                           write_table, write_text)
-from endostate.parallel import check_threads, is_failure, raise_failure, run_tasks
+from endostate.parallel import check_threads, thread_map
 from endostate.params import EndoscopeParams, Model, load_model
 from endostate.physics import removal as rm
 from endostate.physics.kinematics import tip_pose
@@ -947,18 +947,8 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
                      "mass_before_g": sim.mass_before_g, "mass_after_g": sim.mass_after_g},
                     _truth_row(run_id, batch, sim))
 
-        done: dict[int, tuple[dict, dict]] = {}
-
-        def keep(name: str, result) -> None:
-            if is_failure(result):
-                raise_failure(result)
-            done[int(name)] = result
-
-        run_tasks(((str(i), one, (i,)) for i in range(n_runs)), keep, scheduler="threads",
-                  n_workers=n_threads, progress=progress, total=n_runs,
-                  desc="simulate", unit="run")
-        rows = [done[i][0] for i in range(n_runs)]
-        truth_rows = [done[i][1] for i in range(n_runs)]
+        rows, truth_rows = (list(c) for c in zip(*thread_map(
+            one, range(n_runs), n_threads, progress=progress, desc="simulate", unit="run")))
 
         rem = world.removal.to_json_dict()
         rem["kappa_batch_mg_per_j"] = {f"b{b + 1}": v for b, v in
