@@ -71,8 +71,8 @@ from endostate.parallel import check_threads, thread_map
 from endostate.params import EndoscopeParams, Model, load_model
 from endostate.physics import removal as rm
 from endostate.physics.kinematics import tip_pose
-from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, forced_joints, free_joints,
-                                         moment_arms_mm, redistribute,
+from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, free_joints, moment_arms_mm,
+                                         redistribute, relaxed_joints,
                                          self_consistency_residual)
 
 LOG_FORMATS = ("parquet", "csv")
@@ -614,13 +614,16 @@ def _deadband_joints(q_rad, theta_rad, width_rad):
 def _run_kernel(t_s, delta_mm, theta_rad, force_n, in_window, chatter: _ChatterArgs,
                 endoscope: EndoscopeParams, lever_mm=0.0, with_lever=False):
     """Self-consistent joints, tip pose, residual and load-cell signal, per sample."""
-    def joints(th, f):
-        if with_lever:
-            return _lever_joints(th, f, lever_mm, endoscope)
-        q = forced_joints(th, f, endoscope, self_consistent=True, iterations=WORLD_ITERATIONS)
-        return q, self_consistency_residual(q, th, f, endoscope)
-
-    q, residual = jax.vmap(joints)(theta_rad, force_n)
+    if with_lever:
+        q, residual = jax.vmap(lambda th, f: _lever_joints(th, f, lever_mm, endoscope))(
+            theta_rad, force_n)
+    else:
+        # forced_joints' self-consistent iterate in its batched residual form (equal up to
+        # rounding, a fifth of the cost); the residual through the chain points checks it
+        q = relaxed_joints(theta_rad, force_n[:, None] / endoscope.stiffness_nmm_per_rad,
+                           endoscope.link_length_mm, endoscope.psi, WORLD_ITERATIONS)
+        residual = jax.vmap(lambda q, th, f: self_consistency_residual(q, th, f, endoscope))(
+            q, theta_rad, force_n)
     tip = tip_pose(q, endoscope.link_length_mm)
     n_h = chatter.share.shape[0]
     h = jnp.arange(1, n_h + 1)
