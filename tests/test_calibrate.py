@@ -23,7 +23,7 @@ from scipy import stats
 
 from endostate import io
 from endostate.calibrate import features as feat
-from endostate.calibrate.fit import calibrate_campaign, fit_features
+from endostate.calibrate.fit import calibrate_campaign, compile_fit, fit_features
 from endostate.calibrate.model import (ModelConfig, Priors, default_config, draw_from_posterior,
                                        energies, model_data, new_batch_ids, predict_draws,
                                        removal_model)
@@ -383,16 +383,33 @@ def _first_runs(fcal, per_batch):
 
 
 def test_fits_of_different_run_counts_in_one_process_match_fresh_processes(
-        feature_fits, samplers, model, tmp_path):
+        feature_fits, samplers, model, tmp_path, caplog):
     """The first fit of this module (27 weighed runs) and, after it in the same
     process with the same compiled sampler, a fit of 18 runs (6 a batch: the same
     model switches, other shapes) against fresh processes that fit each alone with
     the same seed. Same seed, same programs: the posteriors are bit-identical (so
-    the tolerance is 0: any difference, such as inits shaped by an earlier fit, fails)."""
+    the tolerance is 0: any difference, such as inits shaped by an earlier fit, fails).
+    The 18-run program is compiled ahead by compile_fit, from the run count and the
+    config alone: the fit then compiles nothing."""
+    import logging
+
     seed = 0
     in_process = {27: feature_fits[seed][4]}
-    idata18, config18, _ = _fit(_first_runs(_calibration_runs(seed), 6), model, seed, samplers)
-    assert config18 == feature_fits[seed][5]  # the same sampler served both
+    config27 = feature_fits[seed][5]
+
+    def compiles(fn, caplog=caplog):
+        caplog.clear()
+        with caplog.at_level(logging.DEBUG), jax.log_compiles(True):
+            out = fn()
+        return out, [r.getMessage() for r in caplog.records
+                     if "jit(_fit)" in r.getMessage() and "compil" in r.getMessage().lower()]
+
+    assert compiles(lambda: compile_fit(18, config27, samplers, **CAL_DRAWS))[1]
+    (idata18, config18, _), again = compiles(
+        lambda: _fit(_first_runs(_calibration_runs(seed), 6), model, seed, samplers))
+    assert config18 == config27 and not again  # the sampler compiled ahead served it
+    with pytest.raises(EndostateInputError, match="n_runs"):
+        compile_fit(0, config27, samplers)
     in_process[18] = idata18
     assert idata18.posterior.sizes["run"] == 18
     script = tmp_path / "fresh_fit.py"
@@ -545,6 +562,34 @@ def test_report_energies_and_masses_come_from_the_same_draws(calibrated, tiny_ca
 
     table = predict_features(features, idata, attrs, 1e-4, seed=3)
     np.testing.assert_allclose(table["mass_q50_mg"], np.quantile(pred.mass_mg, 0.5, axis=0))
+
+
+def test_compile_predictive_compiles_what_the_predictive_then_runs(calibrated, tiny_campaign,
+                                                                   model, caplog):
+    """compile_predictive (from the run count and the posterior alone) compiles the
+    program posterior_predictive then runs for that many runs: the call compiles
+    nothing. (Three runs: a count no other test predicts, so the first compile is
+    this test's.)"""
+    import logging
+
+    from endostate.calibrate.predict import compile_predictive
+
+    _, post = calibrated
+    idata, attrs = read_posterior(post, model.fingerprint)
+    features = feat.campaign_features(io.read_campaign(tiny_campaign), model,
+                                      method="paper").iloc[:3]
+
+    def compiles(fn):
+        caplog.clear()
+        with caplog.at_level(logging.DEBUG), jax.log_compiles(True):
+            fn()
+        return [r.getMessage() for r in caplog.records
+                if "predict_draws" in r.getMessage() and "compil" in r.getMessage().lower()]
+
+    assert compiles(lambda: compile_predictive(3, idata, attrs))
+    assert not compiles(lambda: posterior_predictive(features, idata, attrs, 1e-4, seed=3))
+    with pytest.raises(EndostateInputError, match="n_runs"):
+        compile_predictive(0, idata, attrs)
 
 
 def test_posterior_from_another_model_or_format(calibrated, tiny_campaign, tmp_path):

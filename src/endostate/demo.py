@@ -13,10 +13,12 @@
    every third run of that batch in runs.csv order (:func:`held_in_batch`): the
    weighings of those runs and of the other batches are hidden from the fit (the
    campaign's runs.csv is not changed); the posterior goes to ``OUT/posterior.nc``.
-   The calibration runs are filtered first and the fit starts, in a thread of its
-   own, as soon as they are done, while the other runs are filtered and the
-   report's run grids drawn (the NUTS program runs on one core; the results are
-   those of one step after the other);
+   The filter's program and the sampler's (for the fit's number of runs and the
+   model switches it most likely gets, :func:`likely_config`) compile while the
+   campaign is simulated; the calibration runs are filtered first and the fit
+   starts, in a thread of its own, as soon as they are done, while the other runs
+   are filtered and the report's run grids drawn (the results are those of one
+   step after the other);
 4. predict every run and build the report (:func:`endostate.report.build_report`,
    ``OUT/report.html``, ``OUT/summary.md``, ``OUT/predictions.csv``) from the
    filter results of step 2 (no log is filtered twice): the runs of the other
@@ -54,17 +56,19 @@ from tqdm.auto import tqdm
 from endostate.calibrate.features import (FEATURE_VERSION, KEY_COLUMNS, feature_columns,
                                           file_sha256, run_cache_path, run_features,
                                           write_cached_run)
-from endostate.calibrate.fit import fit_features, write_posterior
+from endostate.calibrate.fit import compile_fit, fit_features, write_posterior
+from endostate.calibrate.model import ModelConfig
 from endostate.calibrate.pointfit import fit_point_model, predict_point
-from endostate.calibrate.predict import posterior_predictive
+from endostate.calibrate.predict import compile_predictive, posterior_predictive
 from endostate.estimate.run import check_method
 from endostate.io import Campaign, check_output_folder, read_campaign, read_log
 from endostate.parallel import check_threads, thread_map
 from endostate.params import Model, load_model
 from endostate.report import build_report, mape
 from endostate.report.runs import RunView, compile_filter_run, filter_run, view_of
+from endostate.report.data import posterior_and_prior
 from endostate.report.sections import draw_ahead
-from endostate.sim.world import WorldConfig, simulate_campaign
+from endostate.sim.world import WorldConfig, batch_names, simulate_campaign
 
 #: Every HOLD_EVERY-th run of the calibration batch (runs.csv order) is held out of its fit.
 HOLD_EVERY = 3
@@ -156,12 +160,31 @@ class _Settings(NamedTuple):
     draws: int
     warmup: int
     detail_runs: int
+    fit_ahead: bool  # compile the sampler ahead for likely_config
 
 
+# QUICK's short runs give band-power errors below BAND_LOG_SD_MIN (its fit's config has
+# band_uncertainty false), so a sampler compiled ahead for likely_config would go unused
 FULL = _Settings(n_runs=27, n_batches=3, duration_scale=1.0, chains=4, draws=1000, warmup=1000,
-                 detail_runs=3)
+                 detail_runs=3, fit_ahead=True)
 QUICK = _Settings(n_runs=6, n_batches=2, duration_scale=0.2, chains=2, draws=150, warmup=150,
-                  detail_runs=1)
+                  detail_runs=1, fit_ahead=False)
+
+
+def _fit_settings(cfg: _Settings) -> dict:
+    """The sampler settings of the demo's fit (those compile_fit compiles ahead)."""
+    return dict(chains=cfg.chains, draws=cfg.draws, warmup=cfg.warmup, progress=False)
+
+
+def likely_config(model: Model, method: str) -> ModelConfig:
+    """The model switches (:func:`endostate.calibrate.model.default_config`) that the
+    demo's fit most likely gets, before its features exist, to compile the sampler
+    ahead: one batch; the energy and band-power errors latent, unless the filter
+    states no uncertainty ("paper": no energy errors). A fit whose data give other
+    switches compiles its own program (the result is the same, later)."""
+    return ModelConfig(n_batches=1, n_harmonics=model.removal.n_harmonics,
+                       energy_uncertainty=method != "paper", band_uncertainty=True,
+                       centred_batches=False)
 
 
 def _say(progress: bool, text: str) -> None:
@@ -194,9 +217,8 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
     "threads"; default one per CPU; the results do not depend on it). first:
     (R,) bool, runs filtered before the others; ``on_first`` is called (in this
     thread) with their features, in runs.csv order, as soon as they are all done;
-    the others are then filtered on one thread fewer (what on_first started,
-    the demo's fit, has a CPU of its own). Returns the features and views in
-    runs.csv order.
+    the others are then filtered (what on_first started, the demo's fit, shares
+    the CPUs with them). Returns the features and views in runs.csv order.
     """
     used = check_method(method)
     cols = feature_columns(model.removal.n_harmonics)
@@ -249,10 +271,8 @@ def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = 
         on_first(table([]))
     n_threads = check_threads(threads, n)
     try:
-        for part, k in ((np.flatnonzero(first), n_threads),
-                        # what on_first started takes a CPU of its own
-                        (np.flatnonzero(~first), max(1, n_threads - (on_first is not None)))):
-            thread_map(one, part.tolist(), k, on_each=keep(part))
+        for part in (np.flatnonzero(first), np.flatnonzero(~first)):
+            thread_map(one, part.tolist(), n_threads, on_each=keep(part))
     finally:
         bar.close()
     return table(range(n)), [done[i][1] for i in range(n)]
@@ -295,61 +315,85 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     model = load_model(model_path)
     world = WorldConfig(duration_scale=cfg.duration_scale)
     _say(progress, f"[1/4] simulate {cfg.n_runs} runs in {cfg.n_batches} batches -> {camp_dir}"
-                   f" (the filter compiles meanwhile)")
-    with ThreadPoolExecutor(1, thread_name_prefix="demo-compile") as compiler:
-        # the logs' length is the world's: the filter's program compiles beside the
-        # simulation (XLA compiles without the GIL), not after it
+                   " (the filter" + (" and the sampler" if cfg.fit_ahead else "")
+                   + " compile meanwhile)")
+    # the logs' length is the world's and the fit's runs follow from the simulator's
+    # batches, so the filter's and the sampler's programs compile beside the
+    # simulation (XLA compiles without the GIL), not after it
+    planned = np.asarray(batch_names(cfg.n_runs, cfg.n_batches))
+    n_fit = int(np.sum((planned == planned[0]) & ~held_in_batch(planned, planned[0])))
+    samplers: dict = {}
+    compiler = ThreadPoolExecutor(2, thread_name_prefix="demo-compile")
+    try:
         compiled = compiler.submit(compile_filter_run, world.n_samples, model, method)
+        fit_compiled = compiler.submit(compile_fit, n_fit, likely_config(model, method),
+                                       samplers, **_fit_settings(cfg)) if cfg.fit_ahead else None
         simulate_campaign(camp_dir, n_runs=cfg.n_runs, n_batches=cfg.n_batches, seed=seed,
                           model_path=model, config=world, progress=progress)
         seconds["simulate"] = time.perf_counter() - t
         compiled.result()
-    seconds["filter compile, after the simulation"] = time.perf_counter() - t - \
-        seconds["simulate"]
+        seconds["filter compile, after the simulation"] = time.perf_counter() - t - \
+            seconds["simulate"]
 
-    t = time.perf_counter()
-    camp = read_campaign(camp_dir)
-    batch = camp.runs["batch"].astype(str).to_numpy()
-    first = str(batch[0])
-    held_seen = held_in_batch(batch, first)
-    fit_on = (batch == first) & ~held_seen
-    _say(progress, f"[2/4] filter every run once ('{method}'): run features and figures; "
-                   f"[3/4] calibrate on batch {first} less every {HOLD_EVERY}rd run "
-                   f"({int(fit_on.sum())} runs, {cfg.chains} chains x {cfg.draws} draws) as "
-                   "soon as those are filtered, beside the other runs' filtering")
-    attrs = {"method": method, "campaign": str(camp.root),
-             "calibrated_on": f"batch {first} less every {HOLD_EVERY}rd run"}
-    fit_started: list[float] = []
-
-    def calibrate(fit_features_table: pd.DataFrame) -> tuple[Path, object]:
-        # the fit's rows alone: fit_features keeps the weighed rows of a table, so the
-        # whole table with the other weighings hidden gives the same fit. No progress
-        # bar: its host callback at every iteration waits for the GIL, which the
-        # filtering and drawing threads hold (the fit took 35 s with it, 28 s without)
-        idata, _, _ = fit_features(fit_features_table, model, chains=cfg.chains,
-                                   draws=cfg.draws, warmup=cfg.warmup, seed=seed,
-                                   progress=False, attrs=attrs)
-        path = write_posterior(idata, out / "posterior.nc")
-        seconds["calibrate"] = time.perf_counter() - fit_started[0]
-        _say(progress, f"[3/4] calibrated in {seconds['calibrate']:.0f} s -> {path}")
-        return path, idata
-
-    with ThreadPoolExecutor(1, thread_name_prefix="demo-calibrate") as fitter:
-        fit: list = []
-
-        def start_fit(table: pd.DataFrame) -> None:
-            fit_started.append(time.perf_counter())
-            fit.append(fitter.submit(calibrate, table))
-
-        features, views = filter_campaign(camp, model, method, progress=progress,
-                                          first=fit_on, on_first=start_fit)
-        seconds["filter+features"] = time.perf_counter() - t
-        # the report's run grids need the views alone: drawn while the sampler runs
         t = time.perf_counter()
-        grids = draw_ahead(views=views)
-        seconds["run grids"] = time.perf_counter() - t
-        posterior, idata = fit[0].result()
-    seconds["calibration wait"] = time.perf_counter() - t - seconds["run grids"]
+        camp = read_campaign(camp_dir)
+        batch = camp.runs["batch"].astype(str).to_numpy()
+        first = str(batch[0])
+        held_seen = held_in_batch(batch, first)
+        fit_on = (batch == first) & ~held_seen
+        _say(progress, f"[2/4] filter every run once ('{method}'): run features and figures; "
+                       f"[3/4] calibrate on batch {first} less every {HOLD_EVERY}rd run "
+                       f"({int(fit_on.sum())} runs, {cfg.chains} chains x {cfg.draws} draws) "
+                       "as soon as those are filtered, beside the other runs' filtering")
+        attrs = {"method": method, "campaign": str(camp.root),
+                 "calibrated_on": f"batch {first} less every {HOLD_EVERY}rd run"}
+        fit_started: list[float] = []
+
+        def calibrate(fit_features_table: pd.DataFrame) -> tuple[Path, object]:
+            # the fit's rows alone: fit_features keeps the weighed rows of a table, so
+            # the whole table with the other weighings hidden gives the same fit. No
+            # progress bar: its host callback at every iteration waits for the GIL,
+            # which the filtering and drawing threads hold (the fit took 35 s with it,
+            # 28 s without). The sampler is the one compiled ahead if the data give
+            # the config it was compiled for
+            idata, _, _ = fit_features(fit_features_table, model, seed=seed, attrs=attrs,
+                                       samplers=samplers, **_fit_settings(cfg))
+            path = write_posterior(idata, out / "posterior.nc")
+            seconds["calibrate"] = time.perf_counter() - fit_started[0]
+            _say(progress, f"[3/4] calibrated in {seconds['calibrate']:.0f} s -> {path}")
+            # what the report needs of the posterior alone, while the last runs are
+            # filtered: its figures, and the predictive's programs for every run and
+            # for the runs of the calibrated batch (new_batch_draws)
+            t1 = time.perf_counter()
+            post_attrs = dict(idata.posterior.attrs)
+            post, prior = posterior_and_prior(idata, post_attrs)
+            drawn = draw_ahead(post=post, prior=prior)
+            for n in sorted({len(batch), int(np.sum(batch == first))}):
+                compile_predictive(n, idata, post_attrs)
+            seconds["posterior figures, predictive compile"] = time.perf_counter() - t1
+            return path, idata, drawn
+
+        with ThreadPoolExecutor(1, thread_name_prefix="demo-calibrate") as fitter:
+            fit: list = []
+
+            def start_fit(table: pd.DataFrame) -> None:
+                fit_started.append(time.perf_counter())
+                fit.append(fitter.submit(calibrate, table))
+
+            features, views = filter_campaign(camp, model, method, progress=progress,
+                                              first=fit_on, on_first=start_fit)
+            seconds["filter+features"] = time.perf_counter() - t
+            # the report's run grids need the views alone: drawn while the sampler runs
+            t = time.perf_counter()
+            grids = draw_ahead(views=views)
+            seconds["run grids"] = time.perf_counter() - t
+            posterior, idata, drawn = fit[0].result()
+            grids.update(drawn)
+        seconds["calibration wait"] = time.perf_counter() - t - seconds["run grids"]
+        if fit_compiled is not None:
+            fit_compiled.result()  # its error, if any (the fit then compiled its own program)
+    finally:
+        compiler.shutdown(wait=True)
 
     t = time.perf_counter()
     _say(progress, "[4/4] predict every run and write the report")

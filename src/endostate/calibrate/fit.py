@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 from endostate import __version__
 from endostate.calibrate.features import FEATURE_VERSION, N_THETA_POINTS, campaign_features
 from endostate.calibrate.model import (ModelConfig, ModelData, Priors, default_config,
-                                       model_data, removal_model)
+                                       model_data, model_data_shapes, removal_model)
 from endostate.errors import EndostateInputError
 from endostate.estimate import run as est
 from endostate.io import Campaign, as_campaign, atomic_path, check_output_file, import_arviz
@@ -277,6 +277,41 @@ def nuts_sampler(config: ModelConfig, priors: Priors = Priors(), **settings) -> 
     return NutsSampler(config, priors, **settings)
 
 
+def _sampler_of(samplers: dict | None, config: ModelConfig, priors: Priors,
+                settings: dict) -> NutsSampler | None:
+    """The sampler of ``samplers`` for these static settings, made and kept there if
+    new; None without a dict."""
+    if samplers is None:
+        return None
+    key = (config, priors, tuple(sorted(settings.items())))
+    if key not in samplers:
+        samplers[key] = nuts_sampler(config, priors, **settings)
+    return samplers[key]
+
+
+def compile_fit(n_runs: int, config: ModelConfig, samplers: dict, priors: Priors = Priors(), *,
+                chains: int = 4, draws: int = 1000, warmup: int = 1000,
+                chain_method: str = CHAIN_METHOD, dense_globals: bool = True,
+                progress: bool = False) -> NutsSampler:
+    """Compile, ahead of the data, the fit that :func:`fit_features` (with the same
+    ``samplers`` dict and settings) runs on ``n_runs`` weighed runs whose data give
+    ``config`` (:func:`.model.default_config`): that fit then compiles nothing. A
+    fit whose data give another config compiles its own program, as without this.
+
+    For work that knows the shape of its fit before it has the features (the demo
+    compiles while it simulates, in another thread: XLA compiles without the GIL).
+    Returns the sampler (also in ``samplers``).
+    """
+    if isinstance(n_runs, bool) or int(n_runs) != n_runs or n_runs < 1:
+        raise EndostateInputError("n_runs", f"expected a positive whole number, got {n_runs!r}")
+    settings = dict(chains=chains, draws=draws, warmup=warmup, chain_method=chain_method,
+                    dense_globals=dense_globals, progress=progress)
+    sampler = _sampler_of(samplers, config, priors, settings)
+    sampler._program.lower(jax.ShapeDtypeStruct((2,), jax.random.PRNGKey(0).dtype),
+                           model_data_shapes(int(n_runs), config.n_harmonics)).compile()
+    return sampler
+
+
 def sample_posterior(rng_key, data: ModelData, config: ModelConfig, priors: Priors = Priors(),
                      *, chains: int = 4, draws: int = 1000, warmup: int = 1000,
                      chain_method: str = CHAIN_METHOD, dense_globals: bool = True,
@@ -335,12 +370,7 @@ def fit_features(features: pd.DataFrame, model: Model, *, chains: int = 4, draws
                             centred_batches=centred_batches)
     settings = dict(chains=chains, draws=draws, warmup=warmup, chain_method=chain_method,
                     dense_globals=dense_globals, progress=progress)
-    sampler = None
-    if samplers is not None:
-        key = (config, priors, tuple(sorted(settings.items())))
-        sampler = samplers.get(key)
-        if sampler is None:
-            sampler = samplers[key] = nuts_sampler(config, priors, **settings)
+    sampler = _sampler_of(samplers, config, priors, settings)
     posterior, stats, prior = sample_posterior(jax.random.PRNGKey(seed), data, config, priors,
                                                sampler=sampler, **settings)
     coords = {"run": list(feats["run_id"].astype(str)), "batch": batch_names,

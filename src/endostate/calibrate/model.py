@@ -193,6 +193,22 @@ def model_data(features: pd.DataFrame, batch_names: list[str], n_harmonics: int,
     )
 
 
+def model_data_shapes(n_runs: int, n_harmonics: int, n_points: int = N_THETA_POINTS) -> ModelData:
+    """The shapes and dtypes :func:`model_data` gives ``n_runs`` runs, as a
+    ModelData of ``jax.ShapeDtypeStruct`` (to compile a program ahead of the
+    data, :func:`endostate.calibrate.fit.compile_fit`)."""
+    def vec(*shape, dtype=jnp.float64):
+        return jax.ShapeDtypeStruct((int(n_runs), *shape), dtype)
+
+    return ModelData(
+        batch_index=vec(dtype=jnp.asarray([0]).dtype), duration_s=vec(), e_tot_j=vec(),
+        e_tot_force_sd_j=vec(), e_tot_dtheta_j_per_deg=vec(), theta_sd_deg=vec(),
+        theta_deg=vec(int(n_points)), band_powers_n2=vec(int(n_harmonics)),
+        band_powers_se_n2=vec(int(n_harmonics)), mass_obs_mg=vec(),
+        # model_data's jnp.asarray of a Python float: a weakly typed scalar
+        reading_sd_mg=jax.ShapeDtypeStruct((), jnp.float64, weak_type=True))
+
+
 def band_log_sd(data: ModelData, priors: Priors = Priors()) -> np.ndarray:
     """(R,) sd of log(1 - P_cell) that the band powers' standard errors cause
     (linearised, at the prior-median lambda)."""

@@ -23,8 +23,8 @@ import pandas as pd
 from endostate.calibrate.features import FEATURE_VERSION, campaign_features
 from endostate.calibrate.fit import POSTERIOR_FORMAT
 from endostate.calibrate.model import (MassDraws, ModelConfig, draw_from_posterior,
-                                       model_data, new_batch_ids, predict_draws,
-                                       summarize_draws)
+                                       model_data, model_data_shapes, new_batch_ids,
+                                       predict_draws, summarize_draws)
 from endostate.errors import EndostateInputError
 from endostate.io import (Campaign, as_campaign, check_name, check_output_file,
                           check_posterior_variables, json_attr, read_inference_data,
@@ -155,6 +155,26 @@ def posterior_predictive(features: pd.DataFrame, idata, attrs: dict,
     data = model_data(features, batch_names, config.n_harmonics, scale_resolution_g)
     return predict_draws(jax.random.PRNGKey(seed), draw_from_posterior(idata.posterior), data,
                          config, new_batch_ids=new_batch_ids(features["batch"], batch_names))
+
+
+def compile_predictive(n_runs: int, idata, attrs: dict) -> None:
+    """Compile, ahead of the features, the program that :func:`posterior_predictive`
+    runs for ``n_runs`` runs with this posterior (its draws' shapes, its model
+    switches): a later call of that many runs compiles nothing.
+
+    For work that has the posterior before the features of every run it will
+    predict (the demo, while its last runs are filtered)."""
+    if isinstance(n_runs, bool) or int(n_runs) != n_runs or n_runs < 1:
+        raise EndostateInputError("n_runs", f"expected a positive whole number, got {n_runs!r}")
+    config = ModelConfig(**json.loads(attrs["config"]))
+    n = int(n_runs)
+    draw = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                        draw_from_posterior(idata.posterior))
+    ids = new_batch_ids([], [])
+    # called as posterior_predictive calls it (config positional): jit's cache keys on that
+    predict_draws.lower(jax.ShapeDtypeStruct((2,), jax.random.PRNGKey(0).dtype), draw,
+                        model_data_shapes(n, config.n_harmonics), config,
+                        new_batch_ids=jax.ShapeDtypeStruct((n,), ids.dtype)).compile()
 
 
 def predict_features(features: pd.DataFrame, idata, attrs: dict, scale_resolution_g: float,

@@ -546,6 +546,7 @@ def draw_protocol(rng: Any, config: WorldConfig = WorldConfig()) -> RunProtocol:
 
 # --- per-sample physics (JAX) ---------------------------------------------------
 
+@jax.jit
 def raised_cosine(t_s: Any, start_s: float, duration_s: float) -> Any:
     """0 before start, 1 after start + duration, a half cosine between."""
     u = jnp.clip((t_s - start_s) / duration_s, 0.0, 1.0)
@@ -661,16 +662,24 @@ def true_energies(t_s: np.ndarray, theta_rad: np.ndarray, force_n: np.ndarray,
     chatter amplitudes (T, H): (E_tot J, E_t J, band powers (H,) N^2, P_cell, E_s J),
     with the world's force ratio and removal truth."""
     r = world.removal
-    th, fo = jnp.asarray(theta_rad), jnp.asarray(force_n)
-    e_tot = float(rm.total_energy_j(t_s, th, fo, start_s, end_s, spindle_rpm, tool_diameter_mm,
-                                    world.mu_amplitude, world.mu_phase_rad))
-    e_t = float(rm.transmission_energy_j(t_s, th, start_s, end_s,
-                                         jnp.asarray(r.transmission_alpha_w),
-                                         jnp.asarray(r.transmission_beta_deg)))
-    band = np.asarray(rm.window_integral(t_s, 0.5 * np.asarray(amplitude_n).T ** 2, start_s,
-                                         end_s)) / (end_s - start_s)
-    p_cell = float(rm.chatter_fraction(jnp.asarray(band), jnp.asarray(r.chatter_lambda)))
-    return e_tot, e_t, band, p_cell, float(rm.useful_energy_j(e_tot, e_t, p_cell))
+    e_tot, e_t, band, p_cell, e_s = _energies(
+        jnp.asarray(t_s), jnp.asarray(theta_rad), jnp.asarray(force_n), jnp.asarray(amplitude_n),
+        start_s, end_s, spindle_rpm, tool_diameter_mm, world.mu_amplitude, world.mu_phase_rad,
+        jnp.asarray(r.transmission_alpha_w), jnp.asarray(r.transmission_beta_deg),
+        jnp.asarray(r.chatter_lambda))
+    return float(e_tot), float(e_t), np.asarray(band), float(p_cell), float(e_s)
+
+
+@jax.jit
+def _energies(t_s, theta_rad, force_n, amplitude_n, start_s, end_s, spindle_rpm,
+              tool_diameter_mm, mu_amplitude, mu_phase_rad, alpha_w, beta_deg, chatter_lambda):
+    """:func:`true_energies` as one compiled program (arrays out)."""
+    e_tot = rm.total_energy_j(t_s, theta_rad, force_n, start_s, end_s, spindle_rpm,
+                              tool_diameter_mm, mu_amplitude, mu_phase_rad)
+    e_t = rm.transmission_energy_j(t_s, theta_rad, start_s, end_s, alpha_w, beta_deg)
+    band = rm.window_integral(t_s, 0.5 * amplitude_n.T ** 2, start_s, end_s) / (end_s - start_s)
+    p_cell = rm.chatter_fraction(band, chatter_lambda)
+    return e_tot, e_t, band, p_cell, rm.useful_energy_j(e_tot, e_t, p_cell)
 
 
 def simulate_run(seed: Any, world: World, batch_index: int = 0,
@@ -874,6 +883,12 @@ def batch_assignment(n_runs: int, n_batches: int) -> np.ndarray:
                            enumerate(np.array_split(np.arange(n_runs), n_batches))])
 
 
+def batch_names(n_runs: int, n_batches: int) -> list[str]:
+    """The batch of each run as a campaign's runs.csv names it (b1, b2, ...; the
+    runs of :func:`batch_assignment`)."""
+    return [f"b{b + 1}" for b in batch_assignment(n_runs, n_batches)]
+
+
 # --- campaign ------------------------------------------------------------------
 
 def _check_outdir(outdir: Path) -> None:
@@ -928,6 +943,7 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
     model = model_path if isinstance(model_path, Model) else load_model(model_path)
     world = draw_world(seed, model, n_batches, config, removal_truth)
     batches = batch_assignment(n_runs, n_batches)
+    names = batch_names(n_runs, n_batches)
     width = max(2, len(str(n_runs)))
 
     # into a staging folder swapped in whole at the end: never a mix of two campaigns
@@ -936,7 +952,7 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
         (stage / "truth").mkdir()
 
         def one(i: int) -> tuple[dict, dict]:
-            run_id, batch = f"r{i + 1:0{width}d}", f"b{batches[i] + 1}"
+            run_id, batch = f"r{i + 1:0{width}d}", names[i]
             sim = simulate_run(np.random.default_rng(_child(seed, 2, i)), world,
                                int(batches[i]), config)
             log_rel = f"logs/{run_id}.{log_format}"
