@@ -185,6 +185,27 @@ def test_process_moments_match_monte_carlo_where_the_products_dominate(model):
     assert np.all(np.abs(xc.T @ yc / len(x) - np.asarray(C)[:, i]) < 5 * se)
 
 
+def test_process_adjoint_is_the_transition_jacobians_product(model):
+    # the smoother's backward step by rank-one corrections equals A' lam, A' Lam A with A
+    # from forward-mode differentiation of process_f (rounding: 1e-13 relative)
+    p = E.model_params(model)
+    rng = np.random.default_rng(4)
+    n = E.initial_belief(p)[0].shape[0]
+    for _ in range(5):
+        x = jnp.asarray(rng.normal(size=n) * 0.3 + 0.5)
+        u = E.StepInputs(*(jnp.asarray(rng.normal() * 3.0) for _ in E.StepInputs._fields))
+        dt = jnp.asarray(rng.uniform(5e-4, 2e-3))
+        lam = jnp.asarray(rng.normal(size=n))
+        L = rng.normal(size=(n, n))
+        Lam = jnp.asarray(L @ L.T)
+        A = jax.jacfwd(E.process_f)(x, u, dt, p)
+        got_l, got_L = E.process_adjoint(lam, Lam, x, u, dt, p)
+        np.testing.assert_allclose(got_l, A.T @ lam, rtol=1e-13,
+                                   atol=1e-13 * float(jnp.max(jnp.abs(lam))))
+        np.testing.assert_allclose(got_L, A.T @ Lam @ A, rtol=1e-13,
+                                   atol=1e-13 * float(jnp.max(jnp.abs(Lam))))
+
+
 def test_filter_smoother_equals_filter_then_rts_smoother(model):
     # the campaign path (ukf_filter_smoother: MBF, rows at the stride) against ukf_filter +
     # ukf_smoother on a world log with camera fixes, gates and load-cell windows: the same

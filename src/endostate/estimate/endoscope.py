@@ -480,6 +480,28 @@ def process_f(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) 
     return x.at[I_SLACK].add(creep).at[I_FORCE].add(x[I_BETA] * u.knob_step_mm)
 
 
+def process_adjoint(lam: Array, Lam: Array, x: Array, u: StepInputs, dt: Array,
+                    params: EndoscopeModelParams) -> tuple[Array, Array]:
+    """(A' lam, A' Lam A) for A = d process_f / dx at x (n,): lam (n,), Lam (n, n).
+
+    A is the identity but for two rows: the slack's, e_b + dt d(c T(x))/dx (T
+    linear in eps_a1 and f), and the force's, e_f + knob_step e_beta. So A = I
+    + e_b r_b' + e_f r_f', and both products are rank-one corrections (no
+    n x n matmul): the smoother's backward step (ukf.ProcessModel.adjoint).
+    """
+    e = params.endoscope
+    n = x.shape[-1]
+    c = x[I_CREEP]
+    zero = jnp.zeros(n, x.dtype)
+    r_b = (zero.at[I_CREEP].set(dt * _tension_n(x, u.delta_mm, e))
+           .at[I_EPS_A1].set(dt * c * e.intrinsic_slope_n_per_mm * u.delta_mm)
+           .at[I_FORCE].set(dt * c * e.force_gain))
+    r_f = zero.at[I_BETA].set(u.knob_step_mm)
+    lam_a = lam + r_b * lam[I_SLACK] + r_f * lam[I_FORCE]
+    B = Lam + jnp.outer(Lam[:, I_SLACK], r_b) + jnp.outer(Lam[:, I_FORCE], r_f)   # Lam A
+    return lam_a, B + jnp.outer(r_b, B[I_SLACK]) + jnp.outer(r_f, B[I_FORCE])
+
+
 def process_moments(mean: Array, cov: Array, u: StepInputs, dt: Array,
                     params: EndoscopeModelParams) -> tuple[Array, Array, Array]:
     """Exact Gaussian moments of :func:`process_f` for x ~ N(mean (n,), cov (n, n)).
@@ -612,7 +634,7 @@ def camera_R(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
     return jnp.diag(sd ** 2) + f.lvdt_sd_mm ** 2 * jnp.outer(J, J)
 
 
-PROCESS = U.ProcessModel(process_f, process_Q, process_moments)
+PROCESS = U.ProcessModel(process_f, process_Q, process_moments, process_adjoint)
 
 
 @functools.lru_cache(maxsize=None)

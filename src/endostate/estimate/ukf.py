@@ -219,11 +219,17 @@ class ProcessModel(NamedTuple):
     without Q, and Cov(x, f(x)). Given (f linear or quadratic in x, where they
     have closed forms), the predict uses them instead of sigma points: no
     square root, and exact where the unscented transform is approximate.
+    adjoint: None, or adjoint(lam (n,), Lam (n, n), x (n,), u, dt, params) ->
+    (A' lam, A' Lam A) with A = df/dx at x: the backward step of
+    :func:`ukf_filter_smoother`, for a transition whose structure makes it
+    cheaper than forming A (None: A by forward-mode differentiation, two n x n
+    matmuls).
     """
 
     f: Callable
     Q: Callable
     moments: Optional[Callable] = None
+    adjoint: Optional[Callable] = None
 
 
 class MeasurementModel(NamedTuple):
@@ -947,7 +953,7 @@ def ukf_filter_smoother(process: ProcessModel, measurements: Sequence[Measuremen
     of (T, n, n) covariances; the backward pass carries the adjoint (lambda
     (n,), Lambda (n, n)) through the updates (rank-m corrections where a sensor
     was applied) and through each predict's transition A = df/dx at the
-    filtered mean (two n x n matmuls), with no inverse; the smoothed row at k is
+    filtered mean (``process.adjoint``, else two n x n matmuls), with no inverse; the smoothed row at k is
     m_k - P_k lambda_k, P_k - P_k Lambda_k P_k. Needs ``process.moments``
     whose cross covariance is P A' (f linear or quadratic in x, as the moments
     are exact only then) and, for measurements with ``moments``, a linear h.
@@ -1027,11 +1033,15 @@ def _ukf_filter_smoother(process, measurements, init_mean, init_cov, inputs, par
         lam1, Lam1 = undo_updates(lam, Lam, lin)       # before step k+1's updates
         dt1, u1, _, _ = at(kk + 1)
         m_k = lax.dynamic_index_in_dim(fm, kk, 0, False)
-        A = jax.jacfwd(process.f)(m_k, u1, dt1, params)
+        if process.adjoint is None:
+            A = jax.jacfwd(process.f)(m_k, u1, dt1, params)
+            lam_a, Lam_a = A.T @ lam1, A.T @ Lam1 @ A
+        else:
+            lam_a, Lam_a = process.adjoint(lam1, Lam1, m_k, u1, dt1, params)
+        # a failed predict kept the posterior: the transition is the identity there
         failed = (lax.dynamic_index_in_dim(health, kk + 1, 0, False)
                   & HEALTH_PREDICT_FAILED) != 0
-        A = jnp.where(failed, eye, A)
-        lam_k, Lam_k = A.T @ lam1, A.T @ Lam1 @ A
+        lam_k, Lam_k = jnp.where(failed, lam1, lam_a), jnp.where(failed, Lam1, Lam_a)
         return (jnp.where(valid, lam_k, lam), jnp.where(valid, Lam_k, Lam)), None
 
     def bblock(carry, j):
