@@ -512,7 +512,8 @@ def process_moments(mean: Array, cov: Array, u: StepInputs, dt: Array,
     vanish, fourth are sums of products of covariances). Returns (mean' (n,),
     cov' (n, n) without Q, cross (n, n) = Cov(x, f(x))): the unscented
     transform's numbers where it is exact (mean, cross), and the exact variance
-    of the creep term where it is not. Costs two small matmuls, no square root.
+    of the creep term where it is not. Costs two matrix-vector products, no
+    square root.
     """
     e = params.endoscope
     p = e.intrinsic_slope_n_per_mm * u.delta_mm          # dT / d eps_a1, N
@@ -523,20 +524,25 @@ def process_moments(mean: Array, cov: Array, u: StepInputs, dt: Array,
     # E[c T(x)] = c T(m) + p P_c,eps + G P_c,f; gradient of c T(x) at the mean
     ct_mean = c * T + p * P[I_CREEP, I_EPS_A1] + g_n * P[I_CREEP, I_FORCE]
     n = mean.shape[-1]
-    grad = (jnp.zeros(n, mean.dtype).at[I_CREEP].set(T).at[I_EPS_A1].set(p * c)
-            .at[I_FORCE].set(g_n * c))
-    A = (jnp.eye(n, dtype=mean.dtype).at[I_SLACK].add(dt * grad)
-         .at[I_FORCE, I_BETA].add(u.knob_step_mm))
+    # A = df/dx at the mean: the identity but for the slack row, e_b + dt grad(c T),
+    # and the force row, e_f + knob_step e_beta; so P A' changes two columns of P
+    # and A (P A') two rows (no n x n matmul)
+    r_b = (jnp.zeros(n, mean.dtype).at[I_CREEP].set(dt * T).at[I_EPS_A1].set(dt * p * c)
+           .at[I_FORCE].set(dt * g_n * c))
+    knob = u.knob_step_mm
     new_mean = (mean.at[I_SLACK].add(dt * ct_mean)
-                .at[I_FORCE].add(mean[I_BETA] * u.knob_step_mm))
-    cross = P @ A.T
+                .at[I_FORCE].add(mean[I_BETA] * knob))
+    cross = (P.at[:, I_SLACK].add(P @ r_b)
+             .at[:, I_FORCE].add(knob * P[:, I_BETA]))
     # variance of the quadratic part p dc deps + G dc df (Isserlis)
     pcc = P[I_CREEP, I_CREEP]
     quad = (p ** 2 * (pcc * P[I_EPS_A1, I_EPS_A1] + P[I_CREEP, I_EPS_A1] ** 2)
             + g_n ** 2 * (pcc * P[I_FORCE, I_FORCE] + P[I_CREEP, I_FORCE] ** 2)
             + 2.0 * p * g_n * (pcc * P[I_EPS_A1, I_FORCE]
                                + P[I_CREEP, I_EPS_A1] * P[I_CREEP, I_FORCE]))
-    new_cov = (A @ cross).at[I_SLACK, I_SLACK].add(dt ** 2 * quad)
+    new_cov = (cross.at[I_SLACK].add(r_b @ cross)
+               .at[I_FORCE].add(knob * cross[I_BETA])
+               .at[I_SLACK, I_SLACK].add(dt ** 2 * quad))
     return new_mean, new_cov, cross
 
 
