@@ -65,8 +65,8 @@ from endostate.io import Campaign, check_output_folder, read_campaign, read_log
 from endostate.parallel import check_threads, thread_map
 from endostate.params import Model, load_model
 from endostate.report import build_report, mape
-from endostate.report.runs import RunView, compile_filter_run, filter_run, view_of
 from endostate.report.data import posterior_and_prior
+from endostate.report.runs import RunView, compile_filter_run, filter_run, view_of
 from endostate.report.sections import draw_ahead
 from endostate.sim.world import WorldConfig, batch_names, simulate_campaign
 
@@ -349,7 +349,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
                  "calibrated_on": f"batch {first} less every {HOLD_EVERY}rd run"}
         fit_started: list[float] = []
 
-        def calibrate(fit_features_table: pd.DataFrame) -> tuple[Path, object]:
+        def calibrate(fit_features_table: pd.DataFrame) -> tuple[Path, object, dict]:
             # the fit's rows alone: fit_features keeps the weighed rows of a table, so
             # the whole table with the other weighings hidden gives the same fit. No
             # progress bar: its host callback at every iteration waits for the GIL,

@@ -953,7 +953,8 @@ def ukf_filter_smoother(process: ProcessModel, measurements: Sequence[Measuremen
     of (T, n, n) covariances; the backward pass carries the adjoint (lambda
     (n,), Lambda (n, n)) through the updates (rank-m corrections where a sensor
     was applied) and through each predict's transition A = df/dx at the
-    filtered mean (``process.adjoint``, else two n x n matmuls), with no inverse; the smoothed row at k is
+    filtered mean (``process.adjoint``, else two n x n matmuls), with no
+    inverse; the smoothed row at k is
     m_k - P_k lambda_k, P_k - P_k Lambda_k P_k. Needs ``process.moments``
     whose cross covariance is P A' (f linear or quadratic in x, as the moments
     are exact only then) and, for measurements with ``moments``, a linear h.

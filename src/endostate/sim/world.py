@@ -39,7 +39,7 @@ i: (2, i), the world's mismatch draws: (3,); a run's own mismatch draws: its
 stream's key + (3,)), so a run's data do not depend on how many runs the
 campaign has, and turning a mismatch on shifts no other draw.
 The heavy per-sample work (self-consistent joints, tip pose, load-cell signal
-with chatter) is one jitted JAX kernel vmapped over samples; all runs of a
+with chatter) is one jitted JAX kernel over the samples; all runs of a
 campaign have the same number of samples, so it compiles once.
 
 Files (DESIGN 7): ``runs.csv``, ``logs/rNN.parquet`` (or ``.csv``), and
