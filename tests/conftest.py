@@ -32,6 +32,25 @@ def _release_compiled_programs():
     jax.clear_caches()
 
 
+@pytest.fixture
+def compile_log(caplog):
+    """run(fn, name) -> (fn(), the messages jax logs about compiling the program
+    ``name`` while fn runs): for tests that a program compiled ahead is not
+    compiled again."""
+    import logging
+
+    import jax
+
+    def run(fn, name):
+        caplog.clear()
+        with caplog.at_level(logging.DEBUG), jax.log_compiles(True):
+            out = fn()
+        return out, [r.getMessage() for r in caplog.records
+                     if name in r.getMessage() and "compil" in r.getMessage().lower()]
+
+    return run
+
+
 # Hypothesis profiles of the fuzz tests (tests/test_fuzz.py): "ci" (default) runs
 # each test's stated number of examples in a fixed order (derandomize: the same
 # cases on every run, no example database); "fuzz-long" runs 10 times as many,

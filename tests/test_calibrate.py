@@ -383,7 +383,7 @@ def _first_runs(fcal, per_batch):
 
 
 def test_fits_of_different_run_counts_in_one_process_match_fresh_processes(
-        feature_fits, samplers, model, tmp_path, caplog):
+        feature_fits, samplers, model, tmp_path, compile_log):
     """The first fit of this module (27 weighed runs) and, after it in the same
     process with the same compiled sampler, a fit of 18 runs (6 a batch: the same
     model switches, other shapes) against fresh processes that fit each alone with
@@ -391,22 +391,13 @@ def test_fits_of_different_run_counts_in_one_process_match_fresh_processes(
     the tolerance is 0: any difference, such as inits shaped by an earlier fit, fails).
     The 18-run program is compiled ahead by compile_fit, from the run count and the
     config alone: the fit then compiles nothing."""
-    import logging
-
     seed = 0
     in_process = {27: feature_fits[seed][4]}
     config27 = feature_fits[seed][5]
-
-    def compiles(fn, caplog=caplog):
-        caplog.clear()
-        with caplog.at_level(logging.DEBUG), jax.log_compiles(True):
-            out = fn()
-        return out, [r.getMessage() for r in caplog.records
-                     if "jit(_fit)" in r.getMessage() and "compil" in r.getMessage().lower()]
-
-    assert compiles(lambda: compile_fit(18, config27, samplers, **CAL_DRAWS))[1]
-    (idata18, config18, _), again = compiles(
-        lambda: _fit(_first_runs(_calibration_runs(seed), 6), model, seed, samplers))
+    assert compile_log(lambda: compile_fit(18, config27, samplers, **CAL_DRAWS), "jit(_fit)")[1]
+    (idata18, config18, _), again = compile_log(
+        lambda: _fit(_first_runs(_calibration_runs(seed), 6), model, seed, samplers),
+        "jit(_fit)")
     assert config18 == config27 and not again  # the sampler compiled ahead served it
     with pytest.raises(EndostateInputError, match="n_runs"):
         compile_fit(0, config27, samplers)
@@ -565,29 +556,20 @@ def test_report_energies_and_masses_come_from_the_same_draws(calibrated, tiny_ca
 
 
 def test_compile_predictive_compiles_what_the_predictive_then_runs(calibrated, tiny_campaign,
-                                                                   model, caplog):
+                                                                   model, compile_log):
     """compile_predictive (from the run count and the posterior alone) compiles the
     program posterior_predictive then runs for that many runs: the call compiles
     nothing. (Three runs: a count no other test predicts, so the first compile is
     this test's.)"""
-    import logging
-
     from endostate.calibrate.predict import compile_predictive
 
     _, post = calibrated
     idata, attrs = read_posterior(post, model.fingerprint)
     features = feat.campaign_features(io.read_campaign(tiny_campaign), model,
                                       method="paper").iloc[:3]
-
-    def compiles(fn):
-        caplog.clear()
-        with caplog.at_level(logging.DEBUG), jax.log_compiles(True):
-            fn()
-        return [r.getMessage() for r in caplog.records
-                if "predict_draws" in r.getMessage() and "compil" in r.getMessage().lower()]
-
-    assert compiles(lambda: compile_predictive(3, idata, attrs))
-    assert not compiles(lambda: posterior_predictive(features, idata, attrs, 1e-4, seed=3))
+    assert compile_log(lambda: compile_predictive(3, idata, attrs), "predict_draws")[1]
+    assert not compile_log(lambda: posterior_predictive(features, idata, attrs, 1e-4, seed=3),
+                           "predict_draws")[1]
     with pytest.raises(EndostateInputError, match="n_runs"):
         compile_predictive(0, idata, attrs)
 

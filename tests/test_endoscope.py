@@ -616,29 +616,21 @@ def test_filter_file_ukf_default_with_netcdf(model, tmp_path):
         filter_log(sim.log, model, method="kalman")
 
 
-def test_compile_filter_compiles_what_the_filter_then_runs(model, caplog):
+def test_compile_filter_compiles_what_the_filter_then_runs(model, compile_log):
     """compile_filter (ahead of time, from the length alone) compiles the program a
     later filter_log of that length and those options runs: that call compiles
     nothing. (A length and stride no other test uses, so the first compile is
     this test's: the capture of compile messages is shown to work on it.)"""
-    import logging
-
     from endostate.estimate.run import compile_filter_log, filter_log
 
     log = _sim(6, 0.04)[1].log
     log = log._replace(**{k: getattr(log, k)[:701] for k in log._fields})
 
-    def compiles(fn):
-        caplog.clear()
-        with caplog.at_level(logging.DEBUG), jax.log_compiles(True):
-            fn()
-        return [r.getMessage() for r in caplog.records
-                if "estimate_core" in r.getMessage() and "compil" in r.getMessage().lower()]
-
-    assert compiles(lambda: compile_filter_log(701, model, smooth=True, output_stride=7))
-    result = []
-    assert not compiles(lambda: result.append(filter_log(log, model, smooth=True,
-                                                         output_stride=7)))
-    assert len(result[0].table) == len(range(0, 701, 7))
+    assert compile_log(lambda: compile_filter_log(701, model, smooth=True, output_stride=7),
+                       "estimate_core")[1]
+    result, again = compile_log(lambda: filter_log(log, model, smooth=True, output_stride=7),
+                                "estimate_core")
+    assert not again
+    assert len(result.table) == len(range(0, 701, 7))
     with pytest.raises(EndostateInputError, match="n_samples"):
         E.compile_filter(1, model)
