@@ -201,6 +201,13 @@ def held_in_batch(batch, calibration_batch: str, every: int = HOLD_EVERY) -> np.
     return out
 
 
+def fit_runs(batch) -> np.ndarray:
+    """(R,) bool: the runs the demo calibrates on: those of the first run's batch less
+    the ones :func:`held_in_batch` holds out."""
+    batch = np.asarray(batch).astype(str)
+    return (batch == batch[0]) & ~held_in_batch(batch, batch[0])
+
+
 def filter_campaign(camp: Campaign, model: Model, method: str, progress: bool = False,
                     threads: int | None = None, first: np.ndarray | None = None,
                     on_first: Callable[[pd.DataFrame], None] | None = None,
@@ -320,8 +327,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
     # the logs' length is the world's and the fit's runs follow from the simulator's
     # batches, so the filter's and the sampler's programs compile beside the
     # simulation (XLA compiles without the GIL), not after it
-    planned = np.asarray(batch_names(cfg.n_runs, cfg.n_batches))
-    n_fit = int(np.sum((planned == planned[0]) & ~held_in_batch(planned, planned[0])))
+    n_fit = int(fit_runs(batch_names(cfg.n_runs, cfg.n_batches)).sum())
     samplers: dict = {}
     compiler = ThreadPoolExecutor(2, thread_name_prefix="demo-compile")
     try:
@@ -340,7 +346,7 @@ def run_demo(out: str | Path = "reports/demo", quick: bool = False, seed: int = 
         batch = camp.runs["batch"].astype(str).to_numpy()
         first = str(batch[0])
         held_seen = held_in_batch(batch, first)
-        fit_on = (batch == first) & ~held_seen
+        fit_on = fit_runs(batch)
         _say(progress, f"[2/4] filter every run once ('{method}'): run features and figures; "
                        f"[3/4] calibrate on batch {first} less every {HOLD_EVERY}rd run "
                        f"({int(fit_on.sum())} runs, {cfg.chains} chains x {cfg.draws} draws) "

@@ -46,7 +46,8 @@ def draw_ahead(views=None, post: dict | None = None, prior: dict | None = None
     grids: force and tip angle, one panel a run) or only the parameter draws (the
     prior-posterior marginals and the pair plot), drawn ahead of the report's
     data (PNG bytes by name, :data:`AHEAD`): a caller draws them while other work
-    runs (the demo draws the grids while it samples) and hands them to
+    runs (the demo draws the grids while it samples, and the posterior's figures
+    in the fit's thread while its last runs are filtered) and hands them to
     :func:`~endostate.report.build.build_report` or
     :func:`~endostate.report.data.report_data` as ``drawn``. views: the run
     views (runs.csv order), or None; post, prior: name -> (S,) draws
