@@ -30,6 +30,7 @@ from endostate.parallel import WORKER_ENV, is_failure, run_tasks
 from endostate.sim.world import WorldConfig, simulate_campaign
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
+TESTS = str(Path(__file__).resolve().parent)
 TINY = WorldConfig(duration_scale=0.1)
 
 
@@ -61,7 +62,7 @@ def cluster(tmp_path_factory):
     """(address, {worker name: Popen}) of a scheduler and two single-thread workers."""
     top = tmp_path_factory.mktemp("cluster")
     sfile = top / "scheduler.json"
-    env = dict(os.environ, PYTHONPATH=SRC, **WORKER_ENV)
+    env = dict(os.environ, PYTHONPATH=SRC + os.pathsep + TESTS, **WORKER_ENV)
     common = ["--no-dashboard", "--host", "127.0.0.1"]
     procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--port", "0",
                                "--scheduler-file", str(sfile), *common], env=env,
@@ -197,29 +198,39 @@ def test_features_through_a_real_cluster_equal_the_single_process(cluster, tmp_p
 def test_a_worker_killed_mid_campaign_leaves_every_run_done_once(cluster, tmp_path, model,
                                                                  monkeypatch):
     """The first result kills the worker that has the most tasks in hand (SIGKILL, no
-    nanny to restart it); Dask reruns its tasks on the other worker."""
+    nanny to restart it); Dask reruns its tasks on the other worker. Each task waits
+    fleet_support.TASK_DELAY_S first, so the workers still hold tasks at the first result
+    (the paper's method on a tiny log takes milliseconds: all four tasks in flight could
+    end before the scheduler is asked)."""
     from distributed import Client
+
+    from fleet_support import slow_run_features
 
     address, workers = cluster
     root = _campaign(tmp_path / "camp", 8, seed=22)
     writes = Counter()
     killed = []
     real = feat.write_cached_run
+    client = Client(address, timeout=30)  # connected before the first result
 
     def counting(path, rec, cols):
         writes[rec["run_id"]] += 1
         if not killed:
-            with Client(address, timeout=30) as client:
-                busy = {info["name"]: len(client.processing().get(addr, ()))
-                        for addr, info in client.scheduler_info(n_workers=-1)["workers"].items()}
+            busy = {info["name"]: len(client.processing().get(addr, ()))
+                    for addr, info in client.scheduler_info(n_workers=-1)["workers"].items()}
             name = max(sorted(busy), key=busy.get)
             workers[name].kill()
             workers[name].wait(timeout=30)
             killed.append((name, busy))
         return real(path, rec, cols)
 
+    monkeypatch.setattr(feat, "compute_run_features", slow_run_features)
     monkeypatch.setattr(feat, "write_cached_run", counting)
-    result = feat.fill_feature_caches([root], method="paper", scheduler=address, progress=False)
+    try:
+        result = feat.fill_feature_caches([root], method="paper", scheduler=address,
+                                          progress=False)
+    finally:
+        client.close()
     assert killed and killed[0][1][killed[0][0]] >= 1, killed  # it had work when it died
     assert result.computed == 8 and result.reused == 0
     assert dict(writes) == {f"r{i:02d}": 1 for i in range(1, 9)}

@@ -173,3 +173,19 @@ def test_importing_any_module_switches_jax_to_float64():
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+def test_arviz_is_imported_late_and_quietly(tmp_path):
+    """The command line starts without arviz (about a second of import), and the one
+    place that imports it (:func:`endostate.io.import_arviz`) silences arviz's
+    import-time FutureWarning, which it prints on the first import of each day (its stamp
+    lives in the user cache directory, here a fresh one, so the warning is due)."""
+    code = ("import sys, endostate.cli, endostate.report.data; "
+            "assert 'arviz' not in sys.modules, 'arviz imported at start-up'; "
+            "from endostate.io import import_arviz; import_arviz()")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env.update(PYTHONPATH=str(PACKAGE.parent), XDG_CACHE_HOME=str(tmp_path), MPLBACKEND="Agg")
+    res = subprocess.run([sys.executable, "-W", "default", "-c", code], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stderr == ""

@@ -17,7 +17,6 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Mapping, NamedTuple, Sequence
 
-import arviz as az
 import numpy as np
 import pandas as pd
 
@@ -27,7 +26,7 @@ from endostate.calibrate.predict import (PREDICTION_COLUMNS, check_finite_predic
 from endostate.calibrate.model import summarize_draws
 from endostate.errors import EndostateInputError
 from endostate.estimate.run import METHODS
-from endostate.io import Campaign
+from endostate.io import Campaign, import_arviz
 from endostate.report.parameters import parameter_draws
 from endostate.report.predictive import BatchComparison, Predictive, energy_parts
 from endostate.report.runs import RunView
@@ -163,7 +162,7 @@ def sampler_report(idata) -> SamplerReport:
     div = int(np.asarray(idata.sample_stats["diverging"]).sum())
     with warnings.catch_warnings():  # one chain: arviz warns that E-BFMI needs more
         warnings.simplefilter("ignore")
-        bfmi = np.asarray(az.bfmi(idata))
+        bfmi = np.asarray(import_arviz().bfmi(idata))
     chains = int(idata.posterior.sizes["chain"])
     return SamplerReport(table=table, divergences=div, bfmi=bfmi, chains=chains,
                          draws=int(idata.posterior.sizes["draw"]),
