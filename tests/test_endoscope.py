@@ -301,11 +301,10 @@ def _reference_moments(mean, cov, delta_mm, params, iterations=300):
             jnp.sqrt(jnp.concatenate([var[:1], cov[E.I_SLACK, E.I_SLACK][None], var[1:]])))
 
 
-def test_output_transform_matches_300_iterations_over_the_operating_range(model):
-    # bends 80-160 deg, forces 0-7 N, stiffness 0.7-1.3 of the model's (+-15 %
-    # alternating per joint on top), each with the prior's spread of the
-    # constants (no camera: the widest sigma points) and a force sd of 0.3 N
-    params = E.model_params(model)
+def _operating_range(model, params):
+    """(means, covs, delta_mm) over bends 80-160 deg, forces 0-7 N, stiffness 0.7-1.3 of
+    the model's (+-15 % alternating per joint on top), each with the prior's spread of
+    the constants (no camera: the widest sigma points) and a force sd of 0.3 N."""
     e = model.endoscope
     m0, P0 = E.initial_belief(params)
     P = P0.at[E.I_FORCE, E.I_FORCE].set(0.3 ** 2)
@@ -317,9 +316,13 @@ def test_output_transform_matches_300_iterations_over_the_operating_range(model)
                 m = (m0.at[E.I_FORCE].set(force).at[E.I_SLACK].set(0.1)
                      .at[E.I_C:E.I_C + e.n_links].set(-jnp.log(stiff) - alt))
                 cases.append((m, float(e.ring_radius_mm) * np.deg2rad(bend) + 0.1))
-    means = jnp.stack([c[0] for c in cases])
-    covs = jnp.broadcast_to(P, (len(cases),) + P.shape)
-    delta = jnp.asarray([c[1] for c in cases])
+    return (jnp.stack([c[0] for c in cases]), jnp.broadcast_to(P, (len(cases),) + P.shape),
+            jnp.asarray([c[1] for c in cases]))
+
+
+def test_output_transform_matches_300_iterations_over_the_operating_range(model):
+    params = E.model_params(model)
+    means, covs, delta = _operating_range(model, params)
     fast = E.moments_over_time(means, covs, delta, params)
     ref_m, ref_sd = jax.jit(jax.vmap(lambda m, P, d: _reference_moments(m, P, d, params)))(
         means, covs, delta)
@@ -331,6 +334,33 @@ def test_output_transform_matches_300_iterations_over_the_operating_range(model)
     assert np.max(np.abs(np.asarray(fast.mean) - ref_m) / ref_sd) < 1e-2
     assert np.max(np.abs(np.asarray(fast.sd) - ref_sd) / ref_sd) < 1e-2
     assert np.max(np.abs(np.asarray(fast.mean)[:, 2:4] - ref_m[:, 2:4])) < 1e-2   # mm
+
+
+def test_force_and_angle_moments_equal_the_output_transform(model):
+    """force_angle_moments (the monitor's outputs, no chain solve) against
+    output_moments over the operating range and along a filtered log: equal to
+    rounding (measured 5e-15 relative in the force's variance, 1e-13 deg and 1e-13
+    relative in the angle's moments; the bound 1e-10 leaves room for other BLAS)."""
+    params = E.model_params(model)
+    means, covs, delta = _operating_range(model, params)
+    _, sim = _sim(3, 0.1)
+    prep = E.prepare_inputs(sim.log, params)
+    m0, P0 = E.initial_belief(params)
+    out = U.ukf_filter(E.PROCESS, E.state_space(params).measurements, m0, P0, prep.inputs,
+                       params, E.sigma_point_params(params), store_predicted=False)
+    means = jnp.concatenate([means, out.filtered_means[::5]])
+    covs = jnp.concatenate([covs, out.filtered_covs[::5]])
+    delta = jnp.concatenate([delta, prep.inputs.u.delta_mm[::5]])
+    om, ov, _ = jax.jit(jax.vmap(lambda m, P, d: E.output_moments(m, P, d, params)))(
+        means, covs, delta)
+    fm, fv, th, thv = jax.jit(jax.vmap(lambda m, P, d: E.force_angle_moments(m, P, d, params)))(
+        means, covs, delta)
+    om, ov = np.asarray(om), np.asarray(ov)
+    assert np.all(np.isfinite(ov[:, [0, 4]]))
+    assert np.max(np.abs(np.asarray(fm) - om[:, 0]) / np.sqrt(ov[:, 0])) < 1e-10
+    assert np.max(np.abs(np.asarray(fv) / ov[:, 0] - 1.0)) < 1e-10
+    assert np.max(np.abs(np.asarray(th) - om[:, 4])) < 1e-10                 # deg
+    assert np.max(np.abs(np.asarray(thv) / ov[:, 4] - 1.0)) < 1e-10
 
 
 def test_chain_solve_reaches_the_equilibrium_at_the_centre(model):

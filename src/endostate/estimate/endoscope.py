@@ -1037,6 +1037,48 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     return out_mean, out_var, full
 
 
+def force_angle_moments(mean: Array, cov: Array, delta_mm: Array,
+                        params: EndoscopeModelParams) -> tuple[Array, Array, Array, Array]:
+    """The force's and the tip angle's moments of :func:`output_moments`, without its chain.
+
+    mean (n,), cov (n, n), delta_mm (); returns (force mean N, force variance N^2,
+    tip angle mean deg, tip angle variance deg^2), the same unscented transform of z:
+
+    * the force f / (1 + eps_g) reads z's first two elements only. With z's root lower
+      triangular (a Cholesky factor, as :func:`moments_over_time` takes it), the points
+      along the other n_z - 2 columns carry the centre's force, and the root's leading
+      2 x 2 block is the Cholesky factor of z's leading 2 x 2 block: 4 points differ;
+    * the tip angle is the joints' sum, which the chain solve keeps at the total bend
+      theta = (delta - (b + e_delta)) / R_ring (:func:`~endostate.physics.mechanics.
+      equilibrium_residual`), linear in z: its transform is exact, the mean at z's mean
+      and the variance var(b + e_delta) / R_ring^2.
+
+    Equal to output_moments' to rounding (tests/test_endoscope.py); where z's covariance
+    has no Cholesky factor, output_moments takes :func:`ukf.safe_sqrt`'s repair and this
+    the 2 x 2 block's own factor.
+    """
+    idx = _z_index(_n_links(params))
+    nz = idx.shape[0]
+    a, b_, c = cov[I_FORCE, I_FORCE], cov[I_EPS_G, I_FORCE], cov[I_EPS_G, I_EPS_G]
+    l00 = jnp.sqrt(a)
+    l10 = jnp.where(l00 > 0, b_ / jnp.where(l00 > 0, l00, 1.0), 0.0)
+    l11 = jnp.sqrt(jnp.maximum(c - l10 * l10, 0.0))
+    wm, wc, scale = U.merwe_weights(nz, sigma_point_params(params))
+    f, g = mean[I_FORCE], mean[I_EPS_G]
+    df = scale * jnp.stack([l00, -l00, 0.0, 0.0])
+    dg = scale * jnp.stack([l10, -l10, l11, -l11])
+    force0 = f / (1.0 + g)
+    force = (f + df) / (1.0 + g + dg)                  # the 4 points that move the force
+    w, rest = wm[1], 2 * (nz - 2)                      # rest: points at the centre's force
+    fm = (wm[0] + rest * w) * force0 + w * jnp.sum(force)
+    fv = (wc[0] + rest * w) * (force0 - fm) ** 2 + w * jnp.sum((force - fm) ** 2)
+    e = params.endoscope
+    to_deg = 180.0 / np.pi
+    th = to_deg * total_angle_rad(delta_mm, mean[I_SLACK], e.ring_radius_mm)
+    thv = (to_deg / e.ring_radius_mm) ** 2 * (cov[I_SLACK, I_SLACK] + params.filter.lvdt_sd_mm ** 2)
+    return fm, fv, th, thv
+
+
 def _chunk_moments(means: Array, covs: Array, delta_mm: Array, params: EndoscopeModelParams,
                    full_cov: bool):
     """:func:`output_moments` over one chunk (B samples). The square roots are

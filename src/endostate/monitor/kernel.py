@@ -543,12 +543,13 @@ def _block(c: MonitorCarry, xb, par: MonitorParams, cfg: MonitorConfig) -> Monit
     sp = E.sigma_point_params(p)
 
     def ukf(m, x):
+        # a padded slot (ok False) is stepped too and its result dropped: a select
+        # costs less than a conditional a slot, and padding is at most a block a chunk
         dt_i, u_i, y_i, cam_i, ok = x
-        masks = (jnp.isfinite(y_i), jnp.isfinite(cam_i))
-        def step(m):
-            m, out = U.ukf_step(m, (dt_i, u_i, (y_i, cam_i), masks), E.PROCESS, meas, p, sp)
-            return m, out[4].astype(jnp.int32)
-        return lax.cond(ok, step, lambda m: (m, jnp.zeros((), jnp.int32)), m)
+        masks = (jnp.isfinite(y_i) & ok, jnp.isfinite(cam_i) & ok)
+        new, out = U.ukf_step(m, (dt_i, u_i, (y_i, cam_i), masks), E.PROCESS, meas, p, sp)
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, m)
+        return new, jnp.where(ok, out[4].astype(jnp.int32), 0)
 
     (mean, cov, refused), h = lax.scan(ukf, (c.mean, c.cov, c.refused),
                                        (dt, u, y_lc, cam, valid))
@@ -603,11 +604,10 @@ def _output(s: MonitorCarry, x, par: MonitorParams, cfg: MonitorConfig):
     t, u = x[0], x[2]
     k = s.k - 1                      # the stride sample's index
     knob = s.knob_mm
-    om, ov, _ = E.output_moments(s.mean, s.cov, u.delta_mm, p)
-    force = om[0]
-    sd_f = jnp.sqrt(jnp.maximum(ov[0], 0.0))
-    th_deg = om[4]
-    sd_th = jnp.sqrt(jnp.maximum(ov[4], 0.0))
+    # the two outputs the features take, as output_moments gives them (no chain solve)
+    force, var_f, th_deg, var_th = E.force_angle_moments(s.mean, s.cov, u.delta_mm, p)
+    sd_f = jnp.sqrt(jnp.maximum(var_f, 0.0))
+    sd_th = jnp.sqrt(jnp.maximum(var_th, 0.0))
     # contact rule (module doc)
     still = jnp.abs(knob - s.knob_ring[0]) <= CONTACT_STILL_MM
     full = k >= cfg.stride * CONTACT_STILL_OUTPUTS
