@@ -572,6 +572,8 @@ def test_batchings_equal_single_logs(model):
             np.testing.assert_allclose(b.smoothed.mean, a.smoothed.mean, rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(b.filtered.sd, a.filtered.sd, rtol=1e-9, atol=1e-12)
             assert b.fixes_used == a.fixes_used and b.log_likelihood == pytest.approx(a.log_likelihood)
+    with pytest.raises(EndostateInputError, match="whole number >= 1"):
+        E.filter_batch(logs, model, workers=0)
     with pytest.raises(EndostateInputError, match="equal length"):
         E.filter_batch([logs[0], logs[1]._replace(**{k: getattr(logs[1], k)[:-5] for k in
                                                       logs[1]._fields})], model)

@@ -177,7 +177,6 @@ and the friendly wrappers :func:`filter_arrays` and :func:`filter_batch`.
 from __future__ import annotations
 
 import functools
-import os
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple, Optional, Sequence
 
@@ -190,6 +189,7 @@ from scipy.signal import savgol_filter
 from endostate.errors import EndostateInputError
 from endostate.estimate import ukf as U
 from endostate.io import MAX_LOG_SAMPLES, SensorLog
+from endostate.parallel import check_threads
 from endostate.params import EndoscopeParams, FilterParams, Model
 from endostate.physics import trig
 from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_arms_mm,
@@ -1275,28 +1275,27 @@ BATCHINGS = ("map", "threads", "vmap", "loop")
 
 def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
                  spindle_rpm: float | None = None, full_cov: bool = False,
-                 batching: str = "map", output_stride: int = 1,
+                 batching: str = "threads", output_stride: int = 1,
                  workers: int | None = None,
                  filtered_outputs: bool = True) -> list[EndoscopeEstimate]:
     """Filter many logs of equal length with one compiled program.
 
-    batching: "map" (lax.map over logs in one call), "threads" (single-log
-    calls of the jitted program on a pool of ``workers`` threads, default one
-    per CPU), "loop" (a Python loop of single-log calls) or "vmap" (for
-    accelerators; on a CPU it also evaluates the camera model at every step,
-    because lax.cond becomes a select under vmap, and was 7-11x slower). On
-    this 2-core CPU "map", "threads" and "loop" were within the noise of each
-    other with outputs (probably because XLA already spreads the output
-    transform's kernels over the cores); for the scan alone threads were the
-    fastest.
-    filtered_outputs: as in :func:`filter_arrays`.
-    Measured in benchmarks/bench_filter.py (BENCHMARKS.md). Every batching
-    is safe from many threads at once: the filter and the output transform
-    call no LAPACK kernel (:mod:`endostate.estimate.ukf`, "Linear algebra").
+    batching: "threads" (single-log calls of the jitted program on a pool of
+    ``workers`` threads, a whole number >= 1, default one per CPU), "map"
+    (lax.map over logs in one call), "loop" (a Python loop of single-log calls)
+    or "vmap" (for accelerators; on a CPU it also evaluates the camera model at
+    every step, because lax.cond becomes a select under vmap, and was 7-11x
+    slower). On the 2-core CPU, 27 full-length logs with outputs at every 10th
+    sample: threads 6.2 s, loop 9.5 s, map 10.8 s after compile
+    (benchmarks/bench_filter.py, BENCHMARKS.md).
+    filtered_outputs: as in :func:`filter_arrays`. Every batching is safe from
+    many threads at once: the filter and the output transform call no LAPACK
+    kernel (:mod:`endostate.estimate.ukf`, "Linear algebra").
     """
     if batching not in BATCHINGS:
         raise ValueError(f"batching must be one of {', '.join(map(repr, BATCHINGS))}, "
                          f"got {batching!r}")
+    n_threads = check_threads(workers, len(logs)) if batching == "threads" else 1
     params = model_params(model, spindle_rpm)
     preps = [prepare_inputs(log, params, where=f"logs[{i}]") for i, log in enumerate(logs)]
     if not preps:
@@ -1314,8 +1313,7 @@ def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,
     if batching == "loop":
         return [single(p) for p in preps]
     if batching == "threads":
-        n = max(1, min(len(preps), int(workers) if workers else (os.cpu_count() or 1)))
-        with ThreadPoolExecutor(n, thread_name_prefix="filter_batch") as pool:
+        with ThreadPoolExecutor(n_threads, thread_name_prefix="filter_batch") as pool:
             return list(pool.map(single, preps))
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[p.inputs for p in preps])
     res = _batch_jit(stacked, params, batching=batching, **settings)
