@@ -365,3 +365,23 @@ def test_tables_other_than_numbers_keep_the_pandas_writer(tmp_path, frame):
     assert path.read_text() == io.csv_safe(frame).to_csv(index=False)
     if "run_id" in frame:
         assert "'=1+2" in path.read_text() and '"r,2"' in path.read_text()
+
+
+@pytest.mark.parametrize("value", [0, -1, 2.5, True, "3", float("nan"), float("inf"), None])
+def test_whole_number_refuses_what_is_not_one_in_one_line(value):
+    """errors.whole_number, the one check of every count (runs, draws, threads, stride):
+    a bool, a string, NaN, an infinity or a fraction is refused with the key, never a
+    TypeError or ValueError from int()."""
+    from endostate.errors import whole_number
+
+    with pytest.raises(EndostateInputError, match=r"^--runs: expected a whole number >= 1, got"):
+        whole_number(value, "--runs")
+
+
+def test_whole_number_accepts_whole_floats_and_numpy_ints_in_range():
+    from endostate.errors import whole_number
+
+    assert whole_number(3.0, "k") == 3 and type(whole_number(np.int64(4), "k")) is int
+    assert whole_number(0, "k", 0) == 0
+    with pytest.raises(EndostateInputError, match="from 1 to 5, got 6"):
+        whole_number(6, "k", 1, 5)

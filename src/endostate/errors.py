@@ -8,6 +8,9 @@ with status 2; it never shows a traceback for bad input.
 
 from __future__ import annotations
 
+import math
+import numbers
+
 
 def one_line(text: object) -> str:
     """``text`` with line breaks and other unprintable characters escaped (\\n, \\x1b):
@@ -22,3 +25,20 @@ class EndostateInputError(ValueError):
         self.where = one_line(where)
         self.what = one_line(what)
         super().__init__(f"{self.where}: {self.what}")
+
+
+def whole_number(value: object, where: str, low: int = 1, high: int | None = None,
+                 expected: str | None = None) -> int:
+    """``value`` as an int if it is a whole number from ``low`` to ``high`` (None: no upper
+    bound), else :class:`EndostateInputError` at ``where``. A bool, a string, NaN or an
+    infinity is not a whole number; 3.0 is. expected: the message's "expected ..." text
+    (default "a whole number >= low", or "from low to high")."""
+    ok = (isinstance(value, numbers.Real) and not isinstance(value, bool)
+          and math.isfinite(value) and int(value) == value and value >= low
+          and (high is None or value <= high))
+    if not ok:
+        if expected is None:
+            expected = (f"a whole number >= {low}" if high is None
+                        else f"a whole number from {low} to {high}")
+        raise EndostateInputError(where, f"expected {expected}, got {value!r}")
+    return int(value)

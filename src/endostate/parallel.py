@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterable
 import jax
 from tqdm.auto import tqdm
 
-from endostate.errors import EndostateInputError
+from endostate.errors import EndostateInputError, whole_number
 
 #: Environment of LocalCluster workers: one thread for XLA and BLAS each.
 WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
@@ -89,9 +89,7 @@ def check_threads(threads: int | None, tasks: int) -> int:
     CPU when None; never more than the tasks (and at least 1)."""
     if threads is None:
         threads = os.cpu_count() or 1
-    if isinstance(threads, bool) or int(threads) != threads or threads < 1:
-        raise EndostateInputError("--threads", f"expected a whole number >= 1, got {threads}")
-    return max(1, min(int(threads), int(tasks)))
+    return max(1, min(whole_number(threads, "--threads"), int(tasks)))
 
 
 def safe_call(fn: Callable, *args) -> Any:
@@ -137,8 +135,7 @@ def run_tasks(tasks: Iterable[Task], on_result: Callable[[str, Any], None],
     and propagates. total: the number of tasks, for the progress bar (and 0
     starts no cluster).
     """
-    if isinstance(n_workers, bool) or int(n_workers) != n_workers or n_workers < 1:
-        raise EndostateInputError("--workers", f"expected a whole number >= 1, got {n_workers}")
+    whole_number(n_workers, "--workers")
     if total == 0:
         return
     bar = tqdm(total=total, desc=desc, unit=unit, disable=not progress)

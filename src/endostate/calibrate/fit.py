@@ -35,7 +35,7 @@ from endostate import __version__
 from endostate.calibrate.features import FEATURE_VERSION, N_THETA_POINTS, campaign_features
 from endostate.calibrate.model import (ModelConfig, ModelData, Priors, default_config,
                                        model_data, model_data_shapes, removal_model)
-from endostate.errors import EndostateInputError
+from endostate.errors import EndostateInputError, whole_number
 from endostate.estimate import run as est
 from endostate.io import Campaign, as_campaign, atomic_path, check_output_file, import_arviz
 from endostate.params import Model, load_model
@@ -302,8 +302,7 @@ def compile_fit(n_runs: int, config: ModelConfig, samplers: dict, priors: Priors
     compiles while it simulates, in another thread: XLA compiles without the GIL).
     Returns the sampler (also in ``samplers``).
     """
-    if isinstance(n_runs, bool) or int(n_runs) != n_runs or n_runs < 1:
-        raise EndostateInputError("n_runs", f"expected a positive whole number, got {n_runs!r}")
+    whole_number(n_runs, "n_runs")
     settings = dict(chains=chains, draws=draws, warmup=warmup, chain_method=chain_method,
                     dense_globals=dense_globals, progress=progress)
     sampler = _sampler_of(samplers, config, priors, settings)
@@ -440,8 +439,7 @@ def calibrate_campaign(campaign: Campaign | str | Path, model_path: str | Path |
     t0 = time.perf_counter()
     for name, value, low in (("--chains", chains, 1), ("--draws", draws, 1),
                              ("--warmup", warmup, 0)):
-        if isinstance(value, bool) or int(value) != value or value < low:
-            raise EndostateInputError(name, f"expected a whole number >= {low}, got {value!r}")
+        whole_number(value, name, low)
     camp = as_campaign(campaign)
     path = Path(out) if out is not None else camp.root / "posterior.nc"
     check_output_file(path, what="posterior file")

@@ -25,7 +25,7 @@ from endostate.calibrate.fit import POSTERIOR_FORMAT
 from endostate.calibrate.model import (MassDraws, ModelConfig, draw_from_posterior,
                                        model_data, model_data_shapes, new_batch_ids,
                                        predict_draws, summarize_draws)
-from endostate.errors import EndostateInputError
+from endostate.errors import EndostateInputError, whole_number
 from endostate.io import (Campaign, as_campaign, check_name, check_output_file,
                           check_posterior_variables, json_attr, read_inference_data,
                           write_table)
@@ -164,8 +164,7 @@ def compile_predictive(n_runs: int, idata, attrs: dict) -> None:
 
     For work that has the posterior before the features of every run it will
     predict (the demo, while its last runs are filtered)."""
-    if isinstance(n_runs, bool) or int(n_runs) != n_runs or n_runs < 1:
-        raise EndostateInputError("n_runs", f"expected a positive whole number, got {n_runs!r}")
+    whole_number(n_runs, "n_runs")
     config = ModelConfig(**json.loads(attrs["config"]))
     n = int(n_runs)
     draw = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),

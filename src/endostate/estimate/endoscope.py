@@ -186,7 +186,7 @@ import numpy as np
 from jax import Array, lax
 from scipy.signal import savgol_filter
 
-from endostate.errors import EndostateInputError
+from endostate.errors import EndostateInputError, whole_number
 from endostate.estimate import ukf as U
 from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.parallel import check_threads
@@ -1263,10 +1263,7 @@ def compile_filter(n_samples: int, model: Model, smooth: bool = False,
 
 def check_stride(output_stride) -> int:
     """output_stride as an int >= 1, else EndostateInputError."""
-    if isinstance(output_stride, bool) or int(output_stride) != output_stride or output_stride < 1:
-        raise EndostateInputError("output_stride", f"expected a whole number >= 1, got "
-                                                   f"{output_stride!r}")
-    return int(output_stride)
+    return whole_number(output_stride, "output_stride")
 
 
 #: filter_batch's batchings; the first is the default.

@@ -64,7 +64,7 @@ import numpy as np
 import pandas as pd
 from scipy.signal import lfilter
 
-from endostate.errors import EndostateInputError
+from endostate.errors import EndostateInputError, whole_number
 from endostate.io import (SensorLog, log_frame, staged_folder, write_campaign_runs, write_log,
                           write_table, write_text)
 from endostate.parallel import check_threads, thread_map
@@ -926,11 +926,9 @@ def simulate_campaign(outdir: str | Path, n_runs: int = 27, n_batches: int = 3, 
     start = time.perf_counter()
     config = with_mismatch(config, mismatch)
     outdir = Path(outdir)
-    if isinstance(n_runs, bool) or int(n_runs) != n_runs or n_runs < 1:
-        raise EndostateInputError("--runs", f"expected a positive whole number, got {n_runs}")
-    if isinstance(n_batches, bool) or int(n_batches) != n_batches or not 1 <= n_batches <= n_runs:
-        raise EndostateInputError("--batches", f"expected a whole number from 1 to the number "
-                                               f"of runs ({n_runs}), got {n_batches}")
+    n_runs = whole_number(n_runs, "--runs")
+    whole_number(n_batches, "--batches", 1, n_runs,
+                 expected=f"a whole number from 1 to the number of runs ({n_runs})")
     if log_format not in LOG_FORMATS:
         raise EndostateInputError("log_format", f"expected one of {', '.join(LOG_FORMATS)}, "
                                                 f"got '{log_format}'")
@@ -1186,9 +1184,7 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
     """
     start = time.perf_counter()
     outdir = Path(outdir)
-    if isinstance(n_sessions, bool) or int(n_sessions) != n_sessions or n_sessions < 1:
-        raise EndostateInputError("--runs", f"expected a positive whole number of sessions, "
-                                            f"got {n_sessions}")
+    whole_number(n_sessions, "--runs", expected="a whole number of sessions >= 1")
     if log_format not in LOG_FORMATS:
         raise EndostateInputError("log_format", f"expected one of {', '.join(LOG_FORMATS)}, "
                                                 f"got '{log_format}'")

@@ -64,7 +64,7 @@ import pandas as pd
 
 from endostate.calibrate.fit import diagnostics_table, fit_features
 from endostate.calibrate.model import Priors, draw_from_posterior, model_data, predict_draws
-from endostate.errors import EndostateInputError
+from endostate.errors import EndostateInputError, whole_number
 from endostate.io import check_output_folder, write_text
 from endostate.parallel import run_tasks
 from endostate.params import load_model
@@ -377,8 +377,7 @@ def run_batch_coverage(reps: int = 100, out: str | Path = "reports/coverage_batc
     :func:`endostate.validation.coverage.run_coverage`.
     """
     t0 = time.perf_counter()
-    if isinstance(reps, bool) or int(reps) != reps or reps < 0:
-        raise EndostateInputError("--reps", f"expected a whole number >= 0, got {reps}")
+    whole_number(reps, "--reps", 0)
     if config.rank_draws > config.chains * config.draws:
         raise EndostateInputError("coverage", f"rank_draws ({config.rank_draws}) exceeds "
                                               f"chains x draws ({config.chains * config.draws})")

@@ -86,7 +86,7 @@ from endostate.calibrate import model as calibrate_model
 from endostate.calibrate.fit import diagnostics_table, fit_features
 from endostate.calibrate.model import (Priors, default_config, draw_from_posterior, model_data,
                                        predict_draws, removal_model)
-from endostate.errors import EndostateInputError
+from endostate.errors import EndostateInputError, whole_number
 from endostate.estimate.run import check_method, filter_log
 from endostate.io import check_output_folder, write_text
 from endostate.parallel import run_tasks
@@ -457,8 +457,7 @@ def run_coverage(reps: int = 100, out: str | Path = "reports/coverage",
     """
     t0 = time.perf_counter()
     for name, value in (("--reps", reps), ("--filter-reps", filter_reps)):
-        if isinstance(value, bool) or int(value) != value or value < 0:
-            raise EndostateInputError(name, f"expected a whole number >= 0, got {value}")
+        whole_number(value, name, 0)
     if sbc.rank_draws > sbc.chains * sbc.draws:
         raise EndostateInputError("coverage", f"rank_draws ({sbc.rank_draws}) exceeds chains x "
                                               f"draws ({sbc.chains * sbc.draws})")
