@@ -22,9 +22,11 @@ the carry. Per sample:
 1. the UKF step (:func:`endostate.estimate.ukf.ukf_step` with the endoscope's
    model, the scan body of the batch filter);
 2. at every ``stride``-th sample (the campaign stride of the run features,
-   :data:`endostate.estimate.run.CAMPAIGN_STRIDE`), the output transform
-   (:func:`endostate.estimate.endoscope.output_moments`) gives the force and
-   tip angle with their sds; the trapezoids of the run features' integrands
+   :data:`endostate.estimate.run.CAMPAIGN_STRIDE`), the force and tip angle
+   with their sds, as the output transform gives them
+   (:func:`endostate.estimate.endoscope.force_angle_moments`: the two outputs of
+   :func:`~endostate.estimate.endoscope.output_moments` in closed form, without
+   the chain solve); the trapezoids of the run features' integrands
    (mu F, |mu| sd_F, dmu/dgamma F, sd_theta) from the previous such sample are
    added, clipped to the grinding window [grind_start, now] exactly as
    :func:`endostate.physics.removal.window_integral` clips them (the
@@ -595,8 +597,8 @@ def spectrum_bands(psd_sum: Array, n_segments: Array, par: MonitorParams,
 
 
 def _output(s: MonitorCarry, x, par: MonitorParams, cfg: MonitorConfig):
-    """The output transform at a stride sample (the last slot of a block, just
-    stepped): contact rule, the features' trapezoids, the angle's histogram
+    """The per-stride-sample work (the last slot of a block, just stepped): the
+    force's and the angle's moments, the contact rule, the features' trapezoids, the angle's histogram
     weights, a completed segment's periodogram joining the spectrum (and the
     spectrum's bands then recomputed)."""
     p = par.endo
