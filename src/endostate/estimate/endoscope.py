@@ -1267,7 +1267,7 @@ def check_stride(output_stride) -> int:
 
 
 #: filter_batch's batchings; the first is the default.
-BATCHINGS = ("map", "threads", "vmap", "loop")
+BATCHINGS = ("threads", "map", "vmap", "loop")
 
 
 def filter_batch(logs: Sequence[SensorLog], model: Model, smooth: bool = False,

@@ -598,9 +598,9 @@ def spectrum_bands(psd_sum: Array, n_segments: Array, par: MonitorParams,
 
 def _output(s: MonitorCarry, x, par: MonitorParams, cfg: MonitorConfig):
     """The per-stride-sample work (the last slot of a block, just stepped): the
-    force's and the angle's moments, the contact rule, the features' trapezoids, the angle's histogram
-    weights, a completed segment's periodogram joining the spectrum (and the
-    spectrum's bands then recomputed)."""
+    force's and the angle's moments, the contact rule, the features' trapezoids,
+    the angle's histogram weights, a completed segment's periodogram joining the
+    spectrum (and the spectrum's bands then recomputed)."""
     p = par.endo
     L, R = cfg.nperseg, _ring(cfg)
     t, u = x[0], x[2]
