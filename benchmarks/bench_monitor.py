@@ -12,7 +12,9 @@ advance alone over the prepared samples in rows of 100 (as the Monitor steps
 them at 1 kHz), and, where the tree has it, the advance and the row in one
 call (``monitor_step_row``, what the Monitor runs once a row). Each also in
 process CPU time (``time.process_time``), less
-disturbed than wall time where other jobs share the core.
+disturbed than wall time where other jobs share the core. Last, one pass split
+into the kernel's calls, the streaming preparation and the Monitor's own Python,
+and a kernel call's fixed cost (a chunk of no samples).
 
     python benchmarks/bench_monitor.py [--duration-scale 1.0] [--chunk 100]
 """
@@ -236,6 +238,59 @@ def main():
         pairs.append(t_mon / (time.perf_counter() - t0))
     print(f"  interleaved pairs, monitor / (batch scan + outputs): median "
           f"{np.median(pairs):.2f} ({', '.join(f'{x:.2f}' for x in pairs)})")
+
+    # one more pass, split: the kernel's calls (each waited for) and StreamPrep.push, timed
+    # from inside the Monitor; the rest is the Monitor's own Python
+    from endostate.monitor import prep as MP
+
+    acc = {"kernel": 0.0, "prep": 0.0}
+    real_run, real_push = K._run_step, MP.StreamPrep.push
+
+    def run_step(*a):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(real_run(*a))
+        acc["kernel"] += time.perf_counter() - t0
+        return out
+
+    def push(self, *a):
+        t0 = time.perf_counter()
+        out = real_push(self, *a)
+        acc["prep"] += time.perf_counter() - t0
+        return out
+
+    K._run_step, MP.StreamPrep.push = run_step, push
+    try:
+        t0 = time.perf_counter()
+        run_once()
+        total = time.perf_counter() - t0
+    finally:
+        K._run_step, MP.StreamPrep.push = real_run, real_push
+    print(f"  one pass split: {total:.2f} s = kernel calls {acc['kernel']:.2f} s + streaming "
+          f"preparation {acc['prep']:.2f} s + the Monitor's own Python "
+          f"{total - acc['kernel'] - acc['prep']:.2f} s")
+    # a kernel call's fixed cost: the step over a chunk of no samples, against a jitted
+    # identity on the same arguments (dispatch and transfers only)
+    empty = K.pad_chunk(slice_samples(samples, 0, 0), K.CHUNK_SAMPLES, 0)
+    s = jax.block_until_ready(K.init_state(s0.config, s0.params))
+    s = K.monitor_advance(s, empty, **kw)
+    jax.block_until_ready(s.floats)
+    t0 = time.perf_counter()
+    for _ in range(500):
+        s = K.monitor_advance(s, empty, **kw)
+    jax.block_until_ready(s.floats)
+    empty_us = 1e6 * (time.perf_counter() - t0) / 500
+    ident = jax.jit(lambda p, f, i, h, d, m: (f + 0.0, i + 0, h, d[0, 0]),
+                    donate_argnums=(1, 2, 3))
+    meta = np.zeros(3, np.int64)
+    f, i, h = (jax.numpy.array(a) for a in (s.floats, s.ints, s.theta_hist))
+    f, i, h, _ = jax.block_until_ready(ident(s.params, f, i, h, empty.data, meta))
+    t0 = time.perf_counter()
+    for _ in range(500):
+        f, i, h, _ = ident(s.params, f, i, h, empty.data, meta)
+    jax.block_until_ready(f)
+    ident_us = 1e6 * (time.perf_counter() - t0) / 500
+    print(f"  a kernel call over no samples: {empty_us:.0f} us (a jitted identity on the same "
+          f"arguments: {ident_us:.0f} us); one call a row, {rows} rows a pass")
     print(f"load average: {os.getloadavg()}")
 
 
