@@ -164,9 +164,8 @@ def compile_predictive(n_runs: int, idata, attrs: dict) -> None:
 
     For work that has the posterior before the features of every run it will
     predict (the demo, while its last runs are filtered)."""
-    whole_number(n_runs, "n_runs")
+    n = whole_number(n_runs, "n_runs")
     config = ModelConfig(**json.loads(attrs["config"]))
-    n = int(n_runs)
     draw = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
                         draw_from_posterior(idata.posterior))
     ids = new_batch_ids([], [])

@@ -480,6 +480,15 @@ def process_f(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) 
     return x.at[I_SLACK].add(creep).at[I_FORCE].add(x[I_BETA] * u.knob_step_mm)
 
 
+def _slack_row(x: Array, u: StepInputs, dt: Array, e: EndoscopeParams) -> Array:
+    """dt grad(c T)(x) (n,): the slack's row of d process_f / dx less its identity part
+    (T linear in eps_a1 and f, so the gradient has three entries)."""
+    c = x[I_CREEP]
+    return (jnp.zeros(x.shape[-1], x.dtype).at[I_CREEP].set(dt * _tension_n(x, u.delta_mm, e))
+            .at[I_EPS_A1].set(dt * (e.intrinsic_slope_n_per_mm * u.delta_mm) * c)
+            .at[I_FORCE].set(dt * e.force_gain * c))
+
+
 def process_adjoint(lam: Array, Lam: Array, x: Array, u: StepInputs, dt: Array,
                     params: EndoscopeModelParams) -> tuple[Array, Array]:
     """(A' lam, A' Lam A) for A = d process_f / dx at x (n,): lam (n,), Lam (n, n).
@@ -489,14 +498,8 @@ def process_adjoint(lam: Array, Lam: Array, x: Array, u: StepInputs, dt: Array,
     + e_b r_b' + e_f r_f', and both products are rank-one corrections (no
     n x n matmul): the smoother's backward step (ukf.ProcessModel.adjoint).
     """
-    e = params.endoscope
-    n = x.shape[-1]
-    c = x[I_CREEP]
-    zero = jnp.zeros(n, x.dtype)
-    r_b = (zero.at[I_CREEP].set(dt * _tension_n(x, u.delta_mm, e))
-           .at[I_EPS_A1].set(dt * c * e.intrinsic_slope_n_per_mm * u.delta_mm)
-           .at[I_FORCE].set(dt * c * e.force_gain))
-    r_f = zero.at[I_BETA].set(u.knob_step_mm)
+    r_b = _slack_row(x, u, dt, params.endoscope)
+    r_f = jnp.zeros(x.shape[-1], x.dtype).at[I_BETA].set(u.knob_step_mm)
     lam_a = lam + r_b * lam[I_SLACK] + r_f * lam[I_FORCE]
     B = Lam + jnp.outer(Lam[:, I_SLACK], r_b) + jnp.outer(Lam[:, I_FORCE], r_f)   # Lam A
     return lam_a, B + jnp.outer(r_b, B[I_SLACK]) + jnp.outer(r_f, B[I_FORCE])
@@ -523,12 +526,10 @@ def process_moments(mean: Array, cov: Array, u: StepInputs, dt: Array,
     P = cov
     # E[c T(x)] = c T(m) + p P_c,eps + G P_c,f; gradient of c T(x) at the mean
     ct_mean = c * T + p * P[I_CREEP, I_EPS_A1] + g_n * P[I_CREEP, I_FORCE]
-    n = mean.shape[-1]
     # A = df/dx at the mean: the identity but for the slack row, e_b + dt grad(c T),
     # and the force row, e_f + knob_step e_beta; so P A' changes two columns of P
     # and A (P A') two rows (no n x n matmul)
-    r_b = (jnp.zeros(n, mean.dtype).at[I_CREEP].set(dt * T).at[I_EPS_A1].set(dt * p * c)
-           .at[I_FORCE].set(dt * g_n * c))
+    r_b = _slack_row(mean, u, dt, e)
     knob = u.knob_step_mm
     new_mean = (mean.at[I_SLACK].add(dt * ct_mean)
                 .at[I_FORCE].add(mean[I_BETA] * knob))
