@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pandas as pd
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from endostate.calibrate.features import band_columns, run_features, theta_columns
 from endostate.calibrate.model import ModelConfig
@@ -67,20 +67,29 @@ def whole(model, sim, files):
 
 # --- streaming preparation ---------------------------------------------------------
 
-def _bad_log(log):
+def _bad_log(log, gap_s: float = 0.0):
+    """A NaN burst in the load cell, LVDT samples outside its travel and, if
+    gap_s, the samples after row 2500 shifted later by gap_s (a time gap)."""
     fc = np.array(log.fcell_n)
     fc[1000:1030] = np.nan                 # a NaN burst
     d = np.array(log.delta_mm)
     d[1500:1505] = 500.0                   # LVDT outside its travel: bridged
-    return log._replace(fcell_n=fc, delta_mm=d)
+    t = np.array(log.t_s)
+    t[2500:] += gap_s
+    return log._replace(t_s=t, fcell_n=fc, delta_mm=d)
 
 
+@pytest.mark.parametrize("gap_s", [0.0, 3.0])
 @settings(max_examples=15)
-@given(st.lists(st.integers(1, 400), min_size=1, max_size=60))
-def test_stream_prep_equals_prepare_inputs(model, sim, sizes):
+@given(sizes=st.lists(st.integers(1, 400), min_size=1, max_size=60))
+@example(sizes=[100] * 30)        # the gap inside one placement of 100 samples
+def test_stream_prep_equals_prepare_inputs(model, sim, gap_s, sizes):
     """Every sample's filter inputs equal the batch preparation's (1e-12: the
-    window sums are added in another order), for any chunking."""
-    log = _bad_log(sim.log)
+    window sums are added in another order), for any chunking, with a time
+    gap of 3 s (250 spindle periods: the window rows then either span it or
+    take only the windows touched, by the chunk size: chunks of 100 do
+    the latter) in the log too."""
+    log = _bad_log(sim.log, gap_s)
     params = E.model_params(model)
     batch = E.prepare_inputs(log, params)
     sp = StreamPrep(params)

@@ -34,7 +34,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy.ndimage import convolve1d
 from scipy.signal import savgol_coeffs
 
 from endostate.errors import EndostateInputError
@@ -90,16 +89,6 @@ def slice_samples(p: PreparedSamples, lo: int, hi: int) -> PreparedSamples:
     return PreparedSamples(*(a[lo:hi] for a in p))
 
 
-class _Window:
-    __slots__ = ("a", "b", "end")
-
-    def __init__(self):
-        # sums of (w, w^2, w F_cell, w delta, w delta~) from each sample's a part and b part
-        self.a = np.zeros(5)
-        self.b = np.zeros(5)
-        self.end = -1
-
-
 class StreamPrep:
     """Incremental :func:`~endostate.estimate.endoscope.prepare_inputs` (module doc).
 
@@ -125,9 +114,17 @@ class StreamPrep:
         self.n_in = 0                 # samples received
         self.n_out = 0                # samples emitted
         self.origin: float | None = None
-        self.windows: dict[int, _Window] = {}
+        # the open load-cell windows (numbers, sorted), their sums of (w, w^2, w F_cell,
+        # w delta, w delta~) and last sample with weight (-1: none); the closed ones
+        # not yet written (in window order): last sample and sums
+        self.open_ids = np.zeros(0, np.int64)
+        self.open_sums = np.zeros((0, 5))
+        self.open_end = np.zeros(0, np.int64)
+        self.closed_end = np.zeros(0, np.int64)
+        self.closed_sums = np.zeros((0, 5))
         self.placed = 0               # samples whose window weights are accumulated
-        self._sd_cache: dict[int, float] = {}
+        self.low_touch: int | None = None   # lowest window of the last placed sample
+        self._coeffs: np.ndarray | None = None
         self.last_t: float | None = None
         e = params.endoscope
         self._a1, self._a0, self._g = (float(e.intrinsic_slope_n_per_mm),
@@ -242,14 +239,17 @@ class StreamPrep:
     def _smoothed(self, d: np.ndarray, final: bool) -> np.ndarray:
         """delta~ of the buffer. Away from the log's ends only the interior values
         are used: they are savgol_filter's own convolution (mode "interp" convolves
-        with mode "constant", then refits the edges), computed without the edge
-        fits; at the log's start and end, smoothed_delta_mm itself."""
+        with mode "constant", then refits the edges), computed here for the interior
+        only (the first and last m values NaN: never read); at the log's start and
+        end, smoothed_delta_mm itself."""
         m = self.m
         if final or self.base == 0 or d.shape[0] < 2 * m + 1:
             return E.smoothed_delta_mm(d, m)
-        if getattr(self, "_coeffs", None) is None:
-            self._coeffs = savgol_coeffs(2 * m + 1, 2)
-        return convolve1d(d, self._coeffs, mode="constant")
+        if self._coeffs is None:
+            self._coeffs = savgol_coeffs(2 * m + 1, 2)   # symmetric: convolution = correlation
+        sd = np.full(d.shape[0], np.nan)
+        sd[m:d.shape[0] - m] = np.convolve(d, self._coeffs, mode="valid")
+        return sd
 
     def _emit(self, final: bool) -> PreparedSamples:
         m = self.m
@@ -268,11 +268,18 @@ class StreamPrep:
         # delta~ over the buffer (interior values as on the whole log)
         sd = self._smoothed(d_br if final else d_br[:known], final)
         lo, hi = self.n_out - self.base, upto - self.base
-        # place window weights for samples up to upto (and the one after, if any)
-        last_place = upto + (0 if final else 1)
-        rec = self._place(d_br, sd, bad_d, self.placed, min(last_place, self.base + sd.shape[0]),
-                          final)
-        out = self._inputs(d_br, sd, bad_d, lo, hi, rec)
+        # window weights for samples up to upto (and the one after, if any): buffer
+        # samples placed .. stop - 1, all at or after lo
+        stop = min(upto + (0 if final else 1), self.base + sd.shape[0])
+        if not final:
+            stop = min(stop, self.n_in - 1)
+        stop = max(stop, self.placed)
+        # the load cell screened once, over lo .. max(hi, stop)
+        top = max(hi, stop - self.base)
+        fc, refused = self._fcell_screened(lo, top, d_br, bad_d)
+        self._place(d_br, sd, fc[self.placed - self.base - lo:stop - self.base - lo],
+                    self.placed, stop, final)
+        out = self._inputs(d_br, sd, bad_d, lo, hi, refused[:hi - lo])
         self.n_out = upto
         self._trim(bad_d)
         return out
@@ -290,13 +297,10 @@ class StreamPrep:
                                               & (implied >= p.fcell_min_tip_force_n))
         return np.where(refused | bad_d[lo:hi], np.nan, fc), refused
 
-    def _place(self, d_br, sd, bad_d, start: int, stop: int, final: bool) -> dict:
-        """Accumulate window weights of samples start..stop-1 (the last one only
-        once the sample after it is in); return the windows closed so far
-        {global index of their last sample: [(window, _Window)]}."""
-        if not final:
-            stop = min(stop, self.n_in - 1)
-        self._closed = getattr(self, "_closed", {})
+    def _place(self, d_br, sd, fc, start: int, stop: int, final: bool) -> None:
+        """Accumulate the window weights of samples start..stop-1 (global; fc their
+        load cell as screened), then close the windows below the last placed
+        sample's lowest one (all of them at the log's end)."""
         if stop > start:
             win, d = self.win, self.d
             gi = np.arange(start, stop)
@@ -307,47 +311,60 @@ class StreamPrep:
             nxt = np.where(last, d, np.minimum(t[np.minimum(i + 1, t.shape[0] - 1)] - t[i], d))
             a, b = t[i] - 0.5 * prev, t[i] + 0.5 * nxt
             ja, jb, wa, wb = E.window_split(a, b, self.origin, win, d)
-            fc, _ = self._fcell_screened(i[0], i[-1] + 1, d_br, bad_d)
             finite = np.isfinite(fc)
             fa, fb = np.where(finite, wa, 0.0), np.where(finite, wb, 0.0)
-            f0 = np.where(finite, fc, 0.0)
             # (w, w^2, w F, w delta, w delta~) of each sample's a and b parts
             z = np.empty((i.shape[0], 5))
             z[:, 0] = 1.0
-            z[:, 2], z[:, 3], z[:, 4] = f0, d_br[i], sd[i]
+            z[:, 2], z[:, 3], z[:, 4] = np.where(finite, fc, 0.0), d_br[i], sd[i]
             z[:, 1] = fa
             va = z * fa[:, None]
             z[:, 1] = fb
             vb = z * fb[:, None]
-            j0 = int(ja.min())
-            nw = int(jb.max()) - j0 + 1
-            acc_a, acc_b = np.zeros((nw, 5)), np.zeros((nw, 5))
-            np.add.at(acc_a, ja - j0, va)
-            np.add.at(acc_b, jb - j0, vb)
-            end = np.full(nw, -1, np.int64)
-            np.maximum.at(end, ja[wa > 0] - j0, gi[wa > 0])
-            np.maximum.at(end, jb[wb > 0] - j0, gi[wb > 0])
-            touched = np.zeros(nw, bool)
-            touched[ja - j0] = True
-            touched[jb - j0] = True
-            for r in np.flatnonzero(touched):
-                rec = self.windows.setdefault(j0 + int(r), _Window())
-                rec.a += acc_a[r]
-                rec.b += acc_b[r]
-                rec.end = max(rec.end, int(end[r]))
-            k = -1
-            self.low_touch = int(ja[k]) if wa[k] > 0 else int(jb[k])
+            # the open windows and those these samples touch, as rows: every window
+            # number from the lowest to the highest, or, across a time gap, only
+            # those touched (at most 2 (stop - start) + 2 rows, whatever the span)
+            k, n = self.open_ids.shape[0], gi.shape[0]
+            j0, j1 = int(ja.min()), int(jb.max())
+            if k:
+                j0, j1 = min(j0, int(self.open_ids[0])), max(j1, int(self.open_ids[-1]))
+            if j1 - j0 < 2 * (n + k):
+                ids = np.arange(j0, j1 + 1)
+                ro, ra, rb = self.open_ids - j0, ja - j0, jb - j0
+            else:
+                ids, inv = np.unique(np.concatenate([self.open_ids, ja, jb]),
+                                     return_inverse=True)
+                ro, ra, rb = inv[:k], inv[k:k + n], inv[k + n:]
+            sums = np.zeros((ids.shape[0], 5))
+            end = np.full(ids.shape[0], -1, np.int64)
+            sums[ro] = self.open_sums
+            end[ro] = self.open_end
+            np.add.at(sums, ra, va)
+            np.add.at(sums, rb, vb)
+            np.maximum.at(end, ra[wa > 0], gi[wa > 0])
+            np.maximum.at(end, rb[wb > 0], gi[wb > 0])
+            self.open_ids, self.open_sums, self.open_end = ids, sums, end
+            self.low_touch = int(ja[-1]) if wa[-1] > 0 else int(jb[-1])
             self.placed = stop
-        # windows below the last placed sample's lowest one are complete
-        limit = np.inf if (final and self.placed >= self.n_in) else getattr(self, "low_touch",
-                                                                            -np.inf)
-        for j in sorted(w for w in self.windows if w < limit):
-            r = self.windows.pop(j)
-            if r.end >= 0:    # (a window holding only sliver weights is none of the batch's)
-                self._closed.setdefault(r.end, []).append((j, r))
-        return self._closed
+        if self.low_touch is None:
+            return
+        # windows below the last placed sample's lowest one are complete; one that
+        # holds only sliver weights (end -1) is none of the batch's
+        if final and self.placed >= self.n_in:
+            n_done = self.open_ids.shape[0]
+        else:
+            n_done = int(np.searchsorted(self.open_ids, self.low_touch))
+        if n_done:
+            keep = self.open_end[:n_done] >= 0
+            self.closed_end = np.concatenate([self.closed_end, self.open_end[:n_done][keep]])
+            self.closed_sums = np.concatenate([self.closed_sums, self.open_sums[:n_done][keep]])
+            self.open_ids = self.open_ids[n_done:]
+            self.open_sums = self.open_sums[n_done:]
+            self.open_end = self.open_end[n_done:]
 
-    def _inputs(self, d_br, sd, bad_d, lo, hi, closed) -> PreparedSamples:
+    def _inputs(self, d_br, sd, bad_d, lo, hi, refused) -> PreparedSamples:
+        """The prepared buffer samples lo..hi-1; refused: their load-cell samples
+        refused as implausible. Writes the closed windows that end among them."""
         n = hi - lo
         p = self.params.plausibility
         t = self.t[lo:hi]
@@ -360,7 +377,6 @@ class StreamPrep:
             knob = np.concatenate([[0.0], sd[lo + 1:hi] - sd[lo:hi - 1]])
         delta = d_br[lo:hi].copy()
         fraw = self.fcell[lo:hi].copy()
-        _, refused = self._fcell_screened(lo, hi, d_br, bad_d)
         gap = dt > E.GAP_FACTOR * self.d
         if lo == 0:
             gap[0] = False
@@ -380,21 +396,25 @@ class StreamPrep:
         win_lag = np.zeros(n)
         inv_neff = np.ones(n)
         cov = np.ones(n)
-        for g in sorted(k for k in closed if self.base + lo <= k < self.base + hi):
-            r = g - self.base - lo
-            for _, rec in sorted(closed.pop(g), key=lambda x: x[0]):
-                sw, sw2, swf, swd, sws = rec.a + rec.b
-                if sw > 0:
-                    y[r] = swf / sw
-                    win_delta[r] = swd / sw
-                    win_lag[r] = sd[lo + r] - sws / sw
-                    inv_neff[r] = sw2 / sw ** 2
-                    c = min(sw / self.win, 1.0)
-                    cov[r] = c
-                    if c < 1.0 - 1e-6:
-                        flags[r] |= E.HEALTH_PARTIAL_WINDOW
-                else:
-                    flags[r] |= E.HEALTH_EMPTY_WINDOW
+        # the closed windows whose last sample is here, in window order (where two
+        # end at one sample the later window's values stand, as in the batch)
+        g0 = self.base + lo
+        here = (self.closed_end >= g0) & (self.closed_end < g0 + n)
+        if here.any():
+            r = self.closed_end[here] - g0
+            sw, sw2, swf, swd, sws = self.closed_sums[here].T
+            used = sw > 0
+            ru, su = r[used], sw[used]
+            y[ru] = swf[used] / su
+            win_delta[ru] = swd[used] / su
+            win_lag[ru] = sd[lo + ru] - sws[used] / su
+            inv_neff[ru] = sw2[used] / su ** 2
+            c = np.minimum(su / self.win, 1.0)
+            cov[ru] = c
+            flags[ru[c < 1.0 - 1e-6]] |= E.HEALTH_PARTIAL_WINDOW
+            flags[r[~used]] |= E.HEALTH_EMPTY_WINDOW
+            self.closed_end = self.closed_end[~here]
+            self.closed_sums = self.closed_sums[~here]
         return PreparedSamples(t_s=t.copy(), dt_s=dt, delta_mm=delta, knob_step_mm=knob,
                                win_delta_mm=win_delta, win_lag_mm=win_lag, win_inv_neff=inv_neff,
                                win_coverage=cov, y_loadcell=y, camera=cam, fcell_raw_n=fraw,
