@@ -134,3 +134,18 @@ def test_equilibrium_residual_vanishes_at_the_fixed_point_and_jacobian_is_exact(
         Jad = jax.jacfwd(lambda x: mech.equilibrium_residual(x, jnp.asarray(theta), load,
                                                              p.link_length_mm, p.psi))(q1)
         np.testing.assert_allclose(J, Jad, atol=1e-12)
+
+
+@SETTINGS
+@given(theta=THETA, force=FORCE, psi=psi_matrices())
+def test_relaxed_joints_fused_products_equal_the_dots(model, theta, force, psi):
+    """fuse_products changes how the three products of an iteration are computed
+    (a multiply and a sum instead of a dot), not what: the same joints up to
+    rounding of 15 iterations of 10-term sums (bound 1e-12 rad; ~1e-15 measured)."""
+    e = model.endoscope
+    th = jnp.asarray([theta, 0.9 * theta])
+    load = jnp.outer(jnp.asarray([force, 0.5 * force]), 1.0 / e.stiffness_nmm_per_rad)
+    args = (th, load, e.link_length_mm, jnp.asarray(psi), 15)
+    q_dot = mech.relaxed_joints(*args)
+    q_fused = mech.relaxed_joints(*args, fuse_products=True)
+    np.testing.assert_allclose(np.asarray(q_fused), np.asarray(q_dot), rtol=0, atol=1e-12)

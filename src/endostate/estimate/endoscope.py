@@ -596,9 +596,11 @@ def joints_rad(force_n: Array, slack_mm: Array, c: Array, delta_mm: Array,
     theta = total_angle_rad(delta_mm, slack_mm, e.ring_radius_mm)
     # forced_joints(theta, F, K exp(-c), self_consistent=True, iterations=15), in
     # the residual form: the same iterates up to rounding, a third of the cost
-    # (docs/decisions.md, "UKF step (issue 11/12)")
+    # (docs/decisions.md, "UKF step (issue 11/12)"); one chain a sigma point, so
+    # the products fused (docs/decisions.md, "The camera chain's products fused")
     load = force_n / (e.stiffness_nmm_per_rad * jnp.exp(-c))
-    return relaxed_joints(theta, load, e.link_length_mm, e.psi, FIXED_POINT_ITERATIONS)
+    return relaxed_joints(theta, load, e.link_length_mm, e.psi, FIXED_POINT_ITERATIONS,
+                          fuse_products=True)
 
 
 def _poses(q_rad: Array, params: EndoscopeModelParams) -> Array:

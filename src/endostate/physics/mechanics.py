@@ -116,9 +116,19 @@ def _cumsum_matrix(n: int, dtype) -> Array:
     return jnp.asarray(np.triu(np.ones((n, n))), dtype)
 
 
+def _times(x: Array, m: Array) -> Array:
+    """x @ m for x (..., n) and a small constant m (n, k), as a multiply and a sum
+    over n, which XLA CPU fuses with the elementwise work around it where a dot
+    is a kernel call of its own: faster for a few rows (the camera's chain at 37
+    sigma points), slower for thousands (docs/decisions.md, "The camera chain's
+    products fused")."""
+    return jnp.sum(x[..., :, None] * m, axis=-2)
+
+
 def relaxed_joints(theta_rad: Array, load_rad_per_mm: Array, link_length_mm: Array,
                    psi: Array, iterations: int,
-                   relaxation: float = SELF_CONSISTENT_RELAXATION) -> Array:
+                   relaxation: float = SELF_CONSISTENT_RELAXATION,
+                   fuse_products: bool = False) -> Array:
     """:func:`forced_joints` with ``self_consistent=True``, in the residual form.
 
     The same start (the arms of the free shape) and the same ``iterations``
@@ -129,15 +139,23 @@ def relaxed_joints(theta_rad: Array, load_rad_per_mm: Array, link_length_mm: Arr
     keeps sum(q) = theta). So it returns forced_joints' iterate up to rounding
     (tests/test_mechanics.py, tests/test_endoscope.py), at a fraction of the
     cost. theta_rad (...), load_rad_per_mm (..., N) = F / K_i, psi (N, N).
-    Returns (..., N) rad.
+    Returns (..., N) rad. fuse_products: the three small products of an
+    iteration by :func:`_times` instead of dots (the same numbers up to
+    rounding): faster for a few rows (one chain under the camera's vmap over
+    sigma points), slower for thousands (the world's whole log).
     """
     n = load_rad_per_mm.shape[-1]
     dtype = jnp.result_type(theta_rad, load_rad_per_mm, float)
     theta = jnp.asarray(theta_rad, dtype)[..., None]
     red = _redistribution_matrix(psi)
+    up = _cumsum_matrix(n, dtype)
+
+    times = _times if fuse_products else jnp.matmul
 
     def target(q):
-        return theta / n - _loaded_arms(q, theta, load_rad_per_mm, link_length_mm) @ red
+        # theta / n - redistribute(load * equilibrium_arms_mm(q, theta))
+        arms = link_length_mm * times(trig.cos(theta - times(q, up)), up.T)
+        return theta / n - times(load_rad_per_mm * arms, red)
 
     q = target(jnp.broadcast_to(theta / n, load_rad_per_mm.shape))
     w = relaxation
