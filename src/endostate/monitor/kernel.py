@@ -12,9 +12,10 @@ compiled call (:func:`monitor_step_row`). The slots come in blocks of ``stride``
 a stride sample (sample 0 alone, then samples stride j + 1 .. stride (j + 1)):
 a loop over the blocks up to the last that holds a sample (the padding after
 it is not stepped), each an inner scan of the UKF steps (1) alone, carrying
-the filter's own mean and covariance only (a padded slot skips its step in a
-``lax.cond``, which XLA CPU runs faster than a plain step or a select of its
-result: docs/decisions.md), then the block's bookkeeping of 4 as vectors over
+the filter's own mean and covariance only (a padded slot is stepped with its
+measurements masked and its result dropped by a select: padding is at most a
+block a chunk, so this costs less than a conditional a slot; docs/decisions.md),
+then the block's bookkeeping of 4 as vectors over
 its slots, then, at its last slot, the per-stride-sample work (2, 3 and the
 spectrum of 4); the posterior draws and the model are loop constants, outside
 the carry. Per sample:
