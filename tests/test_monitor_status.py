@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from endostate.calibrate.model import (ModelConfig, ModelData, draw_from_posterior,
-                                       predict_draws, predict_given_latents, predict_latents,
-                                       softplus_forward)
+from endostate.calibrate.model import (HINGE_WIDTH_DEG, ModelConfig, ModelData,
+                                       draw_from_posterior, hinge_mean_forward, predict_draws,
+                                       predict_given_latents, predict_latents, softplus_forward)
 from endostate.monitor import kernel as K
 from endostate.monitor.prep import StreamPrep, concat_samples, slice_samples
 from endostate.physics import removal as rm
@@ -121,6 +121,29 @@ def test_softplus_forward_is_jax_softplus_bit_for_bit():
                                hinge(jax.nn.softplus)(theta, beta), rtol=1e-14, atol=0)
 
 
+def test_hinge_mean_forward_equals_the_direct_mean():
+    """hinge_mean_forward (the angles' exponentials once, a product's log) against
+    mean_k w softplus((theta_k - offset) / w), over angles that sit together (a
+    grind) or span the monitor's whole histogram (60-200 deg) and offsets from
+    far below to far above them: within 1e-14 w absolute plus 1e-14 relative
+    (the rounding of 32 factors 1 + e_k and of the sums; measured about 1e-15).
+    NaN angles give NaN, as the direct form does."""
+    rng = np.random.default_rng(3)
+    w = HINGE_WIDTH_DEG
+    thetas = [rng.normal(105, 0.5, 32), rng.normal(95, 8, 32), rng.uniform(60, 200, 32),
+              np.full(32, 120.0)]
+    offsets = np.concatenate([rng.uniform(40, 220, 400), [-300.0, 0.0, 60.0, 120.0, 200.0, 500.0]])
+    theta = np.stack([np.sort(t) for t in thetas for _ in offsets])
+    off = np.tile(offsets, len(thetas))
+    fast = np.asarray(jax.jit(hinge_mean_forward)(theta, off))
+    direct = np.asarray(jnp.mean(w * jax.nn.softplus((theta - off[:, None]) / w), -1))
+    assert np.all(np.abs(fast - direct) <= 1e-14 * w + 1e-14 * np.abs(direct))
+    bad = theta[:2].copy()
+    bad[0, 5] = np.nan
+    out = np.asarray(hinge_mean_forward(bad, off[:2]))
+    assert np.isnan(out[0]) and np.isfinite(out[1])
+
+
 @pytest.fixture(scope="module")
 def draw_and_data():
     idata = posterior_dataset(chains=2, draws=300, seed=2)
@@ -153,9 +176,11 @@ def test_predict_draws_is_its_latents_then_the_runs(draw_and_data, new_ids):
     ids = None if new_ids is None else jnp.asarray(new_ids)
     full = predict_draws(key, draw, data, cfg, new_batch_ids=ids)
     lat = jax.jit(predict_latents, static_argnums=3)(key, draw, data.batch_index, cfg, ids)
-    for sp, rtol in ((jax.nn.softplus, 1e-12), (softplus_forward, 1e-12)):
-        two = jax.jit(lambda d, x, la: predict_given_latents(d, x, cfg, la, softplus=sp))(
-            draw, data, lat)
+    for sp, hm in ((jax.nn.softplus, None), (softplus_forward, None),
+                   (softplus_forward, hinge_mean_forward)):
+        rtol = 1e-12
+        two = jax.jit(lambda d, x, la: predict_given_latents(d, x, cfg, la, softplus=sp,
+                                                             hinge_mean=hm))(draw, data, lat)
         for a, b in zip(full, two):
             np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=rtol, atol=0)
 

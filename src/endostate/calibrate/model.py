@@ -264,10 +264,44 @@ def softplus_forward(x: Array) -> Array:
     return jnp.maximum(x, 0.0) + jnp.log1p(jnp.exp(-jnp.abs(x)))
 
 
+#: Exponents of :func:`hinge_mean_forward`'s factors are clipped to +-this (exp(2 x 350)
+#: is finite), so no product overflows.
+_HINGE_EXPONENT_MAX = 350.0
+
+
+def hinge_mean_forward(theta_deg: Array, offset_deg: Array) -> Array:
+    """mean_k w softplus((theta_k - offset) / w) (R,), w = HINGE_WIDTH_DEG: the
+    first hinge term of :func:`energies` for a predictive that is not
+    differentiated (the live monitor's status), from theta_deg (R, K) and
+    offset_deg (R,) (beta_1 less the draw's angle shift).
+
+    With c the run's mean angle, a_k = (theta_k - c) / w and b = (offset - c) / w,
+    exp(-|x_k|) is exp(-a_k) exp(b) or exp(a_k) exp(-b), and sum_k log1p(e_k) is
+    log prod_k (1 + e_k): under a vmap over posterior draws (theta the same for
+    every draw) the angles' exponentials are computed once, so a draw costs two
+    exponentials and one log instead of K of each. The same values as
+    ``w softplus`` up to rounding: each factor 1 + e_k rounds (a term under
+    1e-16 is lost: at most K x 1.1e-16 w in the sum). The exponents are clipped
+    to +-350 so that no product overflows: exact to rounding while the angles
+    lie within 175 deg (350 w) of their mean; an offset farther than that moves
+    only terms under e^-70 where the angles span at most 140 deg (the monitor's
+    histogram range). Tested against the direct form.
+    """
+    w = HINGE_WIDTH_DEG
+    lim = _HINGE_EXPONENT_MAX
+    c = jnp.mean(theta_deg, axis=-1, keepdims=True)
+    a = jnp.clip((theta_deg - c) / w, -lim, lim)                     # (R, K), per run
+    b = jnp.clip((offset_deg[:, None] - c) / w, -lim, lim)           # (R, 1), per draw
+    x = (theta_deg - offset_deg[:, None]) / w
+    e = jnp.where(x > 0, jnp.exp(-a) * jnp.exp(b), jnp.exp(a) * jnp.exp(-b))
+    k = theta_deg.shape[-1]
+    return w * (jnp.sum(jnp.maximum(x, 0.0), axis=-1) + jnp.log(jnp.prod(1.0 + e, axis=-1))) / k
+
+
 def energies(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
              z_force: Array | None = None, z_theta: Array | None = None,
              z_band: Array | None = None, use_alpha2: bool = True,
-             softplus=jax.nn.softplus) -> tuple[Array, Array, Array]:
+             softplus=jax.nn.softplus, hinge_mean=None) -> tuple[Array, Array, Array]:
     """(E_tot, E_t, P_cell) per run for one parameter draw; z's are the latent errors (R,), (R,H).
 
     E_t uses the hinge smoothed over HINGE_WIDTH_DEG = 0.5 deg
@@ -277,9 +311,12 @@ def energies(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
     most 0.35 deg x alpha_1 (< 0.015 W, under 1 % of the grinding power) and is
     well inside the filter's angle uncertainty. softplus: the hinge's function
     (:func:`softplus_forward` gives the same values where no gradient is taken).
+    hinge_mean: None, or :func:`hinge_mean_forward` for the first hinge's mean
+    (the same values, cheaper under a vmap over draws; no gradient).
     """
     e_tot = data.e_tot_j
     theta = data.theta_deg
+    shift = jnp.zeros_like(e_tot)
     if z_force is not None:
         e_tot = e_tot + z_force * data.e_tot_force_sd_j
     if z_theta is not None:
@@ -290,8 +327,11 @@ def energies(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
     # transmission_power_smooth_w (written out: integer powers, and the i = 2
     # term only where alpha_2 is on, keep the gradient cheap)
     w = HINGE_WIDTH_DEG
-    hinge1 = w * softplus((theta - beta_deg[0]) / w)
-    e_t = alpha_w[0] * jnp.mean(hinge1, axis=-1)
+    if hinge_mean is None:
+        hinge1 = w * softplus((theta - beta_deg[0]) / w)
+        e_t = alpha_w[0] * jnp.mean(hinge1, axis=-1)
+    else:   # from the unshifted angles: their part is the same for every draw
+        e_t = alpha_w[0] * hinge_mean(data.theta_deg, beta_deg[0] - shift)
     if use_alpha2:
         hinge2 = w * softplus((theta - beta_deg[1]) / w)
         e_t = e_t + alpha_w[1] * jnp.mean(hinge2 * hinge2, axis=-1)
@@ -337,18 +377,19 @@ class RunRemoval(NamedTuple):
 
 def run_removal(data: ModelData, lam: Array, alpha_w: Array, beta_deg: Array,
                 log_kappa_run: Array, sigma_run: Array, latents: RunLatents,
-                use_alpha2: bool = True, softplus=jax.nn.softplus) -> RunRemoval:
+                use_alpha2: bool = True, softplus=jax.nn.softplus,
+                hinge_mean=None) -> RunRemoval:
     """The generative story of the module docstring for one parameter draw, given its latents.
 
     lam: (H,); alpha_w, beta_deg: (2,) (W/deg^i, deg); log_kappa_run: (R,) the
     log kappa (mg/J) of each run's batch; sigma_run: (). The model
     (:func:`removal_model`), the predictive (:func:`predict_draws`) and so the
     feature-level simulator all compute runs through this one function.
-    softplus: the hinge's (:func:`energies`).
+    softplus, hinge_mean: the hinge's (:func:`energies`).
     """
     e_tot, e_t, p_cell = energies(data, lam, alpha_w, beta_deg, latents.energy_force_z,
                                   latents.energy_theta_z, latents.band_z, use_alpha2=use_alpha2,
-                                  softplus=softplus)
+                                  softplus=softplus, hinge_mean=hinge_mean)
     e_s = rm.useful_energy_j(e_tot, e_t, p_cell)
     kappa = jnp.exp(log_kappa_run)
     median = rm.removed_mass_mg(kappa, e_s)
@@ -550,12 +591,15 @@ def predict_latents(rng_key: Array, draw: RemovalDraw, batch_index: Array, confi
 
 
 def predict_given_latents(draw: RemovalDraw, data: ModelData, config: ModelConfig,
-                          latents: PredictLatents, softplus=jax.nn.softplus) -> MassDraws:
+                          latents: PredictLatents, softplus=jax.nn.softplus,
+                          hinge_mean=None) -> MassDraws:
     """The second half of :func:`predict_draws`: each draw's runs through
     :func:`run_removal` given :func:`predict_latents`' draws (S, R). Pure,
-    traceable. softplus: the hinge's (:func:`softplus_forward`: the same values)."""
+    traceable. softplus, hinge_mean: the hinge's (:func:`softplus_forward` and
+    :func:`hinge_mean_forward`: the same values, for a predictive not differentiated)."""
     run = jax.vmap(lambda lam, a, b, lk, sig, z: run_removal(
-        data, lam, a, b, lk, sig, z, use_alpha2=config.use_alpha2, softplus=softplus))(
+        data, lam, a, b, lk, sig, z, use_alpha2=config.use_alpha2, softplus=softplus,
+        hinge_mean=hinge_mean))(
             draw.chatter_lambda, draw.transmission_alpha_w, draw.transmission_beta_deg,
             latents.log_kappa_run, draw.sigma_run, latents.latents)
     sigma = draw.sigma_run[:, None]

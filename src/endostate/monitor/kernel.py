@@ -59,8 +59,10 @@ posterior draw's mass rises smoothly with time: its draws that do not depend
 on the features (latent errors, run scatter, the batch's kappa) are drawn
 once a run (:func:`status_latents`, in :func:`init_state`), and each status
 runs :func:`endostate.calibrate.model.predict_given_latents` on them (with
-:func:`endostate.calibrate.model.softplus_forward`, the hinge's values without
-the derivative; tests/test_monitor_status.py checks the masses against
+:func:`endostate.calibrate.model.softplus_forward` and
+:func:`~endostate.calibrate.model.hinge_mean_forward`, the hinge's values
+without the derivative, the angles' part computed once for all draws;
+tests/test_monitor_status.py checks the masses against
 :func:`predict_mass` to 1e-13 relative); the spectrum's chatter bands are
 recomputed only when a segment joins (:func:`spectrum_bands`, kept in the
 state); stop rule: the first status
@@ -91,8 +93,9 @@ from jax import Array, lax
 
 from endostate.calibrate.features import N_THETA_POINTS, UNIFORM_TOLERANCE
 from endostate.calibrate.model import (ModelConfig, ModelData, PredictLatents, RemovalDraw,
-                                       draw_from_posterior, predict_draws, predict_given_latents,
-                                       predict_latents, reading_sd_mg, softplus_forward)
+                                       draw_from_posterior, hinge_mean_forward, predict_draws,
+                                       predict_given_latents, predict_latents, reading_sd_mg,
+                                       softplus_forward)
 from endostate.calibrate.predict import read_posterior
 from endostate.estimate import endoscope as E
 from endostate.estimate import ukf as U
@@ -783,7 +786,8 @@ def _status(c: MonitorCarry, par: MonitorParams, cfg: MonitorConfig) -> MonitorS
     # the one predictive, its feature-free draws taken once a run (status_latents)
     latents = status_latents(par, mc) if par.latents is None else par.latents
     mass = predict_given_latents(par.draw, data, mc, latents,
-                                 softplus=softplus_forward).mass_mg[:, 0]
+                                 softplus=softplus_forward,
+                                 hinge_mean=hinge_mean_forward).mass_mg[:, 0]
     nan = jnp.asarray(jnp.nan)
     q = sorted_quantiles(mass, (0.05, 0.5, 0.95))
     p_reach = jnp.where(started, jnp.mean((mass >= par.target_mg).astype(jnp.float64)), 0.0)
