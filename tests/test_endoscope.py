@@ -443,7 +443,6 @@ def test_bad_logs_raise_one_line(model):
 def test_corrupted_log_keeps_running_flags_and_stays_finite(model):
     world, sim = _sim(4, 0.05)
     log = sim.log
-    n = log.n_samples
     t = log.t_s.copy()
     t[900:] += 0.05                                   # 50 ms gap in time
     fc = log.fcell_n.copy()

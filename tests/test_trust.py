@@ -20,10 +20,9 @@ import pytest
 from endostate import io
 from endostate.calibrate.features import cache_folder
 from endostate.calibrate.predict import OUTPUT_COLUMNS, predict_campaign
-from endostate.errors import EndostateInputError
 from endostate.report import figures as fg
 from endostate.report import page as pg
-from trust_support import (assert_one_line_error, copy_campaign, make_tiny_campaign,
+from trust_support import (assert_one_line_error, copy_campaign,
                            no_temporaries, posterior_dataset, run_cli, write_posterior)
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
