@@ -285,7 +285,8 @@ def hinge_mean_forward(theta_deg: Array, offset_deg: Array) -> Array:
     to +-350 so that no product overflows: exact to rounding while the angles
     lie within 175 deg (350 w) of their mean; an offset farther than that moves
     only terms under e^-70 where the angles span at most 140 deg (the monitor's
-    histogram range). Tested against the direct form.
+    histogram range). The product is at most 2^K: K up to 1000 (the features
+    take 32 angles). Tested against the direct form.
     """
     w = HINGE_WIDTH_DEG
     lim = _HINGE_EXPONENT_MAX
