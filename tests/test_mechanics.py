@@ -136,7 +136,11 @@ def test_equilibrium_residual_vanishes_at_the_fixed_point_and_jacobian_is_exact(
         np.testing.assert_allclose(J, Jad, atol=1e-12)
 
 
-@SETTINGS
+_relaxed = jax.jit(lambda th, load, length, psi, fuse: mech.relaxed_joints(
+    th, load, length, psi, 15, fuse_products=fuse), static_argnums=4)
+
+
+@settings(max_examples=15, deadline=None)
 @given(theta=THETA, force=FORCE, psi=psi_matrices())
 def test_relaxed_joints_fused_products_equal_the_dots(model, theta, force, psi):
     """fuse_products changes how the three products of an iteration are computed
@@ -145,7 +149,6 @@ def test_relaxed_joints_fused_products_equal_the_dots(model, theta, force, psi):
     e = model.endoscope
     th = jnp.asarray([theta, 0.9 * theta])
     load = jnp.outer(jnp.asarray([force, 0.5 * force]), 1.0 / e.stiffness_nmm_per_rad)
-    args = (th, load, e.link_length_mm, jnp.asarray(psi), 15)
-    q_dot = mech.relaxed_joints(*args)
-    q_fused = mech.relaxed_joints(*args, fuse_products=True)
+    args = (th, load, e.link_length_mm, jnp.asarray(psi))
+    q_dot, q_fused = _relaxed(*args, False), _relaxed(*args, True)
     np.testing.assert_allclose(np.asarray(q_fused), np.asarray(q_dot), rtol=0, atol=1e-12)
