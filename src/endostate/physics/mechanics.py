@@ -148,13 +148,10 @@ def relaxed_joints(theta_rad: Array, load_rad_per_mm: Array, link_length_mm: Arr
     dtype = jnp.result_type(theta_rad, load_rad_per_mm, float)
     theta = jnp.asarray(theta_rad, dtype)[..., None]
     red = _redistribution_matrix(psi)
-    up = _cumsum_matrix(n, dtype)
-
     times = _times if fuse_products else jnp.matmul
 
     def target(q):
-        # theta / n - redistribute(load * equilibrium_arms_mm(q, theta))
-        arms = link_length_mm * times(trig.cos(theta - times(q, up)), up.T)
+        arms = equilibrium_arms_mm(q, theta[..., 0], link_length_mm, fuse_products)
         return theta / n - times(load_rad_per_mm * arms, red)
 
     q = target(jnp.broadcast_to(theta / n, load_rad_per_mm.shape))
@@ -168,22 +165,18 @@ def _redistribution_matrix(psi: Array) -> Array:
     return (eye - psi * (1.0 - eye)).T
 
 
-def equilibrium_arms_mm(q_rad: Array, theta_rad: Array, link_length_mm: Array) -> Array:
+def equilibrium_arms_mm(q_rad: Array, theta_rad: Array, link_length_mm: Array,
+                        fuse_products: bool = False) -> Array:
     """The self-consistent moment arms d_i = L sum_(k >= i) cos(theta - phi_k), mm.
 
     q_rad (..., N), theta_rad (...) -> (..., N); equal to :func:`moment_arms_mm`
     wherever sum(q) = theta. The prefix and suffix sums are products with a
-    triangle of ones (one GEMM over the batch, cheaper on XLA CPU than cumsum)
-    and the cosine is :func:`endostate.physics.trig.cos` (docs/decisions.md,
-    "Fast sine and cosine")."""
+    triangle of ones (one GEMM over the batch, cheaper on XLA CPU than cumsum;
+    fuse_products: by :func:`_times`, for a few rows) and the cosine is
+    :func:`endostate.physics.trig.cos` (docs/decisions.md, "Fast sine and cosine")."""
     up = _cumsum_matrix(q_rad.shape[-1], q_rad.dtype)
-    return link_length_mm * (trig.cos(theta_rad[..., None] - q_rad @ up) @ up.T)
-
-
-def _loaded_arms(q_rad: Array, theta: Array, load_rad_per_mm: Array,
-                 link_length_mm: Array) -> Array:
-    """load * d(q) of :func:`equilibrium_arms_mm`; theta (..., 1)."""
-    return load_rad_per_mm * equilibrium_arms_mm(q_rad, theta[..., 0], link_length_mm)
+    times = _times if fuse_products else jnp.matmul
+    return link_length_mm * times(trig.cos(theta_rad[..., None] - times(q_rad, up)), up.T)
 
 
 def equilibrium_residual(q_rad: Array, theta_rad: Array, load_rad_per_mm: Array,
