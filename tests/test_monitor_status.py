@@ -167,7 +167,8 @@ def draw_and_data():
 @pytest.mark.parametrize("new_ids", [None, [0, 0, 0, 0, 0], [0, 0, 1, 2, 0]])
 def test_predict_draws_is_its_latents_then_the_runs(draw_and_data, new_ids):
     """predict_draws = predict_latents then predict_given_latents, seen and
-    unseen batches (shared or not), either softplus: the masses, energies and
+    unseen batches (shared or not), either softplus, with or without the first
+    hinge by hinge_mean_forward: the masses, energies and
     run scatters within 1e-12 relative (the same key splits, but two
     programs instead of one: XLA fuses, and so rounds, a few operations
     differently, 1e-16 relative, which E_s = E_tot - E_t amplifies by E_tot / E_s)."""
@@ -178,11 +179,10 @@ def test_predict_draws_is_its_latents_then_the_runs(draw_and_data, new_ids):
     lat = jax.jit(predict_latents, static_argnums=3)(key, draw, data.batch_index, cfg, ids)
     for sp, hm in ((jax.nn.softplus, None), (softplus_forward, None),
                    (softplus_forward, hinge_mean_forward)):
-        rtol = 1e-12
         two = jax.jit(lambda d, x, la: predict_given_latents(d, x, cfg, la, softplus=sp,
                                                              hinge_mean=hm))(draw, data, lat)
         for a, b in zip(full, two):
-            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=rtol, atol=0)
+            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=0)
 
 
 @pytest.fixture(scope="module")
