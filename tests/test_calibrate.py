@@ -35,6 +35,10 @@ from endostate.params import load_model
 from endostate.physics import removal as rm
 from endostate.sim.world import WorldConfig, batch_assignment, simulate_campaign
 
+# one worker runs this module: its module-scoped fixtures are built once, not once
+# a worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("calibrate")
+
 FS = 1000.0
 
 
@@ -320,6 +324,8 @@ def test_prior_covers_design_ranges():
 N_RUNS, N_BATCHES, N_CAL = 40, 4, 9
 # sequential chains: the fits of this module reuse one compiled sampler
 CAL_DRAWS = dict(chains=2, draws=500, warmup=500, chain_method="sequential")
+#: The reproducibility test's fits: bit-identity needs no long chains.
+REPRO_DRAWS = dict(chains=2, draws=100, warmup=100, chain_method="sequential")
 
 
 def _campaign(seed):
@@ -330,10 +336,10 @@ def _campaign(seed):
     return truth_p, f, truth, cal.to_numpy()
 
 
-def _fit(f, model, seed, samplers=None):
+def _fit(f, model, seed, samplers=None, draws=CAL_DRAWS):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return fit_features(f, model, seed=seed, samplers=samplers, **CAL_DRAWS)
+        return fit_features(f, model, seed=seed, samplers=samplers, **draws)
 
 
 @pytest.fixture(scope="module")
@@ -365,10 +371,11 @@ _FRESH_FIT = """
 import sys, warnings
 import numpy as np
 sys.path.insert(0, {tests!r})
-from test_calibrate import _calibration_runs, _first_runs, _fit
+from test_calibrate import REPRO_DRAWS, _calibration_runs, _first_runs, _fit
 from endostate.params import load_model
 seed, per_batch, out = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
-idata, _, _ = _fit(_first_runs(_calibration_runs(seed), per_batch), load_model(), seed)
+idata, _, _ = _fit(_first_runs(_calibration_runs(seed), per_batch), load_model(), seed,
+                   draws=REPRO_DRAWS)
 np.savez(out, **{{k: v.values for k, v in idata.posterior.data_vars.items()}})
 """
 
@@ -382,41 +389,41 @@ def _first_runs(fcal, per_batch):
     return out
 
 
-def test_fits_of_different_run_counts_in_one_process_match_fresh_processes(
+def test_a_second_fit_of_another_run_count_matches_a_fresh_process(
         feature_fits, samplers, model, tmp_path, compile_log):
-    """The first fit of this module (27 weighed runs) and, after it in the same
-    process with the same compiled sampler, a fit of 18 runs (6 a batch: the same
-    model switches, other shapes) against fresh processes that fit each alone with
-    the same seed. Same seed, same programs: the posteriors are bit-identical (so
-    the tolerance is 0: any difference, such as inits shaped by an earlier fit, fails).
-    The 18-run program is compiled ahead by compile_fit, from the run count and the
-    config alone: the fit then compiles nothing."""
+    """After the first fit of this module (27 weighed runs), in the same process
+    and sharing its samplers, a fit of 18 runs (6 a batch: the same model
+    switches, other shapes, shorter chains) against a fresh process that fits the 18 runs alone
+    with the same seed. Same seed, same programs: the posteriors are bit-identical
+    (so the tolerance is 0: any difference, such as inits shaped by the earlier
+    fit, fails). Only the second fit is checked against a fresh process: it is
+    the one an earlier fit could shape (the first fit follows only other tests'
+    work, which the second follows too). The 18-run program is compiled ahead by
+    compile_fit, from the run count and the config alone: the fit then compiles
+    nothing."""
     seed = 0
-    in_process = {27: feature_fits[seed][4]}
     config27 = feature_fits[seed][5]
-    assert compile_log(lambda: compile_fit(18, config27, samplers, **CAL_DRAWS), "jit(_fit)")[1]
+    assert compile_log(lambda: compile_fit(18, config27, samplers, **REPRO_DRAWS),
+                       "jit(_fit)")[1]
     (idata18, config18, _), again = compile_log(
-        lambda: _fit(_first_runs(_calibration_runs(seed), 6), model, seed, samplers),
-        "jit(_fit)")
+        lambda: _fit(_first_runs(_calibration_runs(seed), 6), model, seed, samplers,
+                     draws=REPRO_DRAWS), "jit(_fit)")
     assert config18 == config27 and not again  # the sampler compiled ahead served it
     with pytest.raises(EndostateInputError, match="n_runs"):
         compile_fit(0, config27, samplers)
-    in_process[18] = idata18
     assert idata18.posterior.sizes["run"] == 18
     script = tmp_path / "fresh_fit.py"
     script.write_text(_FRESH_FIT.format(tests=os.path.dirname(os.path.abspath(__file__))))
-    procs = {n: subprocess.Popen([sys.executable, str(script), str(seed), str(n // 3),
-                                  str(tmp_path / f"fresh{n}.npz")],
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-             for n in (27, 18)}
-    for n, proc in procs.items():
-        log, _ = proc.communicate(timeout=600)
-        assert proc.returncode == 0, log[-2000:]
-        fresh = np.load(tmp_path / f"fresh{n}.npz")
-        post = in_process[n].posterior
-        assert set(fresh.files) == set(post.data_vars)
-        for k in fresh.files:
-            np.testing.assert_array_equal(post[k].values, fresh[k], err_msg=f"{n} runs: {k}")
+    proc = subprocess.run([sys.executable, str(script), str(seed), "6",
+                           str(tmp_path / "fresh18.npz")],
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:]
+    fresh = np.load(tmp_path / "fresh18.npz")
+    post = idata18.posterior
+    assert set(fresh.files) == set(post.data_vars)
+    for k in fresh.files:
+        np.testing.assert_array_equal(post[k].values, fresh[k], err_msg=f"18 runs: {k}")
 
 
 def _interval(x, level):

@@ -29,6 +29,10 @@ from endostate.errors import EndostateInputError
 from endostate.parallel import WORKER_ENV, is_failure, run_tasks
 from endostate.sim.world import WorldConfig, simulate_campaign
 
+# one worker runs this module: its module-scoped fixtures are built once, not once
+# a worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("fleet")
+
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 TESTS = str(Path(__file__).resolve().parent)
 TINY = WorldConfig(duration_scale=0.1)

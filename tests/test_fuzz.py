@@ -31,6 +31,10 @@ from endostate.params import default_model_path, load_model
 from trust_support import (assert_one_line_error, no_temporaries, posterior_dataset,
                            run_cli, write_posterior)
 
+# one worker runs this module: its module-scoped fixtures are built once, not once
+# a worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("fuzz")
+
 #: Scale of the stated example counts: 1 under the "ci" profile (100 examples).
 SCALE = settings().max_examples / 100
 

@@ -18,6 +18,10 @@ from endostate.physics import removal as rm
 from endostate.sim.world import WorldConfig, draw_world, simulate_run
 from trust_support import posterior_dataset, write_posterior
 
+# one worker runs this module: its module-scoped fixtures are built once, not once
+# a worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("monitor_status")
+
 WORLD = WorldConfig(duration_scale=0.15)   # 5.25 s logs
 
 

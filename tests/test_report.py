@@ -35,6 +35,10 @@ from endostate.report.sections import REPORT_SECTIONS, summary_markdown
 from endostate.report.trust import (correlated_pairs, flags, new_batch_cost, new_batch_flag,
                                     predictive_pit, prior_ratios)
 
+# one worker runs this module: its module-scoped fixtures are built once, not once
+# a worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("report")
+
 SECTIONS = {"intro", "runs", "energy", "mass", "posterior", "pairs", "diagnostics", "trust"}
 #: The headings of the report's sections before the templates (read from the page
 #: the f-string build_report wrote): the page must keep them.

@@ -22,6 +22,10 @@ from endostate.sim.world import (REFERENCE_COLUMN, CalibrationSessionConfig, Wor
                              draw_world, simulate_calibration_session,
                              simulate_calibration_sessions, simulate_run)
 
+# one worker runs this module: its module-scoped fixtures are built once, not once
+# a worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("sensors")
+
 LEVEL = 1e-3
 SHORT = CalibrationSessionConfig(presses=4)   # 30.8 s
 SEED = 1                                       # world: a1 -4.0 %, G -4.7 % off the model

@@ -24,6 +24,10 @@ from endostate.sim.world import (MISMATCHES, RemovalTruth, WorldConfig, batch_as
                              chatter_share, draw_endoscope, draw_removal_truth, draw_world,
                              mismatch_names, simulate_campaign, simulate_run, with_mismatch)
 
+# one worker runs this module: its module-scoped fixtures are built once, not once
+# a worker (pyproject: --dist loadgroup)
+pytestmark = pytest.mark.xdist_group("world")
+
 LEVEL = 1e-3  # two-sided miss probability of every statistical bound below
 FULL = WorldConfig()
 SHORT = WorldConfig(duration_scale=0.1)  # 3.5 s logs, 3 s of grinding
