@@ -61,7 +61,7 @@ def test_camera_and_loadcell_models_match_the_world_at_the_true_state(model):
     for i in (0, 600, 1200):
         x, _ = _true_state(world, sim, model, i)
         u = E.StepInputs(jnp.asarray(tr.delta_mm[i]), 0.0, jnp.asarray(tr.delta_mm[i]), 0.0,
-                         1.0, 1.0)
+                         1.0, 1.0, 0.0)
         cam = np.asarray(E.camera_h(x, u, p))
         np.testing.assert_allclose(cam, [tr.tip[i, 0], tr.tip[i, 1], np.rad2deg(tr.tip[i, 2])],
                                    atol=1e-6)
@@ -80,7 +80,7 @@ def test_pose_discrepancy_adds_to_the_tip_position_under_load_only(model):
     for i in (0, 600, 1200):
         x, _ = _true_state(world, sim, model, i)
         u = E.StepInputs(jnp.asarray(tr.delta_mm[i]), 0.0, jnp.asarray(tr.delta_mm[i]), 0.0,
-                         1.0, 1.0)
+                         1.0, 1.0, 0.0)
         ip = E.N_EXTRA + model.endoscope.n_links
         moved = np.asarray(E.camera_h(x.at[ip:].set(d), u, p)) - np.asarray(E.camera_h(x, u, p))
         a = tr.force_n[i] / (tr.force_n[i] + f0)
@@ -93,6 +93,45 @@ def test_pose_discrepancy_adds_to_the_tip_position_under_load_only(model):
     sd = float(model.filter.pose_discrepancy_sd_mm)
     np.testing.assert_allclose(np.diag(np.asarray(P0))[-2:], sd ** 2)
     assert E.state_names(model.endoscope.n_links)[-2:] == ("pose_dx_mm", "pose_dy_mm")
+
+
+def test_camera_latency_adds_noise_along_the_knob_only_while_it_turns(model):
+    # camera_R's latency term (s v)^2 J_k J_k': J_k the tip's motion per mm of knob
+    # (delta and, through beta, the scaled force), here by central differences
+    # (step 1e-5 mm: truncation ~1e-10 of h's curvature, rounding ~1e-11; bound 1e-6
+    # relative). With the knob locked (v = 0) R is the camera noise and the LVDT term.
+    world, sim = _sim(3, 0.05)
+    p = E.model_params(model)
+    x, _ = _true_state(world, sim, model, 900)
+    x = x.at[E.I_BETA].set(1.7)
+    d0 = float(sim.truth.delta_mm[900])
+    u = E.StepInputs(*(jnp.asarray(v) for v in (d0, 0.0, d0, 0.0, 1.0, 1.0, 0.0)))
+    f = model.filter
+    h = 1e-5
+
+    def along(beta):    # d h / d delta with the scaled force moved by beta per mm
+        hp = E.camera_h(x.at[E.I_FORCE].add(beta * h), u._replace(delta_mm=jnp.asarray(d0 + h)), p)
+        hm = E.camera_h(x.at[E.I_FORCE].add(-beta * h), u._replace(delta_mm=jnp.asarray(d0 - h)), p)
+        return np.asarray(hp - hm) / (2 * h)
+
+    J, J_knob = along(0.0), along(1.7)
+    locked = np.diag([float(f.camera_pos_sd_mm) ** 2] * 2 + [float(f.camera_angle_sd_deg) ** 2])
+    np.testing.assert_allclose(np.asarray(E.camera_R(x, u, p)),
+                               locked + float(f.lvdt_sd_mm) ** 2 * np.outer(J, J),
+                               rtol=1e-6, atol=1e-12)
+    v = 2.5    # mm/s, a ramp
+    added = (np.asarray(E.camera_R(x, u._replace(knob_rate_mm_per_s=jnp.asarray(v)), p))
+             - np.asarray(E.camera_R(x, u, p)))
+    np.testing.assert_allclose(added, (float(f.camera_latency_sd_s) * v) ** 2
+                               * np.outer(J_knob, J_knob), rtol=1e-6, atol=1e-12)
+    assert np.abs(J_knob - J).max() > 0.1 * np.abs(J).max()    # the force's part matters
+    # the input: the smoothed LVDT's step over dt, 0 at the first sample
+    prep = E.prepare_inputs(sim.log, p, "log")
+    dt = np.asarray(prep.inputs.dt)
+    rate = np.asarray(prep.inputs.u.knob_rate_mm_per_s)
+    assert rate[0] == 0.0
+    np.testing.assert_allclose(rate[1:], np.asarray(prep.inputs.u.knob_step_mm)[1:] / dt[1:],
+                               rtol=1e-15)
 
 
 def test_fixed_point_iterations_reach_the_tip_within_1e3_mm(model):
@@ -268,7 +307,7 @@ def test_camera_model_equals_forced_joints_15_iterations_to_rounding(model):
     n = E.N_EXTRA + e.n_links + E.N_POSE
     x = jnp.zeros(n).at[E.I_FORCE].set(4.0).at[E.I_EPS_G].set(0.03).at[E.I_SLACK].set(0.2)
     x = x.at[E.I_C:E.I_C + e.n_links].set(jnp.asarray(c[7])).at[n - 2:].set(jnp.array([0.3, -0.2]))
-    u = E.StepInputs(*(jnp.asarray(v) for v in (float(delta[7]), 0.0, 0.0, 0.0, 1.0, 1.0)))
+    u = E.StepInputs(*(jnp.asarray(v) for v in (float(delta[7]), 0.0, 0.0, 0.0, 1.0, 1.0, 0.0)))
     q = old(4.0 / 1.03, 0.2, jnp.asarray(c[7]), jnp.asarray(float(delta[7])))
     want = pose(q) + E.pose_discrepancy(jnp.asarray(4.0 / 1.03), jnp.array([0.3, -0.2]), p)
     np.testing.assert_allclose(np.asarray(E.camera_h(x, u, p)), np.asarray(want), rtol=0, atol=1e-10)

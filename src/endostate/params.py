@@ -89,7 +89,8 @@ class FilterParams(NamedTuple):
     spindle_tolerance_frac (spindle speed off nominal). sigma_*: Merwe sigma points.
     Pose discrepancy (estimate/endoscope.py): pose_discrepancy_sd_mm (prior sd of
     the tip position's model error per axis, reached at forces well above
-    pose_discrepancy_force_n).
+    pose_discrepancy_force_n). camera_latency_sd_s: sd of the camera's unknown
+    delay, its fixes' error while the knob turns (estimate/endoscope.py).
     """
 
     lvdt_sd_mm: Any
@@ -120,6 +121,7 @@ class FilterParams(NamedTuple):
     pose_discrepancy_force_n: Any
     loadcell_gate_prob: Any
     loadcell_gate_reopen_windows: Any
+    camera_latency_sd_s: Any
 
 
 class PlausibilityParams(NamedTuple):
@@ -259,6 +261,7 @@ SCHEMA: dict[str, dict[str, tuple[str, str, Any]]] = {
         "loadcell_gate_reopen_windows": ("int", "1", _b(1, 10000)),
         "pose_discrepancy_sd_mm": ("float", "mm", _b(0, 20, POS)),
         "pose_discrepancy_force_n": ("float", "N", _b(0, 10, POS)),
+        "camera_latency_sd_s": ("float", "s", _b(0, 1)),
     },
     "removal": {
         "spindle_rpm": ("float", "rpm", _b(60, 1e6)),

@@ -90,9 +90,16 @@ Sensors:
   step is followed about 0.1 s late. Windows refused / applied reopened are
   counted (windows_gated, windows_reopened).
 * Camera: h = (tip_x_mm, tip_y_mm, tip_theta_deg) of the self-consistent
-  chain; R = diag(camera sds^2) + the LVDT term; innovation gate at
-  ``camera_gate_prob`` (chi-square, dof = observed elements). Accepted and
-  rejected fixes are counted.
+  chain; R = diag(camera sds^2) + the LVDT term + a latency term; innovation
+  gate at ``camera_gate_prob`` (chi-square, dof = observed elements). Accepted
+  and rejected fixes are counted. Latency: a fix may show the tip some time
+  before its stamp (exposure, transfer), unknown, sd ``camera_latency_sd_s``.
+  While the knob turns at v mm/s the tip moves by about J_k v per second
+  (J_k = dh/d delta + beta dh/df: the bend and, through the knob's force, the
+  load), so a late fix is off by J_k v tau: R adds (sd v)^2 J_k J_k', zero
+  with the knob locked. The term is a discrepancy as uncertainty, not a delay
+  model: the fixes taken during a ramp weigh less, and the slack, which
+  persists, is learned from the fixes with the knob locked.
 
 Self-consistent arms in the camera model: ``forced_joints(...,
 iterations=FIXED_POINT_ITERATIONS)`` with 15 iterations, computed in the
@@ -205,7 +212,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
+    "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
@@ -282,7 +289,8 @@ class StepInputs(NamedTuple):
     delta~ here minus its weighted mean over that window (0 elsewhere).
     win_inv_neff: sum(w^2) / sum(w)^2 of that window (1 elsewhere).
     win_coverage: share of the period covered by finite F_cell samples (1
-    elsewhere).
+    elsewhere). knob_rate_mm_per_s: knob_step_mm / dt (0 where dt is 0), the
+    smoothed LVDT's rate (:func:`knob_rate_mm_per_s`).
     """
 
     delta_mm: Any
@@ -291,6 +299,7 @@ class StepInputs(NamedTuple):
     win_lag_mm: Any
     win_inv_neff: Any
     win_coverage: Any
+    knob_rate_mm_per_s: Any
 
 
 class StateSpace(NamedTuple):
@@ -635,12 +644,24 @@ def camera_h(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
 
 
 def camera_R(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
-    """(3, 3): camera sds^2 on the diagonal plus lvdt_sd^2 J J', J = dh/d delta at x."""
+    """(3, 3): camera sds^2 on the diagonal, plus lvdt_sd^2 J J' (J = dh/d delta at x),
+    plus the latency term (s v)^2 J_k J_k' (module doc, "Camera"): s =
+    camera_latency_sd_s, v the knob's rate (mm/s), J_k = J + beta dh/df the tip's
+    motion per mm of knob (the force follows the knob by beta, N/mm)."""
     f = params.filter
-    _, J = jax.jvp(lambda d: _camera_h_delta(x, d, params), (u.delta_mm,),
-                   (jnp.ones_like(u.delta_mm),))
+
+    def h(d, scaled_force):
+        return _camera_h_delta(x.at[I_FORCE].set(scaled_force), d, params)
+
+    # both directions in one forward pass: the LVDT alone, and the knob (delta and,
+    # through beta, the force)
+    tangents = (jnp.ones(2, x.dtype), jnp.stack([jnp.zeros((), x.dtype), x[I_BETA]]))
+    _, Js = jax.vmap(lambda td, tf: jax.jvp(h, (u.delta_mm, x[I_FORCE]), (td, tf)))(*tangents)
+    J, J_knob = Js[0], Js[1]
     sd = jnp.stack([f.camera_pos_sd_mm, f.camera_pos_sd_mm, f.camera_angle_sd_deg])
-    return jnp.diag(sd ** 2) + f.lvdt_sd_mm ** 2 * jnp.outer(J, J)
+    lag_mm = f.camera_latency_sd_s * u.knob_rate_mm_per_s
+    return (jnp.diag(sd ** 2) + f.lvdt_sd_mm ** 2 * jnp.outer(J, J)
+            + lag_mm ** 2 * jnp.outer(J_knob, J_knob))
 
 
 PROCESS = U.ProcessModel(process_f, process_Q, process_moments, process_adjoint)
@@ -820,6 +841,13 @@ def window_split(a: np.ndarray, b: np.ndarray, origin: float, win: float,
     return ja, jb, np.where(wa > sliver, wa, 0.0), np.where(wb > sliver, wb, 0.0)
 
 
+def knob_rate_mm_per_s(knob_step_mm: np.ndarray, dt_s: np.ndarray) -> np.ndarray:
+    """The smoothed LVDT's rate per step, mm/s: knob_step_mm / dt_s, 0 where dt_s is 0
+    (a log's first sample). (T,) arrays in, (T,) out (host side, numpy)."""
+    moved = dt_s > 0
+    return np.where(moved, knob_step_mm / np.where(moved, dt_s, 1.0), 0.0)
+
+
 def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
                    where: str = "log") -> PreparedLog:
     """Time steps, load-cell windows, camera fixes and flags of one log (module doc).
@@ -898,7 +926,8 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     dt = np.r_[0.0, dts]
     knob_step = np.r_[0.0, np.diff(smooth_d)]
     u = StepInputs(jnp.asarray(delta), jnp.asarray(knob_step), jnp.asarray(win_delta),
-                   jnp.asarray(win_lag), jnp.asarray(inv_neff), jnp.asarray(cov_s))
+                   jnp.asarray(win_lag), jnp.asarray(inv_neff), jnp.asarray(cov_s),
+                   jnp.asarray(knob_rate_mm_per_s(knob_step, dt)))
     inputs = U.UKFInputs(jnp.asarray(dt), u, (jnp.asarray(y_lc), jnp.asarray(cam)),
                          (jnp.asarray(np.isfinite(y_lc)), jnp.asarray(np.isfinite(cam))))
     return PreparedLog(t_s=t, inputs=inputs, flags=flags, windows=int(present.sum()),

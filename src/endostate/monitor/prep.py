@@ -49,7 +49,7 @@ class PreparedSamples(NamedTuple):
     """Filter inputs of consecutive samples (numpy, leading axis T).
 
     t_s, dt_s, delta_mm, knob_step_mm, win_delta_mm, win_lag_mm, win_inv_neff,
-    win_coverage: (T,); y_loadcell: (T,) N (NaN: no update); camera: (T, 3)
+    win_coverage, knob_rate_mm_per_s: (T,); y_loadcell: (T,) N (NaN: no update); camera: (T, 3)
     (NaN: missing); fcell_raw_n: (T,) the raw load cell (for the spectrum, as
     the run features take it); flags: (T,) int32 (endoscope HEALTH_* bits).
     """
@@ -62,6 +62,7 @@ class PreparedSamples(NamedTuple):
     win_lag_mm: np.ndarray
     win_inv_neff: np.ndarray
     win_coverage: np.ndarray
+    knob_rate_mm_per_s: np.ndarray
     y_loadcell: np.ndarray
     camera: np.ndarray
     fcell_raw_n: np.ndarray
@@ -74,7 +75,7 @@ class PreparedSamples(NamedTuple):
 
 def empty_samples() -> PreparedSamples:
     z = np.zeros(0)
-    return PreparedSamples(z, z, z, z, z, z, z, z, z, np.zeros((0, 3)), z,
+    return PreparedSamples(z, z, z, z, z, z, z, z, z, z, np.zeros((0, 3)), z,
                            np.zeros(0, np.int32))
 
 
@@ -417,7 +418,8 @@ class StreamPrep:
             self.closed_sums = self.closed_sums[~here]
         return PreparedSamples(t_s=t.copy(), dt_s=dt, delta_mm=delta, knob_step_mm=knob,
                                win_delta_mm=win_delta, win_lag_mm=win_lag, win_inv_neff=inv_neff,
-                               win_coverage=cov, y_loadcell=y, camera=cam, fcell_raw_n=fraw,
+                               win_coverage=cov, knob_rate_mm_per_s=E.knob_rate_mm_per_s(knob, dt),
+                               y_loadcell=y, camera=cam, fcell_raw_n=fraw,
                                flags=flags)
 
     def _trim(self, bad: np.ndarray) -> None:
