@@ -249,7 +249,7 @@ def test_filter_smoother_equals_filter_then_rts_smoother(model):
     # the campaign path (ukf_filter_smoother: MBF, rows at the stride) against ukf_filter +
     # ukf_smoother on a world log with camera fixes, gates and load-cell windows: the same
     # numbers up to rounding (bound 1e-9 in sds: two orders of summation over 3,500 steps;
-    # about 1e-12 measured on a 35 s log), every health bit equal.
+    # about 1e-12 measured on a 35 s log), every health and sensor-status flag equal.
     world, sim = _sim(2, 0.1)
     p = E.model_params(model)
     prep = E.prepare_inputs(sim.log, p, "log")
@@ -264,8 +264,11 @@ def test_filter_smoother_equals_filter_then_rts_smoother(model):
         assert int(np.sum(np.asarray(out.sensor_status)[:, 1] == U.SENSOR_USED)) > 10
         np.testing.assert_array_equal(np.asarray(f.health), np.asarray(out.health))
         np.testing.assert_array_equal(np.asarray(f.sensor_status), np.asarray(out.sensor_status))
-        np.testing.assert_array_equal(np.asarray(f.filtered_means),
-                                      np.asarray(out.filtered_means[::stride]))
+        # the two programs are compiled apart, so their roundings may differ with the CPU
+        # (bit for bit on one machine, 3e-12 relative on another): the same 1e-9 sd bound
+        fsd = np.sqrt(np.diagonal(np.asarray(out.filtered_covs[::stride]), axis1=1, axis2=2))
+        assert np.max(np.abs(np.asarray(f.filtered_means - out.filtered_means[::stride]))
+                      / fsd) < 1e-9
         sd = np.sqrt(np.diagonal(np.asarray(ref.covs), axis1=1, axis2=2))
         assert np.max(np.abs(np.asarray(sm.means - ref.means)) / sd) < 1e-9
         scale = sd[:, :, None] * sd[:, None, :]
