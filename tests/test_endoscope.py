@@ -61,7 +61,7 @@ def test_camera_and_loadcell_models_match_the_world_at_the_true_state(model):
     for i in (0, 600, 1200):
         x, _ = _true_state(world, sim, model, i)
         u = E.StepInputs(jnp.asarray(tr.delta_mm[i]), 0.0, jnp.asarray(tr.delta_mm[i]), 0.0,
-                         1.0, 1.0, 0.0)
+                         1.0, 1.0, 0.0, jnp.asarray(tr.delta_mm[i]), 1.0)
         cam = np.asarray(E.camera_h(x, u, p))
         np.testing.assert_allclose(cam, [tr.tip[i, 0], tr.tip[i, 1], np.rad2deg(tr.tip[i, 2])],
                                    atol=1e-6)
@@ -80,7 +80,7 @@ def test_pose_discrepancy_adds_to_the_tip_position_under_load_only(model):
     for i in (0, 600, 1200):
         x, _ = _true_state(world, sim, model, i)
         u = E.StepInputs(jnp.asarray(tr.delta_mm[i]), 0.0, jnp.asarray(tr.delta_mm[i]), 0.0,
-                         1.0, 1.0, 0.0)
+                         1.0, 1.0, 0.0, jnp.asarray(tr.delta_mm[i]), 1.0)
         ip = E.N_EXTRA + model.endoscope.n_links
         moved = np.asarray(E.camera_h(x.at[ip:].set(d), u, p)) - np.asarray(E.camera_h(x, u, p))
         a = tr.force_n[i] / (tr.force_n[i] + f0)
@@ -105,7 +105,7 @@ def test_camera_latency_adds_noise_along_the_knob_only_while_it_turns(model):
     x, _ = _true_state(world, sim, model, 900)
     x = x.at[E.I_BETA].set(1.7)
     d0 = float(sim.truth.delta_mm[900])
-    u = E.StepInputs(*(jnp.asarray(v) for v in (d0, 0.0, d0, 0.0, 1.0, 1.0, 0.0)))
+    u = E.StepInputs(*(jnp.asarray(v) for v in (d0, 0.0, d0, 0.0, 1.0, 1.0, 0.0, d0, 1.0)))
     f = model.filter
     h = 1e-5
 
@@ -132,6 +132,49 @@ def test_camera_latency_adds_noise_along_the_knob_only_while_it_turns(model):
     assert rate[0] == 0.0
     np.testing.assert_allclose(rate[1:], np.asarray(prep.inputs.u.knob_step_mm)[1:] / dt[1:],
                                rtol=1e-15)
+
+
+@pytest.mark.parametrize("n, m", [(200, 24), (49, 24), (30, 24), (2, 24), (60, 5)])
+def test_smoothed_delta_var_frac_is_the_fits_sum_of_squared_weights(n, m):
+    # delta~ is linear in the readings: column j of the map is delta~ of a unit reading at
+    # j, so with white noise the variance share at k is the row's sum of squares (exact,
+    # bound 1e-12 for rounding); the log's ends (edge fits) and a log shorter than the
+    # window included, and the open-ended form (the log goes on) for all but the last m.
+    M = np.array([E.smoothed_delta_mm(unit, m) for unit in np.eye(n)]).T
+    want = np.sum(M ** 2, axis=1)
+    np.testing.assert_allclose(E.smoothed_delta_var_frac(np.arange(n), n, m), want,
+                               rtol=0, atol=1e-12)
+    if n > 2 * m + 1:
+        np.testing.assert_allclose(E.smoothed_delta_var_frac(np.arange(n - m), None, m),
+                                   want[:n - m], rtol=0, atol=1e-12)
+        assert want[n // 2] < 0.5 * want[0] < 0.5       # the interior gains most
+
+
+def test_outputs_take_the_bend_from_the_smoothed_lvdt(model):
+    # the tip angle is linear in z: mean (delta~ - b) / R, variance (var b + lvdt_sd^2
+    # frac) / R^2 (deg), to rounding (1e-9 relative). On a world log (3.5 s, camera, the
+    # model's LVDT noise) the raw reading's mean squared error exceeds delta~'s by the
+    # noise the fit removes, lvdt_sd^2 mean(1 - frac) / R^2: 0.0094 deg^2, measured
+    # 0.0094. Bound 15 %: the noise's sample variance over 3,500 readings has a relative
+    # sd of 2.4 %, and its cross term with the slack's error is smaller still.
+    world, sim = _sim(5, 0.1)
+    p = E.model_params(model)
+    est = E.filter_arrays(sim.log, model)
+    prep = E.prepare_inputs(sim.log, p, "log")
+    u = prep.inputs.u
+    r = float(model.endoscope.ring_radius_mm)
+    b, var_b = est.filtered.mean[:, 1], est.filtered.sd[:, 1] ** 2
+    np.testing.assert_allclose(est.filtered.mean[:, 4],
+                               np.rad2deg((np.asarray(u.smooth_delta_mm) - b) / r), rtol=1e-9)
+    var = np.rad2deg(1.0) ** 2 * (var_b + float(model.filter.lvdt_sd_mm) ** 2
+                                  * np.asarray(u.smooth_var_frac)) / r ** 2
+    np.testing.assert_allclose(est.filtered.sd[:, 4] ** 2, var, rtol=1e-9)
+    true = np.rad2deg(sim.truth.tip[:, 2])
+    raw = np.rad2deg((sim.log.delta_mm - b) / r)
+    gain = np.mean((raw - true) ** 2) - np.mean((est.filtered.mean[:, 4] - true) ** 2)
+    removed = (np.rad2deg(1.0) * float(model.filter.lvdt_sd_mm) / r) ** 2 * np.mean(
+        1.0 - np.asarray(u.smooth_var_frac))
+    assert abs(gain / removed - 1.0) < 0.15, (gain, removed)
 
 
 def test_fixed_point_iterations_reach_the_tip_within_1e3_mm(model):
@@ -310,7 +353,8 @@ def test_camera_model_equals_forced_joints_15_iterations_to_rounding(model):
     n = E.N_EXTRA + e.n_links + E.N_POSE
     x = jnp.zeros(n).at[E.I_FORCE].set(4.0).at[E.I_EPS_G].set(0.03).at[E.I_SLACK].set(0.2)
     x = x.at[E.I_C:E.I_C + e.n_links].set(jnp.asarray(c[7])).at[n - 2:].set(jnp.array([0.3, -0.2]))
-    u = E.StepInputs(*(jnp.asarray(v) for v in (float(delta[7]), 0.0, 0.0, 0.0, 1.0, 1.0, 0.0)))
+    u = E.StepInputs(*(jnp.asarray(v) for v in (float(delta[7]), 0.0, 0.0, 0.0, 1.0, 1.0, 0.0,
+                                                 float(delta[7]), 1.0)))
     q = old(4.0 / 1.03, 0.2, jnp.asarray(c[7]), jnp.asarray(float(delta[7])))
     want = pose(q) + E.pose_discrepancy(jnp.asarray(4.0 / 1.03), jnp.array([0.3, -0.2]), p)
     np.testing.assert_allclose(np.asarray(E.camera_h(x, u, p)), np.asarray(want), rtol=0, atol=1e-10)

@@ -65,7 +65,16 @@ Sensors:
 * LVDT: delta is a known input (not a measurement). Its noise (0.01 mm, 0.1
   deg of bend) is an independent noise term wherever theta is used: in the
   camera's measurement noise (lvdt_sd^2 J J', J = d h_camera / d delta at the
-  mean) and in the output transform (added to the slack's variance there).
+  mean) and in the output transform. The outputs take the bend from delta~
+  (below), whose noise is a share of the reading's (its variance
+  lvdt_sd^2 sum(c_k^2), c_k the local fit's weights: 0.046 in the interior at
+  5,000 rpm and 1 kHz, 0.17 at a log's first and last samples; added to the slack's
+  variance there). The cable moves smoothly (the knob), so the fit follows
+  the true delta while a single reading carries the LVDT's full noise: with
+  the raw reading the tip angle's error was mostly the LVDT's (0.10 of 0.125
+  deg with the camera), and a scope whose LVDT is noisier than its model
+  file says would state too small an angle sd (docs/decisions.md, "The
+  outputs take the smoothed LVDT").
 * Load cell: seen through a one-spindle-period boxcar, T_w = 60 / rpm s (12
   samples at 5,000 rpm and 1 kHz). A boxcar of exactly one period nulls every
   spindle harmonic, so chatter is not taken for force; with the spindle 1 %
@@ -191,7 +200,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array, lax
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs, savgol_filter
 
 from endostate.errors import EndostateInputError, whole_number
 from endostate.estimate import ukf as U
@@ -212,7 +221,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
+    "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "smoothed_delta_var_frac", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
@@ -290,7 +299,9 @@ class StepInputs(NamedTuple):
     win_inv_neff: sum(w^2) / sum(w)^2 of that window (1 elsewhere).
     win_coverage: share of the period covered by finite F_cell samples (1
     elsewhere). knob_rate_mm_per_s: knob_step_mm / dt (0 where dt is 0), the
-    smoothed LVDT's rate (:func:`knob_rate_mm_per_s`).
+    smoothed LVDT's rate (:func:`knob_rate_mm_per_s`). smooth_delta_mm: delta~,
+    the bend the outputs take; smooth_var_frac: its noise variance over
+    lvdt_sd^2 (:func:`smoothed_delta_var_frac`; 1 for a raw reading).
     """
 
     delta_mm: Any
@@ -300,6 +311,8 @@ class StepInputs(NamedTuple):
     win_inv_neff: Any
     win_coverage: Any
     knob_rate_mm_per_s: Any
+    smooth_delta_mm: Any
+    smooth_var_frac: Any
 
 
 class StateSpace(NamedTuple):
@@ -825,6 +838,36 @@ def smoothed_delta_mm(delta_mm: np.ndarray, m: int) -> np.ndarray:
     return savgol_filter(delta_mm, w, 2, mode="interp")
 
 
+def smoothed_delta_var_frac(index: np.ndarray, n: Optional[int], m: int) -> np.ndarray:
+    """Noise variance of :func:`smoothed_delta_mm` over that of one reading, (K,), for
+    the samples ``index`` (K,) of a log of n samples (None: the log goes on past
+    index + m). delta~_k = sum_j c_kj delta_j, so with white reading noise the
+    share is sum_j c_kj^2: savgol's weights in the interior, and at the log's
+    first and last m samples (and in a log shorter than 2m + 1) the leverage of
+    the quadratic fit that gives them."""
+    index = np.asarray(index, np.int64)
+    w = 2 * m + 1
+    if n is not None and n < w:
+        return _fit_leverage(n, min(2, n - 1))[index]
+    edge = _fit_leverage(w, 2)[:m]
+    out = np.full(index.shape, float(np.sum(savgol_coeffs(w, 2) ** 2)))
+    start = index < m
+    out[start] = edge[index[start]]
+    if n is not None:
+        end = index >= n - m
+        out[end] = edge[n - 1 - index[end]]
+    return out
+
+
+def _fit_leverage(n: int, degree: int) -> np.ndarray:
+    """(n,) diagonal of the hat matrix of a polynomial fit of this degree to n
+    equally spaced points (sum of the squared weights that give each fitted value)."""
+    x = np.arange(n, dtype=float) - 0.5 * (n - 1)
+    X = np.vander(x, degree + 1)
+    Q = np.linalg.qr(X)[0]
+    return np.sum(Q ** 2, axis=1)
+
+
 def window_split(a: np.ndarray, b: np.ndarray, origin: float, win: float,
                  d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Split each sample's interval [a, b] (s) over the spindle windows of length
@@ -898,7 +941,8 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     sw2 = acc(fa ** 2, fb ** 2)
     swf = acc(fa * f0, fb * f0)
     swd = acc(fa * delta, fb * delta)
-    smooth_d = smoothed_delta_mm(delta, max(1, int(round(KNOB_WINDOW_PERIODS * win / d))))
+    m_knob = max(1, int(round(KNOB_WINDOW_PERIODS * win / d)))
+    smooth_d = smoothed_delta_mm(delta, m_knob)
     sws = acc(fa * smooth_d, fb * smooth_d)
     end = np.full(n_win, -1, np.int64)
     np.maximum.at(end, ja[wa > 0], idx[wa > 0])
@@ -925,9 +969,11 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
 
     dt = np.r_[0.0, dts]
     knob_step = np.r_[0.0, np.diff(smooth_d)]
+    var_frac = smoothed_delta_var_frac(idx, n, m_knob)
     u = StepInputs(jnp.asarray(delta), jnp.asarray(knob_step), jnp.asarray(win_delta),
                    jnp.asarray(win_lag), jnp.asarray(inv_neff), jnp.asarray(cov_s),
-                   jnp.asarray(knob_rate_mm_per_s(knob_step, dt)))
+                   jnp.asarray(knob_rate_mm_per_s(knob_step, dt)), jnp.asarray(smooth_d),
+                   jnp.asarray(var_frac))
     inputs = U.UKFInputs(jnp.asarray(dt), u, (jnp.asarray(y_lc), jnp.asarray(cam)),
                          (jnp.asarray(np.isfinite(y_lc)), jnp.asarray(np.isfinite(cam))))
     return PreparedLog(t_s=t, inputs=inputs, flags=flags, windows=int(present.sum()),
@@ -991,23 +1037,27 @@ def _z_index(n_links: int) -> np.ndarray:
     return np.r_[I_FORCE, I_EPS_G, I_SLACK, np.arange(I_C, _i_pose(n_links) + N_POSE)]
 
 
-def _z_cov(cov: Array, params: EndoscopeModelParams) -> Array:
-    """cov[z, z] (symmetrised) plus the LVDT noise on b + e_delta (module doc)."""
+def _z_cov(cov: Array, params: EndoscopeModelParams, delta_var_frac: Array = 1.0) -> Array:
+    """cov[z, z] (symmetrised) plus the LVDT noise on b + e_delta (module doc):
+    lvdt_sd^2 delta_var_frac (1: a raw reading; delta~'s share otherwise)."""
     idx = _z_index(_n_links(params))
-    Pzz = cov[np.ix_(idx, idx)].at[2, 2].add(params.filter.lvdt_sd_mm ** 2)
+    Pzz = cov[np.ix_(idx, idx)].at[2, 2].add(params.filter.lvdt_sd_mm ** 2 * delta_var_frac)
     return 0.5 * (Pzz + Pzz.T)
 
 
 def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeModelParams,
-                   full_cov: bool = False, root: Optional[Array] = None):
+                   full_cov: bool = False, root: Optional[Array] = None,
+                   delta_var_frac: Array = 1.0):
     """Moments of the DESIGN 7 quantities at one sample.
 
-    mean (n,), cov (n, n): the state's belief; delta_mm: the sample's LVDT
-    reading. slack_mm is a state element (exact). The force, the tip pose and
-    q come from the unscented transform of z = (f, eps_g, b + e_delta, c, d),
-    with e_delta ~ N(0, lvdt_sd^2) the LVDT noise (the chain depends on b and
-    delta only through theta). root: a lower square root of z's covariance
-    (:func:`_z_cov`) if already known, else :func:`ukf.safe_sqrt`'s. Returns
+    mean (n,), cov (n, n): the state's belief; delta_mm: the sample's LVDT value
+    (the filter's outputs take delta~, StepInputs.smooth_delta_mm), whose noise
+    variance is lvdt_sd^2 delta_var_frac (1: a raw reading). slack_mm is a
+    state element (exact). The force, the tip pose and q come from the
+    unscented transform of z = (f, eps_g, b + e_delta, c, d), with e_delta
+    that noise (the chain depends on b and delta only through theta). root: a
+    lower square root of z's covariance (:func:`_z_cov`) if already known, else
+    :func:`ukf.safe_sqrt`'s. Returns
     (mean (5 + N,), var (5 + N,), cov (5 + N, 5 + N) or None); the slack's
     cross-covariances are by statistical linear regression on z (the
     unscented transform's own linearisation).
@@ -1021,7 +1071,7 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     nz = idx.shape[0]
     zm = mean[idx]
     if root is None:
-        root = U.safe_sqrt(_z_cov(cov, params))[0]
+        root = U.safe_sqrt(_z_cov(cov, params, delta_var_frac))[0]
     wm, wc, scale = U.merwe_weights(nz, sigma_point_params(params))
     S = scale * root.T
     pts = jnp.concatenate([zm[None, :], zm[None, :] + S, zm[None, :] - S], axis=0)
@@ -1069,11 +1119,11 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     return out_mean, out_var, full
 
 
-def force_angle_moments(mean: Array, cov: Array, delta_mm: Array,
-                        params: EndoscopeModelParams) -> tuple[Array, Array, Array, Array]:
+def force_angle_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeModelParams,
+                        delta_var_frac: Array = 1.0) -> tuple[Array, Array, Array, Array]:
     """The force's and the tip angle's moments of :func:`output_moments`, without its chain.
 
-    mean (n,), cov (n, n), delta_mm (); returns (force mean N, force variance N^2,
+    mean (n,), cov (n, n), delta_mm (), delta_var_frac () as output_moments takes them; returns (force mean N, force variance N^2,
     tip angle mean deg, tip angle variance deg^2), the same unscented transform of z:
 
     * the force f / (1 + eps_g) reads z's first two elements only. With z's root lower
@@ -1107,17 +1157,18 @@ def force_angle_moments(mean: Array, cov: Array, delta_mm: Array,
     e = params.endoscope
     to_deg = 180.0 / np.pi
     th = to_deg * total_angle_rad(delta_mm, mean[I_SLACK], e.ring_radius_mm)
-    thv = (to_deg / e.ring_radius_mm) ** 2 * (cov[I_SLACK, I_SLACK] + params.filter.lvdt_sd_mm ** 2)
+    thv = (to_deg / e.ring_radius_mm) ** 2 * (cov[I_SLACK, I_SLACK]
+                                             + params.filter.lvdt_sd_mm ** 2 * delta_var_frac)
     return fm, fv, th, thv
 
 
-def _chunk_moments(means: Array, covs: Array, delta_mm: Array, params: EndoscopeModelParams,
-                   full_cov: bool):
+def _chunk_moments(means: Array, covs: Array, delta_mm: Array, var_frac: Array,
+                   params: EndoscopeModelParams, full_cov: bool):
     """:func:`output_moments` over one chunk (B samples). The square roots are
     plain Cholesky factors; only if one of them is not finite does the chunk
     take :func:`ukf.safe_sqrt`'s repair chain (a lax.cond outside the vmap, so
     the repair costs nothing in the normal case)."""
-    Pzz = jax.vmap(lambda P: _z_cov(P, params))(covs)
+    Pzz = jax.vmap(lambda P, v: _z_cov(P, params, v))(covs, var_frac)
     roots = jax.vmap(U.cholesky_lower)(Pzz)
     roots = lax.cond(jnp.all(jnp.isfinite(roots)), lambda: roots,
                      lambda: jax.vmap(lambda P: U.safe_sqrt(P)[0])(Pzz))
@@ -1126,11 +1177,15 @@ def _chunk_moments(means: Array, covs: Array, delta_mm: Array, params: Endoscope
 
 
 def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: EndoscopeModelParams,
-                      full_cov: bool = False) -> EndoscopeMoments:
+                      full_cov: bool = False,
+                      delta_var_frac: Optional[Array] = None) -> EndoscopeMoments:
     """:func:`output_moments` over T samples (chunked vmap in a scan).
 
-    means (T, n), covs (T, n, n), delta_mm (T,) -> EndoscopeMoments.
+    means (T, n), covs (T, n, n), delta_mm (T,), delta_var_frac (T,) (None: raw
+    readings, 1) -> EndoscopeMoments.
     """
+    if delta_var_frac is None:
+        delta_var_frac = jnp.ones_like(delta_mm)
     # Equal chunks of at most OUTPUT_CHUNK samples, the last padded with copies
     # of the last sample (a scan over vmapped chunks, no remainder pass).
     T = means.shape[0]
@@ -1143,7 +1198,7 @@ def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: Endosc
         return a.reshape((n_chunks, chunk) + a.shape[1:])
 
     res = lax.map(lambda b: _chunk_moments(*b, params, full_cov),
-                  (blocks(means), blocks(covs), blocks(delta_mm)))
+                  (blocks(means), blocks(covs), blocks(delta_mm), blocks(delta_var_frac)))
     om, ov, oc = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:])[:T], res)
     sd = jnp.sqrt(jnp.maximum(ov, 0.0))
     ssd = jnp.sqrt(jnp.maximum(jnp.diagonal(covs, axis1=-2, axis2=-1), 0.0))
@@ -1171,7 +1226,8 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
     sp = sigma_point_params(params)
     meas = _measurements(gate_prob, loadcell_gate)
     sel = slice(None, None, output_stride)
-    delta = inputs.u.delta_mm[sel]
+    # the outputs' bend: delta~ and its noise share (module doc, "LVDT")
+    delta, frac = inputs.u.smooth_delta_mm[sel], inputs.u.smooth_var_frac[sel]
     if smooth:
         # filter and smoother in one (the MBF recursion: ukf.ukf_filter_smoother), rows
         # at the stride only; the same numbers as ukf_filter + ukf_smoother
@@ -1185,18 +1241,19 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
            "log_likelihood": out.log_likelihood, "health": out.health,
            "sensor_status": out.sensor_status, "nis": out.nis}
     if not smooth:
-        res["filtered"] = moments_over_time(fm, fc, delta, params, full_cov)
+        res["filtered"] = moments_over_time(fm, fc, delta, params, full_cov, frac)
         return res
     res["smoother_health"] = sm.health
     if not filtered_outputs:
         res["filtered"] = None
-        res["smoothed"] = moments_over_time(sm.means, sm.covs, delta, params, full_cov)
+        res["smoothed"] = moments_over_time(sm.means, sm.covs, delta, params, full_cov, frac)
         return res
     # one output transform over both
     T = delta.shape[0]
     both = moments_over_time(jnp.concatenate([fm, sm.means]),
                              jnp.concatenate([fc, sm.covs]),
-                             jnp.concatenate([delta, delta]), params, full_cov)
+                             jnp.concatenate([delta, delta]), params, full_cov,
+                             jnp.concatenate([frac, frac]))
     res["filtered"] = jax.tree_util.tree_map(lambda a: a[:T], both)
     res["smoothed"] = jax.tree_util.tree_map(lambda a: a[T:], both)
     return res

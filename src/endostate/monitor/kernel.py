@@ -302,12 +302,12 @@ class MonitorChunk(NamedTuple):
     n: Array
 
 
-#: Columns of a chunk's data: t, dt, the StepInputs (7), the load cell (1), the camera (3),
+#: Columns of a chunk's data: t, dt, the StepInputs (9), the load cell (1), the camera (3),
 #: the raw load cell, the health flags (exact small integers).
-CHUNK_COLUMNS = 15
+CHUNK_COLUMNS = 17
 #: A padded slot's values.
-_PAD_ROW = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, np.nan, np.nan, np.nan,
-                     np.nan, 0.0, 0.0])
+_PAD_ROW = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, np.nan, np.nan,
+                     np.nan, np.nan, 0.0, 0.0])
 
 
 class _Slots(NamedTuple):
@@ -325,9 +325,9 @@ def _slots(chunk: MonitorChunk) -> _Slots:
     d = chunk.data
     i = jnp.arange(d.shape[0])
     valid = (i >= chunk.lead) & (i < chunk.lead + chunk.n)
-    return _Slots(t_s=d[:, 0], dt_s=d[:, 1], u=E.StepInputs(*(d[:, j] for j in range(2, 9))),
-                  y_loadcell=d[:, 9:10], camera=d[:, 10:13], fcell_raw_n=d[:, 13],
-                  flags=d[:, 14].astype(jnp.int32), valid=valid)
+    return _Slots(t_s=d[:, 0], dt_s=d[:, 1], u=E.StepInputs(*(d[:, j] for j in range(2, 11))),
+                  y_loadcell=d[:, 11:12], camera=d[:, 12:15], fcell_raw_n=d[:, 15],
+                  flags=d[:, 16].astype(jnp.int32), valid=valid)
 
 
 class MonitorStatus(NamedTuple):
@@ -611,7 +611,8 @@ def _output(s: MonitorCarry, x, par: MonitorParams, cfg: MonitorConfig):
     k = s.k - 1                      # the stride sample's index
     knob = s.knob_mm
     # the two outputs the features take, as output_moments gives them (no chain solve)
-    force, var_f, th_deg, var_th = E.force_angle_moments(s.mean, s.cov, u.delta_mm, p)
+    force, var_f, th_deg, var_th = E.force_angle_moments(s.mean, s.cov, u.smooth_delta_mm, p,
+                                                         u.smooth_var_frac)
     sd_f = jnp.sqrt(jnp.maximum(var_f, 0.0))
     sd_th = jnp.sqrt(jnp.maximum(var_th, 0.0))
     # contact rule (module doc)
@@ -910,9 +911,10 @@ def pad_chunk(samples, size: int, lead: int = 0) -> MonitorChunk:
     for j, a in enumerate((samples.t_s, samples.dt_s, samples.delta_mm, samples.knob_step_mm,
                            samples.win_delta_mm, samples.win_lag_mm, samples.win_inv_neff,
                            samples.win_coverage, samples.knob_rate_mm_per_s,
+                           samples.smooth_delta_mm, samples.smooth_var_frac,
                            samples.y_loadcell)):
         body[:, j] = a
-    body[:, 10:13] = samples.camera
-    body[:, 13] = samples.fcell_raw_n
-    body[:, 14] = samples.flags
+    body[:, 12:15] = samples.camera
+    body[:, 15] = samples.fcell_raw_n
+    body[:, 16] = samples.flags
     return MonitorChunk(data=data, lead=np.int64(lead), n=np.int64(n))

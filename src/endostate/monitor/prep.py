@@ -49,7 +49,8 @@ class PreparedSamples(NamedTuple):
     """Filter inputs of consecutive samples (numpy, leading axis T).
 
     t_s, dt_s, delta_mm, knob_step_mm, win_delta_mm, win_lag_mm, win_inv_neff,
-    win_coverage, knob_rate_mm_per_s: (T,); y_loadcell: (T,) N (NaN: no update); camera: (T, 3)
+    win_coverage, knob_rate_mm_per_s, smooth_delta_mm, smooth_var_frac: (T,) (the
+    StepInputs' fields); y_loadcell: (T,) N (NaN: no update); camera: (T, 3)
     (NaN: missing); fcell_raw_n: (T,) the raw load cell (for the spectrum, as
     the run features take it); flags: (T,) int32 (endoscope HEALTH_* bits).
     """
@@ -63,6 +64,8 @@ class PreparedSamples(NamedTuple):
     win_inv_neff: np.ndarray
     win_coverage: np.ndarray
     knob_rate_mm_per_s: np.ndarray
+    smooth_delta_mm: np.ndarray
+    smooth_var_frac: np.ndarray
     y_loadcell: np.ndarray
     camera: np.ndarray
     fcell_raw_n: np.ndarray
@@ -75,7 +78,7 @@ class PreparedSamples(NamedTuple):
 
 def empty_samples() -> PreparedSamples:
     z = np.zeros(0)
-    return PreparedSamples(z, z, z, z, z, z, z, z, z, z, np.zeros((0, 3)), z,
+    return PreparedSamples(z, z, z, z, z, z, z, z, z, z, z, z, np.zeros((0, 3)), z,
                            np.zeros(0, np.int32))
 
 
@@ -280,7 +283,7 @@ class StreamPrep:
         fc, refused = self._fcell_screened(lo, top, d_br, bad_d)
         self._place(d_br, sd, fc[self.placed - self.base - lo:stop - self.base - lo],
                     self.placed, stop, final)
-        out = self._inputs(d_br, sd, bad_d, lo, hi, refused[:hi - lo])
+        out = self._inputs(d_br, sd, bad_d, lo, hi, refused[:hi - lo], final)
         self.n_out = upto
         self._trim(bad_d)
         return out
@@ -363,9 +366,10 @@ class StreamPrep:
             self.open_sums = self.open_sums[n_done:]
             self.open_end = self.open_end[n_done:]
 
-    def _inputs(self, d_br, sd, bad_d, lo, hi, refused) -> PreparedSamples:
+    def _inputs(self, d_br, sd, bad_d, lo, hi, refused, final: bool) -> PreparedSamples:
         """The prepared buffer samples lo..hi-1; refused: their load-cell samples
-        refused as implausible. Writes the closed windows that end among them."""
+        refused as implausible; final: the log's end is known. Writes the closed
+        windows that end among them."""
         n = hi - lo
         p = self.params.plausibility
         t = self.t[lo:hi]
@@ -419,6 +423,9 @@ class StreamPrep:
         return PreparedSamples(t_s=t.copy(), dt_s=dt, delta_mm=delta, knob_step_mm=knob,
                                win_delta_mm=win_delta, win_lag_mm=win_lag, win_inv_neff=inv_neff,
                                win_coverage=cov, knob_rate_mm_per_s=E.knob_rate_mm_per_s(knob, dt),
+                               smooth_delta_mm=sd[lo:hi].copy(),
+                               smooth_var_frac=E.smoothed_delta_var_frac(
+                                   np.arange(g0, g0 + n), self.n_in if final else None, self.m),
                                y_loadcell=y, camera=cam, fcell_raw_n=fraw,
                                flags=flags)
 
