@@ -36,9 +36,17 @@ TARGET = (0.90, 0.98)
 
 
 def study(scenarios, seeds, model, stride, duration_scale, method, log=print) -> list[dict]:
+    """The table's rows for these MISMATCHES scenarios (and "none", "all")."""
+    cases = [(name, with_mismatch(WorldConfig(duration_scale=duration_scale), name))
+             for name in scenarios]
+    return study_worlds(cases, seeds, model, stride, method, log)
+
+
+def study_worlds(cases, seeds, model, stride, method, log=print) -> list[dict]:
+    """Rows (one per case and camera setting) for cases [(name, WorldConfig)]: coverage,
+    NEES/5 with its band, RMSE, and whether the row is in target."""
     rows = []
-    for name in scenarios:
-        config = with_mismatch(WorldConfig(duration_scale=duration_scale), name)
+    for name, config in cases:
         merged = {True: None, False: None}
         ts = time.perf_counter()
         for seed in seeds:
