@@ -751,3 +751,23 @@ def test_compile_filter_compiles_what_the_filter_then_runs(model, compile_log):
     assert len(result.table) == len(range(0, 701, 7))
     with pytest.raises(EndostateInputError, match="n_samples"):
         E.compile_filter(1, model)
+
+
+def test_a_camera_noisier_than_its_model_file_is_flagged(model, tmp_path, capsys):
+    # the mean camera NIS per element is about 1 when the stated sds hold (0.91-0.96 on
+    # full-length world logs); a camera 1.5 times noisier reads about 1.8. On 3.5 s logs
+    # (about 80 fixes) the mean of chi-square(3) / 3 scatters by sqrt(2 / 240) = 0.09,
+    # so the warning's 1.3 lies about 4 such sds above the first and 5 below the second.
+    from endostate.cli import main
+
+    ok = WorldConfig(duration_scale=0.1)
+    noisy = ok._replace(camera_pos_sd_mm=0.75, camera_angle_sd_deg=0.75)
+    for name, cfg, lo, hi in (("ok", ok, 0.7, 1.2), ("noisy", noisy, 1.5, 2.4)):
+        sim = simulate_run(7, draw_world(0, model, 1, cfg), 0, cfg)
+        path = tmp_path / f"{name}.csv"
+        write_log(sim.log, path)
+        assert main(["filter", str(path), "--out", str(tmp_path / f"{name}_out.csv")]) == 0
+        out, err = capsys.readouterr()
+        nis = float(out.split("camera_nis_per_dof=")[1].split()[0])
+        assert lo < nis < hi, (name, nis)
+        assert ("WARNING: camera innovations are" in err) == (name == "noisy"), err

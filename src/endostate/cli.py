@@ -24,7 +24,7 @@ from endostate.calibrate.fit import calibrate_campaign
 from endostate.calibrate.predict import predict_campaign
 from endostate.demo import run_demo
 from endostate.errors import EndostateInputError
-from endostate.estimate.run import METHODS, filter_file
+from endostate.estimate.run import METHODS, consistency_warnings, filter_file
 from endostate.estimate.sensors import calibrate_sensors
 from endostate.io import cleanup_temporaries, read_campaign
 from endostate.parallel import enable_compilation_cache
@@ -66,6 +66,8 @@ def _cmd_filter(args: argparse.Namespace) -> None:
     result = filter_file(args.log, model_path=args.model, out_path=args.out,
                          method=args.method, smooth=args.smooth, **extra)
     print(_one_line(result.summary))
+    for line in consistency_warnings(result.summary):
+        print(f"WARNING: {line}", file=sys.stderr)
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> None:

@@ -66,15 +66,13 @@ Sensors:
   deg of bend) is an independent noise term wherever theta is used: in the
   camera's measurement noise (lvdt_sd^2 J J', J = d h_camera / d delta at the
   mean) and in the output transform. The outputs take the bend from delta~
-  (below), whose noise is a share of the reading's (its variance
-  lvdt_sd^2 sum(c_k^2), c_k the local fit's weights: 0.046 in the interior at
-  5,000 rpm and 1 kHz, 0.17 at a log's first and last samples; added to the slack's
-  variance there). The cable moves smoothly (the knob), so the fit follows
-  the true delta while a single reading carries the LVDT's full noise: with
-  the raw reading the tip angle's error was mostly the LVDT's (0.10 of 0.125
-  deg with the camera), and a scope whose LVDT is noisier than its model
-  file says would state too small an angle sd (docs/decisions.md, "The
-  outputs take the smoothed LVDT").
+  (the knob's smoothed reading, above): the cable moves smoothly, so the fit
+  follows the true delta with a share of one reading's noise variance,
+  sum(c_k^2) over the fit's weights c_k (0.046 inside a log at 5,000 rpm and
+  1 kHz, 0.17 at its first and last samples; StepInputs.smooth_var_frac),
+  added to the slack's variance there. A single reading would carry all of
+  it, the largest part of the tip angle's error with a camera
+  (docs/decisions.md, "The outputs take the smoothed LVDT").
 * Load cell: seen through a one-spindle-period boxcar, T_w = 60 / rpm s (12
   samples at 5,000 rpm and 1 kHz). A boxcar of exactly one period nulls every
   spindle harmonic, so chatter is not taken for force; with the spindle 1 %
@@ -371,6 +369,8 @@ class EndoscopeEstimate(NamedTuple):
     windows_gated / windows_reopened: refused by the load cell's gate /
     applied outside it after it reopened. lvdt_bridged, fcell_refused,
     camera_refused: implausible samples screened out (module doc).
+    camera_nis_per_dof: mean over the applied fixes of NIS / observed elements
+    (about 1 when the camera's stated sds and the model hold; NaN with none).
     """
 
     t_s: np.ndarray
@@ -396,6 +396,7 @@ class EndoscopeEstimate(NamedTuple):
     lvdt_bridged: int = 0
     fcell_refused: int = 0
     camera_refused: int = 0
+    camera_nis_per_dof: float = float("nan")
 
     def columns(self, smoothed: bool = False) -> tuple[dict, dict]:
         """(means, sds) dicts keyed by DESIGN 7 column name, at output_index."""
@@ -1057,8 +1058,8 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     unscented transform of z = (f, eps_g, b + e_delta, c, d), with e_delta
     that noise (the chain depends on b and delta only through theta). root: a
     lower square root of z's covariance (:func:`_z_cov`) if already known, else
-    :func:`ukf.safe_sqrt`'s. Returns
-    (mean (5 + N,), var (5 + N,), cov (5 + N, 5 + N) or None); the slack's
+    :func:`ukf.safe_sqrt`'s. Returns (mean (5 + N,), var (5 + N,), cov (5 + N,
+    5 + N) or None); the slack's
     cross-covariances are by statistical linear regression on z (the
     unscented transform's own linearisation).
 
@@ -1123,8 +1124,9 @@ def force_angle_moments(mean: Array, cov: Array, delta_mm: Array, params: Endosc
                         delta_var_frac: Array = 1.0) -> tuple[Array, Array, Array, Array]:
     """The force's and the tip angle's moments of :func:`output_moments`, without its chain.
 
-    mean (n,), cov (n, n), delta_mm (), delta_var_frac () as output_moments takes them; returns (force mean N, force variance N^2,
-    tip angle mean deg, tip angle variance deg^2), the same unscented transform of z:
+    mean (n,), cov (n, n), delta_mm (), delta_var_frac () as output_moments takes them;
+    returns (force mean N, force variance N^2, tip angle mean deg, tip angle variance
+    deg^2), the same unscented transform of z:
 
     * the force f / (1 + eps_g) reads z's first two elements only. With z's root lower
       triangular (a Cholesky factor, as :func:`moments_over_time` takes it), the points
@@ -1272,6 +1274,10 @@ def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams,
 
     status = np.asarray(res["sensor_status"])
     lc, cam = status[:, 0], status[:, 1]
+    nis = np.asarray(res["nis"])[:, 1]
+    used = cam == U.SENSOR_USED
+    dof = np.asarray(prep.inputs.masks[1]).sum(axis=1)
+    nis_dof = float(np.mean(nis[used] / dof[used])) if used.any() else float("nan")
     health = np.asarray(res["health"]).astype(np.int32) | prep.flags
     sh = res["smoother_health"]
     return EndoscopeEstimate(
@@ -1279,7 +1285,7 @@ def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams,
         filtered=host(res["filtered"]), smoothed=host(res["smoothed"]),
         log_likelihood=float(res["log_likelihood"]), health=health,
         smoother_health=None if sh is None else np.asarray(sh),
-        loadcell_status=lc, camera_status=cam, camera_nis=np.asarray(res["nis"])[:, 1],
+        loadcell_status=lc, camera_status=cam, camera_nis=nis, camera_nis_per_dof=nis_dof,
         fixes_used=int(np.sum(cam == U.SENSOR_USED)),
         fixes_rejected=int(np.sum(cam == U.SENSOR_GATED)),
         fixes_failed=int(np.sum(cam == U.SENSOR_FAILED)),

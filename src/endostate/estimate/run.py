@@ -35,6 +35,13 @@ METHODS = ("ukf", "paper")  #: the first is the default
 #: grinding, so the energy integrals and angle quantiles of the run features
 #: do not need 1 kHz (a test compares stride 1 and 10).
 CAMPAIGN_STRIDE = 10
+#: Mean camera NIS per observed element (``camera_nis_per_dof`` of a summary) above
+#: which :func:`consistency_warnings` warns. It is about 1 when the camera's stated
+#: sds and the model hold: 0.91-0.96 on endostate.sim.world's logs (the gate cuts
+#: the tail), the mean over N fixes of 3 elements scattering by sqrt(2 / 3N), 0.02
+#: for a full-length log. A camera 1.5 times noisier than its model file reads about
+#: 1.8 (docs/decisions.md, "The camera's innovations as a check of its noise").
+CAMERA_NIS_WARN = 1.3
 
 
 def check_method(method: str) -> str:
@@ -51,6 +58,21 @@ class FilterResult(NamedTuple):
     table: pd.DataFrame
     summary: dict
     estimate: Any = None  #: the EndoscopeEstimate (method "ukf"), else None
+
+
+def consistency_warnings(summary: dict) -> list[str]:
+    """Lines, one per sign in a filter summary that the model file's sensor noise does
+    not fit this log: the camera's mean NIS per element above CAMERA_NIS_WARN (its
+    fixes scatter more than camera_pos_sd_mm and camera_angle_sd_deg say, or the
+    camera or the model is off). Empty when nothing is amiss or no fix was used."""
+    nis = summary.get("camera_nis_per_dof", float("nan"))
+    if not np.isfinite(nis) or nis <= CAMERA_NIS_WARN:
+        return []
+    return [f"camera innovations are {nis:.2f} times their stated variance (mean NIS per "
+            f"element over {summary.get('fixes_used', 0)} fixes; about 1 if the camera's sds "
+            f"and the model hold): the stated sds of slack, tip and force may be too small; "
+            f"check camera_pos_sd_mm and camera_angle_sd_deg in the model file, or the "
+            f"camera's calibration"]
 
 
 def output_columns(n_links: int) -> list[str]:
@@ -103,6 +125,7 @@ def _ukf(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
                "lvdt_bridged": est.lvdt_bridged, "fcell_refused": est.fcell_refused,
                "camera_refused": est.camera_refused, "windows_gated": est.windows_gated,
                "windows_reopened": est.windows_reopened,
+               "camera_nis_per_dof": est.camera_nis_per_dof,
                "loglik": float(est.log_likelihood)}
     summary.update({f"health_{k}": v for k, v in est.health_counts().items()})
     return table, summary, est
