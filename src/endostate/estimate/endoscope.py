@@ -219,7 +219,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "moments_over_time", "screen_log", "smoothed_delta_mm", "smoothed_delta_var_frac", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
+    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
@@ -839,19 +839,29 @@ def smoothed_delta_mm(delta_mm: np.ndarray, m: int) -> np.ndarray:
     return savgol_filter(delta_mm, w, 2, mode="interp")
 
 
-def smoothed_delta_var_frac(index: np.ndarray, n: Optional[int], m: int) -> np.ndarray:
+def smoothed_delta_var_table(m: int) -> tuple[float, np.ndarray]:
+    """(interior share, edge shares (m,)) of :func:`smoothed_delta_var_frac` for a
+    window of 2m + 1 samples: savgol's sum of squared weights, and the leverage of
+    the edge fit at a log's first m samples (the last m mirror them)."""
+    w = 2 * m + 1
+    return float(np.sum(savgol_coeffs(w, 2) ** 2)), _fit_leverage(w, 2)[:m]
+
+
+def smoothed_delta_var_frac(index: np.ndarray, n: Optional[int], m: int,
+                            table: Optional[tuple[float, np.ndarray]] = None) -> np.ndarray:
     """Noise variance of :func:`smoothed_delta_mm` over that of one reading, (K,), for
     the samples ``index`` (K,) of a log of n samples (None: the log goes on past
     index + m). delta~_k = sum_j c_kj delta_j, so with white reading noise the
     share is sum_j c_kj^2: savgol's weights in the interior, and at the log's
     first and last m samples (and in a log shorter than 2m + 1) the leverage of
-    the quadratic fit that gives them."""
+    the quadratic fit that gives them. table: :func:`smoothed_delta_var_table`'s
+    (m) if already at hand (a stream calls this once a push)."""
     index = np.asarray(index, np.int64)
     w = 2 * m + 1
     if n is not None and n < w:
         return _fit_leverage(n, min(2, n - 1))[index]
-    edge = _fit_leverage(w, 2)[:m]
-    out = np.full(index.shape, float(np.sum(savgol_coeffs(w, 2) ** 2)))
+    interior, edge = smoothed_delta_var_table(m) if table is None else table
+    out = np.full(index.shape, interior)
     start = index < m
     out[start] = edge[index[start]]
     if n is not None:
@@ -1208,6 +1218,12 @@ def moments_over_time(means: Array, covs: Array, delta_mm: Array, params: Endosc
                             state_cov=covs if full_cov else None)
 
 
+def scan_inputs(u: StepInputs) -> StepInputs:
+    """u without the fields only the outputs read (smooth_delta_mm, smooth_var_frac:
+    None, so a scan over u does not slice them at every step)."""
+    return u._replace(smooth_delta_mm=None, smooth_var_frac=None)
+
+
 def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: bool = False,
                   full_cov: bool = False, gate_prob: float = 0.999,
                   output_stride: int = 1, loadcell_gate: tuple = (None, None),
@@ -1228,8 +1244,10 @@ def estimate_core(inputs: U.UKFInputs, params: EndoscopeModelParams, smooth: boo
     sp = sigma_point_params(params)
     meas = _measurements(gate_prob, loadcell_gate)
     sel = slice(None, None, output_stride)
-    # the outputs' bend: delta~ and its noise share (module doc, "LVDT")
+    # the outputs' bend: delta~ and its noise share (module doc, "LVDT"); the filter's
+    # scan does not read them, so it does not carry them
     delta, frac = inputs.u.smooth_delta_mm[sel], inputs.u.smooth_var_frac[sel]
+    inputs = inputs._replace(u=scan_inputs(inputs.u))
     if smooth:
         # filter and smoother in one (the MBF recursion: ukf.ukf_filter_smoother), rows
         # at the stride only; the same numbers as ukf_filter + ukf_smoother

@@ -558,7 +558,7 @@ def _block(c: MonitorCarry, xb, par: MonitorParams, cfg: MonitorConfig) -> Monit
         return new, jnp.where(ok, out[4].astype(jnp.int32), 0)
 
     (mean, cov, refused), h = lax.scan(ukf, (c.mean, c.cov, c.refused),
-                                       (dt, u, y_lc, cam, valid))
+                                       (dt, E.scan_inputs(u), y_lc, cam, valid))
     vi = valid.astype(jnp.int64)
     kk = c.k + jnp.cumsum(vi) - vi                  # each slot's sample index
     health = jnp.where(valid, h | flags, 0)

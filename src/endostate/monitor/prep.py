@@ -129,6 +129,7 @@ class StreamPrep:
         self.placed = 0               # samples whose window weights are accumulated
         self.low_touch: int | None = None   # lowest window of the last placed sample
         self._coeffs: np.ndarray | None = None
+        self._var_table: tuple | None = None   # delta~'s noise shares (set with m)
         self.last_t: float | None = None
         e = params.endoscope
         self._a1, self._a0, self._g = (float(e.intrinsic_slope_n_per_mm),
@@ -193,6 +194,7 @@ class StreamPrep:
                 self.where, f"spindle period {self.win * 1e3:.3g} ms is shorter than two "
                             f"samples ({self.d * 1e3:.3g} ms): cannot average a period")
         self.m = max(1, int(round(E.KNOB_WINDOW_PERIODS * self.win / self.d)))
+        self._var_table = E.smoothed_delta_var_table(self.m)
         self.origin = float(self.t[0] - 0.5 * self.d)
 
     def finish(self) -> PreparedSamples:
@@ -425,7 +427,8 @@ class StreamPrep:
                                win_coverage=cov, knob_rate_mm_per_s=E.knob_rate_mm_per_s(knob, dt),
                                smooth_delta_mm=sd[lo:hi].copy(),
                                smooth_var_frac=E.smoothed_delta_var_frac(
-                                   np.arange(g0, g0 + n), self.n_in if final else None, self.m),
+                                   np.arange(g0, g0 + n), self.n_in if final else None, self.m,
+                                   self._var_table),
                                y_loadcell=y, camera=cam, fcell_raw_n=fraw,
                                flags=flags)
 
