@@ -8,7 +8,7 @@ DESIGN alone, or a real scope, may sit anywhere near those levels, while the mod
 file states one value each. Each case below moves one level of
 ``endostate.sim.world.WorldConfig`` to a plausible other reading of DESIGN's words
 (named in ENVELOPE); the filter keeps the shipped model file. The table is
-benchmarks/filter_mismatch.py's (its ``study_worlds``): 2-sd coverage of force,
+benchmarks/filter_mismatch.py's (its ``print_study``): 2-sd coverage of force,
 slack, tip x, tip y and tip angle, NEES/5 with its chi-square 95 % band, RMSE,
 camera on and off, one full-length run per world.
 
@@ -19,10 +19,8 @@ camera on and off, one full-length run per world.
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -30,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import endostate  # noqa: F401,E402  (float64)
 from endostate.params import load_model  # noqa: E402
 from endostate.sim.world import WorldConfig  # noqa: E402
-from filter_mismatch import HEADER, TARGET, study_worlds  # noqa: E402
+from filter_mismatch import print_study  # noqa: E402
 
 #: name -> (WorldConfig fields, the reading of DESIGN 6 it stands for)
 ENVELOPE = {
@@ -79,17 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     model = load_model(args.model)
     for name, _ in todo:
         print(f"  {name}: {ENVELOPE[name][1]}")
-    t0 = time.perf_counter()
-    print(f"{args.method}: 2-sd coverage (target {TARGET[0]}-{TARGET[1]}), NEES/5 one sample per "
-          f"world, RMSE over all output samples; {len(args.seeds)} worlds (seeds "
-          f"{args.seeds[0]}..{args.seeds[-1]}), one run each, outputs every {args.stride} samples")
-    print(HEADER.replace("scenario", "case"))
-    print("|" + "---|" * (HEADER.count("|") - 1))
-    rows = study_worlds(todo, args.seeds, model, args.stride, args.method)
-    print(f"{time.perf_counter() - t0:.0f} s in all; {sum(r['ok'] for r in rows)} of "
-          f"{len(rows)} cells in target")
-    if args.json:
-        Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
+    print_study(todo, args, model, first_column="case")
     return 0
 
 

@@ -35,11 +35,10 @@ from filter_accuracy import QUANTITIES, _merge, campaign_runs, evaluate, nees_ba
 TARGET = (0.90, 0.98)
 
 
-def study(scenarios, seeds, model, stride, duration_scale, method, log=print) -> list[dict]:
-    """The table's rows for these MISMATCHES scenarios (and "none", "all")."""
-    cases = [(name, with_mismatch(WorldConfig(duration_scale=duration_scale), name))
-             for name in scenarios]
-    return study_worlds(cases, seeds, model, stride, method, log)
+def mismatch_cases(scenarios, duration_scale: float = 1.0) -> list:
+    """[(name, WorldConfig)] for MISMATCHES scenarios (and "none", "all")."""
+    return [(name, with_mismatch(WorldConfig(duration_scale=duration_scale), name))
+            for name in scenarios]
 
 
 def study_worlds(cases, seeds, model, stride, method, log=print) -> list[dict]:
@@ -99,20 +98,27 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     print("$ python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]))
     model = load_model(args.model)
+    print_study(mismatch_cases(args.scenarios, args.duration_scale), args, model)
+    return 0
+
+
+def print_study(cases, args, model, first_column: str = "scenario") -> list[dict]:
+    """Print the table of :func:`study_worlds` for cases [(name, WorldConfig)] with a
+    command's options (args.seeds, stride, duration_scale, method, json): what it
+    measures, the rows as they come, the total; the rows also to args.json if given."""
     t0 = time.perf_counter()
     print(f"{args.method}: 2-sd coverage (target {TARGET[0]}-{TARGET[1]}), NEES/5 one sample per "
           f"world, RMSE over all output samples; {len(args.seeds)} worlds (seeds "
           f"{args.seeds[0]}..{args.seeds[-1]}), one run each, duration scale "
           f"{args.duration_scale}, outputs every {args.stride} samples")
-    print(HEADER)
+    print(HEADER.replace("| scenario |", f"| {first_column} |"))
     print("|" + "---|" * (HEADER.count("|") - 1))
-    rows = study(args.scenarios, args.seeds, model, args.stride, args.duration_scale,
-                 args.method)
+    rows = study_worlds(cases, args.seeds, model, args.stride, args.method)
     print(f"{time.perf_counter() - t0:.0f} s in all; {sum(r['ok'] for r in rows)} of "
           f"{len(rows)} cells in target")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1) + "\n")
-    return 0
+    return rows
 
 
 if __name__ == "__main__":
