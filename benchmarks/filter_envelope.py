@@ -18,7 +18,6 @@ camera on and off, one full-length run per world.
 
 from __future__ import annotations
 
-import argparse
 import shlex
 import sys
 from pathlib import Path
@@ -28,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import endostate  # noqa: F401,E402  (float64)
 from endostate.params import load_model  # noqa: E402
 from endostate.sim.world import WorldConfig  # noqa: E402
-from filter_mismatch import print_study  # noqa: E402
+from filter_mismatch import print_study, study_parser  # noqa: E402
 
 #: name -> (WorldConfig fields, the reading of DESIGN 6 it stands for)
 ENVELOPE = {
@@ -63,14 +62,8 @@ def cases(names, duration_scale: float = 1.0) -> list:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, nargs="+", default=list(range(100, 110)))
+    p = study_parser(__doc__.splitlines()[0])
     p.add_argument("--cases", nargs="+", default=list(ENVELOPE))
-    p.add_argument("--stride", type=int, default=10)
-    p.add_argument("--duration-scale", type=float, default=1.0)
-    p.add_argument("--method", choices=("ukf_filtered", "ukf_smoothed"), default="ukf_filtered")
-    p.add_argument("--model", default=None)
-    p.add_argument("--json", default=None, help="also write the rows to this file")
     args = p.parse_args(argv)
     print("$ python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]))
     todo = cases(args.cases, args.duration_scale)

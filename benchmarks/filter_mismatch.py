@@ -86,15 +86,22 @@ def _fmt(r: dict) -> str:
             f"{'yes' if r['ok'] else 'NO'} |")
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def study_parser(description: str) -> argparse.ArgumentParser:
+    """A command line with the options :func:`print_study` takes (seeds, stride,
+    duration scale, method, model file, JSON output)."""
+    p = argparse.ArgumentParser(description=description)
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(100, 110)))
-    p.add_argument("--scenarios", nargs="+", default=["none", *MISMATCHES, "all"])
     p.add_argument("--stride", type=int, default=10)
     p.add_argument("--duration-scale", type=float, default=1.0)
     p.add_argument("--method", choices=("ukf_filtered", "ukf_smoothed"), default="ukf_filtered")
     p.add_argument("--model", default=None)
     p.add_argument("--json", default=None, help="also write the rows to this file")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = study_parser(__doc__.splitlines()[0])
+    p.add_argument("--scenarios", nargs="+", default=["none", *MISMATCHES, "all"])
     args = p.parse_args(argv)
     print("$ python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])]))
     model = load_model(args.model)
