@@ -219,7 +219,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
+    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "knob_half_window", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
@@ -826,6 +826,12 @@ def screen_log(log: SensorLog, params: EndoscopeModelParams, where: str = "log")
     return d, fc, flags, dict(zip(("lvdt_bridged", "fcell_refused", "camera_refused"), c))
 
 
+def knob_half_window(window_s: float, dt_s: float) -> int:
+    """m of delta~'s fit over samples k-m..k+m: KNOB_WINDOW_PERIODS spindle periods
+    (window_s, s) in nominal steps dt_s (s), at least 1."""
+    return max(1, int(round(KNOB_WINDOW_PERIODS * window_s / dt_s)))
+
+
 def smoothed_delta_mm(delta_mm: np.ndarray, m: int) -> np.ndarray:
     """delta~: local quadratic (Savitzky-Golay) fit of delta over samples k-m..k+m,
     (T,) mm (host side). A moving average would be biased by delta'' m^2 dt^2 / 6
@@ -952,7 +958,7 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     sw2 = acc(fa ** 2, fb ** 2)
     swf = acc(fa * f0, fb * f0)
     swd = acc(fa * delta, fb * delta)
-    m_knob = max(1, int(round(KNOB_WINDOW_PERIODS * win / d)))
+    m_knob = knob_half_window(win, d)
     smooth_d = smoothed_delta_mm(delta, m_knob)
     sws = acc(fa * smooth_d, fb * smooth_d)
     end = np.full(n_win, -1, np.int64)

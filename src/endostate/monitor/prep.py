@@ -193,7 +193,7 @@ class StreamPrep:
             raise EndostateInputError(
                 self.where, f"spindle period {self.win * 1e3:.3g} ms is shorter than two "
                             f"samples ({self.d * 1e3:.3g} ms): cannot average a period")
-        self.m = max(1, int(round(E.KNOB_WINDOW_PERIODS * self.win / self.d)))
+        self.m = E.knob_half_window(self.win, self.d)
         self._var_table = E.smoothed_delta_var_table(self.m)
         self.origin = float(self.t[0] - 0.5 * self.d)
 
