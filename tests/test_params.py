@@ -104,11 +104,11 @@ def test_model_loads_from_any_folder(tmp_path, monkeypatch):
 BOUNDS = [
     ("sigma_kappa = { value = 0.0", "sigma_kappa = { value = -1000",
      r"key 'filter\.sigma_kappa': expected a value in \[-50, 50\], got -1000"),
-    ("sigma_alpha = { value = 1.0", "sigma_alpha = { value = 1e300",
+    ("sigma_alpha = { value = 0.55", "sigma_alpha = { value = 1e300",
      r"key 'filter\.sigma_alpha': expected a value in \[0\.1, 3\], got 1e\+300"),
     ("sigma_kappa = { value = 0.0", "sigma_kappa = { value = -18.0",
      r"key 'filter\.sigma_kappa': expected n \+ kappa > 0 for the filter's state size n = 18"),
-    (("sigma_alpha = { value = 1.0", "force_gain_rel_sd = { value = 0.0242"),
+    (("sigma_alpha = { value = 0.55", "force_gain_rel_sd = { value = 0.0242"),
      ("sigma_alpha = { value = 2.0", "force_gain_rel_sd = { value = 0.15"),
      r"key 'filter\.force_gain_rel_sd': expected below 1 / sqrt\(n \+ lambda\) = 0\.1179"),
     ("n_links = { value = 10", "n_links = { value = 100000",
@@ -153,7 +153,7 @@ def test_state_size_constant_matches_the_filter():
 
 @pytest.mark.parametrize("old,new,key", [
     ("sigma_kappa = { value = 0.0", "sigma_kappa = { value = -1000", "filter.sigma_kappa"),
-    ("sigma_alpha = { value = 1.0", "sigma_alpha = { value = 1e300", "filter.sigma_alpha"),
+    ("sigma_alpha = { value = 0.55", "sigma_alpha = { value = 1e300", "filter.sigma_alpha"),
     ("n_links = { value = 10", "n_links = { value = 100000", "endoscope.n_links"),
 ])
 def test_bad_model_file_cli_exit_2_one_line(tmp_path, capsys, old, new, key):
