@@ -771,3 +771,68 @@ def test_a_camera_noisier_than_its_model_file_is_flagged(model, tmp_path, capsys
         nis = float(out.split("camera_nis_per_dof=")[1].split()[0])
         assert lo < nis < hi, (name, nis)
         assert ("WARNING: camera innovations are" in err) == (name == "noisy"), err
+
+
+@pytest.mark.parametrize("hz", [1000.0 / 3.0, 500.0, 1000.0, 2000.0])
+def test_knob_rate_noise_is_the_fits_step_noise(model, hz):
+    # delta~'s step delta~_k - delta~_(k-1) is linear in the readings: row k of the map
+    # is the difference of two rows of delta~'s own (columns: delta~ of a unit reading),
+    # so white LVDT noise gives the rate an sd of lvdt_sd |row| / dt. The closed form
+    # against that map at an interior step, to rounding (1e-12 relative).
+    p = E.model_params(model)
+    dt = 1.0 / hz
+    m = E.knob_half_window(float(p.window_s), dt)
+    n = 4 * m + 3
+    M = np.array([E.smoothed_delta_mm(unit, m) for unit in np.eye(n)]).T
+    step = M[2 * m + 1] - M[2 * m]
+    exact = float(model.filter.lvdt_sd_mm) * np.linalg.norm(step) / dt
+    np.testing.assert_allclose(float(E.knob_rate_noise_mm_per_s(p, dt)), exact, rtol=1e-12)
+
+
+def test_knob_force_walks_while_the_knob_turns(model):
+    # Q's beta entry is the walk's intensity^2 dt times r^2 / (r^2 + r_h^2): a fifth or
+    # less at delta~'s rate noise with the knob locked (E[share] at r ~ N(0, s^2), r_h = 2
+    # s, is about 0.18), above 0.8 in a ramp of 2 mm/s. The same noise on a world log's
+    # lock: its measured rate sd within 10 % of the closed form (3.5 s at 1 kHz: a few
+    # thousand steps, correlated over the fit's 49 samples, so a relative sd of a few %).
+    p = E.model_params(model)
+    x = E.initial_belief(p)[0]
+    dt = 1e-3
+    q2 = float(model.filter.knob_force_walk_n_per_mm_sqrt_s) ** 2
+    noise = float(E.knob_rate_noise_mm_per_s(p, dt))
+    rates = np.array([0.0, noise, 2.0, 30.0])
+    u = E.StepInputs(*(jnp.zeros(()) for _ in E.StepInputs._fields))
+    got = np.array([float(E.process_Q(x, u._replace(knob_rate_mm_per_s=jnp.asarray(r)),
+                                      jnp.asarray(dt), p)[E.I_BETA, E.I_BETA]) for r in rates])
+    half = E.KNOB_WALK_HALF_RATE_SDS * noise
+    np.testing.assert_allclose(got, q2 * dt * rates ** 2 / (rates ** 2 + half ** 2), rtol=1e-12)
+    assert got[0] == 0.0 and got[1] < 0.25 * q2 * dt and got[2] > 0.8 * q2 * dt
+    world, sim = _sim(5, 0.1)
+    prep = E.prepare_inputs(sim.log, p, "log")
+    t = sim.log.t_s
+    lock = (t > sim.protocol.grind_start_s + 0.1) & (t < sim.protocol.grind_end_s - 0.1)
+    measured = np.std(np.asarray(prep.inputs.u.knob_rate_mm_per_s)[lock])
+    assert abs(measured / noise - 1.0) < 0.10, (measured, noise)
+
+
+def test_release_after_a_lock_is_followed(model):
+    # World 1007's short run (the CI accuracy study's run 7): the knob retracts 2.1 mm in
+    # 70 ms after a 3 s lock. With beta free to walk through the lock it met the release
+    # at 0.07 +- 0.63 N/mm, moved to -0.70 at the first window, the gate refused 8 windows
+    # and the force reached 3.8 N against a true 0 (force walk 0.03). With the walk only
+    # while the knob turns, beta keeps its ramp value and the release is followed: at
+    # either force walk, within 0.15 N of the truth from 30 ms after the force reaches 0
+    # to the log's end (the load cell's window sd is about 0.015 N; 0.15 N is ten of them
+    # and a twentieth of the error it replaces).
+    cfg = WorldConfig(duration_scale=0.1)
+    world = draw_world(1007, model, 1, cfg)
+    sim = simulate_run(np.random.default_rng(2007), world, 0, cfg)
+    t, force = sim.log.t_s, sim.truth.force_n
+    zero = np.flatnonzero((t > sim.protocol.grind_end_s) & (force <= 0.0))[0]
+    after = t >= t[zero] + 0.03
+    for walk in (0.04, 0.03):
+        m = model._replace(filter=model.filter._replace(
+            force_walk_rel_per_sqrt_s=jnp.asarray(walk)))
+        est = E.filter_arrays(sim.log, m)
+        err = np.asarray(est.filtered.mean[:, 0]) - force
+        assert np.max(np.abs(err[after])) < 0.15, (walk, np.max(np.abs(err[after])))

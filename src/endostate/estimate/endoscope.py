@@ -15,7 +15,13 @@ State (n = N + 8 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
   free (DESIGN 6 protocol).
 * knob_force_n_per_mm beta: force made per mm of knob travel; a slow random
   walk with a wide prior, learned by the load cell within a few spindle
-  periods of a ramp.
+  periods of a ramp. The walk runs while the knob turns: its intensity is
+  scaled by r^2 / (r^2 + r_h^2) (:func:`knob_walk_share`; r delta~'s rate, r_h
+  twice that rate's noise from the LVDT alone, about 0.9 mm/s). With the knob
+  locked, delta~'s step is the LVDT's noise through the fit (0.46 mm/s); a
+  beta free to walk there is pulled towards 0 by it (the force's own wander
+  regressed on noise) and can meet the release with the wrong sign
+  (docs/decisions.md, "The knob-force walk follows the knob").
 * slack_mm b: cable slack, b' = b + creep * T_cable * dt + walk, with the cable
   tension of the model, T_cable = a1 (1 + eps_a1) delta + a0 + G f (the
   world's creep law, DESIGN 6) and walk ``slack_walk_mm_per_sqrt_s``; prior
@@ -219,7 +225,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "knob_half_window", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
+    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "knob_half_window", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
@@ -228,6 +234,9 @@ FIXED_POINT_ITERATIONS = 15
 GAP_FACTOR = 2.5
 #: Smoothed LVDT delta~: local quadratic fit over +- this many spindle periods.
 KNOB_WINDOW_PERIODS = 2.0
+#: The knob-force walk is at half its intensity at this many sds of delta~'s
+#: per-step rate noise (:func:`knob_walk_share`).
+KNOB_WALK_HALF_RATE_SDS = 2.0
 #: Most samples per chunk of the output transform: it bounds the transform's
 #: working memory (about 27 sigma points x a few (N,) and one (N, N) array per
 #: sample, a few MB a chunk) and sets the vmap width; chunks run one after
@@ -497,6 +506,33 @@ def force_walk_rate(x: Array, params: EndoscopeModelParams) -> Array:
     return f.force_walk_n_per_sqrt_s ** 2 + (f.force_walk_rel_per_sqrt_s * x[I_FORCE]) ** 2
 
 
+def knob_rate_noise_mm_per_s(params: EndoscopeModelParams, dt_s: Array) -> Array:
+    """sd of delta~'s per-step rate (knob_rate_mm_per_s) from the LVDT's noise alone,
+    mm/s, at steps of dt_s (s; 0 reads as one window). The step delta~_k - delta~_(k-1)
+    is linear in the readings; inside a log its weights are the fit's (weights c_j =
+    (3 (3m^2 + 3m - 1) - 15 j^2) / N, N = (2m + 1)(4m^2 + 4m - 3), m =
+    :func:`knob_half_window`) entering and leaving at the ends, -c_m each, and
+    c_(j+1) - c_j = -15 (2j + 1) / N between, so its sum of squares is
+    (18 (2m - 1)^2 (m - 1)^2 + 150 m (2m - 1)(2m + 1)) / N^2. About 0.46 mm/s at
+    0.01 mm and 5,000 rpm, at 500 Hz to 2 kHz alike (m dt is two spindle periods)."""
+    dt = jnp.where(dt_s > 0, dt_s, params.window_s)
+    m = jnp.maximum(1.0, jnp.round(KNOB_WINDOW_PERIODS * params.window_s / dt))
+    n = (2 * m + 1) * (4 * m * m + 4 * m - 3)
+    ss = (18 * (2 * m - 1) ** 2 * (m - 1) ** 2 + 150 * m * (2 * m - 1) * (2 * m + 1)) / n ** 2
+    return params.filter.lvdt_sd_mm * jnp.sqrt(ss) / dt
+
+
+def knob_walk_share(knob_rate_mm_per_s: Array, dt_s: Array,
+                    params: EndoscopeModelParams) -> Array:
+    """Share of the knob-force walk's intensity at a step of dt_s (s), r^2 / (r^2 +
+    r_h^2), with r the smoothed LVDT's rate (mm/s) and r_h = KNOB_WALK_HALF_RATE_SDS
+    times its noise sd (:func:`knob_rate_noise_mm_per_s`): beta changes as the knob
+    travels, not with time (module doc, "knob_force_n_per_mm")."""
+    r2 = knob_rate_mm_per_s ** 2
+    half = KNOB_WALK_HALF_RATE_SDS * knob_rate_noise_mm_per_s(params, dt_s)
+    return r2 / (r2 + half ** 2)
+
+
 def process_f(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) -> Array:
     """x' over dt s: f follows the knob, b grows by creep * T_cable * dt, the rest stay."""
     creep = x[I_CREEP] * _tension_n(x, u.delta_mm, params.endoscope) * dt
@@ -571,10 +607,13 @@ def process_moments(mean: Array, cov: Array, u: StepInputs, dt: Array,
 
 
 def process_Q(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) -> Array:
-    """Process noise over dt: force, knob-force and slack walks, none on the constants."""
+    """Process noise over dt: force, knob-force (while the knob moves: knob_walk_share)
+    and slack walks, none on the constants."""
     f = params.filter
+    beta_walk = f.knob_force_walk_n_per_mm_sqrt_s ** 2 * knob_walk_share(
+        u.knob_rate_mm_per_s, dt, params)
     q = (jnp.zeros(x.shape[-1]).at[I_FORCE].set(force_walk_rate(x, params) * dt)
-         .at[I_BETA].set(f.knob_force_walk_n_per_mm_sqrt_s ** 2 * dt)
+         .at[I_BETA].set(beta_walk * dt)
          .at[I_SLACK].set(f.slack_walk_mm_per_sqrt_s ** 2 * dt))
     return jnp.diag(q)
 
