@@ -786,20 +786,20 @@ def test_knob_rate_noise_is_the_fits_step_noise(model, hz):
     M = np.array([E.smoothed_delta_mm(unit, m) for unit in np.eye(n)]).T
     step = M[2 * m + 1] - M[2 * m]
     exact = float(model.filter.lvdt_sd_mm) * np.linalg.norm(step) / dt
-    np.testing.assert_allclose(float(E.knob_rate_noise_mm_per_s(p, dt)), exact, rtol=1e-12)
+    np.testing.assert_allclose(float(E.knob_rate_noise_mm_per_s(dt, p)), exact, rtol=1e-12)
 
 
 def test_knob_force_walks_while_the_knob_turns(model):
     # Q's beta entry is the walk's intensity^2 dt times r^2 / (r^2 + r_h^2): a fifth or
     # less at delta~'s rate noise with the knob locked (E[share] at r ~ N(0, s^2), r_h = 2
-    # s, is about 0.18), above 0.8 in a ramp of 2 mm/s. The same noise on a world log's
+    # s, is 0.16), above 0.8 in a ramp of 2 mm/s. The same noise on a world log's
     # lock: its measured rate sd within 10 % of the closed form (3.5 s at 1 kHz: a few
     # thousand steps, correlated over the fit's 49 samples, so a relative sd of a few %).
     p = E.model_params(model)
     x = E.initial_belief(p)[0]
     dt = 1e-3
     q2 = float(model.filter.knob_force_walk_n_per_mm_sqrt_s) ** 2
-    noise = float(E.knob_rate_noise_mm_per_s(p, dt))
+    noise = float(E.knob_rate_noise_mm_per_s(dt, p))
     rates = np.array([0.0, noise, 2.0, 30.0])
     u = E.StepInputs(*(jnp.zeros(()) for _ in E.StepInputs._fields))
     got = np.array([float(E.process_Q(x, u._replace(knob_rate_mm_per_s=jnp.asarray(r)),

@@ -506,7 +506,7 @@ def force_walk_rate(x: Array, params: EndoscopeModelParams) -> Array:
     return f.force_walk_n_per_sqrt_s ** 2 + (f.force_walk_rel_per_sqrt_s * x[I_FORCE]) ** 2
 
 
-def knob_rate_noise_mm_per_s(params: EndoscopeModelParams, dt_s: Array) -> Array:
+def knob_rate_noise_mm_per_s(dt_s: Array, params: EndoscopeModelParams) -> Array:
     """sd of delta~'s per-step rate (knob_rate_mm_per_s) from the LVDT's noise alone,
     mm/s, at steps of dt_s (s; 0 reads as one window). The step delta~_k - delta~_(k-1)
     is linear in the readings; inside a log its weights are the fit's (weights c_j =
@@ -529,7 +529,7 @@ def knob_walk_share(knob_rate_mm_per_s: Array, dt_s: Array,
     times its noise sd (:func:`knob_rate_noise_mm_per_s`): beta changes as the knob
     travels, not with time (module doc, "knob_force_n_per_mm")."""
     r2 = knob_rate_mm_per_s ** 2
-    half = KNOB_WALK_HALF_RATE_SDS * knob_rate_noise_mm_per_s(params, dt_s)
+    half = KNOB_WALK_HALF_RATE_SDS * knob_rate_noise_mm_per_s(dt_s, params)
     return r2 / (r2 + half ** 2)
 
 
