@@ -6,6 +6,7 @@ covariance around the world's true values, so a correct fit fails with
 probability 1e-3 per session, had the seeds not been fixed.
 """
 
+import json
 import tomllib
 
 import numpy as np
@@ -18,9 +19,9 @@ from endostate.errors import EndostateInputError
 from endostate.estimate import sensors as S
 from endostate.estimate.endoscope import filter_arrays
 from endostate.params import SCHEMA, default_model_path, load_model
-from endostate.sim.world import (REFERENCE_COLUMN, CalibrationSessionConfig, WorldConfig,
-                             draw_world, simulate_calibration_session,
-                             simulate_calibration_sessions, simulate_run)
+from endostate.sim.world import (MISMATCHES, REFERENCE_COLUMN, CalibrationSessionConfig,
+                                 WorldConfig, draw_world, simulate_calibration_session,
+                                 simulate_calibration_sessions, simulate_run)
 
 # one worker runs this module: its module-scoped fixtures are built once, not once
 # a worker (pyproject: --dist loadgroup)
@@ -211,3 +212,26 @@ def test_uninformative_session_is_refused(session_dir, tmp_path):
                    lambda d: d.assign(fcell_n=d["fcell_n"] + rng.normal(0, 10.0, len(d))))
     with pytest.raises(EndostateInputError, match="do not pin down"):
         S.calibrate_sensors([path], REFERENCE_COLUMN, model_path=noisy, out=tmp_path / "m.toml")
+
+
+def test_session_carries_the_worlds_mismatch(model, tmp_path):
+    # the session's scope is the campaign's: with a force lever and a joint dead band its
+    # tip under a press is not the no-mismatch scope's, while its force and bend are
+    cfg = WorldConfig()
+    config = cfg._replace(**{**MISMATCHES["force_lever"].fields,
+                             **MISMATCHES["joint_friction"].fields})
+    plain = simulate_calibration_session(np.random.default_rng(3), draw_world(SEED, model, 1, cfg),
+                                         SHORT, cfg)
+    off = simulate_calibration_session(np.random.default_rng(3),
+                                       draw_world(SEED, model, 1, config), SHORT, config)
+    np.testing.assert_array_equal(off.truth.force_n, plain.truth.force_n)
+    np.testing.assert_array_equal(off.truth.theta_rad, plain.truth.theta_rad)
+    pressed = plain.truth.force_n > 1.0
+    moved = np.hypot(*(off.truth.tip[pressed, :2] - plain.truth.tip[pressed, :2]).T)
+    assert np.median(moved) > 0.3        # mm: a 1-2 mm lever and a 10 N mm dead band
+    # the command line names the scenario in the session's truth
+    out = tmp_path / "sess"
+    assert cli.main(["simulate", str(out), "--calibration-session", "--seed", "2",
+                     "--mismatch", "force_lever"]) == 0
+    truth = json.loads((out / "truth" / "endoscope.json").read_text())
+    assert truth["mismatch"] == ["force_lever"] and truth["mismatch_truth"]["force_lever_mm"] != 0

@@ -41,7 +41,8 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
     if args.calibration_session:
         print(_one_line(simulate_calibration_sessions(args.outdir, seed=args.seed,
                                                       model_path=args.model,
-                                                      camera=not args.no_camera)))
+                                                      camera=not args.no_camera,
+                                                      mismatch=args.mismatch)))
         return
     summary = simulate_campaign(args.outdir, n_runs=args.runs, n_batches=args.batches,
                                 seed=args.seed, model_path=args.model,
@@ -222,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration-session", action="store_true",
                    help="write a sensor-calibration session of the seed's scope instead of a "
                         "campaign: presses at several bends and forces against a reference "
-                        "column ref_force_n; --runs and --batches are not used "
+                        "column ref_force_n, on the scope --mismatch names; --runs and "
+                        "--batches are not used "
                         "(endostate.sim.world.simulate_calibration_sessions)")
 
     k = _command(sub, "calibrate-sensors", _cmd_calibrate_sensors,

@@ -737,24 +737,8 @@ def simulate_run(seed: Any, world: World, batch_index: int = 0,
         share=jnp.asarray(proto.chatter_share), phase_rad=jnp.asarray(proto.chatter_phase_rad),
         max_force_n=config.max_force_n, free_bend_rad=theta_free,
         max_bend_rad=np.deg2rad(config.bend_deg[1]), floor=config.chatter_share_floor)
-    lever = 0.0 if mis is None else mis.force_lever_mm
-    q, tip, residual, amp, chatter, fcell_clean = (np.asarray(a) for a in _run_kernel(
-        jnp.asarray(t), jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(force),
-        jnp.asarray(in_window), chatter_args, endo, lever, with_lever=lever != 0.0))
-    if config.joint_deadband_nmm > 0:
-        width = config.joint_deadband_nmm / np.asarray(endo.stiffness_nmm_per_rad)
-        q = np.asarray(_deadband_joints(jnp.asarray(q), jnp.asarray(theta), jnp.asarray(width)))
-        tip = np.asarray(tip_pose(jnp.asarray(q), endo.link_length_mm))
-    fcell_true = fcell_clean + chatter
-    if config.loadcell_nonlinearity_frac > 0:
-        fs_n = config.loadcell_full_scale_n
-        fcell_true = fcell_true + (4.0 * config.loadcell_nonlinearity_frac * fcell_true
-                                   * (fs_n - fcell_true) / fs_n)
-
-    # sensors
-    delta_meas = delta + rng.normal(0.0, config.lvdt_sd_mm, n)
-    fcell_meas = fcell_true + rng.normal(0.0, config.loadcell_sd_n, n)
-    cam, frame, outlier = _camera(rng, t, tip, config, mis)
+    q, tip, residual, amp, chatter, fcell_true, delta_meas, fcell_meas, cam, frame, outlier = \
+        _scope_and_sensors(rng, t, delta, theta, force, in_window, chatter_args, world, config)
 
     # removal (DESIGN 5) from the true states over the grinding window
     e_tot, e_t, band, p_cell, e_s = true_energies(t, theta, force, amp, proto.grind_start_s,
@@ -776,6 +760,39 @@ def simulate_run(seed: Any, world: World, batch_index: int = 0,
                          p_cell=p_cell, e_tot_j=e_tot, e_t_j=e_t, e_s_j=e_s,
                          kappa_mg_per_j=kappa, mass_true_mg=mass_mg, mass_before_g=before,
                          mass_after_g=after, max_residual_rad=float(residual))
+
+
+def _scope_and_sensors(rng: np.random.Generator, t: np.ndarray, delta: np.ndarray,
+                       theta: np.ndarray, force: np.ndarray, spinning: np.ndarray,
+                       chatter_args: _ChatterArgs, world: World, config: WorldConfig):
+    """The true scope's response and its sensors' readings, per sample: the
+    joints and tip pose (with the world's force lever and joint dead band),
+    the load-cell signal (chatter where ``spinning``, the cell's
+    nonlinearity), then the LVDT, load cell and camera readings (in that
+    order from ``rng``; the camera through the world's calibration error and
+    latency). Returns (q, tip, max residual, chatter amplitudes, chatter,
+    true F_cell, delta reading, F_cell reading, camera fixes, frame mask,
+    outlier mask)."""
+    endo, mis = world.endoscope, world.mismatch
+    n = t.shape[0]
+    lever = 0.0 if mis is None else mis.force_lever_mm
+    q, tip, residual, amp, chatter, fcell_clean = (np.asarray(a) for a in _run_kernel(
+        jnp.asarray(t), jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(force),
+        jnp.asarray(spinning), chatter_args, endo, lever, with_lever=lever != 0.0))
+    if config.joint_deadband_nmm > 0:
+        width = config.joint_deadband_nmm / np.asarray(endo.stiffness_nmm_per_rad)
+        q = np.asarray(_deadband_joints(jnp.asarray(q), jnp.asarray(theta), jnp.asarray(width)))
+        tip = np.asarray(tip_pose(jnp.asarray(q), endo.link_length_mm))
+    fcell_true = fcell_clean + chatter
+    if config.loadcell_nonlinearity_frac > 0:
+        fs_n = config.loadcell_full_scale_n
+        fcell_true = fcell_true + (4.0 * config.loadcell_nonlinearity_frac * fcell_true
+                                   * (fs_n - fcell_true) / fs_n)
+    delta_meas = delta + rng.normal(0.0, config.lvdt_sd_mm, n)
+    fcell_meas = fcell_true + rng.normal(0.0, config.loadcell_sd_n, n)
+    cam, frame, outlier = _camera(rng, t, tip, config, mis)
+    return (q, tip, float(residual), amp, chatter, fcell_true, delta_meas, fcell_meas, cam,
+            frame, outlier)
 
 
 def _read_scale(mass_g: float, resolution_g: float) -> float:
@@ -1075,10 +1092,13 @@ def simulate_calibration_session(seed: Any, world: World,
 
     The scope's sensors (LVDT, load cell: F_cell = a1 delta + a0 + G F
     (+ chatter) + noise with the world's a1, a0, G; camera) are as in
-    :func:`simulate_run`, at ``config``'s sample rate and noise levels; the
-    cable creeps and walks as in a run; the tip force F is the press profile
-    of ``session`` (see :class:`CalibrationSessionConfig`) with the world's
-    force wander. The reference reads F + N(0, reference_sd_n^2).
+    :func:`simulate_run`, at ``config``'s sample rate and noise levels, and so
+    is the world's mismatch (``world.mismatch``: force lever, joint dead band,
+    load-cell nonlinearity, camera calibration and latency, force drift; the
+    stiffness profile is in ``world.endoscope``); the cable creeps and walks
+    as in a run; the tip force F is the press profile of ``session`` (see
+    :class:`CalibrationSessionConfig`) with the world's force wander. The
+    reference reads F + N(0, reference_sd_n^2), the true tip force.
     seed: int, SeedSequence or Generator.
     """
     session.check()
@@ -1113,6 +1133,9 @@ def simulate_calibration_session(seed: Any, world: World,
     bend += (config.free_bend_deg - prev) * np.asarray(raised_cosine(t, t0, session.bend_move_s))
     theta_cmd = np.deg2rad(bend)
     wander = _ou(rng, n, dt, config.force_wander_frac, config.force_wander_tau_s)
+    if world.mismatch is not None and config.force_drift_frac > 0:
+        wander = wander + _ou(_mismatch_rng(seed), n, dt, config.force_drift_frac,
+                              config.force_drift_tau_s)
     force = np.clip(force * (1.0 + wander), 0.0, config.max_force_n)
 
     initial_slack = float(rng.normal(0.0, config.initial_slack_sd_mm))
@@ -1134,18 +1157,13 @@ def simulate_calibration_session(seed: Any, world: World,
         max_force_n=config.max_force_n, free_bend_rad=theta_free,
         max_bend_rad=np.deg2rad(config.bend_deg[1]), floor=config.chatter_share_floor)
     spinning = pressing if session.spindle_runs else np.zeros(n)
-    q, tip, residual, amp, chatter, fcell_clean = (np.asarray(a) for a in _run_kernel(
-        jnp.asarray(t), jnp.asarray(delta), jnp.asarray(theta), jnp.asarray(force),
-        jnp.asarray(spinning), chatter_args, endo))
-
-    delta_meas = delta + rng.normal(0.0, config.lvdt_sd_mm, n)
-    fcell_meas = fcell_clean + chatter + rng.normal(0.0, config.loadcell_sd_n, n)
-    cam, frame, outlier = _camera(rng, t, tip, config)
+    q, tip, residual, amp, chatter, fcell_true, delta_meas, fcell_meas, cam, frame, outlier = \
+        _scope_and_sensors(rng, t, delta, theta, force, spinning, chatter_args, world, config)
     reference = force + rng.normal(0.0, session.reference_sd_n, n)
     log = SensorLog(t_s=t, delta_mm=delta_meas, fcell_n=fcell_meas, cam_x_mm=cam[:, 0],
                     cam_y_mm=cam[:, 1], cam_theta_deg=cam[:, 2])
     truth = RunTruth(t_s=t, q_rad=q, force_n=force, slack_mm=slack, delta_mm=delta,
-                     theta_rad=theta, tip=tip, fcell_n=fcell_clean + chatter, chatter_n=chatter,
+                     theta_rad=theta, tip=tip, fcell_n=fcell_true, chatter_n=chatter,
                      amplitude_n=amp, camera_frame=frame, camera_outlier=outlier)
     return CalibrationSession(log=log, reference_force_n=reference, truth=truth,
                               press_bend_deg=bends, press_force_n=forces,
@@ -1169,13 +1187,15 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
                                   camera: bool = True,
                                   session: CalibrationSessionConfig = CalibrationSessionConfig(),
                                   config: WorldConfig = WorldConfig(),
-                                  log_format: str = "parquet") -> CalibrationSessionSummary:
+                                  log_format: str = "parquet",
+                                  mismatch=()) -> CalibrationSessionSummary:
     """Write sensor-calibration sessions of the world of ``seed``
-    (``endostate simulate OUTDIR --calibration-session``).
+    (``endostate simulate OUTDIR --calibration-session [--mismatch NAME]``).
 
-    The world is the one :func:`simulate_campaign` draws for the same seed and
-    model (its scope: stream (0,)), so a session calibrates the scope of that
-    campaign; session i uses stream (3, i). Files: ``logs/calNN.parquet`` (the
+    The world is the one :func:`simulate_campaign` draws for the same seed,
+    model and mismatch (its scope: stream (0,); its mismatch: stream (3,)), so
+    a session calibrates the scope of that campaign; session i uses stream
+    (3, i). mismatch: scenario names as for :func:`simulate_campaign`. Files: ``logs/calNN.parquet`` (the
     DESIGN 7 columns and ``ref_force_n``), ``truth/calNN.parquet`` (as a
     campaign's truth), ``truth/endoscope.json`` (the true scope: a1, a0, G, K)
     and ``calibration_session.json`` (seed, model, protocol, presses). outdir:
@@ -1196,6 +1216,7 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
                                           "(no calibration_session.json); give a new or empty "
                                           "folder")
     session.check()
+    config = with_mismatch(config, mismatch)
     config.check()
     model = model_path if isinstance(model_path, Model) else load_model(model_path)
     world = draw_world(seed, model, 1, config)
@@ -1217,7 +1238,9 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
                         "max_residual_rad": sim.max_residual_rad})
     endo = _endoscope_json(world.endoscope)
     endo.update(seed=int(seed), model=model.name, model_fingerprint=model.fingerprint,
-                camera=bool(camera), config=config._asdict())
+                camera=bool(camera), config=config._asdict(),
+                mismatch=list(mismatch_names(config)),
+                mismatch_truth=None if world.mismatch is None else world.mismatch.to_json_dict())
     write_text(json.dumps(endo, indent=2) + "\n", outdir / "truth" / "endoscope.json")
     meta = {"seed": int(seed), "model": model.name, "model_fingerprint": model.fingerprint,
             "reference_column": REFERENCE_COLUMN,
