@@ -179,3 +179,69 @@ def test_uniform_psi_columns_sum_to_one():
     np.testing.assert_allclose(psi.sum(axis=0), 1.0)
     with pytest.raises(ValueError):
         uniform_psi(1)
+
+
+def _scope_text(n: int, corr=None, **change) -> str:
+    """A [scope] section for n links (a valid one unless changed)."""
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(n + 2, n + 2))
+    cov = a @ a.T + (n + 2) * np.eye(n + 2)
+    sd = np.sqrt(np.diag(cov))
+    r = cov / np.outer(sd, sd)
+    np.fill_diagonal(r, 1.0)
+    values = {"stiffness_log_mean": list(rng.normal(0, 0.05, n)),
+              "stiffness_log_sd": list(0.01 * sd[:n]), "pose_discrepancy_mean_mm": [0.1, -0.05],
+              "pose_discrepancy_sds_mm": list(0.02 * sd[n:]),
+              "correlation": list(r.ravel()) if corr is None else corr}
+    values.update(change)
+    units = {"pose_discrepancy_mean_mm": "mm", "pose_discrepancy_sds_mm": "mm"}
+    lines = ["", "[scope]"] + [f'{k} = {{ value = {[float(x) for x in v]}, unit = '
+                               f'"{units.get(k, "1")}", source = "test" }}'
+                               for k, v in values.items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def test_scope_section_sets_the_filters_compliance_and_discrepancy_prior(tmp_path):
+    from endostate.estimate.endoscope import N_EXTRA, initial_belief, model_params
+    base = load_model()
+    n = base.endoscope.n_links
+    path = tmp_path / "scoped.toml"
+    path.write_text(default_model_path().read_text() + _scope_text(n))
+    m = load_model(path)
+    sd = np.sqrt(np.diag(np.asarray(m.scope.cov)))
+    assert m.scope.mean.shape == (n + 2,) and np.allclose(np.asarray(m.scope.mean[n:]),
+                                                          [0.1, -0.05])
+    assert np.all(np.linalg.eigvalsh(np.asarray(m.scope.cov)) > 0) and sd.shape == (n + 2,)
+    m0, P0 = (np.asarray(a) for a in initial_belief(model_params(m)))
+    b0, B0 = (np.asarray(a) for a in initial_belief(model_params(base)))
+    np.testing.assert_allclose(m0[N_EXTRA:], np.asarray(m.scope.mean))
+    np.testing.assert_allclose(P0[N_EXTRA:, N_EXTRA:], np.asarray(m.scope.cov))
+    # the other states keep the [filter] priors, uncorrelated with (c, d)
+    np.testing.assert_array_equal(m0[:N_EXTRA], b0[:N_EXTRA])
+    np.testing.assert_array_equal(P0[:N_EXTRA], np.hstack([B0[:N_EXTRA, :N_EXTRA],
+                                                           np.zeros((N_EXTRA, n + 2))]))
+    assert base.scope is None
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"stiffness_log_mean": [0.0] * 3}, "scope.stiffness_log_mean': expected 10 numbers"),
+    ({"pose_discrepancy_sds_mm": [0.1]}, "scope.pose_discrepancy_sds_mm': expected 2 numbers"),
+    ({"correlation": [1.0] * 5}, "scope.correlation': expected 144 numbers"),
+    ({"correlation": list(np.eye(12).ravel() + np.eye(12, k=1).ravel() * 0.5)},
+     "expected a symmetric matrix"),
+    ({"correlation": list(np.ones(144))}, "expected a positive definite matrix"),
+    ({"stiffness_log_sd": [0.0] * 10}, "expected a value in (0, 1]"),
+    ({"pose_discrepancy_mean_mm": None}, "missing key 'scope.pose_discrepancy_mean_mm'"),
+], ids=["mean-length", "sd-length", "corr-length", "asymmetric", "singular", "zero-sd",
+        "missing"])
+def test_bad_scope_section_is_one_line(tmp_path, capsys, change, message):
+    from endostate import cli
+    path = tmp_path / "bad.toml"
+    path.write_text(default_model_path().read_text() + _scope_text(10, **change))
+    with pytest.raises(EndostateInputError, match=re.escape(message)):
+        load_model(path)
+    log = tmp_path / "log.csv"
+    log.write_text("t_s,delta_mm,fcell_n\n0,0,3\n0.001,0,3\n")
+    assert cli.main(["filter", str(log), "--model", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and message in err

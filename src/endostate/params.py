@@ -9,6 +9,11 @@ sigma-point constant that makes the unscented transform degenerate) raises
 :class:`~endostate.errors.EndostateInputError` with one line naming the file,
 the key and the range.
 
+An optional ``[scope]`` section (:data:`SCOPE_SCHEMA`, written by ``endostate
+calibrate-sensors`` from camera fixes) holds one scope's calibrated prior of the
+filter's joint log compliances and pose discrepancy (:class:`ScopePrior`); it
+replaces the ``[filter]`` priors of those states.
+
 The parameter groups come back as ``NamedTuple`` pytrees of JAX arrays, ready
 for ``jit``/``vmap``/``grad``; only shapes carry static information (the number
 of links is ``stiffness_nmm_per_rad.shape[0]``).
@@ -175,10 +180,22 @@ class RemovalParams(NamedTuple):
         return int(self.chatter_lambda.shape[0])
 
 
+class ScopePrior(NamedTuple):
+    """One scope's calibrated prior of the filter's (c_1..c_N, d_x, d_y): the
+    joint log compliances (1) and the pose discrepancy (mm) of
+    estimate/endoscope.py, from a calibration session with camera fixes
+    (estimate/sensors.py). mean: (N + 2,); cov: (N + 2, N + 2)."""
+
+    mean: Any
+    cov: Any
+
+
 class Model(NamedTuple):
     """A loaded model file: its parameter groups and where it came from.
 
     fingerprint: sha256 of the file's bytes (for caches and posterior files).
+    scope: the ``[scope]`` section's ScopePrior, or None (the ``[filter]``
+    priors of the compliances and the pose discrepancy hold).
     """
 
     name: str
@@ -189,6 +206,7 @@ class Model(NamedTuple):
     removal: RemovalParams
     max_force_n: float
     plausibility: Any = None  #: PlausibilityParams
+    scope: Any = None  #: ScopePrior or None
 
 
 # --- schema -----------------------------------------------------------------
@@ -292,7 +310,16 @@ SCHEMA: dict[str, dict[str, tuple[str, str, Any]]] = {
         "max_refused_share": ("float", "1", _b(0, 1)),
     },
 }
-_SECTIONS_ALLOWED = {"meta"} | set(SCHEMA)
+#: The optional [scope] section: all of its keys or none. correlation: the
+#: (N + 2)^2 correlation matrix of (c_1..c_N, d_x, d_y), row by row.
+SCOPE_SCHEMA: dict[str, tuple[str, str, Any]] = {
+    "stiffness_log_mean": ("floats", "1", _b(-3, 3)),
+    "stiffness_log_sd": ("floats", "1", _b(0, 1, POS)),
+    "pose_discrepancy_mean_mm": ("floats", "mm", _b(-20, 20)),
+    "pose_discrepancy_sds_mm": ("floats", "mm", _b(0, 20, POS)),
+    "correlation": ("floats", "1", _b(-1, 1)),
+}
+_SECTIONS_ALLOWED = {"meta", "scope"} | set(SCHEMA)
 
 
 def default_model_path() -> Path:
@@ -392,6 +419,70 @@ def _read_toml(path: Path) -> tuple[dict, bytes]:
         raise EndostateInputError(path, f"not valid TOML ({exc})") from None
 
 
+def _section_values(where: str, doc: dict, section: str, spec: dict) -> dict[str, Any]:
+    """The checked values of one section of a model file (every key of spec)."""
+    table = doc.get(section)
+    if not isinstance(table, dict):
+        raise EndostateInputError(where, f"missing section [{section}]")
+    for key in table:
+        if key not in spec:
+            raise EndostateInputError(where, f"unknown key '{section}.{key}'")
+    values: dict[str, Any] = {}
+    for key, (kind, unit, check) in spec.items():
+        full = f"{section}.{key}"
+        if key not in table:
+            raise EndostateInputError(where, f"missing key '{full}'")
+        entry = table[key]
+        if not isinstance(entry, dict) or "value" not in entry:
+            raise EndostateInputError(
+                where, f"key '{full}': expected an inline table "
+                       f"{{ value = ..., unit = \"{unit}\", source = \"...\" }}")
+        extra = set(entry) - {"value", "unit", "source"}
+        if extra:
+            raise EndostateInputError(where, f"key '{full}': unknown field(s) {sorted(extra)}")
+        if entry.get("unit") != unit:
+            raise EndostateInputError(
+                where, f"key '{full}': expected unit \"{unit}\", got {entry.get('unit')!r}")
+        if not isinstance(entry.get("source"), str) or not entry["source"].strip():
+            raise EndostateInputError(where, f"key '{full}': missing its source")
+        values[key] = _check_value(where, full, kind, check, entry["value"])
+    return values
+
+
+#: Tolerance of the [scope] correlation's symmetry and unit diagonal (the file
+#: holds it to 1e-12 or so: decimal text of a float64 matrix).
+_CORRELATION_TOL = 1e-9
+
+
+def scope_prior(where: str, v: dict, n_links: int) -> ScopePrior:
+    """The ScopePrior of a checked [scope] section (values v) for n_links joints;
+    one line (EndostateInputError) for wrong lengths or a correlation that is
+    not symmetric, unit-diagonal and positive definite."""
+    n = n_links + 2
+    for key, size in (("stiffness_log_mean", n_links), ("stiffness_log_sd", n_links),
+                      ("pose_discrepancy_mean_mm", 2), ("pose_discrepancy_sds_mm", 2),
+                      ("correlation", n * n)):
+        if len(v[key]) != size:
+            what = "(n_links + 2)^2" if key == "correlation" else (
+                "n_links" if size == n_links else "x, y")
+            raise EndostateInputError(where, f"key 'scope.{key}': expected {size} numbers "
+                                             f"({what}), got {len(v[key])}")
+    corr = np.asarray(v["correlation"], float).reshape(n, n)
+    if not (np.allclose(corr, corr.T, rtol=0, atol=_CORRELATION_TOL)
+            and np.allclose(np.diag(corr), 1.0, rtol=0, atol=_CORRELATION_TOL)):
+        raise EndostateInputError(where, "key 'scope.correlation': expected a symmetric matrix "
+                                         "with ones on its diagonal")
+    corr = 0.5 * (corr + corr.T)
+    if not np.linalg.eigvalsh(corr)[0] > 0:
+        raise EndostateInputError(where, "key 'scope.correlation': expected a positive definite "
+                                         "matrix")
+    sd = np.concatenate([np.asarray(v["stiffness_log_sd"], float),
+                         np.asarray(v["pose_discrepancy_sds_mm"], float)])
+    mean = np.concatenate([np.asarray(v["stiffness_log_mean"], float),
+                           np.asarray(v["pose_discrepancy_mean_mm"], float)])
+    return ScopePrior(mean=jnp.asarray(mean), cov=jnp.asarray(sd[:, None] * corr * sd[None, :]))
+
+
 def load_model(path: str | Path | None = None) -> Model:
     """Load and validate a model file (default: the shipped PENTAX ES-3801 file).
 
@@ -399,38 +490,28 @@ def load_model(path: str | Path | None = None) -> Model:
     """
     path = Path(path) if path is not None else default_model_path()
     doc, raw = _read_toml(path)
+    return _model(doc, raw, path)
+
+
+def model_from_text(text: str, path: str | Path) -> Model:
+    """Validate and load a model file's text (as :func:`load_model`, without
+    reading a file); path: where the text belongs (messages, Model.path)."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise EndostateInputError(path, f"not valid TOML ({exc})") from None
+    return _model(doc, text.encode("utf-8"), path)
+
+
+def _model(doc: dict, raw: bytes, path: Path) -> Model:
     where = str(path)
     for section in doc:
         if section not in _SECTIONS_ALLOWED:
             raise EndostateInputError(where, f"unknown section [{section}] "
                                              f"(expected one of {sorted(_SECTIONS_ALLOWED)})")
-    values: dict[str, dict[str, Any]] = {}
-    for section, spec in SCHEMA.items():
-        table = doc.get(section)
-        if not isinstance(table, dict):
-            raise EndostateInputError(where, f"missing section [{section}]")
-        for key in table:
-            if key not in spec:
-                raise EndostateInputError(where, f"unknown key '{section}.{key}'")
-        values[section] = {}
-        for key, (kind, unit, check) in spec.items():
-            full = f"{section}.{key}"
-            if key not in table:
-                raise EndostateInputError(where, f"missing key '{full}'")
-            entry = table[key]
-            if not isinstance(entry, dict) or "value" not in entry:
-                raise EndostateInputError(
-                    where, f"key '{full}': expected an inline table "
-                           f"{{ value = ..., unit = \"{unit}\", source = \"...\" }}")
-            extra = set(entry) - {"value", "unit", "source"}
-            if extra:
-                raise EndostateInputError(where, f"key '{full}': unknown field(s) {sorted(extra)}")
-            if entry.get("unit") != unit:
-                raise EndostateInputError(
-                    where, f"key '{full}': expected unit \"{unit}\", got {entry.get('unit')!r}")
-            if not isinstance(entry.get("source"), str) or not entry["source"].strip():
-                raise EndostateInputError(where, f"key '{full}': missing its source")
-            values[section][key] = _check_value(where, full, kind, check, entry["value"])
+    values = {section: _section_values(where, doc, section, spec)
+              for section, spec in SCHEMA.items()}
 
     e, f, r = values["endoscope"], values["filter"], values["removal"]
     n = e["n_links"]
@@ -450,6 +531,9 @@ def load_model(path: str | Path | None = None) -> Model:
             raise EndostateInputError(where, f"key 'removal.{key}': expected 2 numbers (i = 1, 2)")
 
     _check_cross(where, n, f, values["plausibility"])
+    scope = None
+    if "scope" in doc:
+        scope = scope_prior(where, _section_values(where, doc, "scope", SCOPE_SCHEMA), n)
 
     endoscope = EndoscopeParams(
         link_length_mm=jnp.asarray(float(e["link_length_mm"])),
@@ -485,4 +569,5 @@ def load_model(path: str | Path | None = None) -> Model:
         removal=removal,
         max_force_n=float(e["max_force_n"]),
         plausibility=plaus,
+        scope=scope,
     )

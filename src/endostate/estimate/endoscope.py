@@ -37,6 +37,9 @@ State (n = N + 8 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
 * pose_dx_mm, pose_dy_mm (d): the model discrepancy of the tip position. The
   tip (camera and outputs) is the chain's plus a(F) d, a = F / (F + F_0);
   constants, prior N(0, pose_discrepancy_sd_mm^2) per axis.
+* A calibrated scope (the model file's ``[scope]``, params.ScopePrior: the
+  (c, d) posterior of a calibration session with camera fixes,
+  estimate/sensors.py) replaces the two priors above by its joint Gaussian.
 
 Model discrepancy: what a real scope does beyond this mechanics (joint
 friction, a stiffness profile the c prior does not hold; benchmarks/
@@ -286,14 +289,16 @@ MIN_REFUSED_TO_STOP = 10
 
 class EndoscopeModelParams(NamedTuple):
     """Everything the model functions read: the scope (DESIGN 3), the filter's
-    noise and priors (FilterParams), the load-cell window T_w (s) and the
+    noise and priors (FilterParams), the load-cell window T_w (s), the
     plausible sensor ranges (PlausibilityParams, host side; None: no screening
-    of implausible samples)."""
+    of implausible samples) and a scope's calibrated prior of the compliances
+    and the pose discrepancy (ScopePrior; None: FilterParams' priors)."""
 
     endoscope: EndoscopeParams
     filter: FilterParams
     window_s: Any
     plausibility: Any = None
+    scope: Any = None  #: params.ScopePrior of (c, d), or None: the FilterParams priors
 
 
 class StepInputs(NamedTuple):
@@ -437,7 +442,7 @@ def model_params(model: Model, spindle_rpm: float | None = None) -> EndoscopeMod
         raise EndostateInputError("--spindle-rpm", f"expected a positive speed in rpm, got {rpm}")
     return EndoscopeModelParams(endoscope=model.endoscope, filter=model.filter,
                                 window_s=jnp.asarray(60.0 / rpm),
-                                plausibility=model.plausibility)
+                                plausibility=model.plausibility, scope=model.scope)
 
 
 def state_names(n_links: int) -> tuple[str, ...]:
@@ -478,6 +483,10 @@ def initial_belief(params: EndoscopeModelParams) -> tuple[Array, Array]:
     cov = jnp.zeros((n, n))
     cov = cov.at[:N_EXTRA, :N_EXTRA].set(jnp.diag(head)).at[N_EXTRA:ip, N_EXTRA:ip].set(cc)
     cov = cov.at[ip:, ip:].set(f.pose_discrepancy_sd_mm ** 2 * jnp.eye(N_POSE))
+    if params.scope is not None:
+        # a calibrated scope (the model file's [scope]): its (c, d) posterior
+        mean = mean.at[N_EXTRA:].set(params.scope.mean)
+        cov = cov.at[N_EXTRA:, N_EXTRA:].set(params.scope.cov)
     return mean, cov
 
 
