@@ -10,8 +10,15 @@ slack, tip x, tip y, tip angle, NEES of that 5-vector thinned to one sample per
 run at a uniformly drawn time, with the chi-square 95 % band for 5 x worlds
 dof). Outputs at every --stride-th sample (the filter uses every sample).
 
+--calibrate: each world's scope is calibrated first, as a user would before
+its runs: the calibration session ``endostate simulate --calibration-session
+--seed S --mismatch NAME`` would write (86 s of presses against a reference,
+with the camera) goes through ``endostate calibrate-sensors`` (gains and,
+where the camera fixes allow, the pose calibration's [scope]), and the runs
+are filtered with that model file. The worlds and runs are the same.
+
     python benchmarks/filter_mismatch.py [--seeds 100 ... 109] [--scenarios none all ...]
-                                         [--stride 10] [--duration-scale 1.0]
+                                         [--stride 10] [--duration-scale 1.0] [--calibrate]
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import argparse
 import json
 import shlex
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -28,8 +36,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import endostate  # noqa: F401,E402  (float64)
-from endostate.params import load_model  # noqa: E402
-from endostate.sim.world import MISMATCHES, WorldConfig, with_mismatch  # noqa: E402
+from endostate.estimate.sensors import calibrate_sensors  # noqa: E402
+from endostate.params import Model, load_model  # noqa: E402
+from endostate.sim.world import (MISMATCHES, REFERENCE_COLUMN, WorldConfig,  # noqa: E402
+                                 simulate_calibration_sessions, with_mismatch)
 from filter_accuracy import QUANTITIES, _merge, campaign_runs, evaluate, nees_band  # noqa: E402
 
 TARGET = (0.90, 0.98)
@@ -41,17 +51,35 @@ def mismatch_cases(scenarios, duration_scale: float = 1.0) -> list:
             for name in scenarios]
 
 
-def study_worlds(cases, seeds, model, stride, method, log=print) -> list[dict]:
+def calibrated_model(seed: int, model: Model, config: WorldConfig) -> tuple[Model, bool]:
+    """The model file ``endostate calibrate-sensors`` writes from the calibration
+    session of world ``seed`` (config's mismatch), and whether it has a [scope]."""
+    with tempfile.TemporaryDirectory() as tmp:
+        sess = simulate_calibration_sessions(Path(tmp) / "session", seed=seed,
+                                             model_path=model, config=config)
+        res = calibrate_sensors([Path(sess.outdir) / sess.logs[0]], REFERENCE_COLUMN,
+                                model_path=model.path, out=Path(tmp) / "scope.toml")
+        return load_model(res.out), res.pose is not None and res.pose.prior is not None
+
+
+def study_worlds(cases, seeds, model, stride, method, log=print,
+                 calibrate: bool = False) -> list[dict]:
     """Rows (one per case and camera setting) for cases [(name, WorldConfig)]: coverage,
-    NEES/5 with its band, RMSE, and whether the row is in target."""
+    NEES/5 with its band, RMSE, and whether the row is in target. calibrate: filter
+    each world's runs with its calibrated model file (:func:`calibrated_model`)."""
     rows = []
     for name, config in cases:
         merged = {True: None, False: None}
         ts = time.perf_counter()
+        scoped = 0
         for seed in seeds:
             sims = campaign_runs(seed, 1, 1, model, config)
+            used = model
+            if calibrate:
+                used, has_scope = calibrated_model(seed, model, config)
+                scoped += has_scope
             for camera in (True, False):
-                r = evaluate(sims, model, camera, stride, rng_seed=1000 + seed,
+                r = evaluate(sims, used, camera, stride, rng_seed=1000 + seed,
                              smooth=method == "ukf_smoothed")
                 merged[camera] = r if merged[camera] is None else _merge(merged[camera], r)
         for camera in (True, False):
@@ -66,11 +94,14 @@ def study_worlds(cases, seeds, model, stride, method, log=print) -> list[dict]:
                    "rmse_pos_mm": e["pos"], "rmse_ang_deg": e["ang"],
                    "rmse_force_n": e["force"], "rmse_slack_mm": e["slack"],
                    "fixes_rejected": merged[camera]["fixes_rejected"],
+                   "calibrated": calibrate, "worlds_with_scope": scoped,
                    "ok": bool(np.all((cov >= TARGET[0]) & (cov <= TARGET[1]))
                               and lo <= nr.mean() <= hi)}
             rows.append(row)
             log(_fmt(row), flush=True)
-        log(f"  ({name}: {time.perf_counter() - ts:.0f} s)", flush=True)
+        extra = f"; {scoped} of {len(seeds)} worlds' calibrations with a [scope]" \
+            if calibrate else ""
+        log(f"  ({name}: {time.perf_counter() - ts:.0f} s{extra})", flush=True)
     return rows
 
 
@@ -96,6 +127,8 @@ def study_parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("ukf_filtered", "ukf_smoothed"), default="ukf_filtered")
     p.add_argument("--model", default=None)
     p.add_argument("--json", default=None, help="also write the rows to this file")
+    p.add_argument("--calibrate", action="store_true",
+                   help="calibrate each world's scope from its calibration session first")
     return p
 
 
@@ -117,10 +150,13 @@ def print_study(cases, args, model, first_column: str = "scenario") -> list[dict
     print(f"{args.method}: 2-sd coverage (target {TARGET[0]}-{TARGET[1]}), NEES/5 one sample per "
           f"world, RMSE over all output samples; {len(args.seeds)} worlds (seeds "
           f"{args.seeds[0]}..{args.seeds[-1]}), one run each, duration scale "
-          f"{args.duration_scale}, outputs every {args.stride} samples")
+          f"{args.duration_scale}, outputs every {args.stride} samples"
+          + ("; each world's runs filtered with its calibrated model file"
+             if args.calibrate else ""))
     print(HEADER.replace("| scenario |", f"| {first_column} |"))
     print("|" + "---|" * (HEADER.count("|") - 1))
-    rows = study_worlds(cases, args.seeds, model, args.stride, args.method)
+    rows = study_worlds(cases, args.seeds, model, args.stride, args.method,
+                        calibrate=args.calibrate)
     print(f"{time.perf_counter() - t0:.0f} s in all; {sum(r['ok'] for r in rows)} of "
           f"{len(rows)} cells in target")
     if args.json:

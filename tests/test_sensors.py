@@ -8,6 +8,7 @@ probability 1e-3 per session, had the seeds not been fixed.
 
 import json
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -32,6 +33,9 @@ SHORT = CalibrationSessionConfig(presses=4)   # 30.8 s
 SEED = 1                                       # world: a1 -4.0 %, G -4.7 % off the model
 REPLACED = {("endoscope", k) for k, _ in S.PARAMETERS} | {
     ("filter", "intrinsic_slope_rel_sd"), ("filter", "force_gain_rel_sd")}
+
+SUPERSEDED = {("filter", "stiffness_common_log_sd"), ("filter", "stiffness_joint_log_sd"),
+              ("filter", "pose_discrepancy_sd_mm")}
 
 
 def true_gains(world):
@@ -113,10 +117,17 @@ def test_cli_writes_model_file_that_loads_and_names_its_source(session_dir, worl
     assert float(m.filter.force_gain_rel_sd) == pytest.approx(max(rel[2], S.PRIOR_REL_SD_FLOOR))
     assert float(m.filter.intrinsic_slope_rel_sd) < float(
         load_model().filter.intrinsic_slope_rel_sd) / 10
-    # every other key of the base file is carried over unchanged
+    # every other key of the base file is carried over unchanged; the priors that
+    # [scope] supersedes say so in their source
+    assert "scope" in doc and m.scope is not None
     for section, table in base.items():
         for key, entry in table.items():
             if (section, key) in REPLACED or (section, key) == ("meta", "name"):
+                continue
+            if (section, key) in SUPERSEDED:
+                assert doc[section][key]["value"] == entry["value"]
+                assert doc[section][key]["source"].startswith(entry["source"])
+                assert "[scope]" in doc[section][key]["source"]
                 continue
             assert doc[section][key] == entry, (section, key)
 
@@ -235,3 +246,52 @@ def test_session_carries_the_worlds_mismatch(model, tmp_path):
                      "--mismatch", "force_lever"]) == 0
     truth = json.loads((out / "truth" / "endoscope.json").read_text())
     assert truth["mismatch"] == ["force_lever"] and truth["mismatch_truth"]["force_lever_mm"] != 0
+
+
+def test_pose_calibration_covers_the_scopes_true_stiffness(session_dir, world, model, tmp_path):
+    # the (c, d) posterior of the session's camera fixes is the written prior, and it holds
+    # the world's true log compliances and zero discrepancy inside its 99.9 % ellipsoid
+    res = S.calibrate_sensors([session_dir / "logs" / "cal01.parquet"], REFERENCE_COLUMN,
+                              out=tmp_path / "scope.toml")
+    pose = res.pose
+    assert pose.prior is not None and pose.reason == "" and pose.loaded_fixes >= S.MIN_LOADED_FIXES
+    assert 0.8 < pose.nis_per_dof[0] < 1.2 and pose.refused_share[0] < 0.05
+    m = load_model(res.out)
+    np.testing.assert_allclose(np.asarray(m.scope.mean), pose.prior.mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(m.scope.cov), pose.prior.cov, rtol=1e-9, atol=1e-15)
+    n = model.endoscope.n_links
+    c_true = -np.log(np.asarray(world.endoscope.stiffness_nmm_per_rad)
+                     / np.asarray(model.endoscope.stiffness_nmm_per_rad))
+    err = np.asarray(pose.prior.mean) - np.concatenate([c_true, np.zeros(2)])
+    z2 = float(err @ np.linalg.solve(np.asarray(pose.prior.cov), err))
+    assert z2 < stats.chi2.ppf(1 - LEVEL, n + 2)
+    # the session pins the mean compliance and the discrepancy far below their priors
+    cov = np.asarray(pose.prior.cov)
+    assert np.sqrt(cov[:n, :n].mean()) < float(model.filter.stiffness_common_log_sd) / 3
+    assert np.all(np.sqrt(np.diag(cov)[n:]) < float(model.filter.pose_discrepancy_sd_mm) / 3)
+    assert "pose calibration: " in res.format()
+
+
+def test_pose_calibration_is_left_out_where_the_mechanics_fail(model, tmp_path, capsys):
+    # joint friction: the camera's fixes disagree with the chain, so the file keeps the
+    # base priors and says why; --gains-only and a log without camera write none either
+    config = WorldConfig()._replace(**MISMATCHES["joint_friction"].fields)
+    out = tmp_path / "fr"
+    simulate_calibration_sessions(out, seed=SEED, model_path=model, session=SHORT,
+                                  config=config)
+    log = out / "logs" / "cal01.parquet"
+    assert cli.main(["calibrate-sensors", str(log), "--reference-column", REFERENCE_COLUMN,
+                     "--out", str(tmp_path / "fr.toml")]) == 0
+    printed = capsys.readouterr().out
+    assert "pose calibration not written" in printed and "camera" in printed
+    assert load_model(tmp_path / "fr.toml").scope is None
+    assert "[scope]" not in (tmp_path / "fr.toml").read_text()
+    plain = simulate_calibration_sessions(tmp_path / "plain", seed=SEED, model_path=model,
+                                          session=SHORT, camera=False)
+    res = S.calibrate_sensors([Path(plain.outdir) / plain.logs[0]], REFERENCE_COLUMN,
+                              out=tmp_path / "nocam.toml")
+    assert res.pose.prior is None and res.pose.reason == "no camera fixes in the logs"
+    assert load_model(res.out).scope is None
+    res = S.calibrate_sensors([log], REFERENCE_COLUMN, out=tmp_path / "g.toml", pose=False)
+    assert res.pose is None and load_model(res.out).scope is None
+    assert "--gains-only" in tomllib.loads(res.text)["endoscope"]["force_gain"]["source"]

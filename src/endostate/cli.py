@@ -54,7 +54,8 @@ def _cmd_simulate(args: argparse.Namespace) -> None:
 def _cmd_calibrate_sensors(args: argparse.Namespace) -> None:
     extra = {} if args.reference_sd_n is None else {"reference_sd_n": args.reference_sd_n}
     result = calibrate_sensors(args.logs, args.reference_column, model_path=args.model,
-                               out=args.out, spindle_rpm=args.spindle_rpm, **extra)
+                               out=args.out, spindle_rpm=args.spindle_rpm,
+                               pose=not args.gains_only, **extra)
     print(result.format())
 
 
@@ -228,7 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(endostate.sim.world.simulate_calibration_sessions)")
 
     k = _command(sub, "calibrate-sensors", _cmd_calibrate_sensors,
-                 "fit the load cell's a1, a0, G against a reference tip force and write a "
+                 "fit the load cell's a1, a0, G against a reference tip force (and, from "
+                 "camera fixes, the scope's stiffness and pose discrepancy) and write a "
                  "scope-specific model file (endostate.estimate.sensors.calibrate_sensors)",
                  model="base " + MODEL_HELP,
                  out=(None, "model file to write (default: calibrated_model.toml beside the "
@@ -241,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--reference-sd-n", type=float, default=None,
                    help="the reference's noise per sample, N, for the residual check "
                         "(default 0.01)")
+    k.add_argument("--gains-only", action="store_true",
+                   help="fit a1, a0, G only: no pose calibration ([scope]: the joint "
+                        "compliances and pose discrepancy from the logs' camera fixes)")
 
     f = _command(sub, "filter", _cmd_filter,
                  "estimate pose, force and slack over a log (endostate.estimate.run.filter_file)",

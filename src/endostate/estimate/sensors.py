@@ -34,9 +34,29 @@ Fit (:func:`fit_cable_tension`, pure, numpy):
   F_ref) bias a slope by var(noise) / var(regressor) of the window means:
   about 1e-6 for a session of presses 0.5-5 N at bends 95-150 deg, far below
   the fit's own sd, and left out.
-* The joint-stiffness scale is not fitted: it would need the tip pose (camera
-  fixes), whose relation to the force goes through the unknown, creeping
-  slack; the model file keeps its stiffness and priors.
+* The joint stiffness and the pose discrepancy are not in this fit: they need
+  the tip pose, whose relation to the force goes through the unknown,
+  creeping slack. The camera fixes give them (below).
+
+Pose calibration (:func:`fit_scope_prior`), where the logs carry camera
+fixes: the endoscope filter (estimate/endoscope.py), with the fitted gains and
+the camera on, runs through the logs one after another, each log's final
+posterior of (c_1..c_N, d_x, d_y) (joint log compliances, pose discrepancy:
+constants of the scope) the next log's prior. The last posterior is the
+scope's prior in the written file (``[scope]``, params.ScopePrior), so a run
+without a camera starts from what the bench's camera saw of this scope
+instead of the wide priors a scope of unknown stiffness and mechanics needs.
+It is written only where the mechanics model holds on the logs: each log's
+applied fixes have a mean NIS per element of at most
+``MAX_POSE_NIS_PER_DOF`` and the gate refused at most
+``MAX_REFUSED_FIX_SHARE`` of its fixes (a model that fails there, joint
+friction say, or a camera noisier than its stated sd, would narrow the prior
+on a wrong shape), and the logs hold at least ``MIN_LOADED_FIXES`` fixes
+under load (reference above ``MIN_FORCE_RANGE_N``). The written prior is
+that posterior plus ``POSE_PRIOR_DRIFT``'s independent variances (the scope
+may change a little between the bench and its use). Otherwise the file keeps
+the base file's priors and the calibration says why. A ``[scope]`` of the
+base file is not carried over: a new session calibrates afresh.
 
 Checks (each one line, :class:`~endostate.errors.EndostateInputError`): a log
 without the reference column; too short a session (less than
@@ -56,9 +76,9 @@ fits, and writes a scope-specific model file: the base model file with
 ``intrinsic_slope_n_per_mm``, ``intrinsic_offset_n`` and ``force_gain``
 replaced by the fit and the filter's priors ``intrinsic_slope_rel_sd`` and
 ``force_gain_rel_sd`` narrowed to the fit's relative sds (floored at
-``PRIOR_REL_SD_FLOOR``), each with its unit and a source naming the logs by
-sha256 and the command. Every other key of the base file is carried over as
-it is.
+``PRIOR_REL_SD_FLOOR``), and the pose calibration's ``[scope]`` where it
+holds, each with its unit and a source naming the logs by sha256 and the
+command. Every other key of the base file is carried over as it is.
 """
 
 from __future__ import annotations
@@ -69,20 +89,24 @@ import re
 import shlex
 import tomllib
 from pathlib import Path
-from typing import Any, NamedTuple, Sequence
+from typing import Any, NamedTuple, Optional, Sequence
 
 import numpy as np
 
 from endostate.errors import EndostateInputError
+from endostate.estimate import endoscope as E
 from endostate.io import SensorLog, atomic_path, numeric_column, read_log, read_table
-from endostate.params import SCHEMA, Model, default_model_path, load_model
+from endostate.params import (SCHEMA, SCOPE_SCHEMA, Model, ScopePrior, default_model_path,
+                              load_model, model_from_text)
 
 __all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE_RANGE_N",
            "MIN_DELTA_RANGE_MM", "MAX_RESIDUAL_RATIO", "MAX_GAIN_OFFSET", "MAX_FIT_REL_SD",
            "PRIOR_REL_SD_FLOOR",
            "DEFAULT_REFERENCE_SD_N", "PARAMETERS", "WindowMeans", "TensionFit",
            "SensorCalibration", "window_means", "fit_cable_tension", "calibrate_sensors",
-           "calibrated_model_text", "read_calibration_log"]
+           "calibrated_model_text", "read_calibration_log", "MIN_LOADED_FIXES",
+           "MAX_POSE_NIS_PER_DOF", "MAX_REFUSED_FIX_SHARE", "POSE_PRIOR_DRIFT", "PoseCalibration",
+           "fit_scope_prior", "scope_model_text"]
 
 #: A window is kept when its finite samples cover at least this share of a period.
 MIN_WINDOW_COVERAGE = 0.9
@@ -108,6 +132,26 @@ PRIOR_REL_SD_FLOOR = 0.001
 #: Reference noise per sample assumed when none is given, N (a bench
 #: dynamometer; only used by the residual check).
 DEFAULT_REFERENCE_SD_N = 0.01
+#: Least camera fixes under load (reference above MIN_FORCE_RANGE_N) over the
+#: logs for a pose calibration (a 12-press session has about 1,000).
+MIN_LOADED_FIXES = 100
+#: Largest mean NIS per observed element of a log's applied camera fixes for a
+#: pose calibration. About 1 where the model and the camera's stated sds hold
+#: (0.97-1.01 on simulated sessions of 86 s, 2,000 fixes: its sd there is
+#: about 0.02); 1.9-2.2 with joint friction, about 2.2 for a camera 1.5 times
+#: noisier than stated (docs/decisions.md, "The scope's prior from the bench
+#: camera").
+MAX_POSE_NIS_PER_DOF = 1.5
+#: Largest share of a log's camera fixes its gate may refuse for a pose
+#: calibration (simulated sessions: 2-2.5 %, the world's 2 % gross outliers;
+#: joint friction 25-40 %).
+MAX_REFUSED_FIX_SHARE = 0.1
+#: Independent sds added in quadrature to the pose calibration's posterior:
+#: (log compliance per joint, pose discrepancy per axis in mm). Assumed: a
+#: scope's joint stiffness holds to about 1 % and its loaded tip pose to about
+#: 0.05 mm between its calibration and its use (as PRIOR_REL_SD_FLOOR for the
+#: gains).
+POSE_PRIOR_DRIFT = (0.01, 0.05)
 #: Fitted parameters, in order: (model-file key, unit).
 PARAMETERS = (("intrinsic_slope_n_per_mm", "N/mm"), ("intrinsic_offset_n", "N"),
               ("force_gain", "1"))
@@ -150,9 +194,38 @@ class TensionFit(NamedTuple):
         return np.sqrt(np.diag(self.cov))
 
 
+class PoseCalibration(NamedTuple):
+    """What :func:`fit_scope_prior` found. prior: the scope's ScopePrior of
+    (c_1..c_N, d_x, d_y), or None where it is not to be written (reason says
+    why); nis_per_dof, refused_share: (L,) per log with camera fixes (NaN
+    where a log has none); loaded_fixes: camera fixes under load, all logs."""
+
+    prior: Optional[ScopePrior]
+    reason: str
+    nis_per_dof: tuple
+    refused_share: tuple
+    loaded_fixes: int
+
+    def format(self) -> str:
+        """One line: what was calibrated, or why not."""
+        checks = ", ".join(f"NIS/dof {n:.2f}, {100 * r:.1f} % refused"
+                           for n, r in zip(self.nis_per_dof, self.refused_share))
+        if self.prior is None:
+            return f"pose calibration not written: {self.reason}"
+        mean, cov = np.asarray(self.prior.mean), np.asarray(self.prior.cov)
+        n = mean.shape[0] - 2
+        sd = np.sqrt(np.diag(cov))
+        common = float(np.sqrt(np.mean(cov[:n, :n])))      # sd of the mean log compliance
+        return (f"pose calibration: {self.loaded_fixes} camera fixes under load ({checks}); "
+                f"mean log compliance {np.mean(mean[:n]):+.3f} +- {common:.3f}, pose "
+                f"discrepancy ({mean[n]:+.3f}, {mean[n + 1]:+.3f}) +- ({sd[n]:.3f}, "
+                f"{sd[n + 1]:.3f}) mm")
+
+
 class SensorCalibration(NamedTuple):
     """What :func:`calibrate_sensors` did: the fit, the base model's a1, a0, G
-    (3,), the logs and their sha256, the model file written and its text."""
+    (3,), the logs and their sha256, the model file written and its text, and
+    the pose calibration (None where not asked)."""
 
     fit: TensionFit
     base: np.ndarray
@@ -161,6 +234,7 @@ class SensorCalibration(NamedTuple):
     reference_column: str
     out: Path
     text: str
+    pose: Optional[PoseCalibration] = None
 
     def format(self) -> str:
         """Fitted values with sds, a line each, and the residual check."""
@@ -175,6 +249,8 @@ class SensorCalibration(NamedTuple):
                      + ", ".join(f"{r:.3g}" for r in f.residual_rms_n)
                      + " N (stated noise " + ", ".join(f"{e:.3g}" for e in f.expected_sd_n)
                      + " N)")
+        if self.pose is not None:
+            lines.append(self.pose.format())
         lines.append(f"model file: {self.out}")
         return "\n".join(lines)
 
@@ -408,13 +484,113 @@ def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
     return _toml_dumps(doc, header)
 
 
+def _posterior_block(est: E.EndoscopeEstimate) -> ScopePrior:
+    """The (c, d) block of the filter's state posterior at the log's last sample."""
+    mean = np.asarray(est.filtered.state_mean[-1])[E.N_EXTRA:]
+    cov = np.asarray(est.filtered.state_cov[-1])[E.N_EXTRA:, E.N_EXTRA:]
+    return ScopePrior(mean=mean, cov=0.5 * (cov + cov.T))
+
+
+def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray], model: Model,
+                    names: Sequence[str], spindle_rpm: float | None = None) -> PoseCalibration:
+    """The scope's prior of (c, d) from calibration logs with camera fixes
+    (module doc, "Pose calibration"). logs: (L,) SensorLogs; references: (L,)
+    the reference tip force (T,) N of each; model: the gains-calibrated model
+    (its own [scope] is ignored: the chain starts from its [filter] priors);
+    names: (L,) for messages. Logs without camera fixes are skipped."""
+    model = model._replace(scope=None)
+    nis, refused, loaded, prior = [], [], 0, None
+    for log, ref, name in zip(logs, references, names):
+        cam = np.isfinite(log.cam_x_mm) & np.isfinite(log.cam_y_mm)
+        if not cam.any():
+            nis.append(float("nan"))
+            refused.append(float("nan"))
+            continue
+        loaded += int(np.sum(cam & (np.nan_to_num(ref, nan=0.0) > MIN_FORCE_RANGE_N)))
+        # outputs at the first and the last sample only: the last posterior is what counts
+        est = E.filter_arrays(log, model._replace(scope=prior), spindle_rpm=spindle_rpm,
+                              full_cov=True, where=name,
+                              output_stride=max(log.n_samples - 1, 1))
+        seen = est.fixes_used + est.fixes_rejected
+        nis.append(float(est.camera_nis_per_dof))
+        refused.append(est.fixes_rejected / seen if seen else float("nan"))
+        prior = _posterior_block(est)
+        if not (np.all(np.isfinite(prior.mean)) and np.all(np.isfinite(prior.cov))):
+            return PoseCalibration(None, f"{name}: the filter's posterior is not finite",
+                                   tuple(nis), tuple(refused), loaded)
+        if not nis[-1] <= MAX_POSE_NIS_PER_DOF:
+            return PoseCalibration(None, f"{name}: the camera fixes disagree with the mechanics "
+                                         f"model (mean NIS per element {nis[-1]:.2f}, expected "
+                                         f"at most {MAX_POSE_NIS_PER_DOF:g}: joint friction, a "
+                                         f"camera noisier than the model file states, ...); "
+                                         f"the stiffness and pose discrepancy keep the base "
+                                         f"file's priors", tuple(nis), tuple(refused), loaded)
+        if not refused[-1] <= MAX_REFUSED_FIX_SHARE:
+            return PoseCalibration(None, f"{name}: the camera gate refused "
+                                         f"{100 * refused[-1]:.1f} % of the fixes (expected at "
+                                         f"most {100 * MAX_REFUSED_FIX_SHARE:g} %); the "
+                                         f"stiffness and pose discrepancy keep the base file's "
+                                         f"priors", tuple(nis), tuple(refused), loaded)
+    if prior is None:
+        return PoseCalibration(None, "no camera fixes in the logs", tuple(nis), tuple(refused),
+                               loaded)
+    if loaded < MIN_LOADED_FIXES:
+        return PoseCalibration(None, f"{loaded} camera fixes under load (expected at least "
+                                     f"{MIN_LOADED_FIXES})", tuple(nis), tuple(refused), loaded)
+    n = prior.mean.shape[0] - 2
+    drift = np.concatenate([np.full(n, POSE_PRIOR_DRIFT[0]), np.full(2, POSE_PRIOR_DRIFT[1])])
+    prior = prior._replace(cov=prior.cov + np.diag(drift ** 2))
+    return PoseCalibration(prior, "", tuple(nis), tuple(refused), loaded)
+
+
+def scope_model_text(text: str, pose: PoseCalibration, source: str) -> str:
+    """A model file's text with the pose calibration's ``[scope]`` section
+    (replacing any) and, in the sources of the [filter] priors it supersedes,
+    a note saying so. source: the provenance appended to every key's source."""
+    doc = tomllib.loads(text)
+    doc.pop("scope", None)
+    if pose.prior is not None:
+        mean, cov = np.asarray(pose.prior.mean, float), np.asarray(pose.prior.cov, float)
+        n = mean.shape[0] - 2
+        sd = np.sqrt(np.diag(cov))
+        corr = np.clip(cov / np.outer(sd, sd), -1.0, 1.0)
+        np.fill_diagonal(corr, 1.0)
+        checks = "; ".join(f"NIS/dof {a:.3f}, {100 * b:.2f} % fixes refused"
+                           for a, b in zip(pose.nis_per_dof, pose.refused_share))
+        what = (f"pose calibration: the endoscope filter's posterior after the calibration "
+                f"logs with the camera ({pose.loaded_fixes} fixes under load; {checks})")
+        values = {"stiffness_log_mean": mean[:n], "stiffness_log_sd": sd[:n],
+                  "pose_discrepancy_mean_mm": mean[n:], "pose_discrepancy_sds_mm": sd[n:],
+                  "correlation": corr.ravel()}
+        doc["scope"] = {key: {"value": [float(v) for v in values[key]],
+                              "unit": SCOPE_SCHEMA[key][1], "source": f"{what}; {source}"}
+                        for key in SCOPE_SCHEMA}
+        filt = doc.get("filter", {})
+        for key in ("stiffness_common_log_sd", "stiffness_joint_log_sd",
+                    "pose_discrepancy_sd_mm"):
+            if isinstance(filt.get(key), dict) and "[scope]" not in filt[key].get("source", ""):
+                filt[key]["source"] += (" (not used with this file: [scope] holds this "
+                                        "scope's calibrated prior)")
+    header = []
+    for line in text.splitlines():           # the text's leading comment block
+        if not line.startswith("#"):
+            break
+        header.append(line[2:] if line.startswith("# ") else line[1:])
+    if pose.prior is not None:
+        header.append("[scope]: the joint compliances' and the pose discrepancy's prior from "
+                      "the logs' camera fixes.")
+    return _toml_dumps(doc, "\n".join(header))
+
+
 def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
                       model_path: str | Path | None = None, out: str | Path | None = None,
                       spindle_rpm: float | None = None,
                       reference_sd_n: float = DEFAULT_REFERENCE_SD_N,
-                      command: str | None = None) -> SensorCalibration:
+                      command: str | None = None, pose: bool = True) -> SensorCalibration:
     """Fit a1, a0, G from calibration logs and write a scope-specific model file
-    (``endostate calibrate-sensors``).
+    (``endostate calibrate-sensors``), with the pose calibration's ``[scope]``
+    where the logs' camera fixes allow it (module doc; pose=False: gains only,
+    ``--gains-only``).
 
     log_paths: sensor logs (DESIGN 7) with a reference tip-force column
     ``reference_column`` (N). model_path: base model file (default: the
@@ -445,11 +621,13 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
                      float(e.force_gain)])
     noise = float(np.sqrt(float(f.loadcell_sd_n) ** 2 + (base[0] * float(f.lvdt_sd_mm)) ** 2
                           + (base[2] * reference_sd_n) ** 2))
-    wins, hashes = [], []
+    wins, hashes, logs, refs = [], [], [], []
     for p in paths:
         log, ref = read_calibration_log(p, reference_column)
         wins.append(window_means(log.t_s, log.delta_mm, log.fcell_n, ref, window_s))
         hashes.append(_sha256(p))
+        logs.append(log)
+        refs.append(ref)
     names = [str(p) for p in paths]
     for w, name in zip(wins, names):
         # a log that identifies the fit on its own is checked on its own first,
@@ -478,6 +656,8 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
             parts += ["--spindle-rpm", str(spindle_rpm)]
         if reference_sd_n != DEFAULT_REFERENCE_SD_N:
             parts += ["--reference-sd-n", str(reference_sd_n)]
+        if not pose:
+            parts += ["--gains-only"]
         parts += ["--out", str(out)]
         command = shlex.join(parts)
     logs_desc = "; ".join(f"{p.name} sha256 {h}" for p, h in zip(paths, hashes))
@@ -485,6 +665,13 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
               f"'{reference_column}' ({logs_desc}); base model {base_path.name} sha256 "
               f"{model.fingerprint}; command: {command}")
     text = calibrated_model_text(base_path.read_text(encoding="utf-8"), fit, source)
+    found = None
+    if pose:
+        gains = model_from_text(text, out)
+        found = fit_scope_prior(logs, refs, gains, names, spindle_rpm=rpm)
+    # a [scope] of the base is dropped either way: a new session calibrates afresh
+    text = scope_model_text(text, found if found is not None else
+                            PoseCalibration(None, "not asked", (), (), 0), source)
     with atomic_path(out) as tmp:
         tmp.write_text(text, encoding="utf-8")
         try:
@@ -494,4 +681,4 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
                                            f"({exc.what})") from None
     return SensorCalibration(fit=fit, base=base, logs=tuple(str(p) for p in paths),
                              sha256=tuple(hashes), reference_column=reference_column, out=out,
-                             text=text)
+                             text=text, pose=found)
