@@ -295,3 +295,28 @@ def test_pose_calibration_is_left_out_where_the_mechanics_fail(model, tmp_path, 
     res = S.calibrate_sensors([log], REFERENCE_COLUMN, out=tmp_path / "g.toml", pose=False)
     assert res.pose is None and load_model(res.out).scope is None
     assert "--gains-only" in tomllib.loads(res.text)["endoscope"]["force_gain"]["source"]
+
+
+def test_misfit_of_a_nonlinear_load_cell_widens_the_gain_prior(session_dir, model, tmp_path):
+    # a parabolic load cell: the linear fit takes its chord, the window residuals exceed the
+    # stated noise, and G's prior is widened by that misfit; a linear cell's is not
+    config = WorldConfig()._replace(**MISMATCHES["loadcell_nonlinearity"].fields)
+    out = tmp_path / "nl"
+    simulate_calibration_sessions(out, seed=SEED, model_path=model, session=SHORT,
+                                  config=config)
+    window_s = 60.0 / float(model.removal.spindle_rpm)
+    for path, bent in ((out / "logs" / "cal01.parquet", True),
+                       (session_dir / "logs" / "cal01.parquet", False)):
+        res = S.calibrate_sensors([path], REFERENCE_COLUMN, out=tmp_path / f"{bent}.toml",
+                                  pose=False)
+        log, ref = S.read_calibration_log(path, REFERENCE_COLUMN)
+        misfit = S.misfit_rel_sd(res.fit, [S.window_means(log.t_s, log.delta_mm, log.fcell_n,
+                                                          ref, window_s)])
+        rel = res.fit.sd[2] / abs(res.fit.mean[2])
+        prior = float(load_model(res.out).filter.force_gain_rel_sd)
+        if bent:
+            assert res.fit.residual_rms_n[0] > 1.5 * res.fit.expected_sd_n[0]
+            assert misfit > 2 * rel and prior == pytest.approx(np.hypot(rel, misfit))
+        else:
+            assert misfit < S.PRIOR_REL_SD_FLOOR
+            assert prior == pytest.approx(max(np.hypot(rel, misfit), S.PRIOR_REL_SD_FLOOR))

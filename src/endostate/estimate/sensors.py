@@ -58,6 +58,13 @@ may change a little between the bench and its use). Otherwise the file keeps
 the base file's priors and the calibration says why. A ``[scope]`` of the
 base file is not carried over: a new session calibrates afresh.
 
+Misfit (:func:`misfit_rel_sd`): window residuals beyond the stated noise are
+an error of the relation itself (a load cell that is not linear: the fit
+takes its chord, and the force is off by the bow). Through G and relative to
+the session's rms force, that misfit is added in quadrature to G's narrowed
+prior, so the calibrated force is not stated closer than the calibration
+fits (0 where the residuals are within the noise, as on a linear cell).
+
 Checks (each one line, :class:`~endostate.errors.EndostateInputError`): a log
 without the reference column; too short a session (less than
 ``MIN_SESSION_S`` of usable windows); no presses (the reference spans less
@@ -106,7 +113,7 @@ __all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE
            "SensorCalibration", "window_means", "fit_cable_tension", "calibrate_sensors",
            "calibrated_model_text", "read_calibration_log", "MIN_LOADED_FIXES",
            "MAX_POSE_NIS_PER_DOF", "MAX_REFUSED_FIX_SHARE", "POSE_PRIOR_DRIFT", "PoseCalibration",
-           "fit_scope_prior", "scope_model_text"]
+           "fit_scope_prior", "scope_model_text", "misfit_rel_sd"]
 
 #: A window is kept when its finite samples cover at least this share of a period.
 MIN_WINDOW_COVERAGE = 0.9
@@ -138,10 +145,11 @@ MIN_LOADED_FIXES = 100
 #: Largest mean NIS per observed element of a log's applied camera fixes for a
 #: pose calibration. About 1 where the model and the camera's stated sds hold
 #: (0.97-1.01 on simulated sessions of 86 s, 2,000 fixes: its sd there is
-#: about 0.02); 1.9-2.2 with joint friction, about 2.2 for a camera 1.5 times
-#: noisier than stated (docs/decisions.md, "The scope's prior from the bench
-#: camera").
-MAX_POSE_NIS_PER_DOF = 1.5
+#: about 0.02); 1.2 lets the camera's stated sd be about 10 % off. Joint
+#: friction reads 1.9-2.2, a camera 1.5 times noisier than stated about 2.2, a
+#: camera calibration error of DESIGN-like size 1.07-1.43 (docs/decisions.md,
+#: "The scope's prior from the bench camera").
+MAX_POSE_NIS_PER_DOF = 1.2
 #: Largest share of a log's camera fixes its gate may refuse for a pose
 #: calibration (simulated sessions: 2-2.5 %, the world's 2 % gross outliers;
 #: joint friction 25-40 %).
@@ -454,11 +462,32 @@ def _toml_dumps(doc: dict, header: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+def misfit_rel_sd(fit: TensionFit, windows: Sequence[WindowMeans]) -> float:
+    """The tension relation's misfit as a relative force error: the window
+    residuals' rms beyond the stated noise (pooled over the logs, weighted by
+    their windows; 0 where the residuals are within it), through G, over the
+    rms reference force of the windows. A load cell that is not linear, or any
+    error of the relation that varies with the load, shows here; as the
+    gain's error it goes straight into the force."""
+    w = np.asarray(fit.windows, float)
+    excess2 = np.maximum(np.asarray(fit.residual_rms_n) ** 2
+                         - np.asarray(fit.expected_sd_n) ** 2, 0.0)
+    excess = float(np.sqrt(np.sum(w * excess2) / np.sum(w)))
+    ref = np.concatenate([np.asarray(m.reference_n, float) for m in windows])
+    cnt = np.concatenate([np.asarray(m.count, float) for m in windows])
+    ok = np.isfinite(ref)
+    rms_ref = float(np.sqrt(np.sum(cnt[ok] * ref[ok] ** 2) / np.sum(cnt[ok])))
+    return excess / abs(float(fit.mean[2])) / rms_ref if rms_ref > 0 else 0.0
+
+
 def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
-                          floor: float = PRIOR_REL_SD_FLOOR) -> str:
+                          floor: float = PRIOR_REL_SD_FLOOR, misfit_rel: float = 0.0) -> str:
     """The base model file's text with the fitted a1, a0, G and narrowed
     eps_a1, eps_g priors (module doc); every other key carried over.
-    source: the provenance appended to every replaced key's source."""
+    source: the provenance appended to every replaced key's source.
+    misfit_rel: the relation's misfit (:func:`misfit_rel_sd`), added in
+    quadrature to G's relative sd: the calibrated force is not stated closer
+    than the calibration fits."""
     doc = tomllib.loads(base_text)
     mean, sd = fit.mean, fit.sd
     corr = fit.cov[0, 1] / (sd[0] * sd[1])
@@ -470,10 +499,15 @@ def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
                                f"(1 sd, Newey-West{extra}); {source}"}
     for key, k, what in (("intrinsic_slope_rel_sd", 0, "a1"), ("force_gain_rel_sd", 2, "G")):
         rel = float(sd[k] / abs(mean[k]))
-        filt[key] = {"value": max(rel, floor), "unit": SCHEMA["filter"][key][1],
-                     "source": f"sensor calibration: relative sd of the fitted {what}, {rel:.3g}, "
-                               f"floored at {floor:g} (assumed: the gains hold to that between "
-                               f"calibration and use); {source}"}
+        value, misfit = rel, ""
+        if k == 2 and misfit_rel > 0:
+            value = float(np.hypot(rel, misfit_rel))
+            misfit = (f", with the fit's misfit {misfit_rel:.3g} (residuals beyond the stated "
+                      f"noise, relative to the force) in quadrature")
+        filt[key] = {"value": max(value, floor), "unit": SCHEMA["filter"][key][1],
+                     "source": f"sensor calibration: relative sd of the fitted {what}, {rel:.3g}"
+                               f"{misfit}, floored at {floor:g} (assumed: the gains hold to that "
+                               f"between calibration and use); {source}"}
     meta = doc.setdefault("meta", {})
     base_name = str(meta.get("name", "model"))
     if not base_name.endswith("_calibrated"):
@@ -664,7 +698,8 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
     source = (f"fitted to {len(paths)} calibration log(s) against reference column "
               f"'{reference_column}' ({logs_desc}); base model {base_path.name} sha256 "
               f"{model.fingerprint}; command: {command}")
-    text = calibrated_model_text(base_path.read_text(encoding="utf-8"), fit, source)
+    text = calibrated_model_text(base_path.read_text(encoding="utf-8"), fit, source,
+                                 misfit_rel=misfit_rel_sd(fit, wins))
     found = None
     if pose:
         gains = model_from_text(text, out)

@@ -1,0 +1,51 @@
+"""benchmarks/filter_mismatch.py, small: the calibrated study (--calibrate) filters each
+world's runs with the model file calibrate-sensors writes from that world's session.
+
+The script is imported from its path (it is not part of the package).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from endostate.params import load_model
+from endostate.sim.world import MISMATCHES, WorldConfig
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "filter_mismatch.py"
+_spec = importlib.util.spec_from_file_location("filter_mismatch", _PATH)
+fm = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(fm)
+
+SEED = 100
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model()
+
+
+def test_calibrated_model_is_the_worlds_scope(model):
+    m, scoped = fm.calibrated_model(SEED, model, WorldConfig())
+    assert scoped and m.scope is not None and m.name.endswith("_calibrated")
+    # the world's gains, not the model file's (this world's G is 3-5 % off)
+    assert abs(float(m.endoscope.force_gain) / float(model.endoscope.force_gain) - 1) > 0.01
+    # joint friction: the session's fixes disagree with the chain, no [scope]
+    config = WorldConfig()._replace(**MISMATCHES["joint_friction"].fields)
+    m, scoped = fm.calibrated_model(SEED, model, config)
+    assert not scoped and m.scope is None
+
+
+def test_calibrated_study_rows(model):
+    cases = fm.mismatch_cases(["none"], duration_scale=0.1)
+    quiet = dict(log=lambda *a, **k: None)
+    plain = fm.study_worlds(cases, [SEED], model, 50, "ukf_filtered", **quiet)
+    cal = fm.study_worlds(cases, [SEED], model, 50, "ukf_filtered", calibrate=True, **quiet)
+    assert [r["camera"] for r in cal] == [True, False]
+    assert all(r["calibrated"] and r["worlds_with_scope"] == 1 for r in cal)
+    assert not any(r["calibrated"] for r in plain)
+    # the calibrated gains cut this world's force error (G 3-5 % off) several-fold
+    for p, c in zip(plain, cal):
+        assert c["rmse_force_n"] < 0.5 * p["rmse_force_n"]
