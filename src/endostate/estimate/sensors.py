@@ -53,9 +53,9 @@ applied fixes have a mean NIS per element of at most
 friction say, or a camera noisier than its stated sd, would narrow the prior
 on a wrong shape), and the logs hold at least ``MIN_LOADED_FIXES`` fixes
 under load (reference above ``MIN_FORCE_RANGE_N``). The written prior is
-that posterior plus ``POSE_PRIOR_DRIFT``'s variances (the scope may change a
-little between the bench and its use: the compliance as a whole, the
-discrepancy per axis). Otherwise the file keeps
+that posterior as it is: the scope is taken to be what the bench saw
+(calibrate again when it may have changed; docs/decisions.md says why no
+drift term is added). Otherwise the file keeps
 the base file's priors and the calibration says why. A ``[scope]`` of the
 base file is not carried over: a new session calibrates afresh.
 
@@ -113,7 +113,7 @@ __all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE
            "DEFAULT_REFERENCE_SD_N", "PARAMETERS", "WindowMeans", "TensionFit",
            "SensorCalibration", "window_means", "fit_cable_tension", "calibrate_sensors",
            "calibrated_model_text", "read_calibration_log", "MIN_LOADED_FIXES",
-           "MAX_POSE_NIS_PER_DOF", "MAX_REFUSED_FIX_SHARE", "POSE_PRIOR_DRIFT", "PoseCalibration",
+           "MAX_POSE_NIS_PER_DOF", "MAX_REFUSED_FIX_SHARE", "PoseCalibration",
            "fit_scope_prior", "scope_model_text", "misfit_rel_sd"]
 
 #: A window is kept when its finite samples cover at least this share of a period.
@@ -155,17 +155,6 @@ MAX_POSE_NIS_PER_DOF = 1.2
 #: calibration (simulated sessions: 2-2.5 %, the world's 2 % gross outliers;
 #: joint friction 25-40 %).
 MAX_REFUSED_FIX_SHARE = 0.1
-#: Sds added to the pose calibration's posterior for the scope's drift between
-#: its calibration and its use: (a common log compliance, every joint alike;
-#: the pose discrepancy, per axis in mm). Assumed, as PRIOR_REL_SD_FLOOR for
-#: the gains: the stiffness holds to about 0.3 % as a whole (temperature moves
-#: every joint alike) and the loaded tip to about 0.02 mm; both small against
-#: a session's posterior (mean log compliance 0.013-0.015, d 0.06-0.07 mm), so
-#: the prior is the session's. An independent 1 % a joint and 0.05 mm instead
-#: swamp the few combinations of c the camera pins (sds 0.003-0.008) and made
-#: the no-mismatch world's NEES/5 without a camera 0.70 on 100 worlds (0.88
-#: without the drift).
-POSE_PRIOR_DRIFT = (0.003, 0.02)
 #: Fitted parameters, in order: (model-file key, unit).
 PARAMETERS = (("intrinsic_slope_n_per_mm", "N/mm"), ("intrinsic_offset_n", "N"),
               ("force_gain", "1"))
@@ -577,11 +566,6 @@ def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray],
     if loaded < MIN_LOADED_FIXES:
         return PoseCalibration(None, f"{loaded} camera fixes under load (expected at least "
                                      f"{MIN_LOADED_FIXES})", tuple(nis), tuple(refused), loaded)
-    n = prior.mean.shape[0] - 2
-    drift = np.zeros((n + 2, n + 2))
-    drift[:n, :n] = POSE_PRIOR_DRIFT[0] ** 2                    # common to every joint
-    drift[n:, n:] = POSE_PRIOR_DRIFT[1] ** 2 * np.eye(2)
-    prior = prior._replace(cov=prior.cov + drift)
     return PoseCalibration(prior, "", tuple(nis), tuple(refused), loaded)
 
 
