@@ -468,3 +468,39 @@ def test_coupon_weights_leave_out_draws_that_remove_nothing():
     ref = np.exp(-0.5 * ((np.log(2.0) - mu) / sigma[[0, 2, 3]]) ** 2) / sigma[[0, 2, 3]]
     np.testing.assert_allclose(w[[0, 2, 3]], ref / ref.max(), rtol=1e-12)
     np.testing.assert_array_equal(coupon_weights(2.0, np.zeros(3), np.full(3, 0.2)), 0.0)
+
+
+def test_monitor_takes_a_calibrated_scopes_prior(model, sim, files, whole, tmp_path):
+    """A model file with a [scope] (a calibrated scope's (c, d) prior): the monitor's
+    final state is the batch filter's with that file (1e-9), not the shipped file's."""
+    import tomllib
+
+    from endostate.estimate.sensors import PoseCalibration, scope_model_text
+    from endostate.params import SCOPE_SCHEMA, ScopePrior, default_model_path, load_model
+    _, P0 = E.initial_belief(E.model_params(model))
+    n = model.endoscope.n_links
+    cov = 0.25 * np.asarray(P0)[E.N_EXTRA:, E.N_EXTRA:]
+    mean = np.concatenate([np.full(n, 0.05), [0.2, -0.1]])
+    pose = PoseCalibration(ScopePrior(mean, cov), "", (1.0,), (0.02,), 500)
+    path = tmp_path / "scoped.toml"
+    path.write_text(scope_model_text(default_model_path().read_text(), pose, "test"))
+    assert set(tomllib.loads(path.read_text())["scope"]) == set(SCOPE_SCHEMA)
+    scoped = load_model(path)
+    idata = posterior_dataset(chains=2, draws=100)
+    cfg = ModelConfig(**json.loads(idata.posterior.attrs["config"]))._replace(
+        energy_uncertainty=True, band_uncertainty=True)
+    idata.posterior.attrs.update(config=json.dumps(cfg._asdict()),
+                                 model_fingerprint=scoped.fingerprint)
+    post = write_posterior(idata, tmp_path / "posterior.nc")
+    mon = Monitor(scoped, load_posterior(post, scoped), 0.3, batch="b1")
+    _feed(mon, sim.log, [sim.log.t_s.shape[0]])
+    params = E.model_params(scoped)
+    m0, P0 = E.initial_belief(params)
+    np.testing.assert_allclose(np.asarray(m0[E.N_EXTRA:]), mean, rtol=0, atol=1e-12)
+    out = U.ukf_filter(E.PROCESS, E.state_space(params).measurements, m0, P0,
+                       E.prepare_inputs(sim.log, params).inputs, params,
+                       E.sigma_point_params(params), store_predicted=False)
+    np.testing.assert_allclose(np.asarray(mon.state.mean), np.asarray(out.filtered_means[-1]),
+                               rtol=1e-9, atol=1e-12)
+    assert not np.allclose(np.asarray(mon.state.mean), np.asarray(whole[0].state.mean),
+                           rtol=0, atol=1e-6)
