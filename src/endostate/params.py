@@ -452,6 +452,10 @@ def _section_values(where: str, doc: dict, section: str, spec: dict) -> dict[str
 #: Tolerance of the [scope] correlation's symmetry and unit diagonal (the file
 #: holds it to 1e-12 or so: decimal text of a float64 matrix).
 _CORRELATION_TOL = 1e-9
+#: Smallest eigenvalue a [scope] correlation may have: above it the prior's
+#: Cholesky factor is well defined in float64 (a calibration session's
+#: posterior reads about 4e-3; a singular matrix, 0 to rounding).
+_CORRELATION_MIN_EIGENVALUE = 1e-10
 
 
 def scope_prior(where: str, v: dict, n_links: int) -> ScopePrior:
@@ -473,9 +477,10 @@ def scope_prior(where: str, v: dict, n_links: int) -> ScopePrior:
         raise EndostateInputError(where, "key 'scope.correlation': expected a symmetric matrix "
                                          "with ones on its diagonal")
     corr = 0.5 * (corr + corr.T)
-    if not np.linalg.eigvalsh(corr)[0] > 0:
-        raise EndostateInputError(where, "key 'scope.correlation': expected a positive definite "
-                                         "matrix")
+    if not np.linalg.eigvalsh(corr)[0] > _CORRELATION_MIN_EIGENVALUE:
+        raise EndostateInputError(where, f"key 'scope.correlation': expected a positive definite "
+                                         f"matrix (smallest eigenvalue above "
+                                         f"{_CORRELATION_MIN_EIGENVALUE:g})")
     sd = np.concatenate([np.asarray(v["stiffness_log_sd"], float),
                          np.asarray(v["pose_discrepancy_sds_mm"], float)])
     mean = np.concatenate([np.asarray(v["stiffness_log_mean"], float),
