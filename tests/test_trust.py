@@ -134,9 +134,17 @@ def _tree(root: Path) -> dict:
 
 def _simulate_process(out: Path, seed: int) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=SRC, MPLBACKEND="Agg")
-    return subprocess.Popen([sys.executable, "-m", "endostate", "simulate", str(out),
-                             "--runs", "30", "--batches", "1", "--seed", str(seed), "--quiet"],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # a test run started in the background by a shell without job control has SIGINT
+    # ignored, and an ignored signal stays ignored in the child (Python then keeps it so):
+    # a handler here is reset to the default at exec, so the child takes Ctrl-C
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen([sys.executable, "-m", "endostate", "simulate", str(out),
+                                 "--runs", "30", "--batches", "1", "--seed", str(seed),
+                                 "--quiet"],
+                                env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _wait_for_logs(parent: Path, proc: subprocess.Popen, n: int, timeout_s: float = 120.0):
