@@ -101,6 +101,7 @@ def test_cli_writes_model_file_that_loads_and_names_its_source(session_dir, worl
                    "--out", str(out)])
     printed = capsys.readouterr().out
     assert rc == 0 and "force_gain = " in printed and str(out) in printed
+    assert f"--model {out}" in printed and "calibrate the campaign with this file" in printed
     m = load_model(out)
     fitted = true_gains(world._replace(endoscope=m.endoscope))
     res = S.calibrate_sensors([log], REFERENCE_COLUMN, out=tmp_path / "again.toml")

@@ -240,7 +240,8 @@ class SensorCalibration(NamedTuple):
     pose: Optional[PoseCalibration] = None
 
     def format(self) -> str:
-        """Fitted values with sds, a line each, and the residual check."""
+        """Fitted values with sds, a line each, the residual check, the pose
+        calibration, and where the model file is and what goes with it."""
         lines = []
         for (key, unit), v, sd, b in zip(PARAMETERS, self.fit.mean, self.fit.sd, self.base):
             u = "" if unit == "1" else f" {unit}"
@@ -255,6 +256,9 @@ class SensorCalibration(NamedTuple):
         if self.pose is not None:
             lines.append(self.pose.format())
         lines.append(f"model file: {self.out}")
+        lines.append(f"use it with --model {self.out} (filter, monitor); a removal posterior "
+                     f"fitted with another model file is refused with it: calibrate the "
+                     f"campaign with this file too")
         return "\n".join(lines)
 
 
