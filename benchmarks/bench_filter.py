@@ -142,8 +142,9 @@ def main(argv=None) -> None:
 
         dt_med = float(np.median(np.diff(log.t_s)))
         u = prep.inputs.u
-        uarr = jnp.stack([jnp.asarray(prep.inputs.dt)] + list(u), axis=1)   # (T, 10)
-        unpack = lambda a: (E.StepInputs(*(a[i] for i in range(1, 10))), a[0])  # noqa: E731
+        uarr = jnp.stack([jnp.asarray(prep.inputs.dt)] + list(u), axis=1)   # (T, 1 + fields)
+        nu = len(E.StepInputs._fields)
+        unpack = lambda a: (E.StepInputs(*(a[i] for i in range(1, 1 + nu))), a[0])  # noqa: E731
         Q = E.process_Q(ss.init_mean, E.StepInputs(*(x[0] for x in u)), dt_med, params)
         R = E.loadcell_R(ss.init_mean, E.StepInputs(*(x[0] for x in u)), params)
         fcell = jnp.asarray(np.nan_to_num(log.fcell_n))[:, None]

@@ -61,7 +61,7 @@ def test_camera_and_loadcell_models_match_the_world_at_the_true_state(model):
     for i in (0, 600, 1200):
         x, _ = _true_state(world, sim, model, i)
         u = E.StepInputs(jnp.asarray(tr.delta_mm[i]), 0.0, jnp.asarray(tr.delta_mm[i]), 0.0,
-                         1.0, 1.0, 0.0, jnp.asarray(tr.delta_mm[i]), 1.0)
+                         1.0, 1.0, 0.0, jnp.asarray(tr.delta_mm[i]), 1.0, 1.0)
         cam = np.asarray(E.camera_h(x, u, p))
         np.testing.assert_allclose(cam, [tr.tip[i, 0], tr.tip[i, 1], np.rad2deg(tr.tip[i, 2])],
                                    atol=1e-6)
@@ -80,7 +80,7 @@ def test_pose_discrepancy_adds_to_the_tip_position_under_load_only(model):
     for i in (0, 600, 1200):
         x, _ = _true_state(world, sim, model, i)
         u = E.StepInputs(jnp.asarray(tr.delta_mm[i]), 0.0, jnp.asarray(tr.delta_mm[i]), 0.0,
-                         1.0, 1.0, 0.0, jnp.asarray(tr.delta_mm[i]), 1.0)
+                         1.0, 1.0, 0.0, jnp.asarray(tr.delta_mm[i]), 1.0, 1.0)
         ip = E.N_EXTRA + model.endoscope.n_links
         moved = np.asarray(E.camera_h(x.at[ip:].set(d), u, p)) - np.asarray(E.camera_h(x, u, p))
         a = tr.force_n[i] / (tr.force_n[i] + f0)
@@ -105,7 +105,7 @@ def test_camera_latency_adds_noise_along_the_knob_only_while_it_turns(model):
     x, _ = _true_state(world, sim, model, 900)
     x = x.at[E.I_BETA].set(1.7)
     d0 = float(sim.truth.delta_mm[900])
-    u = E.StepInputs(*(jnp.asarray(v) for v in (d0, 0.0, d0, 0.0, 1.0, 1.0, 0.0, d0, 1.0)))
+    u = E.StepInputs(*(jnp.asarray(v) for v in (d0, 0.0, d0, 0.0, 1.0, 1.0, 0.0, d0, 1.0, 1.0)))
     f = model.filter
     h = 1e-5
 
@@ -354,7 +354,7 @@ def test_camera_model_equals_forced_joints_15_iterations_to_rounding(model):
     x = jnp.zeros(n).at[E.I_FORCE].set(4.0).at[E.I_EPS_G].set(0.03).at[E.I_SLACK].set(0.2)
     x = x.at[E.I_C:E.I_C + e.n_links].set(jnp.asarray(c[7])).at[n - 2:].set(jnp.array([0.3, -0.2]))
     u = E.StepInputs(*(jnp.asarray(v) for v in (float(delta[7]), 0.0, 0.0, 0.0, 1.0, 1.0, 0.0,
-                                                 float(delta[7]), 1.0)))
+                                                 float(delta[7]), 1.0, 1.0)))
     q = old(4.0 / 1.03, 0.2, jnp.asarray(c[7]), jnp.asarray(float(delta[7])))
     want = pose(q) + E.pose_discrepancy(jnp.asarray(4.0 / 1.03), jnp.array([0.3, -0.2]), p)
     np.testing.assert_allclose(np.asarray(E.camera_h(x, u, p)), np.asarray(want), rtol=0, atol=1e-10)
@@ -785,8 +785,38 @@ def test_knob_rate_noise_is_the_fits_step_noise(model, hz):
     n = 4 * m + 3
     M = np.array([E.smoothed_delta_mm(unit, m) for unit in np.eye(n)]).T
     step = M[2 * m + 1] - M[2 * m]
+    np.testing.assert_allclose(E.knob_step_var_frac(m), np.sum(step ** 2), rtol=1e-12)
     exact = float(model.filter.lvdt_sd_mm) * np.linalg.norm(step) / dt
-    np.testing.assert_allclose(float(E.knob_rate_noise_mm_per_s(dt, p)), exact, rtol=1e-12)
+    np.testing.assert_allclose(float(E.knob_rate_noise_mm_per_s(dt, E.knob_step_var_frac(m), p)),
+                               exact, rtol=1e-12)
+
+
+def test_knob_rate_noise_uses_the_logs_fit_window_on_uneven_steps(model):
+    # delta~ fits over samples, with m from the log's nominal step, so a step's noise is the
+    # same wherever the clock jitters, and only its rate divides by that step's dt. On a
+    # 1 kHz log with steps jittered +-20 %, the inputs carry that one variance at every
+    # sample, and the rate noise Q uses is lvdt_sd sqrt(v) / dt_k (to rounding), where a
+    # window recomputed from dt_k would be off by up to about a third.
+    p = E.model_params(model)
+    rng = np.random.default_rng(11)
+    n = 3000
+    t = np.cumsum(np.r_[0.0, 1e-3 * rng.uniform(0.8, 1.2, n - 1)])
+    log = SensorLog(t_s=t, delta_mm=np.full(n, 5.0) + rng.normal(0, 0.01, n),
+                    fcell_n=np.full(n, 1.0), cam_x_mm=np.full(n, np.nan),
+                    cam_y_mm=np.full(n, np.nan), cam_theta_deg=np.full(n, np.nan))
+    prep = E.prepare_inputs(log, p, "log")
+    m = E.knob_half_window(float(p.window_s), float(np.median(np.diff(t))))
+    v = np.asarray(prep.inputs.u.knob_step_var_frac)
+    np.testing.assert_array_equal(v, np.full(n, E.knob_step_var_frac(m)))
+    dt = np.asarray(prep.inputs.dt)[1:]
+    got = np.asarray(E.knob_rate_noise_mm_per_s(jnp.asarray(dt), jnp.asarray(v[1:]), p))
+    np.testing.assert_allclose(got, float(model.filter.lvdt_sd_mm) * np.sqrt(v[1:]) / dt,
+                               rtol=1e-12)
+    m_step = np.maximum(1, np.round(E.KNOB_WINDOW_PERIODS * float(p.window_s) / dt))
+    assert np.ptp(m_step) >= 8                # what the per-step window would have used
+    # the step's measured noise (the readings are noise about a constant) is the log's v
+    step = np.asarray(prep.inputs.u.knob_step_mm)[2 * m + 1:-2 * m - 1]
+    assert abs(np.var(step) / (float(model.filter.lvdt_sd_mm) ** 2 * v[0]) - 1.0) < 0.15
 
 
 def test_knob_force_walks_while_the_knob_turns(model):
@@ -799,9 +829,11 @@ def test_knob_force_walks_while_the_knob_turns(model):
     x = E.initial_belief(p)[0]
     dt = 1e-3
     q2 = float(model.filter.knob_force_walk_n_per_mm_sqrt_s) ** 2
-    noise = float(E.knob_rate_noise_mm_per_s(dt, p))
+    v = E.knob_step_var_frac(E.knob_half_window(float(p.window_s), dt))
+    noise = float(E.knob_rate_noise_mm_per_s(dt, v, p))
     rates = np.array([0.0, noise, 2.0, 30.0])
-    u = E.StepInputs(*(jnp.zeros(()) for _ in E.StepInputs._fields))
+    u = E.StepInputs(*(jnp.zeros(()) for _ in E.StepInputs._fields))._replace(
+        knob_step_var_frac=jnp.asarray(v))
     got = np.array([float(E.process_Q(x, u._replace(knob_rate_mm_per_s=jnp.asarray(r)),
                                       jnp.asarray(dt), p)[E.I_BETA, E.I_BETA]) for r in rates])
     half = E.KNOB_WALK_HALF_RATE_SDS * noise

@@ -113,7 +113,7 @@ def test_stream_prep_equals_prepare_inputs(model, sim, gap_s, sizes):
                  (out.win_lag_mm, u.win_lag_mm), (out.win_inv_neff, u.win_inv_neff),
                  (out.win_coverage, u.win_coverage), (out.y_loadcell, batch.inputs.ys[0][:, 0]),
                  (out.smooth_delta_mm, u.smooth_delta_mm), (out.smooth_var_frac, u.smooth_var_frac),
-                 (out.camera, batch.inputs.ys[1])]:
+                 (out.knob_step_var_frac, u.knob_step_var_frac), (out.camera, batch.inputs.ys[1])]:
         np.testing.assert_allclose(a, np.asarray(b), rtol=0, atol=1e-12)
     # the knob's rate is its step over dt (1 ms): the step's 1e-12 becomes 1e-9 mm/s
     np.testing.assert_allclose(out.knob_rate_mm_per_s, np.asarray(u.knob_rate_mm_per_s),

@@ -228,7 +228,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "knob_half_window", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
+    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
@@ -314,6 +314,8 @@ class StepInputs(NamedTuple):
     smoothed LVDT's rate (:func:`knob_rate_mm_per_s`). smooth_delta_mm: delta~,
     the bend the outputs take; smooth_var_frac: its noise variance over
     lvdt_sd^2 (:func:`smoothed_delta_var_frac`; 1 for a raw reading).
+    knob_step_var_frac: knob_step_mm's noise variance over lvdt_sd^2, from the
+    log's own fit window (:func:`knob_step_var_frac`; one value a log).
     """
 
     delta_mm: Any
@@ -325,6 +327,7 @@ class StepInputs(NamedTuple):
     knob_rate_mm_per_s: Any
     smooth_delta_mm: Any
     smooth_var_frac: Any
+    knob_step_var_frac: Any
 
 
 class StateSpace(NamedTuple):
@@ -515,30 +518,24 @@ def force_walk_rate(x: Array, params: EndoscopeModelParams) -> Array:
     return f.force_walk_n_per_sqrt_s ** 2 + (f.force_walk_rel_per_sqrt_s * x[I_FORCE]) ** 2
 
 
-def knob_rate_noise_mm_per_s(dt_s: Array, params: EndoscopeModelParams) -> Array:
+def knob_rate_noise_mm_per_s(dt_s: Array, knob_step_var_frac: Array,
+                             params: EndoscopeModelParams) -> Array:
     """sd of delta~'s per-step rate (knob_rate_mm_per_s) from the LVDT's noise alone,
-    mm/s, at steps of dt_s (s; 0 reads as one window). The step delta~_k - delta~_(k-1)
-    is linear in the readings; inside a log its weights are the fit's (weights c_j =
-    (3 (3m^2 + 3m - 1) - 15 j^2) / N, N = (2m + 1)(4m^2 + 4m - 3), m =
-    :func:`knob_half_window`) entering and leaving at the ends, -c_m each, and
-    c_(j+1) - c_j = -15 (2j + 1) / N between, so its sum of squares is
-    (18 (2m - 1)^2 (m - 1)^2 + 150 m (2m - 1)(2m + 1)) / N^2. About 0.46 mm/s at
-    0.01 mm and 5,000 rpm, at 500 Hz to 2 kHz alike (m dt is two spindle periods)."""
+    mm/s, at a step of dt_s (s; 0 reads as one window): lvdt_sd sqrt(v) / dt with v
+    the step's noise variance over lvdt_sd^2 (:func:`knob_step_var_frac`, of the
+    window the log's fit used, not one recomputed from this step's dt)."""
     dt = jnp.where(dt_s > 0, dt_s, params.window_s)
-    m = jnp.maximum(1.0, jnp.round(KNOB_WINDOW_PERIODS * params.window_s / dt))
-    n = (2 * m + 1) * (4 * m * m + 4 * m - 3)
-    ss = (18 * (2 * m - 1) ** 2 * (m - 1) ** 2 + 150 * m * (2 * m - 1) * (2 * m + 1)) / n ** 2
-    return params.filter.lvdt_sd_mm * jnp.sqrt(ss) / dt
+    return params.filter.lvdt_sd_mm * jnp.sqrt(knob_step_var_frac) / dt
 
 
-def knob_walk_share(knob_rate_mm_per_s: Array, dt_s: Array,
+def knob_walk_share(knob_rate_mm_per_s: Array, dt_s: Array, knob_step_var_frac: Array,
                     params: EndoscopeModelParams) -> Array:
     """Share of the knob-force walk's intensity at a step of dt_s (s), r^2 / (r^2 +
     r_h^2), with r the smoothed LVDT's rate (mm/s) and r_h = KNOB_WALK_HALF_RATE_SDS
     times its noise sd (:func:`knob_rate_noise_mm_per_s`): beta changes as the knob
     travels, not with time (module doc, "knob_force_n_per_mm")."""
     r2 = knob_rate_mm_per_s ** 2
-    half = KNOB_WALK_HALF_RATE_SDS * knob_rate_noise_mm_per_s(dt_s, params)
+    half = KNOB_WALK_HALF_RATE_SDS * knob_rate_noise_mm_per_s(dt_s, knob_step_var_frac, params)
     return r2 / (r2 + half ** 2)
 
 
@@ -620,7 +617,7 @@ def process_Q(x: Array, u: StepInputs, dt: Array, params: EndoscopeModelParams) 
     and slack walks, none on the constants."""
     f = params.filter
     beta_walk = f.knob_force_walk_n_per_mm_sqrt_s ** 2 * knob_walk_share(
-        u.knob_rate_mm_per_s, dt, params)
+        u.knob_rate_mm_per_s, dt, u.knob_step_var_frac, params)
     q = (jnp.zeros(x.shape[-1]).at[I_FORCE].set(force_walk_rate(x, params) * dt)
          .at[I_BETA].set(beta_walk * dt)
          .at[I_SLACK].set(f.slack_walk_mm_per_sqrt_s ** 2 * dt))
@@ -880,6 +877,20 @@ def knob_half_window(window_s: float, dt_s: float) -> int:
     return max(1, int(round(KNOB_WINDOW_PERIODS * window_s / dt_s)))
 
 
+def knob_step_var_frac(m: int) -> float:
+    """Noise variance of delta~'s step delta~_k - delta~_(k-1) over that of one
+    reading, for the fit over k-m..k+m (:func:`smoothed_delta_mm`) inside a log.
+    The step is linear in the readings: the fit's weights c_j = (3 (3m^2 + 3m - 1)
+    - 15 j^2) / N, N = (2m + 1)(4m^2 + 4m - 3), entering and leaving at the ends
+    (-c_m each) and c_(j+1) - c_j = -15 (2j + 1) / N between, so the sum of their
+    squares is (18 (2m - 1)^2 (m - 1)^2 + 150 m (2m - 1)(2m + 1)) / N^2. The rate's
+    sd is about 0.46 mm/s at 0.01 mm and 5,000 rpm, at 500 Hz to 2 kHz alike (m dt
+    is two spindle periods). Host side: one value a log, from its nominal step."""
+    m = float(m)
+    n = (2 * m + 1) * (4 * m * m + 4 * m - 3)
+    return (18 * (2 * m - 1) ** 2 * (m - 1) ** 2 + 150 * m * (2 * m - 1) * (2 * m + 1)) / n ** 2
+
+
 def smoothed_delta_mm(delta_mm: np.ndarray, m: int) -> np.ndarray:
     """delta~: local quadratic (Savitzky-Golay) fit of delta over samples k-m..k+m,
     (T,) mm (host side). A moving average would be biased by delta'' m^2 dt^2 / 6
@@ -1038,7 +1049,7 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     u = StepInputs(jnp.asarray(delta), jnp.asarray(knob_step), jnp.asarray(win_delta),
                    jnp.asarray(win_lag), jnp.asarray(inv_neff), jnp.asarray(cov_s),
                    jnp.asarray(knob_rate_mm_per_s(knob_step, dt)), jnp.asarray(smooth_d),
-                   jnp.asarray(var_frac))
+                   jnp.asarray(var_frac), jnp.asarray(np.full(n, knob_step_var_frac(m_knob))))
     inputs = U.UKFInputs(jnp.asarray(dt), u, (jnp.asarray(y_lc), jnp.asarray(cam)),
                          (jnp.asarray(np.isfinite(y_lc)), jnp.asarray(np.isfinite(cam))))
     return PreparedLog(t_s=t, inputs=inputs, flags=flags, windows=int(present.sum()),

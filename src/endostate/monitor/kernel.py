@@ -302,11 +302,11 @@ class MonitorChunk(NamedTuple):
     n: Array
 
 
-#: Columns of a chunk's data: t, dt, the StepInputs (9), the load cell (1), the camera (3),
+#: Columns of a chunk's data: t, dt, the StepInputs (10), the load cell (1), the camera (3),
 #: the raw load cell, the health flags (exact small integers).
-CHUNK_COLUMNS = 17
+CHUNK_COLUMNS = 18
 #: A padded slot's values.
-_PAD_ROW = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, np.nan, np.nan,
+_PAD_ROW = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0, np.nan, np.nan,
                      np.nan, np.nan, 0.0, 0.0])
 
 
@@ -325,9 +325,9 @@ def _slots(chunk: MonitorChunk) -> _Slots:
     d = chunk.data
     i = jnp.arange(d.shape[0])
     valid = (i >= chunk.lead) & (i < chunk.lead + chunk.n)
-    return _Slots(t_s=d[:, 0], dt_s=d[:, 1], u=E.StepInputs(*(d[:, j] for j in range(2, 11))),
-                  y_loadcell=d[:, 11:12], camera=d[:, 12:15], fcell_raw_n=d[:, 15],
-                  flags=d[:, 16].astype(jnp.int32), valid=valid)
+    return _Slots(t_s=d[:, 0], dt_s=d[:, 1], u=E.StepInputs(*(d[:, j] for j in range(2, 12))),
+                  y_loadcell=d[:, 12:13], camera=d[:, 13:16], fcell_raw_n=d[:, 16],
+                  flags=d[:, 17].astype(jnp.int32), valid=valid)
 
 
 class MonitorStatus(NamedTuple):
@@ -912,9 +912,9 @@ def pad_chunk(samples, size: int, lead: int = 0) -> MonitorChunk:
                            samples.win_delta_mm, samples.win_lag_mm, samples.win_inv_neff,
                            samples.win_coverage, samples.knob_rate_mm_per_s,
                            samples.smooth_delta_mm, samples.smooth_var_frac,
-                           samples.y_loadcell)):
+                           samples.knob_step_var_frac, samples.y_loadcell)):
         body[:, j] = a
-    body[:, 12:15] = samples.camera
-    body[:, 15] = samples.fcell_raw_n
-    body[:, 16] = samples.flags
+    body[:, 13:16] = samples.camera
+    body[:, 16] = samples.fcell_raw_n
+    body[:, 17] = samples.flags
     return MonitorChunk(data=data, lead=np.int64(lead), n=np.int64(n))

@@ -49,8 +49,8 @@ class PreparedSamples(NamedTuple):
     """Filter inputs of consecutive samples (numpy, leading axis T).
 
     t_s, dt_s, delta_mm, knob_step_mm, win_delta_mm, win_lag_mm, win_inv_neff,
-    win_coverage, knob_rate_mm_per_s, smooth_delta_mm, smooth_var_frac: (T,) (the
-    StepInputs' fields); y_loadcell: (T,) N (NaN: no update); camera: (T, 3)
+    win_coverage, knob_rate_mm_per_s, smooth_delta_mm, smooth_var_frac,
+    knob_step_var_frac: (T,) (the StepInputs' fields); y_loadcell: (T,) N (NaN: no update); camera: (T, 3)
     (NaN: missing); fcell_raw_n: (T,) the raw load cell (for the spectrum, as
     the run features take it); flags: (T,) int32 (endoscope HEALTH_* bits).
     """
@@ -66,6 +66,7 @@ class PreparedSamples(NamedTuple):
     knob_rate_mm_per_s: np.ndarray
     smooth_delta_mm: np.ndarray
     smooth_var_frac: np.ndarray
+    knob_step_var_frac: np.ndarray
     y_loadcell: np.ndarray
     camera: np.ndarray
     fcell_raw_n: np.ndarray
@@ -78,7 +79,7 @@ class PreparedSamples(NamedTuple):
 
 def empty_samples() -> PreparedSamples:
     z = np.zeros(0)
-    return PreparedSamples(z, z, z, z, z, z, z, z, z, z, z, z, np.zeros((0, 3)), z,
+    return PreparedSamples(z, z, z, z, z, z, z, z, z, z, z, z, z, np.zeros((0, 3)), z,
                            np.zeros(0, np.int32))
 
 
@@ -195,6 +196,7 @@ class StreamPrep:
                             f"samples ({self.d * 1e3:.3g} ms): cannot average a period")
         self.m = E.knob_half_window(self.win, self.d)
         self._var_table = E.smoothed_delta_var_table(self.m)
+        self._step_var_frac = E.knob_step_var_frac(self.m)
         self.origin = float(self.t[0] - 0.5 * self.d)
 
     def finish(self) -> PreparedSamples:
@@ -429,6 +431,7 @@ class StreamPrep:
                                smooth_var_frac=E.smoothed_delta_var_frac(
                                    np.arange(g0, g0 + n), self.n_in if final else None, self.m,
                                    self._var_table),
+                               knob_step_var_frac=np.full(n, self._step_var_frac),
                                y_loadcell=y, camera=cam, fcell_raw_n=fraw,
                                flags=flags)
 
