@@ -22,7 +22,7 @@ from endostate.estimate.endoscope import filter_arrays
 from endostate.params import SCHEMA, default_model_path, load_model
 from endostate.sim.world import (MISMATCHES, REFERENCE_COLUMN, CalibrationSessionConfig,
                                  WorldConfig, draw_world, simulate_calibration_session,
-                                 simulate_calibration_sessions, simulate_run)
+                                 simulate_calibration_sessions, simulate_run, with_mismatch)
 
 # one worker runs this module: its module-scoped fixtures are built once, not once
 # a worker (pyproject: --dist loadgroup)
@@ -261,16 +261,49 @@ def test_pose_calibration_covers_the_scopes_true_stiffness(session_dir, world, m
     np.testing.assert_allclose(np.asarray(m.scope.mean), pose.prior.mean, rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(m.scope.cov), pose.prior.cov, rtol=1e-9, atol=1e-15)
     n = model.endoscope.n_links
-    c_true = -np.log(np.asarray(world.endoscope.stiffness_nmm_per_rad)
-                     / np.asarray(model.endoscope.stiffness_nmm_per_rad))
-    err = np.asarray(pose.prior.mean) - np.concatenate([c_true, np.zeros(2)])
-    z2 = float(err @ np.linalg.solve(np.asarray(pose.prior.cov), err))
-    assert z2 < stats.chi2.ppf(1 - LEVEL, n + 2)
+    assert _pose_z2(pose, world, model) < stats.chi2.ppf(1 - LEVEL, n + 2)
     # the session pins the mean compliance and the discrepancy far below their priors
     cov = np.asarray(pose.prior.cov)
     assert np.sqrt(cov[:n, :n].mean()) < float(model.filter.stiffness_common_log_sd) / 3
     assert np.all(np.sqrt(np.diag(cov)[n:]) < float(model.filter.pose_discrepancy_sd_mm) / 3)
     assert "pose calibration: " in res.format()
+
+
+def _pose_z2(pose, world, model) -> float:
+    """(c, d) error of the written prior against the world's true log compliances and
+    zero discrepancy, in its own metric."""
+    c_true = -np.log(np.asarray(world.endoscope.stiffness_nmm_per_rad)
+                     / np.asarray(model.endoscope.stiffness_nmm_per_rad))
+    err = np.asarray(pose.prior.mean) - np.concatenate([c_true, np.zeros(2)])
+    return float(err @ np.linalg.solve(np.asarray(pose.prior.cov), err))
+
+
+def test_pose_calibration_covers_a_graded_scope(model, tmp_path):
+    # A tapered scope (stiffness_profile: base/tip stiffness 1.5-2, the ends 3.5-6 sds of
+    # the i.i.d. joint prior out): the written prior holds its true compliances and zero
+    # discrepancy inside its 99.9 % ellipsoid (12 dof). Started from the i.i.d. prior
+    # alone (the grade's sd 0) the bench's fixes leave the tip joints near the mean and
+    # state them sure, and the truth falls far outside (z^2 75 against 32.9 on this
+    # world; 35-75 on worlds 100-111, 5-19 with the grade).
+    config = with_mismatch(WorldConfig(), "stiffness_profile")
+    seed = 111
+    world = draw_world(seed, model, 1, config)
+    sess = simulate_calibration_sessions(tmp_path / "s", seed=seed, model_path=model,
+                                         config=config)
+    log = Path(sess.outdir) / sess.logs[0]
+    key = "calibration_stiffness_grade_log_sd = { value = "
+    text = default_model_path().read_text()
+    assert text.count(key + "0.3,") == 1
+    iid = tmp_path / "iid.toml"
+    iid.write_text(text.replace(key + "0.3,", key + "0.0,"))
+    z2 = {}
+    for name, path in (("grade", None), ("iid", iid)):
+        res = S.calibrate_sensors([log], REFERENCE_COLUMN, model_path=path,
+                                  out=tmp_path / f"{name}_out.toml")
+        assert res.pose.prior is not None, res.pose.reason
+        z2[name] = _pose_z2(res.pose, world, model)
+    n = model.endoscope.n_links
+    assert z2["grade"] < stats.chi2.ppf(1 - LEVEL, n + 2) < z2["iid"], z2
 
 
 def test_pose_calibration_is_left_out_where_the_mechanics_fail(model, tmp_path, capsys):

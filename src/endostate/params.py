@@ -89,7 +89,9 @@ class FilterParams(NamedTuple):
     initial_slack_sd_mm, initial_force_sd_n, creep_mean/sd_mm_per_n_s,
     intrinsic_slope_rel_sd and force_gain_rel_sd (relative errors of a1, G),
     stiffness_common_log_sd and stiffness_joint_log_sd (log joint compliance:
-    common offset and per-joint spread). Load-cell boxcar: chatter_amplitude_n_per_n
+    common offset and per-joint spread); calibration_stiffness_grade_log_sd (a
+    base-to-tip grade of it, in the pose calibration's prior only:
+    estimate/sensors.py). Load-cell boxcar: chatter_amplitude_n_per_n
     (chatter amplitude per N of force that leaks into an imperfect window),
     spindle_tolerance_frac (spindle speed off nominal). sigma_*: Merwe sigma points.
     Pose discrepancy (estimate/endoscope.py): pose_discrepancy_sd_mm (prior sd of
@@ -117,6 +119,7 @@ class FilterParams(NamedTuple):
     force_gain_rel_sd: Any
     stiffness_common_log_sd: Any
     stiffness_joint_log_sd: Any
+    calibration_stiffness_grade_log_sd: Any
     chatter_amplitude_n_per_n: Any
     spindle_tolerance_frac: Any
     sigma_alpha: Any
@@ -270,6 +273,7 @@ SCHEMA: dict[str, dict[str, tuple[str, str, Any]]] = {
         "force_gain_rel_sd": ("float", "1", _b(0, 0.2, POS)),
         "stiffness_common_log_sd": ("float", "1", _b(0, 1, POS)),
         "stiffness_joint_log_sd": ("float", "1", _b(0, 1, POS)),
+        "calibration_stiffness_grade_log_sd": ("float", "1", _b(0, 2)),
         "chatter_amplitude_n_per_n": ("float", "N/N", _b(0, 5)),
         "spindle_tolerance_frac": ("float", "1", _b(0, 0.5)),
         "sigma_alpha": ("float", "1", _b(0.1, 3)),

@@ -42,7 +42,12 @@ Pose calibration (:func:`fit_scope_prior`), where the logs carry camera
 fixes: the endoscope filter (estimate/endoscope.py), with the fitted gains and
 the camera on, runs through the logs one after another, each log's final
 posterior of (c_1..c_N, d_x, d_y) (joint log compliances, pose discrepancy:
-constants of the scope) the next log's prior. The last posterior is the
+constants of the scope) the next log's prior. The first log starts from the
+[filter] priors with a base-to-tip grade of the compliances added
+(:func:`calibration_prior`, calibration_stiffness_grade_log_sd): the i.i.d.
+prior alone holds a tapered scope's compliances near their mean where the
+bench's poses inform them weakly, and states them far too sure (docs/decisions.md,
+"The pose calibration's prior allows a graded stiffness"). The last posterior is the
 scope's prior in the written file (``[scope]``, params.ScopePrior), so a run
 without a camera starts from what the bench's camera saw of this scope
 instead of the wide priors a scope of unknown stiffness and mechanics needs.
@@ -524,21 +529,38 @@ def _posterior_block(est: E.EndoscopeEstimate) -> ScopePrior:
     return ScopePrior(mean=mean, cov=0.5 * (cov + cov.T))
 
 
+def calibration_prior(model: Model) -> ScopePrior:
+    """The pose calibration's starting prior of (c, d): the model's [filter]
+    priors (its [scope] ignored) with a base-to-tip grade of the log compliances
+    added, c_i += g v_i, g ~ N(0, calibration_stiffness_grade_log_sd^2), v_i = 1 -
+    2 (i + 1/2) / N (module doc, "Pose calibration"). (N + 2,) mean, (N + 2, N + 2)
+    covariance."""
+    params = E.model_params(model._replace(scope=None))
+    mean, cov = (np.asarray(a) for a in E.initial_belief(params))
+    n = model.endoscope.n_links
+    v = np.zeros(n + E.N_POSE)
+    v[:n] = 1.0 - 2.0 * (np.arange(n) + 0.5) / n
+    g = float(model.filter.calibration_stiffness_grade_log_sd)
+    return ScopePrior(mean=mean[E.N_EXTRA:],
+                      cov=cov[E.N_EXTRA:, E.N_EXTRA:] + g * g * np.outer(v, v))
+
+
 def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray], model: Model,
                     names: Sequence[str], spindle_rpm: float | None = None) -> PoseCalibration:
     """The scope's prior of (c, d) from calibration logs with camera fixes
     (module doc, "Pose calibration"). logs: (L,) SensorLogs; references: (L,)
     the reference tip force (T,) N of each; model: the gains-calibrated model
-    (its own [scope] is ignored: the chain starts from its [filter] priors);
+    (its own [scope] is ignored: the chain starts from :func:`calibration_prior`);
     names: (L,) for messages. Logs without camera fixes are skipped."""
-    model = model._replace(scope=None)
-    nis, refused, loaded, prior = [], [], 0, None
+    prior = calibration_prior(model)
+    nis, refused, loaded, seen_camera = [], [], 0, False
     for log, ref, name in zip(logs, references, names):
         cam = np.isfinite(log.cam_x_mm) & np.isfinite(log.cam_y_mm)
         if not cam.any():
             nis.append(float("nan"))
             refused.append(float("nan"))
             continue
+        seen_camera = True
         loaded += int(np.sum(cam & (np.nan_to_num(ref, nan=0.0) > MIN_FORCE_RANGE_N)))
         # outputs at the first and the last sample only: the last posterior is what counts
         est = E.filter_arrays(log, model._replace(scope=prior), spindle_rpm=spindle_rpm,
@@ -564,7 +586,7 @@ def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray],
                                          f"most {100 * MAX_REFUSED_FIX_SHARE:g} %); the "
                                          f"stiffness and pose discrepancy keep the base file's "
                                          f"priors", tuple(nis), tuple(refused), loaded)
-    if prior is None:
+    if not seen_camera:
         return PoseCalibration(None, "no camera fixes in the logs", tuple(nis), tuple(refused),
                                loaded)
     if loaded < MIN_LOADED_FIXES:
