@@ -868,3 +868,23 @@ def test_release_after_a_lock_is_followed(model):
         est = E.filter_arrays(sim.log, m)
         err = np.asarray(est.filtered.mean[:, 0]) - force
         assert np.max(np.abs(err[after])) < 0.15, (walk, np.max(np.abs(err[after])))
+
+
+def test_the_load_cells_curve_is_inverted_before_the_filter(model):
+    # linearized_fcell inverts r = T + q T^2 (to rounding), is the identity at q = 0 (the
+    # shipped file), and passes NaN through; a model file with q gives the filter the
+    # inverted readings' window means (batch and stream alike take them from one function).
+    T = np.linspace(-5.0, 40.0, 91)
+    for q in (-0.002, 0.001):
+        np.testing.assert_allclose(E.linearized_fcell(T + q * T ** 2, q), T, rtol=1e-12,
+                                   atol=1e-12)
+    r = np.array([1.0, np.nan, 3.0])
+    np.testing.assert_array_equal(E.linearized_fcell(r, 0.0), r)
+    assert np.isnan(E.linearized_fcell(r, -0.002)[1])
+    _, sim = _sim(4, 0.05)
+    q = -0.002
+    curved = model._replace(filter=model.filter._replace(loadcell_quadratic_per_n=q))
+    bent = sim.log._replace(fcell_n=sim.log.fcell_n + q * sim.log.fcell_n ** 2)
+    a = E.prepare_inputs(sim.log, E.model_params(model), "log").inputs.ys[0]
+    b = E.prepare_inputs(bent, E.model_params(curved), "log").inputs.ys[0]
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-12)

@@ -83,17 +83,19 @@ def _bad_log(log, gap_s: float = 0.0):
     return log._replace(t_s=t, fcell_n=fc, delta_mm=d)
 
 
-@pytest.mark.parametrize("gap_s", [0.0, 3.0])
+@pytest.mark.parametrize("gap_s, curve_per_n", [(0.0, 0.0), (3.0, -0.002)])
 @settings(max_examples=15)
 @given(sizes=st.lists(st.integers(1, 400), min_size=1, max_size=60))
 @example(sizes=[100] * 30)        # the gap inside one placement of 100 samples
-def test_stream_prep_equals_prepare_inputs(model, sim, gap_s, sizes):
+def test_stream_prep_equals_prepare_inputs(model, sim, gap_s, curve_per_n, sizes):
     """Every sample's filter inputs equal the batch preparation's (1e-12: the
     window sums are added in another order), for any chunking, with a time
     gap of 3 s (250 spindle periods: the window rows then either span it or
     take only the windows touched, by the chunk size: chunks of 100 do
-    the latter) in the log too."""
+    the latter) in the log too, and there with a curved load cell's model file
+    (its readings inverted before the windows)."""
     log = _bad_log(sim.log, gap_s)
+    model = model._replace(filter=model.filter._replace(loadcell_quadratic_per_n=curve_per_n))
     params = E.model_params(model)
     batch = E.prepare_inputs(log, params)
     sp = StreamPrep(params)

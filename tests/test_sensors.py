@@ -32,7 +32,8 @@ LEVEL = 1e-3
 SHORT = CalibrationSessionConfig(presses=4)   # 30.8 s
 SEED = 1                                       # world: a1 -4.0 %, G -4.7 % off the model
 REPLACED = {("endoscope", k) for k, _ in S.PARAMETERS} | {
-    ("filter", "intrinsic_slope_rel_sd"), ("filter", "force_gain_rel_sd")}
+    ("filter", "intrinsic_slope_rel_sd"), ("filter", "force_gain_rel_sd"),
+    ("filter", "loadcell_quadratic_per_n")}
 
 SUPERSEDED = {("filter", "stiffness_common_log_sd"), ("filter", "stiffness_joint_log_sd"),
               ("filter", "pose_discrepancy_sd_mm")}
@@ -331,26 +332,49 @@ def test_pose_calibration_is_left_out_where_the_mechanics_fail(model, tmp_path, 
     assert "--gains-only" in tomllib.loads(res.text)["endoscope"]["force_gain"]["source"]
 
 
-def test_misfit_of_a_nonlinear_load_cell_widens_the_gain_prior(session_dir, model, tmp_path):
-    # a parabolic load cell: the linear fit takes its chord, the window residuals exceed the
-    # stated noise, and G's prior is widened by that misfit; a linear cell's is not
+def test_a_curved_load_cell_is_fitted_and_its_residual_misfit_widens_the_gain_prior(
+        session_dir, model, tmp_path):
+    # A parabolic load cell (loadcell_nonlinearity: it reads y + 4 k y (FS - y) / FS of the
+    # clean tension y, k the deviation's share of FS, i.e. T + q T^2 with T = (1 + 4 k) y, q =
+    # -(4 k / FS) / (1 + 4 k)^2): the fit finds q within 3.29 of its sds (99.9 %), the window
+    # residuals come back to the stated noise, and the file carries q. A linear cell's q is
+    # not shown (written 0). A curve the parabola cannot take (a ripple added to the readings)
+    # leaves residuals beyond the stated noise, and G's prior is widened by that misfit.
     config = WorldConfig()._replace(**MISMATCHES["loadcell_nonlinearity"].fields)
     out = tmp_path / "nl"
     simulate_calibration_sessions(out, seed=SEED, model_path=model, session=SHORT,
                                   config=config)
+    bent = out / "logs" / "cal01.parquet"
+    k, fs = config.loadcell_nonlinearity_frac, config.loadcell_full_scale_n
+    q_true = -(4 * k / fs) / (1 + 4 * k) ** 2
+    res = S.calibrate_sensors([bent], REFERENCE_COLUMN, out=tmp_path / "bent.toml", pose=False)
+    f = res.fit
+    assert abs(f.curve_per_n - q_true) < 3.29 * f.curve_sd_per_n, (f.curve_per_n, q_true)
+    assert f.residual_rms_n[0] < 1.2 * f.expected_sd_n[0]
+    m = load_model(res.out)
+    assert float(m.filter.loadcell_quadratic_per_n) == f.curve_per_n
+    plain = S.calibrate_sensors([session_dir / "logs" / "cal01.parquet"], REFERENCE_COLUMN,
+                                out=tmp_path / "plain.toml", pose=False)
+    assert plain.fit.curve_per_n == 0.0 and plain.fit.curve_sd_per_n == 0.0
+    src = tomllib.loads(plain.text)["filter"]["loadcell_quadratic_per_n"]
+    assert src["value"] == 0.0 and "no curve" in src["source"]
+    rel = plain.fit.sd[2] / abs(plain.fit.mean[2])
+    assert float(load_model(plain.out).filter.force_gain_rel_sd) == pytest.approx(
+        max(rel, S.PRIOR_REL_SD_FLOOR))
+    # a ripple of the linear cell's readings (0.04 N, a period of 1.5 N): no parabola takes
+    # it, and the misfit widens G's prior
+    df = pd.read_parquet(session_dir / "logs" / "cal01.parquet")
+    r = df["fcell_n"].to_numpy()
+    df["fcell_n"] = r + 0.04 * np.sin(2 * np.pi * r / 1.5)
+    cubic = tmp_path / "ripple.parquet"
+    df.to_parquet(cubic)
+    res = S.calibrate_sensors([cubic], REFERENCE_COLUMN, out=tmp_path / "ripple.toml", pose=False)
     window_s = 60.0 / float(model.removal.spindle_rpm)
-    for path, bent in ((out / "logs" / "cal01.parquet", True),
-                       (session_dir / "logs" / "cal01.parquet", False)):
-        res = S.calibrate_sensors([path], REFERENCE_COLUMN, out=tmp_path / f"{bent}.toml",
-                                  pose=False)
-        log, ref = S.read_calibration_log(path, REFERENCE_COLUMN)
-        misfit = S.misfit_rel_sd(res.fit, [S.window_means(log.t_s, log.delta_mm, log.fcell_n,
-                                                          ref, window_s)])
-        rel = res.fit.sd[2] / abs(res.fit.mean[2])
-        prior = float(load_model(res.out).filter.force_gain_rel_sd)
-        if bent:
-            assert res.fit.residual_rms_n[0] > 1.5 * res.fit.expected_sd_n[0]
-            assert misfit > 2 * rel and prior == pytest.approx(np.hypot(rel, misfit))
-        else:
-            assert misfit < S.PRIOR_REL_SD_FLOOR
-            assert prior == pytest.approx(max(np.hypot(rel, misfit), S.PRIOR_REL_SD_FLOOR))
+    log, ref = S.read_calibration_log(cubic, REFERENCE_COLUMN)
+    wins = [S.window_means(log.t_s, log.delta_mm, log.fcell_n, ref, window_s)]
+    misfit, curve = S.misfit_rel_sd(res.fit, wins), S.curve_rel_sd(res.fit, wins)
+    rel = res.fit.sd[2] / abs(res.fit.mean[2])
+    assert res.fit.residual_rms_n[0] > 1.5 * res.fit.expected_sd_n[0]
+    assert misfit > 2 * rel
+    assert float(load_model(res.out).filter.force_gain_rel_sd) == pytest.approx(
+        np.sqrt(rel ** 2 + misfit ** 2 + curve ** 2))

@@ -77,7 +77,9 @@ class FilterParams(NamedTuple):
     """Noise levels, priors and tuning of the unscented Kalman filter (DESIGN 4, 6).
 
     Sensor noise: lvdt_sd_mm, loadcell_sd_n, camera_pos_sd_mm,
-    camera_angle_sd_deg; camera_gate_prob: chi-square level of the camera's
+    camera_angle_sd_deg; loadcell_quadratic_per_n: the load cell's curve q
+    (reading = T + q T^2, 1/N; 0 for a linear cell), inverted on the host
+    before the filter (estimate/endoscope.py); camera_gate_prob: chi-square level of the camera's
     innovation gate; loadcell_gate_prob: that of the load cell's window
     updates, reopened after loadcell_gate_reopen_windows consecutive refused
     windows (estimate/endoscope.py). Process: the tip force follows the knob, f' = f + beta
@@ -102,6 +104,7 @@ class FilterParams(NamedTuple):
 
     lvdt_sd_mm: Any
     loadcell_sd_n: Any
+    loadcell_quadratic_per_n: Any
     camera_pos_sd_mm: Any
     camera_angle_sd_deg: Any
     camera_gate_prob: Any
@@ -256,6 +259,7 @@ SCHEMA: dict[str, dict[str, tuple[str, str, Any]]] = {
     "filter": {
         "lvdt_sd_mm": ("float", "mm", _b(0, 1, POS)),
         "loadcell_sd_n": ("float", "N", _b(0, 10, POS)),
+        "loadcell_quadratic_per_n": ("float", "1/N", _b(-0.01, 0.01)),
         "camera_pos_sd_mm": ("float", "mm", _b(0, 50, POS)),
         "camera_angle_sd_deg": ("float", "deg", _b(0, 45, POS)),
         "camera_gate_prob": ("float", "1", _b(0.9, 1, "[)")),

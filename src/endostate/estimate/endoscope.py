@@ -228,7 +228,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
+    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "linearized_fcell", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
@@ -859,6 +859,20 @@ def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
     return d, fc, cam, flags, (int(bad_d.sum()), int(bad_fc.sum()), int(bad_cam.sum()))
 
 
+def linearized_fcell(fcell_n: np.ndarray, q_per_n: float) -> np.ndarray:
+    """The load cell's readings r (N, (T,), NaN passed through) through the
+    inverse of its curve r = T + q T^2: T = 2 r / (1 + sqrt(1 + 4 q r)), the
+    root near r (host side; q = 0 returns r exactly). q_per_n: the model file's
+    loadcell_quadratic_per_n, 1/N (``calibrate-sensors`` fits it). A reading
+    beyond the curve's turning point (1 + 4 q r < 0) is NaN: the cell cannot
+    read it."""
+    r = np.asarray(fcell_n, float)
+    if q_per_n == 0.0:
+        return r
+    with np.errstate(invalid="ignore"):
+        return 2.0 * r / (1.0 + np.sqrt(1.0 + 4.0 * q_per_n * r))
+
+
 def screen_log(log: SensorLog, params: EndoscopeModelParams, where: str = "log"):
     """A log's implausible samples screened out (module doc), host side.
 
@@ -868,6 +882,7 @@ def screen_log(log: SensorLog, params: EndoscopeModelParams, where: str = "log")
     """
     t, d, fc, cam = _check_log(log, where)
     d, fc, _, flags, c = _screen(t, d, fc, cam, params, where)
+    fc = linearized_fcell(fc, float(params.filter.loadcell_quadratic_per_n))
     return d, fc, flags, dict(zip(("lvdt_bridged", "fcell_refused", "camera_refused"), c))
 
 
@@ -988,6 +1003,7 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
                                          f"samples ({d * 1e3:.3g} ms): cannot average a period")
     missing = ~np.isfinite(fcell)
     delta, fcell, cam, flags, refused = _screen(t, delta, fcell, cam, params, where)
+    fcell = linearized_fcell(fcell, float(params.filter.loadcell_quadratic_per_n))
     flags[1:][dts > GAP_FACTOR * d] |= HEALTH_TIME_GAP
     finite = np.isfinite(fcell)
     flags[missing] |= HEALTH_FCELL_MISSING

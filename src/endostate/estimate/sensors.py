@@ -161,6 +161,11 @@ MAX_POSE_NIS_PER_DOF = 1.2
 #: joint friction 25-40 %).
 MAX_REFUSED_FIX_SHARE = 0.1
 #: Fitted parameters, in order: (model-file key, unit).
+#: The load cell's curve q is fitted (and written) only where it is this many sds off 0.
+MIN_CURVE_Z = 3.0
+#: Gauss-Newton steps of the curve's fit at most.
+CURVE_ITERATIONS = 20
+
 PARAMETERS = (("intrinsic_slope_n_per_mm", "N/mm"), ("intrinsic_offset_n", "N"),
               ("force_gain", "1"))
 
@@ -184,7 +189,10 @@ class TensionFit(NamedTuple):
     residual_rms_n: (L,) rms window residual per log, N; expected_sd_n: (L,)
     the rms window noise the stated noise levels give, N; windows: (L,)
     windows used per log; duration_s: usable window time in all, s;
-    force_range_n, delta_range_mm: spans of the window means.
+    force_range_n, delta_range_mm: spans of the window means. curve_per_n,
+    curve_sd_per_n: the load cell's curve q (reading = T + q T^2, 1/N) and its
+    sd, where the windows show it (|q| >= MIN_CURVE_Z sds; 0 otherwise: a
+    linear fit, and mean, cov are the linear fit's).
     """
 
     mean: np.ndarray
@@ -196,6 +204,8 @@ class TensionFit(NamedTuple):
     duration_s: float
     force_range_n: float
     delta_range_mm: float
+    curve_per_n: float = 0.0
+    curve_sd_per_n: float = 0.0
 
     @property
     def sd(self) -> np.ndarray:
@@ -308,7 +318,8 @@ def _hac_meat(scores: np.ndarray, lags: int) -> np.ndarray:
 
 def fit_cable_tension(windows: Sequence[WindowMeans], window_s: float,
                       noise_sd_n: Sequence[float] | float) -> TensionFit:
-    """Fit F_cell = a1 delta + a0 + G F_ref to window means of one or more logs.
+    """Fit F_cell = a1 delta + a0 + G F_ref to window means of one or more logs, and
+    the load cell's curve F_cell = T + q T^2 (T that line) where they show it.
 
     windows: per log, from :func:`window_means`; window_s: their period, s;
     noise_sd_n: per log (or one for all) the per-sample noise sd the fit's
@@ -343,34 +354,67 @@ def fit_cable_tension(windows: Sequence[WindowMeans], window_s: float,
     # centre the regressors for conditioning; map back at the end
     d0, r0 = float(np.average(d, weights=c)), float(np.average(r, weights=c))
     X = np.column_stack([d - d0, np.ones_like(d), r - r0])
-    A = (X.T * c) @ X
-    beta_c = np.linalg.solve(A, (X.T * c) @ y)
-    e = y - X @ beta_c
-    Ainv = np.linalg.inv(A)
-    lags = max(1, int(np.ceil(HAC_BANDWIDTH_S / window_s)))
-    meat = np.zeros((3, 3))
-    rms, expected = np.zeros(len(windows)), np.zeros(len(windows))
-    start = 0
-    for i, n_i in enumerate(counts):
-        sl = slice(start, start + n_i)
-        start += n_i
-        meat += _hac_meat(X[sl] * (c[sl] * e[sl])[:, None], lags)
-        rms[i] = np.sqrt(np.mean(e[sl] ** 2)) if n_i else np.nan
-        expected[i] = noise[i] * np.sqrt(np.mean(1.0 / c[sl])) if n_i else np.nan
-    n, p = y.shape[0], 3
-    dof = n / max(n - p, 1)
-    cov_hac = dof * Ainv @ meat @ Ainv
-    s2 = float(np.sum(c * e ** 2) / max(n - p, 1))
-    cov_w_c = s2 * Ainv
-    # never below the white-noise variance: D cov_hac D, D = diag(max(1, white/hac)^0.5)
-    scale = np.sqrt(np.maximum(1.0, np.diag(cov_w_c) / np.diag(cov_hac)))
-    cov_c = cov_hac * np.outer(scale, scale)
+    beta_c = np.linalg.solve((X.T * c) @ X, (X.T * c) @ y)
+    lin = _sandwich(X, c, y - X @ beta_c, counts, noise, window_s)
+    q = q_sd = 0.0
+    curve = _fit_curve(X, c, y, beta_c)
+    if curve is not None:
+        cov4 = _sandwich(curve[2], c, curve[3], counts, noise, window_s)
+        z = curve[1] / np.sqrt(cov4[0][3, 3])
+        if abs(z) >= MIN_CURVE_Z:
+            beta_c, q, q_sd = curve[0], float(curve[1]), float(np.sqrt(cov4[0][3, 3]))
+            lin = tuple(a[:3, :3] if k < 2 else a for k, a in enumerate(cov4))
+    cov_c, cov_w_c, rms, expected = lin
     # back to (a1, a0, G): a0 = intercept - a1 d0 - G r0
     M = np.array([[1.0, 0.0, 0.0], [-d0, 1.0, -r0], [0.0, 0.0, 1.0]])
     mean = M @ beta_c
     return TensionFit(mean=mean, cov=M @ cov_c @ M.T, cov_white=M @ cov_w_c @ M.T,
                       residual_rms_n=rms, expected_sd_n=expected, windows=counts,
-                      duration_s=duration, force_range_n=f_range, delta_range_mm=d_range)
+                      duration_s=duration, force_range_n=f_range, delta_range_mm=d_range,
+                      curve_per_n=q, curve_sd_per_n=q_sd)
+
+
+def _sandwich(J: np.ndarray, c: np.ndarray, e: np.ndarray, counts: np.ndarray,
+              noise: np.ndarray, window_s: float) -> tuple:
+    """(cov (p, p) Newey-West per log, each variance at least the white one;
+    cov_white (p, p); residual rms (L,) N; expected rms (L,) N) of a weighted
+    least-squares fit with Jacobian J (n, p), weights c (n,) and residuals e (n,)."""
+    A = (J.T * c) @ J
+    Ainv = np.linalg.inv(A)
+    lags = max(1, int(np.ceil(HAC_BANDWIDTH_S / window_s)))
+    n, p = J.shape
+    meat = np.zeros((p, p))
+    rms, expected = np.zeros(len(counts)), np.zeros(len(counts))
+    start = 0
+    for i, n_i in enumerate(counts):
+        sl = slice(start, start + n_i)
+        start += n_i
+        meat += _hac_meat(J[sl] * (c[sl] * e[sl])[:, None], lags)
+        rms[i] = np.sqrt(np.mean(e[sl] ** 2)) if n_i else np.nan
+        expected[i] = noise[i] * np.sqrt(np.mean(1.0 / c[sl])) if n_i else np.nan
+    cov_hac = n / max(n - p, 1) * Ainv @ meat @ Ainv
+    cov_w = float(np.sum(c * e ** 2) / max(n - p, 1)) * Ainv
+    # never below the white-noise variance: D cov_hac D, D = diag(max(1, white/hac)^0.5)
+    scale = np.sqrt(np.maximum(1.0, np.diag(cov_w) / np.diag(cov_hac)))
+    return cov_hac * np.outer(scale, scale), cov_w, rms, expected
+
+
+def _fit_curve(X: np.ndarray, c: np.ndarray, y: np.ndarray, beta: np.ndarray):
+    """Gauss-Newton fit of y = T + q T^2, T = X beta, from the linear fit beta (q =
+    0): (beta (3,), q 1/N, Jacobian (n, 4), residuals (n,)) at the solution, or
+    None if it does not converge (CURVE_ITERATIONS steps)."""
+    q = 0.0
+    for _ in range(CURVE_ITERATIONS):
+        T = X @ beta
+        J = np.column_stack([(1.0 + 2.0 * q * T)[:, None] * X, T ** 2])
+        e = y - T - q * T ** 2
+        step = np.linalg.solve((J.T * c) @ J, (J.T * c) @ e)
+        beta, q = beta + step[:3], q + float(step[3])
+        if abs(step[3]) <= 1e-12 + 1e-9 * abs(q):
+            T = X @ beta
+            J = np.column_stack([(1.0 + 2.0 * q * T)[:, None] * X, T ** 2])
+            return beta, q, J, y - T - q * T ** 2
+    return None
 
 
 def _check_agreement(fit: TensionFit, base: np.ndarray, names: Sequence[str],
@@ -484,14 +528,32 @@ def misfit_rel_sd(fit: TensionFit, windows: Sequence[WindowMeans]) -> float:
     return excess / abs(float(fit.mean[2])) / rms_ref if rms_ref > 0 else 0.0
 
 
+def curve_rel_sd(fit: TensionFit, windows: Sequence[WindowMeans]) -> float:
+    """The load cell's curve's uncertainty as a relative force error: sd(q) times
+    the windows' rms T^2 (T = a1 delta + a0 + G F_ref), through G, over their rms
+    reference force (0 where no curve is fitted)."""
+    if fit.curve_sd_per_n == 0.0:
+        return 0.0
+    a1, a0, g = (float(v) for v in fit.mean)
+    d = np.concatenate([np.asarray(m.delta_mm, float) for m in windows])
+    ref = np.concatenate([np.asarray(m.reference_n, float) for m in windows])
+    cnt = np.concatenate([np.asarray(m.count, float) for m in windows])
+    t2 = (a1 * d + a0 + g * ref) ** 2
+    rms_t2 = float(np.sqrt(np.sum(cnt * t2 ** 2) / np.sum(cnt)))
+    rms_ref = float(np.sqrt(np.sum(cnt * ref ** 2) / np.sum(cnt)))
+    return fit.curve_sd_per_n * rms_t2 / abs(g) / rms_ref if rms_ref > 0 else 0.0
+
+
 def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
-                          floor: float = PRIOR_REL_SD_FLOOR, misfit_rel: float = 0.0) -> str:
-    """The base model file's text with the fitted a1, a0, G and narrowed
-    eps_a1, eps_g priors (module doc); every other key carried over.
-    source: the provenance appended to every replaced key's source.
-    misfit_rel: the relation's misfit (:func:`misfit_rel_sd`), added in
-    quadrature to G's relative sd: the calibrated force is not stated closer
-    than the calibration fits."""
+                          floor: float = PRIOR_REL_SD_FLOOR, misfit_rel: float = 0.0,
+                          curve_rel: float = 0.0) -> str:
+    """The base model file's text with the fitted a1, a0, G, the load cell's
+    curve q (0 where the logs show none) and narrowed eps_a1, eps_g priors
+    (module doc); every other key carried over. source: the provenance
+    appended to every replaced key's source. misfit_rel: the relation's
+    misfit (:func:`misfit_rel_sd`), and curve_rel, the curve's uncertainty
+    (:func:`curve_rel_sd`), added in quadrature to G's relative sd: the
+    calibrated force is not stated closer than the calibration fits."""
     doc = tomllib.loads(base_text)
     mean, sd = fit.mean, fit.sd
     corr = fit.cov[0, 1] / (sd[0] * sd[1])
@@ -504,14 +566,23 @@ def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
     for key, k, what in (("intrinsic_slope_rel_sd", 0, "a1"), ("force_gain_rel_sd", 2, "G")):
         rel = float(sd[k] / abs(mean[k]))
         value, misfit = rel, ""
-        if k == 2 and misfit_rel > 0:
-            value = float(np.hypot(rel, misfit_rel))
+        if k == 2 and (misfit_rel > 0 or curve_rel > 0):
+            value = float(np.sqrt(rel ** 2 + misfit_rel ** 2 + curve_rel ** 2))
             misfit = (f", with the fit's misfit {misfit_rel:.3g} (residuals beyond the stated "
-                      f"noise, relative to the force) in quadrature")
+                      f"noise, relative to the force) and the load-cell curve's sd "
+                      f"{curve_rel:.3g} (relative to the force) in quadrature")
         filt[key] = {"value": max(value, floor), "unit": SCHEMA["filter"][key][1],
                      "source": f"sensor calibration: relative sd of the fitted {what}, {rel:.3g}"
                                f"{misfit}, floored at {floor:g} (assumed: the gains hold to that "
                                f"between calibration and use); {source}"}
+    q, q_sd = fit.curve_per_n, fit.curve_sd_per_n
+    shown = (f"sensor calibration: the load cell's curve, reading = T + q T^2, q = {q:.4g} +- "
+             f"{q_sd:.2g} 1/N (1 sd, Newey-West)" if q_sd > 0 else
+             f"sensor calibration: no curve of the load cell shown (q within {MIN_CURVE_Z:g} "
+             f"sds of 0): a linear cell")
+    filt["loadcell_quadratic_per_n"] = {"value": float(q),
+                                        "unit": SCHEMA["filter"]["loadcell_quadratic_per_n"][1],
+                                        "source": f"{shown}; {source}"}
     meta = doc.setdefault("meta", {})
     base_name = str(meta.get("name", "model"))
     if not base_name.endswith("_calibrated"):
@@ -717,7 +788,8 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
               f"'{reference_column}' ({logs_desc}); base model {base_path.name} sha256 "
               f"{model.fingerprint}; command: {command}")
     text = calibrated_model_text(base_path.read_text(encoding="utf-8"), fit, source,
-                                 misfit_rel=misfit_rel_sd(fit, wins))
+                                 misfit_rel=misfit_rel_sd(fit, wins),
+                                 curve_rel=curve_rel_sd(fit, wins))
     found = None
     if pose:
         gains = model_from_text(text, out)

@@ -135,6 +135,7 @@ class StreamPrep:
         e = params.endoscope
         self._a1, self._a0, self._g = (float(e.intrinsic_slope_n_per_mm),
                                        float(e.intrinsic_offset_n), float(e.force_gain))
+        self._q = float(params.filter.loadcell_quadratic_per_n)
         p = params.plausibility
         if p is not None:   # the camera's plausible box (x, y, theta)
             self._cam_lo = np.array([p.camera_x_min_mm, p.camera_y_min_mm, p.camera_theta_min_deg])
@@ -303,6 +304,7 @@ class StreamPrep:
             with np.errstate(invalid="ignore"):
                 refused = np.isfinite(fc) & ~((fc >= p.fcell_min_n) & (fc <= p.fcell_max_n)
                                               & (implied >= p.fcell_min_tip_force_n))
+        fc = E.linearized_fcell(fc, self._q)
         return np.where(refused | bad_d[lo:hi], np.nan, fc), refused
 
     def _place(self, d_br, sd, fc, start: int, stop: int, final: bool) -> None:
