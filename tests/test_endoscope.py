@@ -24,7 +24,7 @@ from endostate.estimate import ukf as U
 from endostate.io import SensorLog, write_log
 from endostate.physics.mechanics import forced_joints
 from endostate.physics.kinematics import tip_pose
-from endostate.sim.world import WorldConfig, draw_world, simulate_run
+from endostate.sim.world import WorldConfig, draw_world, simulate_run, with_mismatch
 
 
 @functools.lru_cache(maxsize=None)
@@ -888,3 +888,20 @@ def test_the_load_cells_curve_is_inverted_before_the_filter(model):
     a = E.prepare_inputs(sim.log, E.model_params(model), "log").inputs.ys[0]
     b = E.prepare_inputs(bent, E.model_params(curved), "log").inputs.ys[0]
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-12)
+
+
+def test_the_load_cells_innovations_see_a_force_that_wanders_beyond_its_walk(model):
+    # loadcell_nis, the mean NIS of the applied windows: a contact force that wanders on its
+    # own (force_drift: 7.5 % over 8 s on top of the world's 3 % over 2 s) reads about twice
+    # the no-mismatch world's (which sits near 0.6: the window noise the filter states is
+    # conservative). On 3.5 s logs of five worlds, every drifting log reads above every
+    # other (measured 1.13-1.42 against 0.57-0.77).
+    def nis(scenario):
+        cfg = with_mismatch(WorldConfig(duration_scale=0.1), scenario)
+        return np.array([E.filter_arrays(simulate_run(7 + s, draw_world(s, model, 1, cfg), 0,
+                                                      cfg).log, model,
+                                         output_stride=100).loadcell_nis for s in range(5)])
+
+    calm, drifting = nis("none"), nis("force_drift")
+    assert np.all(np.isfinite(calm)) and calm.min() > 0.3
+    assert drifting.min() > calm.max(), (calm, drifting)

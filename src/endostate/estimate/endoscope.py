@@ -388,6 +388,8 @@ class EndoscopeEstimate(NamedTuple):
     camera_refused: implausible samples screened out (module doc).
     camera_nis_per_dof: mean over the applied fixes of NIS / observed elements
     (about 1 when the camera's stated sds and the model hold; NaN with none).
+    loadcell_nis: mean NIS of the applied load-cell windows (one element each;
+    about 1 when the load cell's noise, the gains and the force's walk hold).
     """
 
     t_s: np.ndarray
@@ -414,6 +416,7 @@ class EndoscopeEstimate(NamedTuple):
     fcell_refused: int = 0
     camera_refused: int = 0
     camera_nis_per_dof: float = float("nan")
+    loadcell_nis: float = float("nan")
 
     def columns(self, smoothed: bool = False) -> tuple[dict, dict]:
         """(means, sds) dicts keyed by DESIGN 7 column name, at output_index."""
@@ -1373,10 +1376,12 @@ def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams,
 
     status = np.asarray(res["sensor_status"])
     lc, cam = status[:, 0], status[:, 1]
-    nis = np.asarray(res["nis"])[:, 1]
+    nis_lc, nis = np.asarray(res["nis"])[:, 0], np.asarray(res["nis"])[:, 1]
     used = cam == U.SENSOR_USED
     dof = np.asarray(prep.inputs.masks[1]).sum(axis=1)
     nis_dof = float(np.mean(nis[used] / dof[used])) if used.any() else float("nan")
+    used_lc = lc == U.SENSOR_USED
+    lc_nis = float(np.mean(nis_lc[used_lc])) if used_lc.any() else float("nan")
     health = np.asarray(res["health"]).astype(np.int32) | prep.flags
     sh = res["smoother_health"]
     return EndoscopeEstimate(
@@ -1392,7 +1397,8 @@ def _to_estimate(res: dict, prep: PreparedLog, params: EndoscopeModelParams,
         windows_empty=prep.empty_windows, window_s=float(params.window_s),
         n_links=_n_links(params), windows_gated=int(np.sum(lc == U.SENSOR_GATED)),
         windows_reopened=int(np.sum(lc == U.SENSOR_REOPENED)), lvdt_bridged=prep.lvdt_bridged,
-        fcell_refused=prep.fcell_refused, camera_refused=prep.camera_refused)
+        fcell_refused=prep.fcell_refused, camera_refused=prep.camera_refused,
+        loadcell_nis=lc_nis)
 
 
 def filter_arrays(log: SensorLog, model: Model, smooth: bool = False,

@@ -126,6 +126,7 @@ def _ukf(log: SensorLog, model: Model, smooth: bool, spindle_rpm: float | None,
                "camera_refused": est.camera_refused, "windows_gated": est.windows_gated,
                "windows_reopened": est.windows_reopened,
                "camera_nis_per_dof": est.camera_nis_per_dof,
+               "loadcell_nis": est.loadcell_nis,
                "loglik": float(est.log_likelihood)}
     summary.update({f"health_{k}": v for k, v in est.health_counts().items()})
     return table, summary, est
