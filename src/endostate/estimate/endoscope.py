@@ -389,7 +389,9 @@ class EndoscopeEstimate(NamedTuple):
     camera_nis_per_dof: mean over the applied fixes of NIS / observed elements
     (about 1 when the camera's stated sds and the model hold; NaN with none).
     loadcell_nis: mean NIS of the applied load-cell windows (one element each;
-    about 1 when the load cell's noise, the gains and the force's walk hold).
+    about 0.6 on the synthetic world's logs, whose windows vary less than the
+    stated window noise; about twice that where the force wanders beyond its
+    walk: docs/decisions.md).
     """
 
     t_s: np.ndarray
@@ -840,11 +842,14 @@ def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
         flags[bad_d] |= HEALTH_LVDT_BRIDGED
     e = params.endoscope
     finite = np.isfinite(fc)
-    implied = (fc - (float(e.intrinsic_slope_n_per_mm) * d + float(e.intrinsic_offset_n))
+    curve = float(params.filter.loadcell_quadratic_per_n)
+    implied = (linearized_fcell(fc, curve) - (float(e.intrinsic_slope_n_per_mm) * d
+                                              + float(e.intrinsic_offset_n))
                ) / float(e.force_gain)
     with np.errstate(invalid="ignore"):
         bad_fc = finite & ~((fc >= p.fcell_min_n) & (fc <= p.fcell_max_n)
-                            & (implied >= p.fcell_min_tip_force_n))
+                            & (implied >= p.fcell_min_tip_force_n)
+                            & (1.0 + 4.0 * curve * fc > 0.0))
     _refuse_share(where, "fcell_n", bad_fc, int(finite.sum()),
                   f"outside the load-cell range [{p.fcell_min_n:g}, {p.fcell_max_n:g}] N or "
                   f"implying a tip force below {p.fcell_min_tip_force_n:g} N", p.max_refused_share)
@@ -867,8 +872,8 @@ def linearized_fcell(fcell_n: np.ndarray, q_per_n: float) -> np.ndarray:
     inverse of its curve r = T + q T^2: T = 2 r / (1 + sqrt(1 + 4 q r)), the
     root near r (host side; q = 0 returns r exactly). q_per_n: the model file's
     loadcell_quadratic_per_n, 1/N (``calibrate-sensors`` fits it). A reading
-    beyond the curve's turning point (1 + 4 q r < 0) is NaN: the cell cannot
-    read it."""
+    beyond the curve's turning point (1 + 4 q r <= 0) is NaN: the cell cannot
+    read it (the plausibility screen refuses and counts it first)."""
     r = np.asarray(fcell_n, float)
     if q_per_n == 0.0:
         return r

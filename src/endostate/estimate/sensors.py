@@ -160,12 +160,11 @@ MAX_POSE_NIS_PER_DOF = 1.2
 #: calibration (simulated sessions: 2-2.5 %, the world's 2 % gross outliers;
 #: joint friction 25-40 %).
 MAX_REFUSED_FIX_SHARE = 0.1
-#: Fitted parameters, in order: (model-file key, unit).
 #: The load cell's curve q is fitted (and written) only where it is this many sds off 0.
 MIN_CURVE_Z = 3.0
 #: Gauss-Newton steps of the curve's fit at most.
 CURVE_ITERATIONS = 20
-
+#: Fitted parameters, in order: (model-file key, unit).
 PARAMETERS = (("intrinsic_slope_n_per_mm", "N/mm"), ("intrinsic_offset_n", "N"),
               ("force_gain", "1"))
 

@@ -296,16 +296,17 @@ class StreamPrep:
     def _fcell_screened(self, lo: int, hi: int, d_br, bad_d) -> tuple[np.ndarray, np.ndarray]:
         """(F_cell as the filter takes it, refused as implausible) of buffer samples lo..hi-1."""
         fc = self.fcell[lo:hi]
+        lin = E.linearized_fcell(fc, self._q)
         p = self.params.plausibility
         if p is None:
             refused = np.zeros(fc.shape, bool)
         else:
-            implied = (fc - (self._a1 * d_br[lo:hi] + self._a0)) / self._g
+            implied = (lin - (self._a1 * d_br[lo:hi] + self._a0)) / self._g
             with np.errstate(invalid="ignore"):
                 refused = np.isfinite(fc) & ~((fc >= p.fcell_min_n) & (fc <= p.fcell_max_n)
-                                              & (implied >= p.fcell_min_tip_force_n))
-        fc = E.linearized_fcell(fc, self._q)
-        return np.where(refused | bad_d[lo:hi], np.nan, fc), refused
+                                              & (implied >= p.fcell_min_tip_force_n)
+                                              & (1.0 + 4.0 * self._q * fc > 0.0))
+        return np.where(refused | bad_d[lo:hi], np.nan, lin), refused
 
     def _place(self, d_br, sd, fc, start: int, stop: int, final: bool) -> None:
         """Accumulate the window weights of samples start..stop-1 (global; fc their
