@@ -888,6 +888,15 @@ def test_the_load_cells_curve_is_inverted_before_the_filter(model):
     a = E.prepare_inputs(sim.log, E.model_params(model), "log").inputs.ys[0]
     b = E.prepare_inputs(bent, E.model_params(curved), "log").inputs.ys[0]
     np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-12)
+    # a reading beyond the curve's turning point (r > 25 N at q = -0.01) cannot be read:
+    # refused, flagged and counted, as any implausible sample
+    steep = model._replace(filter=model.filter._replace(loadcell_quadratic_per_n=-0.01))
+    rows = [100, 400, 700]
+    fc = sim.log.fcell_n.copy()
+    fc[rows] = 30.0
+    prep = E.prepare_inputs(sim.log._replace(fcell_n=fc), E.model_params(steep), "log")
+    assert prep.fcell_refused == 3
+    assert np.all(prep.flags[rows] & E.HEALTH_FCELL_REFUSED)
 
 
 def test_the_load_cells_innovations_see_a_force_that_wanders_beyond_its_walk(model):
