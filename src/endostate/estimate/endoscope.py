@@ -82,8 +82,10 @@ Sensors:
   added to the slack's variance there. A single reading would carry all of
   it, the largest part of the tip angle's error with a camera
   (docs/decisions.md, "The outputs take the smoothed LVDT").
-* Load cell: seen through a one-spindle-period boxcar, T_w = 60 / rpm s (12
-  samples at 5,000 rpm and 1 kHz). A boxcar of exactly one period nulls every
+* Load cell: each reading first through the inverse of the cell's curve
+  (:func:`linearized_fcell`, loadcell_quadratic_per_n; 0, a linear cell, in
+  the shipped file), then seen through a one-spindle-period boxcar, T_w = 60 /
+  rpm s (12 samples at 5,000 rpm and 1 kHz). A boxcar of exactly one period nulls every
   spindle harmonic, so chatter is not taken for force; with the spindle 1 %
   off nominal about 1 % of each chatter amplitude leaks. Windows are in time
   (so uneven dt and gaps work): each sample stands for the time around it (at
