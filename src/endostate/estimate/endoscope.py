@@ -816,15 +816,18 @@ def _refuse_share(where: str, column: str, bad: np.ndarray, of: int, what: str,
 
 def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
             params: EndoscopeModelParams, where: str):
-    """Implausible samples (module doc): returns (delta bridged, F_cell, camera
-    with refused entries NaN, flags (T,) int32, (bridged, fcell refused,
-    camera refused)). Raises for a step above max_sample_interval_s or a
-    channel with more than max_refused_share refused."""
+    """Implausible samples (module doc): returns (delta bridged, F_cell through
+    the load cell's curve (:func:`linearized_fcell`), camera, refused entries
+    NaN, flags (T,) int32, (bridged, fcell refused, camera refused)). Raises for
+    a step above max_sample_interval_s or a channel with more than
+    max_refused_share refused."""
     n = t.shape[0]
     flags = np.zeros(n, np.int32)
+    curve = float(params.filter.loadcell_quadratic_per_n)
+    lin = linearized_fcell(fc, curve)
     p = params.plausibility
     if p is None:
-        return d, fc, cam, flags, (0, 0, 0)
+        return d, lin, cam, flags, (0, 0, 0)
     dts = np.diff(t)
     if np.any(dts > p.max_sample_interval_s):
         i = int(np.flatnonzero(dts > p.max_sample_interval_s)[0]) + 1
@@ -844,9 +847,7 @@ def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
         flags[bad_d] |= HEALTH_LVDT_BRIDGED
     e = params.endoscope
     finite = np.isfinite(fc)
-    curve = float(params.filter.loadcell_quadratic_per_n)
-    implied = (linearized_fcell(fc, curve) - (float(e.intrinsic_slope_n_per_mm) * d
-                                              + float(e.intrinsic_offset_n))
+    implied = (lin - (float(e.intrinsic_slope_n_per_mm) * d + float(e.intrinsic_offset_n))
                ) / float(e.force_gain)
     with np.errstate(invalid="ignore"):
         bad_fc = finite & ~((fc >= p.fcell_min_n) & (fc <= p.fcell_max_n)
@@ -855,7 +856,7 @@ def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
     _refuse_share(where, "fcell_n", bad_fc, int(finite.sum()),
                   f"outside the load-cell range [{p.fcell_min_n:g}, {p.fcell_max_n:g}] N or "
                   f"implying a tip force below {p.fcell_min_tip_force_n:g} N", p.max_refused_share)
-    fc = np.where(bad_fc | bad_d, np.nan, fc)
+    fc = np.where(bad_fc | bad_d, np.nan, lin)
     flags[bad_fc] |= HEALTH_FCELL_REFUSED
     lo = np.array([p.camera_x_min_mm, p.camera_y_min_mm, p.camera_theta_min_deg])
     hi = np.array([p.camera_x_max_mm, p.camera_y_max_mm, p.camera_theta_max_deg])
@@ -886,13 +887,13 @@ def linearized_fcell(fcell_n: np.ndarray, q_per_n: float) -> np.ndarray:
 def screen_log(log: SensorLog, params: EndoscopeModelParams, where: str = "log"):
     """A log's implausible samples screened out (module doc), host side.
 
-    Returns (delta_mm (T,) bridged, fcell_n (T,) NaN where refused or bridged,
+    Returns (delta_mm (T,) bridged, fcell_n (T,) through the load cell's curve
+    (:func:`linearized_fcell`), NaN where refused or bridged,
     flags (T,) int32, counts {"lvdt_bridged", "fcell_refused",
     "camera_refused"}). Raises EndostateInputError as :func:`prepare_inputs`.
     """
     t, d, fc, cam = _check_log(log, where)
     d, fc, _, flags, c = _screen(t, d, fc, cam, params, where)
-    fc = linearized_fcell(fc, float(params.filter.loadcell_quadratic_per_n))
     return d, fc, flags, dict(zip(("lvdt_bridged", "fcell_refused", "camera_refused"), c))
 
 
@@ -1013,7 +1014,6 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
                                          f"samples ({d * 1e3:.3g} ms): cannot average a period")
     missing = ~np.isfinite(fcell)
     delta, fcell, cam, flags, refused = _screen(t, delta, fcell, cam, params, where)
-    fcell = linearized_fcell(fcell, float(params.filter.loadcell_quadratic_per_n))
     flags[1:][dts > GAP_FACTOR * d] |= HEALTH_TIME_GAP
     finite = np.isfinite(fcell)
     flags[missing] |= HEALTH_FCELL_MISSING

@@ -358,11 +358,12 @@ def fit_cable_tension(windows: Sequence[WindowMeans], window_s: float,
     q = q_sd = 0.0
     curve = _fit_curve(X, c, y, beta_c)
     if curve is not None:
-        cov4 = _sandwich(curve[2], c, curve[3], counts, noise, window_s)
-        z = curve[1] / np.sqrt(cov4[0][3, 3])
-        if abs(z) >= MIN_CURVE_Z:
-            beta_c, q, q_sd = curve[0], float(curve[1]), float(np.sqrt(cov4[0][3, 3]))
-            lin = tuple(a[:3, :3] if k < 2 else a for k, a in enumerate(cov4))
+        beta_q, q_fit, J, e_q = curve
+        cov_q, cov_w_q, rms_q, expected_q = _sandwich(J, c, e_q, counts, noise, window_s)
+        sd_q = float(np.sqrt(cov_q[3, 3]))
+        if abs(q_fit) >= MIN_CURVE_Z * sd_q:
+            beta_c, q, q_sd = beta_q, q_fit, sd_q
+            lin = (cov_q[:3, :3], cov_w_q[:3, :3], rms_q, expected_q)
     cov_c, cov_w_c, rms, expected = lin
     # back to (a1, a0, G): a0 = intercept - a1 d0 - G r0
     M = np.array([[1.0, 0.0, 0.0], [-d0, 1.0, -r0], [0.0, 0.0, 1.0]])
@@ -402,17 +403,18 @@ def _fit_curve(X: np.ndarray, c: np.ndarray, y: np.ndarray, beta: np.ndarray):
     """Gauss-Newton fit of y = T + q T^2, T = X beta, from the linear fit beta (q =
     0): (beta (3,), q 1/N, Jacobian (n, 4), residuals (n,)) at the solution, or
     None if it does not converge (CURVE_ITERATIONS steps)."""
+    def linearized(beta, q):          # (Jacobian, residuals) at (beta, q)
+        T = X @ beta
+        return (np.column_stack([(1.0 + 2.0 * q * T)[:, None] * X, T ** 2]),
+                y - T - q * T ** 2)
+
     q = 0.0
     for _ in range(CURVE_ITERATIONS):
-        T = X @ beta
-        J = np.column_stack([(1.0 + 2.0 * q * T)[:, None] * X, T ** 2])
-        e = y - T - q * T ** 2
+        J, e = linearized(beta, q)
         step = np.linalg.solve((J.T * c) @ J, (J.T * c) @ e)
         beta, q = beta + step[:3], q + float(step[3])
         if abs(step[3]) <= 1e-12 + 1e-9 * abs(q):
-            T = X @ beta
-            J = np.column_stack([(1.0 + 2.0 * q * T)[:, None] * X, T ** 2])
-            return beta, q, J, y - T - q * T ** 2
+            return (beta, q, *linearized(beta, q))
     return None
 
 
@@ -520,11 +522,17 @@ def misfit_rel_sd(fit: TensionFit, windows: Sequence[WindowMeans]) -> float:
     excess2 = np.maximum(np.asarray(fit.residual_rms_n) ** 2
                          - np.asarray(fit.expected_sd_n) ** 2, 0.0)
     excess = float(np.sqrt(np.sum(w * excess2) / np.sum(w)))
-    ref = np.concatenate([np.asarray(m.reference_n, float) for m in windows])
-    cnt = np.concatenate([np.asarray(m.count, float) for m in windows])
-    ok = np.isfinite(ref)
-    rms_ref = float(np.sqrt(np.sum(cnt[ok] * ref[ok] ** 2) / np.sum(cnt[ok])))
+    rms_ref = _window_rms([m.reference_n for m in windows], windows)
     return excess / abs(float(fit.mean[2])) / rms_ref if rms_ref > 0 else 0.0
+
+
+def _window_rms(values: Sequence[np.ndarray], windows: Sequence[WindowMeans]) -> float:
+    """rms of per-window values (one (W,) array a log), weighted by the windows'
+    sample counts; non-finite values left out."""
+    v = np.concatenate([np.asarray(a, float) for a in values])
+    cnt = np.concatenate([np.asarray(m.count, float) for m in windows])
+    ok = np.isfinite(v)
+    return float(np.sqrt(np.sum(cnt[ok] * v[ok] ** 2) / np.sum(cnt[ok])))
 
 
 def curve_rel_sd(fit: TensionFit, windows: Sequence[WindowMeans]) -> float:
@@ -534,12 +542,9 @@ def curve_rel_sd(fit: TensionFit, windows: Sequence[WindowMeans]) -> float:
     if fit.curve_sd_per_n == 0.0:
         return 0.0
     a1, a0, g = (float(v) for v in fit.mean)
-    d = np.concatenate([np.asarray(m.delta_mm, float) for m in windows])
-    ref = np.concatenate([np.asarray(m.reference_n, float) for m in windows])
-    cnt = np.concatenate([np.asarray(m.count, float) for m in windows])
-    t2 = (a1 * d + a0 + g * ref) ** 2
-    rms_t2 = float(np.sqrt(np.sum(cnt * t2 ** 2) / np.sum(cnt)))
-    rms_ref = float(np.sqrt(np.sum(cnt * ref ** 2) / np.sum(cnt)))
+    rms_t2 = _window_rms([(a1 * m.delta_mm + a0 + g * m.reference_n) ** 2 for m in windows],
+                         windows)
+    rms_ref = _window_rms([m.reference_n for m in windows], windows)
     return fit.curve_sd_per_n * rms_t2 / abs(g) / rms_ref if rms_ref > 0 else 0.0
 
 
@@ -665,13 +670,15 @@ def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray],
     return PoseCalibration(prior, "", tuple(nis), tuple(refused), loaded)
 
 
-def scope_model_text(text: str, pose: PoseCalibration, source: str) -> str:
+def scope_model_text(text: str, pose: Optional[PoseCalibration], source: str) -> str:
     """A model file's text with the pose calibration's ``[scope]`` section
-    (replacing any) and, in the sources of the [filter] priors it supersedes,
-    a note saying so. source: the provenance appended to every key's source."""
+    (replacing any; none where pose is None or found no prior) and, in the
+    sources of the [filter] priors it supersedes, a note saying so. source:
+    the provenance appended to every key's source."""
+    written = pose is not None and pose.prior is not None
     doc = tomllib.loads(text)
     doc.pop("scope", None)
-    if pose.prior is not None:
+    if written:
         mean, cov = np.asarray(pose.prior.mean, float), np.asarray(pose.prior.cov, float)
         n = mean.shape[0] - 2
         sd = np.sqrt(np.diag(cov))
@@ -698,7 +705,7 @@ def scope_model_text(text: str, pose: PoseCalibration, source: str) -> str:
         if not line.startswith("#"):
             break
         header.append(line[2:] if line.startswith("# ") else line[1:])
-    if pose.prior is not None:
+    if written:
         header.append("[scope]: the joint compliances' and the pose discrepancy's prior from "
                       "the logs' camera fixes.")
     return _toml_dumps(doc, "\n".join(header))
@@ -794,8 +801,7 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
         gains = model_from_text(text, out)
         found = fit_scope_prior(logs, refs, gains, names, spindle_rpm=rpm)
     # a [scope] of the base is dropped either way: a new session calibrates afresh
-    text = scope_model_text(text, found if found is not None else
-                            PoseCalibration(None, "not asked", (), (), 0), source)
+    text = scope_model_text(text, found, source)
     with atomic_path(out) as tmp:
         tmp.write_text(text, encoding="utf-8")
         try:
