@@ -215,7 +215,7 @@ from endostate.errors import EndostateInputError, whole_number
 from endostate.estimate import ukf as U
 from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.parallel import check_threads
-from endostate.params import EndoscopeParams, FilterParams, Model
+from endostate.params import EndoscopeParams, FilterParams, Model, PlausibilityParams
 from endostate.physics import trig
 from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_arms_mm,
                                          equilibrium_jacobian,
@@ -230,7 +230,7 @@ __all__ = [
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
-    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "linearized_fcell", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
+    "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "linearized_fcell", "implausible_fcell", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
 #: Fixed-point iterations of the self-consistent arms (module doc: how close they come).
@@ -814,6 +814,22 @@ def _refuse_share(where: str, column: str, bad: np.ndarray, of: int, what: str,
                    "or columns?")
 
 
+def implausible_fcell(fcell_n: np.ndarray, linear_n: np.ndarray, delta_mm: np.ndarray,
+                      gains: tuple[float, float, float], curve_per_n: float,
+                      p: PlausibilityParams) -> np.ndarray:
+    """(T,) bool: the finite raw readings fcell_n (N) outside the load cell's range,
+    beyond its curve's turning point (1 + 4 q r <= 0), or whose reading through
+    the curve, linear_n (:func:`linearized_fcell`), implies a tip force below
+    fcell_min_tip_force_n at the LVDT's delta_mm; gains: (a1, a0, G) floats.
+    Host side; the batch screen and the monitor's stream share it."""
+    a1, a0, g = gains
+    implied = (linear_n - (a1 * delta_mm + a0)) / g
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(fcell_n) & ~((fcell_n >= p.fcell_min_n) & (fcell_n <= p.fcell_max_n)
+                                        & (implied >= p.fcell_min_tip_force_n)
+                                        & (1.0 + 4.0 * curve_per_n * fcell_n > 0.0))
+
+
 def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
             params: EndoscopeModelParams, where: str):
     """Implausible samples (module doc): returns (delta bridged, F_cell through
@@ -847,12 +863,9 @@ def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
         flags[bad_d] |= HEALTH_LVDT_BRIDGED
     e = params.endoscope
     finite = np.isfinite(fc)
-    implied = (lin - (float(e.intrinsic_slope_n_per_mm) * d + float(e.intrinsic_offset_n))
-               ) / float(e.force_gain)
-    with np.errstate(invalid="ignore"):
-        bad_fc = finite & ~((fc >= p.fcell_min_n) & (fc <= p.fcell_max_n)
-                            & (implied >= p.fcell_min_tip_force_n)
-                            & (1.0 + 4.0 * curve * fc > 0.0))
+    gains = (float(e.intrinsic_slope_n_per_mm), float(e.intrinsic_offset_n),
+             float(e.force_gain))
+    bad_fc = implausible_fcell(fc, lin, d, gains, curve, p)
     _refuse_share(where, "fcell_n", bad_fc, int(finite.sum()),
                   f"outside the load-cell range [{p.fcell_min_n:g}, {p.fcell_max_n:g}] N or "
                   f"implying a tip force below {p.fcell_min_tip_force_n:g} N", p.max_refused_share)

@@ -133,8 +133,8 @@ class StreamPrep:
         self._var_table: tuple | None = None   # delta~'s noise shares (set with m)
         self.last_t: float | None = None
         e = params.endoscope
-        self._a1, self._a0, self._g = (float(e.intrinsic_slope_n_per_mm),
-                                       float(e.intrinsic_offset_n), float(e.force_gain))
+        self._gains = (float(e.intrinsic_slope_n_per_mm), float(e.intrinsic_offset_n),
+                       float(e.force_gain))
         self._q = float(params.filter.loadcell_quadratic_per_n)
         p = params.plausibility
         if p is not None:   # the camera's plausible box (x, y, theta)
@@ -301,11 +301,7 @@ class StreamPrep:
         if p is None:
             refused = np.zeros(fc.shape, bool)
         else:
-            implied = (lin - (self._a1 * d_br[lo:hi] + self._a0)) / self._g
-            with np.errstate(invalid="ignore"):
-                refused = np.isfinite(fc) & ~((fc >= p.fcell_min_n) & (fc <= p.fcell_max_n)
-                                              & (implied >= p.fcell_min_tip_force_n)
-                                              & (1.0 + 4.0 * self._q * fc > 0.0))
+            refused = E.implausible_fcell(fc, lin, d_br[lo:hi], self._gains, self._q, p)
         return np.where(refused | bad_d[lo:hi], np.nan, lin), refused
 
     def _place(self, d_br, sd, fc, start: int, stop: int, final: bool) -> None:
