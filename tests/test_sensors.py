@@ -126,6 +126,11 @@ def test_cli_writes_model_file_that_loads_and_names_its_source(session_dir, worl
         for key, entry in table.items():
             if (section, key) in REPLACED or (section, key) == ("meta", "name"):
                 continue
+            if (section, key) == ("filter", "force_walk_rel_per_sqrt_s"):
+                # the bench's walk, written where it exceeds the base file's, noted otherwise
+                assert doc[section][key]["value"] >= entry["value"]
+                assert "the reference force's walk" in doc[section][key]["source"]
+                continue
             if (section, key) in SUPERSEDED:
                 assert doc[section][key]["value"] == entry["value"]
                 assert doc[section][key]["source"].startswith(entry["source"])
@@ -378,3 +383,71 @@ def test_a_curved_load_cell_is_fitted_and_its_residual_misfit_widens_the_gain_pr
     assert misfit > 2 * rel
     assert float(load_model(res.out).filter.force_gain_rel_sd) == pytest.approx(
         np.sqrt(rel ** 2 + misfit ** 2 + curve ** 2))
+
+
+def _walk_session(rng, rel, abs_n, presses=12, fs=1000.0, ref_sd_n=0.005):
+    """Window means of a synthetic bench reference: presses (0.6 s raised-cosine ramps,
+    2.5 s holds at 0.5-5 N, 1.2 s rests) with a wander y that walks as the filter's model
+    says, dy = (abs_n^2 + rel^2 F^2)^0.5 dB, F the press profile plus y (restarted each
+    press), read with white noise ref_sd_n N."""
+    dt = 1.0 / fs
+    ramp, hold, rest = (np.arange(int(round(x * fs))) * dt for x in (0.6, 2.5, 1.2))
+    parts = [np.zeros(rest.size)]
+    for p in rng.uniform(0.5, 5.0, presses):
+        up = p * 0.5 * (1 - np.cos(np.pi * ramp / 0.6))
+        profile = np.concatenate([up, np.full(hold.size, p), up[::-1]])
+        xi = rng.standard_normal(profile.size) * np.sqrt(dt)
+        y = np.zeros(profile.size)
+        for k in range(profile.size - 1):
+            y[k + 1] = y[k] + np.sqrt(abs_n ** 2 + (rel * (profile[k] + y[k])) ** 2) * xi[k]
+        parts += [profile + y, np.zeros(rest.size)]
+    force = np.concatenate(parts)
+    t = np.arange(force.size) * dt
+    ref = force + rng.normal(0.0, ref_sd_n, force.size)
+    zeros = np.zeros(force.size)
+    return S.window_means(t, zeros, zeros, ref, 0.012)
+
+
+def test_force_walk_fit_recovers_a_known_walk_within_its_stated_sd():
+    # 40 synthetic sessions whose force walks as the filter's model says (relative 0.045
+    # 1/s^0.5, the absolute floor 0.02 N/s^0.5): sum of z^2 of the fitted relative walk
+    # within the chi-square(40) 99.9 % two-sided range (a right sd and no bias; the ramps
+    # and rests are found and left out), and the fit is informative (sd under 6 %).
+    rng = np.random.default_rng(11)
+    z2, rel_sd = [], []
+    for _ in range(40):
+        w = S.fit_force_walk([_walk_session(rng, 0.045, 0.02)], 0.012, 0.02)
+        assert w.found and 25.0 < w.hold_s < 30.0        # of 30 s of holds, the margins out
+        z2.append(((w.rel_per_sqrt_s - 0.045) / w.sd_per_sqrt_s) ** 2)
+        rel_sd.append(w.sd_per_sqrt_s / w.rel_per_sqrt_s)
+    lo, hi = stats.chi2.ppf([LEVEL / 2, 1 - LEVEL / 2], 40)
+    assert lo < sum(z2) < hi, sum(z2)
+    assert max(rel_sd) < 0.06
+    # a session with too little hold time fits nothing
+    short = S.fit_force_walk([_walk_session(rng, 0.045, 0.02, presses=1)], 0.012, 0.02)
+    assert not short.found and short.hold_s < S.MIN_HOLD_S
+
+
+def test_calibration_takes_the_benchs_walk_where_it_is_larger(session_dir, model, tmp_path):
+    # force_drift (a wander of 7.5 %, 8 s on top of the world's 3 %, 2 s: a walk of about
+    # 0.047 1/s^0.5 over 0.1 s) is seen on the bench and written; the no-mismatch session's
+    # walk (about 0.03 with the floor taken out: 0.027) is below the base file's and kept
+    config = WorldConfig()._replace(**MISMATCHES["force_drift"].fields)
+    out = tmp_path / "drift"
+    simulate_calibration_sessions(out, seed=SEED, model_path=model, session=SHORT,
+                                  config=config)
+    base = float(model.filter.force_walk_rel_per_sqrt_s)
+    res = S.calibrate_sensors([out / "logs" / "cal01.parquet"], REFERENCE_COLUMN,
+                              out=tmp_path / "drift.toml", pose=False)
+    assert res.walk.found and res.walk.rel_per_sqrt_s > base + 2 * res.walk.sd_per_sqrt_s
+    assert float(load_model(res.out).filter.force_walk_rel_per_sqrt_s) == res.walk.rel_per_sqrt_s
+    entry = tomllib.loads(res.text)["filter"]["force_walk_rel_per_sqrt_s"]
+    assert "above the base file's" in entry["source"] and S._sha256(
+        out / "logs" / "cal01.parquet") in entry["source"]
+    assert "force walk: " in res.format()
+    plain = S.calibrate_sensors([session_dir / "logs" / "cal01.parquet"], REFERENCE_COLUMN,
+                                out=tmp_path / "plain.toml", pose=False)
+    assert plain.walk.found and plain.walk.rel_per_sqrt_s < base
+    assert float(load_model(plain.out).filter.force_walk_rel_per_sqrt_s) == base
+    assert "not above it: kept" in tomllib.loads(plain.text)["filter"][
+        "force_walk_rel_per_sqrt_s"]["source"]

@@ -71,6 +71,20 @@ the session's rms force, that misfit is added in quadrature to G's narrowed
 prior, so the calibrated force is not stated closer than the calibration
 fits (0 where the residuals are within the noise, as on a linear cell).
 
+Force walk (:func:`fit_force_walk`): over the presses' holds the reference
+sees the contact force wander on its own (DESIGN 6), which the filter models as
+a walk of intensity force_walk_n_per_sqrt_s^2 + (force_walk_rel_per_sqrt_s
+F)^2. Increments of the reference's window means over ``FORCE_WALK_LAG_S``,
+less those over one window (the reference's white noise cancels), relative to
+the force, give the relative walk with the absolute floor held at the base
+file's. Holds are found by their increments: a pair whose relative increment
+lies beyond ``HOLD_CLIP_SDS`` robust sds is a ramp, and pairs within
+``HOLD_MARGIN_S`` of one are left out too. Where the bench shows a larger walk
+than the base file's (a contact that wanders more than assumed), the file takes
+it; a smaller one is not written, since a steady bench fixture says nothing of
+the runs' contact being steadier (docs/decisions.md, "The force walk from the
+bench").
+
 Checks (each one line, :class:`~endostate.errors.EndostateInputError`): a log
 without the reference column; too short a session (less than
 ``MIN_SESSION_S`` of usable windows); no presses (the reference spans less
@@ -89,7 +103,8 @@ fits, and writes a scope-specific model file: the base model file with
 ``intrinsic_slope_n_per_mm``, ``intrinsic_offset_n`` and ``force_gain``
 replaced by the fit and the filter's priors ``intrinsic_slope_rel_sd`` and
 ``force_gain_rel_sd`` narrowed to the fit's relative sds (floored at
-``PRIOR_REL_SD_FLOOR``), and the pose calibration's ``[scope]`` where it
+``PRIOR_REL_SD_FLOOR``), ``force_walk_rel_per_sqrt_s`` where the bench's walk
+exceeds it, and the pose calibration's ``[scope]`` where it
 holds, each with its unit and a source naming the logs by sha256 and the
 command. Every other key of the base file is carried over as it is.
 """
@@ -119,7 +134,9 @@ __all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE
            "SensorCalibration", "window_means", "fit_cable_tension", "calibrate_sensors",
            "calibrated_model_text", "read_calibration_log", "MIN_LOADED_FIXES",
            "MAX_POSE_NIS_PER_DOF", "MAX_REFUSED_FIX_SHARE", "PoseCalibration",
-           "fit_scope_prior", "scope_model_text", "misfit_rel_sd"]
+           "fit_scope_prior", "scope_model_text", "misfit_rel_sd", "ForceWalkFit",
+           "fit_force_walk", "FORCE_WALK_LAG_S", "HOLD_CLIP_SDS", "HOLD_MARGIN_S",
+           "MIN_HOLD_S"]
 
 #: A window is kept when its finite samples cover at least this share of a period.
 MIN_WINDOW_COVERAGE = 0.9
@@ -164,6 +181,16 @@ MAX_REFUSED_FIX_SHARE = 0.1
 MIN_CURVE_Z = 3.0
 #: Gauss-Newton steps of the curve's fit at most.
 CURVE_ITERATIONS = 20
+#: The force walk's fit (:func:`fit_force_walk`): increments of the reference's
+#: window means over this lag, s (well inside a hold, where an OU wander of
+#: seconds is a walk: 1 - exp(-lag / tau) is lag / tau within 2.5 % for tau >= 2 s).
+FORCE_WALK_LAG_S = 0.1
+#: A relative increment beyond this many robust sds (1.4826 MAD) is a ramp, not wander.
+HOLD_CLIP_SDS = 4.0
+#: Windows this close to a ramp's increment are left out too, s (a ramp's tail).
+HOLD_MARGIN_S = 0.1
+#: Least hold time the walk's fit needs, s (otherwise the base file's walk is kept).
+MIN_HOLD_S = 5.0
 #: Fitted parameters, in order: (model-file key, unit).
 PARAMETERS = (("intrinsic_slope_n_per_mm", "N/mm"), ("intrinsic_offset_n", "N"),
               ("force_gain", "1"))
@@ -211,6 +238,22 @@ class TensionFit(NamedTuple):
         return np.sqrt(np.diag(self.cov))
 
 
+class ForceWalkFit(NamedTuple):
+    """What :func:`fit_force_walk` found: rel_per_sqrt_s, sd_per_sqrt_s: the
+    tip force's relative walk (1/s^0.5) and its sd, given the absolute floor
+    abs_n_per_sqrt_s (N/s^0.5); hold_s: the hold time it used, s (NaN
+    estimates where hold_s < MIN_HOLD_S)."""
+
+    rel_per_sqrt_s: float
+    sd_per_sqrt_s: float
+    abs_n_per_sqrt_s: float
+    hold_s: float
+
+    @property
+    def found(self) -> bool:
+        return bool(self.hold_s >= MIN_HOLD_S and np.isfinite(self.rel_per_sqrt_s))
+
+
 class PoseCalibration(NamedTuple):
     """What :func:`fit_scope_prior` found. prior: the scope's ScopePrior of
     (c_1..c_N, d_x, d_y), or None where it is not to be written (reason says
@@ -252,6 +295,7 @@ class SensorCalibration(NamedTuple):
     out: Path
     text: str
     pose: Optional[PoseCalibration] = None
+    walk: Optional[ForceWalkFit] = None
 
     def format(self) -> str:
         """Fitted values with sds, a line each, the residual check, the pose
@@ -267,6 +311,12 @@ class SensorCalibration(NamedTuple):
                      + ", ".join(f"{r:.3g}" for r in f.residual_rms_n)
                      + " N (stated noise " + ", ".join(f"{e:.3g}" for e in f.expected_sd_n)
                      + " N)")
+        if self.walk is not None:
+            w = self.walk
+            lines.append(f"force walk: {w.rel_per_sqrt_s:.4g} +- {w.sd_per_sqrt_s:.2g} 1/s^0.5 "
+                         f"over {w.hold_s:.1f} s of holds" if w.found else
+                         f"force walk: not fitted ({w.hold_s:.1f} s of holds, expected at "
+                         f"least {MIN_HOLD_S:g} s)")
         if self.pose is not None:
             lines.append(self.pose.format())
         lines.append(f"model file: {self.out}")
@@ -418,6 +468,74 @@ def _fit_curve(X: np.ndarray, c: np.ndarray, y: np.ndarray, beta: np.ndarray):
     return None
 
 
+def _hold_pairs(y: np.ndarray, lag: int, margin: int, min_force_n: float) -> np.ndarray:
+    """(W - lag,) bool: the window pairs (k, k + lag) of one log's reference
+    means y (W,) that lie in a hold: mean force at least min_force_n, relative
+    increment within HOLD_CLIP_SDS robust sds of the kept ones, and no clipped
+    pair within margin windows (iterated to a fixed point)."""
+    d = y[lag:] - y[:-lag]
+    f = 0.5 * (y[lag:] + y[:-lag])
+    loaded = f >= min_force_n
+    rel = d / np.where(loaded, f, 1.0)
+    ok = loaded.copy()
+    kernel = np.ones(2 * margin + 1)
+    for _ in range(50):
+        if ok.sum() < 2:
+            return ok
+        scale = 1.4826 * float(np.median(np.abs(rel[ok])))
+        ramp = loaded & (np.abs(rel) > HOLD_CLIP_SDS * scale)
+        new = loaded & ~(np.convolve(ramp.astype(float), kernel, mode="same") > 0)
+        if np.array_equal(new, ok):
+            break
+        ok = new
+    return ok
+
+
+def fit_force_walk(windows: Sequence[WindowMeans], window_s: float,
+                   abs_n_per_sqrt_s: float) -> ForceWalkFit:
+    """The tip force's relative walk from the reference's window means (module
+    doc, "Force walk"). windows: per log, from :func:`window_means`;
+    window_s: their period, s; abs_n_per_sqrt_s: the filter's absolute floor
+    (force_walk_n_per_sqrt_s), held fixed. The filter's walk intensity is
+    abs^2 + (rel F)^2 (estimate/endoscope.py, force_walk_rate); over holds,
+    var(y_{k+L} - y_k) - var(y_{k+1} - y_k) = (L - 1) window_s (abs^2 + rel^2
+    F^2) for window means of a walk plus white noise, so the reference's noise
+    cancels. rel^2 is the mean over hold pairs of that excess over
+    (L - 1) window_s F^2, less abs^2 / F^2; its sd is Newey-West (L lags: the
+    pairs overlap)."""
+    lag = max(2, int(round(FORCE_WALK_LAG_S / window_s)))
+    margin = max(1, int(round(HOLD_MARGIN_S / window_s)))
+    terms, meat, count = [], 0.0, 0
+    for w in windows:
+        y = np.asarray(w.reference_n, float)
+        if y.shape[0] <= lag + 1:
+            continue
+        # pairs must be consecutive windows in time (a dropped window breaks the lag)
+        t = np.asarray(w.t_end_s, float)
+        n = y.shape[0] - lag
+        even = ((np.abs(t[lag:] - t[:-lag] - lag * window_s) < 0.5 * window_s)
+                & (np.abs(t[1:n + 1] - t[:n] - window_s) < 0.5 * window_s))
+        ok = _hold_pairs(y, lag, margin, MIN_FORCE_RANGE_N) & even
+        k = np.flatnonzero(ok)
+        d_lag = y[k + lag] - y[k]
+        d_one = y[k + 1] - y[k]
+        f = 0.5 * (y[k + lag] + y[k])
+        terms.append((d_lag ** 2 - d_one ** 2) / ((lag - 1) * window_s * f ** 2)
+                     - (abs_n_per_sqrt_s / f) ** 2)
+        count += k.shape[0]
+    hold_s = count * window_s
+    if hold_s < MIN_HOLD_S:
+        return ForceWalkFit(float("nan"), float("nan"), float(abs_n_per_sqrt_s), hold_s)
+    rel2 = float(np.mean(np.concatenate(terms)))
+    for z in terms:
+        meat += float(_hac_meat((z - rel2)[:, None], 3 * lag)[0, 0])
+    sd_rel2 = np.sqrt(meat) / count
+    rel = np.sqrt(max(rel2, 0.0))
+    # delta method off 0; at 0 the sd of rel is that of sqrt(|rel^2|)
+    sd = sd_rel2 / (2.0 * rel) if rel > np.sqrt(sd_rel2) else np.sqrt(sd_rel2)
+    return ForceWalkFit(float(rel), float(sd), float(abs_n_per_sqrt_s), hold_s)
+
+
 def _check_agreement(fit: TensionFit, base: np.ndarray, names: Sequence[str],
                      reference_column: str) -> None:
     ratio = fit.residual_rms_n / fit.expected_sd_n
@@ -550,14 +668,18 @@ def curve_rel_sd(fit: TensionFit, windows: Sequence[WindowMeans]) -> float:
 
 def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
                           floor: float = PRIOR_REL_SD_FLOOR, misfit_rel: float = 0.0,
-                          curve_rel: float = 0.0) -> str:
+                          curve_rel: float = 0.0, walk: Optional[ForceWalkFit] = None) -> str:
     """The base model file's text with the fitted a1, a0, G, the load cell's
     curve q (0 where the logs show none) and narrowed eps_a1, eps_g priors
     (module doc); every other key carried over. source: the provenance
     appended to every replaced key's source. misfit_rel: the relation's
     misfit (:func:`misfit_rel_sd`), and curve_rel, the curve's uncertainty
     (:func:`curve_rel_sd`), added in quadrature to G's relative sd: the
-    calibrated force is not stated closer than the calibration fits."""
+    calibrated force is not stated closer than the calibration fits. walk:
+    the force walk's fit (:func:`fit_force_walk`); where it found one above
+    the base file's force_walk_rel_per_sqrt_s, that key takes it (module doc,
+    "Force walk"; None or a smaller walk: the base file's value, its source
+    noting the fit)."""
     doc = tomllib.loads(base_text)
     mean, sd = fit.mean, fit.sd
     corr = fit.cov[0, 1] / (sd[0] * sd[1])
@@ -587,6 +709,26 @@ def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
     filt["loadcell_quadratic_per_n"] = {"value": float(q),
                                         "unit": SCHEMA["filter"]["loadcell_quadratic_per_n"][1],
                                         "source": f"{shown}; {source}"}
+    if walk is not None:
+        key = "force_walk_rel_per_sqrt_s"
+        entry = filt.get(key)
+        base_walk = float(entry["value"] if isinstance(entry, dict) else entry)
+        if walk.found and walk.rel_per_sqrt_s > base_walk:
+            filt[key] = {"value": float(walk.rel_per_sqrt_s), "unit": SCHEMA["filter"][key][1],
+                         "source": f"sensor calibration: the reference force's walk over "
+                                   f"{walk.hold_s:.1f} s of holds, {walk.rel_per_sqrt_s:.4g} +- "
+                                   f"{walk.sd_per_sqrt_s:.2g} 1/s^0.5 (1 sd, Newey-West; with "
+                                   f"the floor force_walk_n_per_sqrt_s = "
+                                   f"{walk.abs_n_per_sqrt_s:g} N/s^0.5), above the base file's "
+                                   f"{base_walk:g}: the contact force wanders more than that "
+                                   f"assumed; {source}"}
+        elif isinstance(entry, dict):
+            seen = (f"{walk.rel_per_sqrt_s:.4g} +- {walk.sd_per_sqrt_s:.2g} 1/s^0.5 over "
+                    f"{walk.hold_s:.1f} s of holds, not above it: kept (a steady bench "
+                    f"does not make the runs' contact steadier)" if walk.found else
+                    f"not fitted: {walk.hold_s:.1f} s of holds (expected at least "
+                    f"{MIN_HOLD_S:g} s)")
+            entry["source"] += f" (sensor calibration: the reference force's walk {seen})"
     meta = doc.setdefault("meta", {})
     base_name = str(meta.get("name", "model"))
     if not base_name.endswith("_calibrated"):
@@ -793,9 +935,10 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
     source = (f"fitted to {len(paths)} calibration log(s) against reference column "
               f"'{reference_column}' ({logs_desc}); base model {base_path.name} sha256 "
               f"{model.fingerprint}; command: {command}")
+    walk = fit_force_walk(wins, window_s, float(f.force_walk_n_per_sqrt_s))
     text = calibrated_model_text(base_path.read_text(encoding="utf-8"), fit, source,
                                  misfit_rel=misfit_rel_sd(fit, wins),
-                                 curve_rel=curve_rel_sd(fit, wins))
+                                 curve_rel=curve_rel_sd(fit, wins), walk=walk)
     found = None
     if pose:
         gains = model_from_text(text, out)
@@ -811,4 +954,4 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
                                            f"({exc.what})") from None
     return SensorCalibration(fit=fit, base=base, logs=tuple(str(p) for p in paths),
                              sha256=tuple(hashes), reference_column=reference_column, out=out,
-                             text=text, pose=found)
+                             text=text, pose=found, walk=walk)
