@@ -71,13 +71,15 @@ def study_worlds(cases, seeds, model, stride, method, log=print,
     for name, config in cases:
         merged = {True: None, False: None}
         ts = time.perf_counter()
-        scoped = 0
+        scoped = walked = 0
         for seed in seeds:
             sims = campaign_runs(seed, 1, 1, model, config)
             used = model
             if calibrate:
                 used, has_scope = calibrated_model(seed, model, config)
                 scoped += has_scope
+                walked += float(used.filter.force_walk_rel_per_sqrt_s) != float(
+                    model.filter.force_walk_rel_per_sqrt_s)
             for camera in (True, False):
                 r = evaluate(sims, used, camera, stride, rng_seed=1000 + seed,
                              smooth=method == "ukf_smoothed")
@@ -95,12 +97,13 @@ def study_worlds(cases, seeds, model, stride, method, log=print,
                    "rmse_force_n": e["force"], "rmse_slack_mm": e["slack"],
                    "fixes_rejected": merged[camera]["fixes_rejected"],
                    "calibrated": calibrate, "worlds_with_scope": scoped,
+                   "worlds_with_walk": walked,
                    "ok": bool(np.all((cov >= TARGET[0]) & (cov <= TARGET[1]))
                               and lo <= nr.mean() <= hi)}
             rows.append(row)
             log(_fmt(row), flush=True)
-        extra = f"; {scoped} of {len(seeds)} worlds' calibrations with a [scope]" \
-            if calibrate else ""
+        extra = (f"; {scoped} of {len(seeds)} worlds' calibrations with a [scope], {walked} "
+                 f"with the bench's force walk") if calibrate else ""
         log(f"  ({name}: {time.perf_counter() - ts:.0f} s{extra})", flush=True)
     return rows
 
