@@ -83,12 +83,19 @@ def test_pose_discrepancy_adds_to_the_tip_position_under_load_only(model):
                          1.0, 1.0, 0.0, jnp.asarray(tr.delta_mm[i]), 1.0, 1.0)
         ip = E.N_EXTRA + model.endoscope.n_links
         moved = np.asarray(E.camera_h(x.at[ip:].set(d), u, p)) - np.asarray(E.camera_h(x, u, p))
-        a = tr.force_n[i] / (tr.force_n[i] + f0)
+        w = E.DISCREPANCY_ONSET_FRAC * f0
+        fp = w * np.logaddexp(0.0, tr.force_n[i] / w)
+        a = fp / (fp + f0)
         np.testing.assert_allclose(moved, [a * d[0], a * d[1], 0.0], atol=1e-12)
-    # zero with no force, half of d at F_0, never negative weight
-    np.testing.assert_allclose(E.pose_discrepancy(jnp.asarray(0.0), jnp.asarray(d), p), 0.0)
-    np.testing.assert_allclose(E.pose_discrepancy(jnp.asarray(-1.0), jnp.asarray(d), p), 0.0)
-    np.testing.assert_allclose(E.pose_discrepancy(jnp.asarray(f0), jnp.asarray(d), p)[:2], d / 2)
+    # nearly zero with no force (the onset smoothed over w: ln 2 w / (ln 2 w + F_0)),
+    # vanishing below it, half of d at F_0, never a negative weight, and smooth at 0
+    share = lambda f: float(E.discrepancy_share(jnp.asarray(f), p))   # noqa: E731
+    assert share(0.0) == pytest.approx(np.log(2) * 0.1 / (np.log(2) * 0.1 + 1.0), rel=1e-12)
+    assert 0.0 < share(-1.0) < 1e-4 and share(f0) == pytest.approx(0.5, abs=1e-4)
+    np.testing.assert_allclose(E.pose_discrepancy(jnp.asarray(f0), jnp.asarray(d), p)[:2], d / 2,
+                               atol=1e-4)
+    slope = jax.grad(lambda f: E.discrepancy_share(f, p))
+    assert float(slope(-1e-9)) == pytest.approx(float(slope(1e-9)), rel=1e-6)
     m0, P0 = E.initial_belief(p)
     sd = float(model.filter.pose_discrepancy_sd_mm)
     np.testing.assert_allclose(np.diag(np.asarray(P0))[-2:], sd ** 2)

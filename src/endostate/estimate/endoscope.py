@@ -35,7 +35,8 @@ State (n = N + 8 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
   prior covariance s_common^2 11' + s_joint^2 I (mean off by up to 15 %,
   +-10 % per joint).
 * pose_dx_mm, pose_dy_mm (d): the model discrepancy of the tip position. The
-  tip (camera and outputs) is the chain's plus a(F) d, a = F / (F + F_0);
+  tip (camera and outputs) is the chain's plus a(F) d, a = F+ / (F+ + F_0)
+  (:func:`discrepancy_share`, F+ a smooth positive part of F);
   constants, prior N(0, pose_discrepancy_sd_mm^2) per axis.
 * A calibrated scope (the model file's ``[scope]``, params.ScopePrior: the
   (c, d) posterior of a calibration session with camera fixes,
@@ -48,7 +49,7 @@ camera's fixes are explained through c and eps_g, the tip and the force come
 out biased and over-confident. With d the camera learns d instead (the
 position keeps the camera's accuracy; eps_g keeps its prior, so the force sd
 stays that of the gain prior), and without a camera d's prior widens the
-stated position sd. It is zero with no force (the free shape is geometry:
+stated position sd. It is (nearly) zero with no force (the free shape is geometry:
 the cable fixes the bend) and has no angle part (the cable fixes the tip
 angle whatever the shape). A constant camera calibration error is left out:
 it cannot be told from the tip pose in these logs (see docs/decisions.md).
@@ -229,7 +230,7 @@ __all__ = [
     "HEALTH_CAMERA_REFUSED", "MAX_FILTER_BYTES", "EndoscopeModelParams", "StepInputs", "StateSpace",
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
-    "camera_h", "camera_R", "pose_discrepancy", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
+    "camera_h", "camera_R", "pose_discrepancy", "discrepancy_share", "DISCREPANCY_ONSET_FRAC", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
     "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "linearized_fcell", "implausible_fcell", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
@@ -688,11 +689,28 @@ def _poses(q_rad: Array, params: EndoscopeModelParams) -> Array:
                       jnp.rad2deg(phi[..., -1])], axis=-1)
 
 
+#: Width of the discrepancy share's onset at zero force, as a share of F_0.
+DISCREPANCY_ONSET_FRAC = 0.1
+
+
+def discrepancy_share(force_n: Array, params: EndoscopeModelParams) -> Array:
+    """a(F) = F+ / (F+ + F_0) (same shape as force_n), F_0 = pose_discrepancy_force_n,
+    F+ = w log(1 + exp(F / w)), w = DISCREPANCY_ONSET_FRAC F_0: the contact force's
+    positive part, smoothed over w. A kink at F = 0 (max(F, 0)) puts the unscented
+    transform's mean off where the force's sigma points straddle 0 (every free
+    instant): by far more than the stated spread of the tip's thin directions, which
+    the 5-vector NEES then reads as 10-100 sds (docs/decisions.md, "The discrepancy's
+    onset at zero force"). a(0) = ln 2 w / (ln 2 w + F_0), 0.065."""
+    f0 = params.filter.pose_discrepancy_force_n
+    w = DISCREPANCY_ONSET_FRAC * f0
+    fp = w * jnp.logaddexp(0.0, force_n / w)
+    return fp / (fp + f0)
+
+
 def pose_discrepancy(force_n: Array, d_mm: Array, params: EndoscopeModelParams) -> Array:
-    """The tip pose's model discrepancy (3,): (a dx, a dy, 0), a = F+ / (F+ + F_0),
-    F+ = max(F, 0) (N), F_0 = pose_discrepancy_force_n; d_mm (2,) the states."""
-    fp = jnp.maximum(force_n, 0.0)
-    a = fp / (fp + params.filter.pose_discrepancy_force_n)
+    """The tip pose's model discrepancy (3,): (a dx, a dy, 0), a =
+    :func:`discrepancy_share` of the force (N); d_mm (2,) the states."""
+    a = discrepancy_share(force_n, params)
     return jnp.concatenate([a * d_mm, jnp.zeros(1, d_mm.dtype)])
 
 
@@ -1212,8 +1230,7 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     load = own(force)[:, None] / (e.stiffness_nmm_per_rad * jnp.exp(-cp[:, 3:3 + n_links]))
     qc = _chain_solve(theta, load, params, n_bends=1 + 2 * nb)
     q, pose = every(qc), every(_poses(qc, params))
-    fp = jnp.maximum(force, 0.0)
-    a = fp / (fp + params.filter.pose_discrepancy_force_n)
+    a = discrepancy_share(force, params)
     pose = jnp.concatenate([pose[:, :2] + a[:, None] * pts[:, 3 + n_links:], pose[:, 2:]], axis=1)
     G = jnp.concatenate([force[:, None], pose, q], axis=1)
     gm = wm @ G
