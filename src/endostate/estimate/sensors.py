@@ -501,8 +501,10 @@ def fit_force_walk(windows: Sequence[WindowMeans], window_s: float,
     var(y_{k+L} - y_k) - var(y_{k+1} - y_k) = (L - 1) window_s (abs^2 + rel^2
     F^2) for window means of a walk plus white noise, so the reference's noise
     cancels. rel^2 is the mean over hold pairs of that excess over
-    (L - 1) window_s F^2, less abs^2 / F^2; its sd is Newey-West (L lags: the
-    pairs overlap)."""
+    (L - 1) window_s F^2, less abs^2 / F^2; its sd is Newey-West with a
+    bandwidth of 3 L lags (the pairs overlap over L windows, and their squares'
+    correlations reach about that far: at L the sds were about 10 % short on
+    synthetic sessions of a known walk)."""
     lag = max(2, int(round(FORCE_WALK_LAG_S / window_s)))
     margin = max(1, int(round(HOLD_MARGIN_S / window_s)))
     terms, meat, count = [], 0.0, 0
