@@ -468,15 +468,12 @@ def _fit_curve(X: np.ndarray, c: np.ndarray, y: np.ndarray, beta: np.ndarray):
     return None
 
 
-def _hold_pairs(y: np.ndarray, lag: int, margin: int, min_force_n: float) -> np.ndarray:
-    """(W - lag,) bool: the window pairs (k, k + lag) of one log's reference
-    means y (W,) that lie in a hold: mean force at least min_force_n, relative
-    increment within HOLD_CLIP_SDS robust sds of the kept ones, and no clipped
-    pair within margin windows (iterated to a fixed point)."""
-    d = y[lag:] - y[:-lag]
-    f = 0.5 * (y[lag:] + y[:-lag])
-    loaded = f >= min_force_n
-    rel = d / np.where(loaded, f, 1.0)
+def _hold_pairs(rel: np.ndarray, loaded: np.ndarray, margin: int) -> np.ndarray:
+    """(P,) bool: the pairs of one log's window means that lie in a hold, of
+    their relative increments rel (P,) and whether their mean force is at
+    least the hold's least, loaded (P,): loaded, relative increment within
+    HOLD_CLIP_SDS robust sds of the kept ones, and no clipped pair within
+    margin pairs (iterated to a fixed point)."""
     ok = loaded.copy()
     kernel = np.ones(2 * margin + 1)
     for _ in range(50):
@@ -517,14 +514,14 @@ def fit_force_walk(windows: Sequence[WindowMeans], window_s: float,
         n = y.shape[0] - lag
         even = ((np.abs(t[lag:] - t[:-lag] - lag * window_s) < 0.5 * window_s)
                 & (np.abs(t[1:n + 1] - t[:n] - window_s) < 0.5 * window_s))
-        ok = _hold_pairs(y, lag, margin, MIN_FORCE_RANGE_N) & even
-        k = np.flatnonzero(ok)
-        d_lag = y[k + lag] - y[k]
-        d_one = y[k + 1] - y[k]
-        f = 0.5 * (y[k + lag] + y[k])
-        terms.append((d_lag ** 2 - d_one ** 2) / ((lag - 1) * window_s * f ** 2)
-                     - (abs_n_per_sqrt_s / f) ** 2)
-        count += k.shape[0]
+        d_lag = y[lag:] - y[:-lag]
+        f = 0.5 * (y[lag:] + y[:-lag])
+        loaded = f >= MIN_FORCE_RANGE_N
+        ok = _hold_pairs(d_lag / np.where(loaded, f, 1.0), loaded, margin) & even
+        d_one = y[1:n + 1] - y[:n]
+        terms.append((d_lag[ok] ** 2 - d_one[ok] ** 2) / ((lag - 1) * window_s * f[ok] ** 2)
+                     - (abs_n_per_sqrt_s / f[ok]) ** 2)
+        count += int(ok.sum())
     hold_s = count * window_s
     if hold_s < MIN_HOLD_S:
         return ForceWalkFit(float("nan"), float("nan"), float(abs_n_per_sqrt_s), hold_s)
