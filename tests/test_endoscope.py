@@ -686,16 +686,15 @@ def test_outputs_consistent_and_smoother_tightens(model):
     vf = np.diagonal(est.filtered.state_cov, axis1=1, axis2=2)
     vs = np.diagonal(est.smoothed.state_cov, axis1=1, axis2=2)
     assert np.all(vs <= vf * (1 + 1e-6) + 1e-18)
-    # stride: the same numbers at every 7th sample
-    thin = E.filter_arrays(sim.log, model, smooth=True, full_cov=True, output_stride=7)
-    np.testing.assert_allclose(thin.smoothed.mean, est.smoothed.mean[::7], rtol=1e-10, atol=1e-12)
-    assert np.array_equal(thin.output_index, np.arange(0, sim.log.n_samples, 7))
-    # only the smoothed outputs asked: the same smoothed numbers, no filtered ones
+    # a stride of 7 and only the smoothed outputs asked (one program for both
+    # options: each compile is about 10 s): the same smoothed numbers at every 7th
+    # sample, no filtered ones (the core's filtered rows at a stride: test_ukf)
     only = E.filter_arrays(sim.log, model, smooth=True, full_cov=True, output_stride=7,
                            filtered_outputs=False)
     assert only.filtered is None
-    for a, b in zip(only.smoothed, thin.smoothed):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+    assert np.array_equal(only.output_index, np.arange(0, sim.log.n_samples, 7))
+    for a, b in zip(only.smoothed, est.smoothed):
+        np.testing.assert_allclose(a, b[::7], rtol=1e-10, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------

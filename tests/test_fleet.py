@@ -90,11 +90,12 @@ def cluster(tmp_path_factory):
             client.wait_for_workers(2, timeout=60)
         yield address, workers
     finally:
+        # the workers first, then the scheduler; a process still up 5 s after SIGTERM
+        # is killed (in the whole suite one outlived a 20 s wait: 21 s of teardown)
         for p in reversed(procs):
             p.terminate()
-        for p in procs:
             try:
-                p.wait(timeout=20)
+                p.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
