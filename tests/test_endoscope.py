@@ -375,7 +375,7 @@ def _reference_moments(mean, cov, delta_mm, params, iterations=300):
     ip = E.N_EXTRA + n_links
     idx = np.r_[E.I_FORCE, E.I_EPS_G, E.I_SLACK, np.arange(E.I_C, ip + E.N_POSE)]
     Pzz = cov[np.ix_(idx, idx)].at[2, 2].add(params.filter.lvdt_sd_mm ** 2)
-    pts, wm, wc, _, _ = U.sigma_points(mean[idx], Pzz, E.sigma_point_params(params))
+    pts, wm, wc, _, _ = U.sigma_points(mean[idx], Pzz, E.output_sigma_params(len(idx)))
     e = params.endoscope
 
     def g(z):
@@ -427,6 +427,45 @@ def test_output_transform_matches_300_iterations_over_the_operating_range(model)
     assert np.max(np.abs(np.asarray(fast.mean) - ref_m) / ref_sd) < 1e-2
     assert np.max(np.abs(np.asarray(fast.sd) - ref_sd) / ref_sd) < 1e-2
     assert np.max(np.abs(np.asarray(fast.mean)[:, 2:4] - ref_m[:, 2:4])) < 1e-2   # mm
+
+
+def test_output_covariance_matches_monte_carlo_along_every_direction(model):
+    """The outputs' (force, slack, tip x, y, angle) covariance from output_moments
+    against a Monte Carlo propagation of the same state Gaussian (40,000 draws,
+    the camera model's chain), along each eigendirection of the Monte Carlo
+    covariance, at a loaded state a calibrated scope has without a camera: c and d
+    narrow (the pose calibration), the slack at its prior's 0.2 mm. Across the
+    slack's motion the tip's spread is mostly curvature, which the filter's Merwe
+    constants stated 2.3 times too large there (docs/decisions.md, "The output
+    transform's own weights"). Tolerance 10 % on each variance: the draws' own
+    error is 0.7 % (sqrt(2 / 40,000), 3 sds 2 %); the rest is what 2 n_z + 1 points
+    cannot hold (cross terms, higher orders; measured within 5 % on filtered states)."""
+    params = E.model_params(model)
+    n_links = model.endoscope.n_links
+    m0, P0 = E.initial_belief(params)
+    c, ip = slice(E.I_C, E.I_C + n_links), E.I_C + n_links
+    m = m0.at[E.I_FORCE].set(3.0).at[E.I_SLACK].set(0.1)
+    P = (P0.at[E.I_FORCE, E.I_FORCE].set(0.01 ** 2).at[E.I_EPS_G, E.I_EPS_G].set(0.003 ** 2)
+         .at[c, c].multiply(0.05).at[ip:, ip:].set(0.05 ** 2 * jnp.eye(E.N_POSE)))
+    delta = float(model.endoscope.ring_radius_mm) * np.deg2rad(120.0) + 0.1
+    om, _, oc = E.output_moments(m, P, jnp.asarray(delta), params, full_cov=True)
+    C = np.asarray(oc)[:5, :5]
+    lvdt = float(params.filter.lvdt_sd_mm)
+
+    def outputs(x, d):
+        return jnp.concatenate([E.force_n(x)[None], x[E.I_SLACK][None],
+                                E._camera_h_delta(x, d, params)])
+
+    k1, k2 = jax.random.split(jax.random.PRNGKey(7))
+    x = jax.random.multivariate_normal(k1, m, P, (40000,), method="eigh")
+    d = delta + lvdt * jax.random.normal(k2, (40000,))
+    H = np.asarray(jax.jit(jax.vmap(outputs))(x, d))
+    w, V = np.linalg.eigh(np.cov(H.T))
+    ratio = np.einsum("ij,ik,kj->j", V, C, V) / w
+    print("UT / Monte Carlo variance along the eigendirections, thin to wide:", ratio)
+    assert np.all(np.abs(ratio - 1.0) < 0.10), ratio
+    # the means within 4 of the draws' standard errors
+    assert np.all(np.abs(np.asarray(om)[:5] - H.mean(0)) < 4 * H.std(0) / np.sqrt(len(H)))
 
 
 def test_force_and_angle_moments_equal_the_output_transform(model):

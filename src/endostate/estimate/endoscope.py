@@ -135,7 +135,14 @@ time.
 
 Output transform (:func:`output_moments`, per kept sample): the unscented
 transform of z = (f, eps_g, b + e_delta, c, d), 2 n_z + 1 sigma points
-(n_z = N + 5). The chain is solved only at the 2 (n_z - 2) + 1 points that
+(n_z = N + 5), with weights of its own (:func:`output_sigma_params`): points at
++- sqrt(3) sds, the centre's weight negative, so that a quadratic of z has its
+exact variance. The slack moves the tip along a curve, so across that motion
+the tip's covariance is mostly curvature; the filter's constants (all
+covariance weights >= 0) state a quadratic's variance 3.1 times too large at
+n_z = 15 and, without a camera, that direction 2.3 times a Monte Carlo
+propagation of the same Gaussian (docs/decisions.md, "The output transform's
+own weights"). The chain is solved only at the 2 (n_z - 2) + 1 points that
 move (F, theta, c): the square root is lower triangular with d last, so the
 points along d's columns share the centre's chain. The solve
 (:func:`_chain_solve`) shares work across a sample's points: CENTRE_ITERATIONS
@@ -230,7 +237,7 @@ __all__ = [
     "HEALTH_CAMERA_REFUSED", "MAX_FILTER_BYTES", "EndoscopeModelParams", "StepInputs", "StateSpace",
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
     "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
-    "camera_h", "camera_R", "pose_discrepancy", "discrepancy_share", "DISCREPANCY_ONSET_FRAC", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments",
+    "camera_h", "camera_R", "pose_discrepancy", "discrepancy_share", "DISCREPANCY_ONSET_FRAC", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments", "output_sigma_params",
     "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "linearized_fcell", "implausible_fcell", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
@@ -255,6 +262,9 @@ OUTPUT_CHUNK = 1024
 #: every sigma point with the centre's Jacobian.
 CENTRE_ITERATIONS = 8
 CHORD_STEPS = 3
+#: The output transform's sigma points lie at +- sqrt(OUTPUT_SPREAD_SQ) sds along the
+#: columns of z's square root: a Gaussian's fourth moment (:func:`output_sigma_params`).
+OUTPUT_SPREAD_SQ = 3.0
 
 # state layout: the N_EXTRA head, c_1..c_N, then the N_POSE pose discrepancy
 I_FORCE, I_SLACK, I_CREEP, I_EPS_A1, I_EPS_G, I_BETA, I_C = 0, 1, 2, 3, 4, 5, 6
@@ -502,8 +512,21 @@ def initial_belief(params: EndoscopeModelParams) -> tuple[Array, Array]:
 
 
 def sigma_point_params(params: EndoscopeModelParams) -> U.SigmaPointParams:
+    """The filter's sigma-point constants (the model file's sigma_alpha, sigma_beta,
+    sigma_kappa): the camera update's unscented transform."""
     f = params.filter
     return U.SigmaPointParams(f.sigma_alpha, f.sigma_beta, f.sigma_kappa)
+
+
+def output_sigma_params(nz: int) -> U.SigmaPointParams:
+    """The output transform's sigma-point constants for z of nz elements (module doc,
+    "Output transform"): points at +- sqrt(OUTPUT_SPREAD_SQ) sds, equal mean and
+    covariance weights, 1 - nz / 3 at the centre and 1/6 at each other point (Julier's
+    kappa = 3 - nz, written as Merwe's alpha^2 = 3 / nz, beta = alpha^2 - 1, kappa = 0).
+    With them a quadratic of a Gaussian has its exact variance, which no choice with a
+    covariance weight >= 0 at the centre gives for nz > 4."""
+    a2 = OUTPUT_SPREAD_SQ / nz
+    return U.SigmaPointParams(float(np.sqrt(a2)), a2 - 1.0, 0.0)
 
 
 # ---------------------------------------------------------------------------
@@ -1205,7 +1228,7 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     zm = mean[idx]
     if root is None:
         root = U.safe_sqrt(_z_cov(cov, params, delta_var_frac))[0]
-    wm, wc, scale = U.merwe_weights(nz, sigma_point_params(params))
+    wm, wc, scale = U.merwe_weights(nz, output_sigma_params(nz))
     S = scale * root.T
     pts = jnp.concatenate([zm[None, :], zm[None, :] + S, zm[None, :] - S], axis=0)
     nc = nz - N_POSE                                           # columns that move the chain
@@ -1278,7 +1301,7 @@ def force_angle_moments(mean: Array, cov: Array, delta_mm: Array, params: Endosc
     l00 = jnp.sqrt(a)
     l10 = jnp.where(l00 > 0, b_ / jnp.where(l00 > 0, l00, 1.0), 0.0)
     l11 = jnp.sqrt(jnp.maximum(c - l10 * l10, 0.0))
-    wm, wc, scale = U.merwe_weights(nz, sigma_point_params(params))
+    wm, wc, scale = U.merwe_weights(nz, output_sigma_params(nz))
     f, g = mean[I_FORCE], mean[I_EPS_G]
     df = scale * jnp.stack([l00, -l00, 0.0, 0.0])
     dg = scale * jnp.stack([l10, -l10, l11, -l11])
