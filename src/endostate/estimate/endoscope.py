@@ -137,7 +137,8 @@ Output transform (:func:`output_moments`, per kept sample): the unscented
 transform of z = (f, eps_g, b + e_delta, c, d), 2 n_z + 1 sigma points
 (n_z = N + 5), with weights of its own (:func:`output_sigma_params`): points at
 +- sqrt(3) sds, the centre's weight negative, so that a quadratic of z has its
-exact variance. The slack moves the tip along a curve, so across that motion
+exact variance (where that leaves the (force, tip) covariance indefinite, the
+covariance about the centre point, >= 0). The slack moves the tip along a curve, so across that motion
 the tip's covariance is mostly curvature; the filter's constants (all
 covariance weights >= 0) state a quadratic's variance 3.1 times too large at
 n_z = 15 and, without a camera, that direction 2.3 times a Monte Carlo
@@ -1258,9 +1259,20 @@ def output_moments(mean: Array, cov: Array, delta_mm: Array, params: EndoscopeMo
     G = jnp.concatenate([force[:, None], pose, q], axis=1)
     gm = wm @ G
     dG = G - gm
-    Pgg = (dG.T * wc) @ dG if full_cov else None
+    # The centre's weight is negative (output_sigma_params). Where that leaves the
+    # (force, tip) block indefinite, or a variance <= 0, the covariance about the
+    # centre instead, P + s s' with s = gm - G_0 (every other weight is > 0, so it is
+    # >= 0; a quadratic's variance 1.5 times its own there, as data, not a branch).
+    shift = gm - G[0]
+    if full_cov:
+        Pgg = (dG.T * wc) @ dG
+        ok = jnp.all(jnp.isfinite(U.cholesky_lower(Pgg[:4, :4])))
+        Pgg = jnp.where(ok, Pgg, Pgg + jnp.outer(shift, shift))
+        dgg = jnp.diag(Pgg)
+    else:
+        dgg = wc @ (dG * dG)                                  # no (G, G) product for the sds
+        dgg = jnp.where(dgg > 0, dgg, dgg + shift * shift)
     out_mean = jnp.concatenate([gm[:1], mean[I_SLACK][None], gm[1:]])
-    dgg = jnp.diag(Pgg) if full_cov else wc @ (dG * dG)      # no (G, G) product for the sds
     out_var = jnp.concatenate([dgg[:1], cov[I_SLACK, I_SLACK][None], dgg[1:]])
     if not full_cov:
         return out_mean, out_var, None
