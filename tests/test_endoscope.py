@@ -436,8 +436,8 @@ def test_output_covariance_matches_monte_carlo_along_every_direction(model):
     covariance, at a loaded state a calibrated scope has without a camera: c and d
     narrow (the pose calibration), the slack at its prior's 0.2 mm. Across the
     slack's motion the tip's spread is mostly curvature, which the filter's Merwe
-    constants stated 2.3 times too large there (docs/decisions.md, "The output
-    transform's own weights"). Tolerance 10 % on each variance: the draws' own
+    constants stated 2.3 times too large on filtered states (1.40 at this one;
+    docs/decisions.md, "The output transform's own weights"). Tolerance 10 % on each variance: the draws' own
     error is 0.7 % (sqrt(2 / 40,000), 3 sds 2 %); the rest is what 2 n_z + 1 points
     cannot hold (cross terms, higher orders; measured within 5 % on filtered states)."""
     params = E.model_params(model)

@@ -138,12 +138,12 @@ transform of z = (f, eps_g, b + e_delta, c, d), 2 n_z + 1 sigma points
 (n_z = N + 5), with weights of its own (:func:`output_sigma_params`): points at
 +- sqrt(3) sds, the centre's weight negative, so that a quadratic of z has its
 exact variance (where that leaves the (force, tip) covariance indefinite, the
-covariance about the centre point, >= 0). The slack moves the tip along a curve, so across that motion
-the tip's covariance is mostly curvature; the filter's constants (all
-covariance weights >= 0) state a quadratic's variance 3.1 times too large at
-n_z = 15 and, without a camera, that direction 2.3 times a Monte Carlo
-propagation of the same Gaussian (docs/decisions.md, "The output transform's
-own weights"). The chain is solved only at the 2 (n_z - 2) + 1 points that
+covariance about the centre point, >= 0). The slack moves the tip along a
+curve, so across that motion the tip's covariance is mostly curvature; the
+filter's constants (all covariance weights >= 0) state a quadratic's variance
+3.1 times too large at n_z = 15 and, without a camera, that direction 2.3 times
+a Monte Carlo propagation of the same Gaussian (docs/decisions.md, "The output
+transform's own weights"). The chain is solved only at the 2 (n_z - 2) + 1 points that
 move (F, theta, c): the square root is lower triangular with d last, so the
 points along d's columns share the centre's chain. The solve
 (:func:`_chain_solve`) shares work across a sample's points: CENTRE_ITERATIONS
