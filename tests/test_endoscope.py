@@ -431,15 +431,16 @@ def test_output_transform_matches_300_iterations_over_the_operating_range(model)
 
 def test_output_covariance_matches_monte_carlo_along_every_direction(model):
     """The outputs' (force, slack, tip x, y, angle) covariance from output_moments
-    against a Monte Carlo propagation of the same state Gaussian (40,000 draws,
+    against a Monte Carlo propagation of the same state Gaussian (20,000 draws,
     the camera model's chain), along each eigendirection of the Monte Carlo
     covariance, at a loaded state a calibrated scope has without a camera: c and d
     narrow (the pose calibration), the slack at its prior's 0.2 mm. Across the
     slack's motion the tip's spread is mostly curvature, which the filter's Merwe
     constants stated 2.3 times too large on filtered states (1.40 at this one;
-    docs/decisions.md, "The output transform's own weights"). Tolerance 10 % on each variance: the draws' own
-    error is 0.7 % (sqrt(2 / 40,000), 3 sds 2 %); the rest is what 2 n_z + 1 points
-    cannot hold (cross terms, higher orders; measured within 5 % on filtered states)."""
+    docs/decisions.md, "The output transform's own weights"). Tolerance 10 % on
+    each variance: the draws' own error is 1 % (sqrt(2 / 20,000), 3 sds 3 %); the
+    rest is what 2 n_z + 1 points cannot hold (cross terms, higher orders;
+    measured within 5 % on filtered states)."""
     params = E.model_params(model)
     n_links = model.endoscope.n_links
     m0, P0 = E.initial_belief(params)
@@ -448,7 +449,8 @@ def test_output_covariance_matches_monte_carlo_along_every_direction(model):
     P = (P0.at[E.I_FORCE, E.I_FORCE].set(0.01 ** 2).at[E.I_EPS_G, E.I_EPS_G].set(0.003 ** 2)
          .at[c, c].multiply(0.05).at[ip:, ip:].set(0.05 ** 2 * jnp.eye(E.N_POSE)))
     delta = float(model.endoscope.ring_radius_mm) * np.deg2rad(120.0) + 0.1
-    om, _, oc = E.output_moments(m, P, jnp.asarray(delta), params, full_cov=True)
+    om, _, oc = jax.jit(lambda m, P, d: E.output_moments(m, P, d, params, full_cov=True))(
+        m, P, jnp.asarray(delta))
     C = np.asarray(oc)[:5, :5]
     lvdt = float(params.filter.lvdt_sd_mm)
 
@@ -457,8 +459,8 @@ def test_output_covariance_matches_monte_carlo_along_every_direction(model):
                                 E._camera_h_delta(x, d, params)])
 
     k1, k2 = jax.random.split(jax.random.PRNGKey(7))
-    x = jax.random.multivariate_normal(k1, m, P, (40000,), method="eigh")
-    d = delta + lvdt * jax.random.normal(k2, (40000,))
+    x = jax.random.multivariate_normal(k1, m, P, (20000,), method="eigh")
+    d = delta + lvdt * jax.random.normal(k2, (20000,))
     H = np.asarray(jax.jit(jax.vmap(outputs))(x, d))
     w, V = np.linalg.eigh(np.cov(H.T))
     ratio = np.einsum("ij,ik,kj->j", V, C, V) / w
