@@ -26,6 +26,11 @@ from endostate.physics.mechanics import forced_joints
 from endostate.physics.kinematics import tip_pose
 from endostate.sim.world import WorldConfig, draw_world, simulate_run, with_mismatch
 
+# one worker runs this module, so tests that filter logs of one length with the same
+# options share the compiled filter (each compile is about 10 s; pyproject: --dist
+# loadgroup)
+pytestmark = pytest.mark.xdist_group("endoscope")
+
 
 @functools.lru_cache(maxsize=None)
 def _sim(seed: int, scale: float, world_seed: int = 0):
@@ -586,7 +591,9 @@ def test_corrupted_log_keeps_running_flags_and_stays_finite(model):
     bad = int(fixes[np.searchsorted(fixes, 1200)])
     cam_x[bad] += 30.0                                # a fix 30 mm off
     bad_log = log._replace(t_s=t, fcell_n=fc, cam_x_mm=cam_x)
-    est = E.filter_arrays(bad_log, model, smooth=True)
+    # full_cov: the program test_outputs_consistent_and_smoother_tightens runs (a 1,750-sample
+    # log, smoothed)
+    est = E.filter_arrays(bad_log, model, smooth=True, full_cov=True)
     counts = est.health_counts()
     for name in ("time_gap", "fcell_missing", "empty_window", "gate_rejected"):
         assert counts.get(name, 0) > 0, (name, counts)
@@ -698,12 +705,17 @@ def test_cross_check_filterpy_1200_steps(model, camera):
 def test_batchings_equal_single_logs(model):
     sims = [_sim(s, 0.02)[1] for s in (6, 7)]
     logs = [s.log for s in sims]
-    singles = [E.filter_arrays(log, model, smooth=True) for log in logs]
+    # the smoothed outputs alone, with covariances: the singles run the program of
+    # test_filter_file_ukf_default_with_netcdf
+    opts = dict(smooth=True, full_cov=True, filtered_outputs=False)
+    singles = [E.filter_arrays(log, model, **opts) for log in logs]
     for batching in E.BATCHINGS:
-        batch = E.filter_batch(logs, model, smooth=True, batching=batching)
+        batch = E.filter_batch(logs, model, batching=batching, **opts)
         for a, b in zip(singles, batch):
+            assert b.filtered is None
             np.testing.assert_allclose(b.smoothed.mean, a.smoothed.mean, rtol=1e-9, atol=1e-12)
-            np.testing.assert_allclose(b.filtered.sd, a.filtered.sd, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(b.smoothed.sd, a.smoothed.sd, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(b.smoothed.cov, a.smoothed.cov, rtol=1e-9, atol=1e-12)
             assert b.fixes_used == a.fixes_used and b.log_likelihood == pytest.approx(a.log_likelihood)
     with pytest.raises(EndostateInputError, match="whole number >= 1"):
         E.filter_batch(logs, model, workers=0)
@@ -954,9 +966,10 @@ def test_the_load_cells_innovations_see_a_force_that_wanders_beyond_its_walk(mod
     # other (measured 1.13-1.42 against 0.57-0.77).
     def nis(scenario):
         cfg = with_mismatch(WorldConfig(duration_scale=0.1), scenario)
+        # every sample's outputs: the program of test_outputs_take_the_bend_from_the_smoothed_lvdt
         return np.array([E.filter_arrays(simulate_run(7 + s, draw_world(s, model, 1, cfg), 0,
-                                                      cfg).log, model,
-                                         output_stride=100).loadcell_nis for s in range(5)])
+                                                      cfg).log, model).loadcell_nis
+                         for s in range(5)])
 
     calm, drifting = nis("none"), nis("force_drift")
     assert np.all(np.isfinite(calm)) and calm.min() > 0.3

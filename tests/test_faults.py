@@ -56,6 +56,11 @@ from endostate.estimate import ukf as U
 from endostate.params import default_model_path, load_model
 from endostate.sim.world import WorldConfig, draw_world, simulate_run
 
+# one worker runs this module, so tests that filter logs of one length with the same
+# options share the compiled filter (each compile is about 10 s; pyproject: --dist
+# loadgroup)
+pytestmark = pytest.mark.xdist_group("faults")
+
 SETTLE_S = 1.0       # settling time after a fault ends (s)
 MEAN_TOL_SD = 0.5    # |mean_fault - mean_clean| <= 0.5 clean sd after settling
 SD_TOL = 0.25        # sd_fault / sd_clean within 1 +- 0.25

@@ -32,6 +32,11 @@ from endostate.estimate import endoscope as E
 from endostate.estimate.paper import paper_estimate
 from endostate.sim.world import WorldConfig, draw_world, simulate_run
 
+# one worker runs this module, so tests that filter logs of one length with the same
+# options share the compiled filter (each compile is about 10 s; pyproject: --dist
+# loadgroup)
+pytestmark = pytest.mark.xdist_group("filter_accuracy")
+
 RUNS = 14
 SCALE = 0.1
 QUANTITIES = ("force_n", "slack_mm", "tip_x_mm", "tip_y_mm", "tip_theta_deg")

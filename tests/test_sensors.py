@@ -179,22 +179,29 @@ def test_disagreeing_log_among_good_ones_is_named(session_dir, tmp_path):
 
 
 def test_filter_with_calibrated_model_runs_and_cuts_the_gain_error(session_dir, world,
-                                                                   tmp_path, model):
+                                                                   tmp_path, model,
+                                                                   compile_log):
     res = S.calibrate_sensors([session_dir / "logs" / "cal01.parquet"], REFERENCE_COLUMN,
                               out=tmp_path / "scope.toml")
     calibrated = load_model(res.out)
+    assert calibrated.scope is not None and model.scope is None
     sim = simulate_run(np.random.default_rng(5), world, 0, WorldConfig(duration_scale=0.1))
     nan = np.full(sim.log.n_samples, np.nan)
     log = sim.log._replace(cam_x_mm=nan, cam_y_mm=nan, cam_theta_deg=nan)
-    rmse = {}
+    rmse, compiles = {}, {}
     for name, mdl in (("default", model), ("calibrated", calibrated)):
-        est = filter_arrays(log, mdl, output_stride=10)
+        est, compiles[name] = compile_log(lambda: filter_arrays(log, mdl, output_stride=10),
+                                          "estimate_core")
         err = est.filtered.mean[:, 0] - sim.truth.force_n[est.output_index]
         assert np.all(np.isfinite(est.filtered.mean)) and np.all(np.isfinite(est.filtered.sd))
         grind = est.t_s[est.output_index] > sim.protocol.grind_start_s
         rmse[name] = float(np.sqrt(np.mean(err[grind] ** 2)))
     # this world's G is 4.7 % off: the default model's force is off by about that much
     assert rmse["calibrated"] < 0.3 * rmse["default"]
+    # the file with a [scope] runs the program the file without one ran just before
+    # (the capture of compile messages is shown to work in test_endoscope's
+    # test_compile_filter_compiles_what_the_filter_then_runs)
+    assert not compiles["calibrated"], compiles["calibrated"]
 
 
 def test_cli_simulate_calibration_session(tmp_path, capsys):

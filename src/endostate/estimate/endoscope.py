@@ -224,7 +224,7 @@ from endostate.errors import EndostateInputError, whole_number
 from endostate.estimate import ukf as U
 from endostate.io import MAX_LOG_SAMPLES, SensorLog
 from endostate.parallel import check_threads
-from endostate.params import EndoscopeParams, FilterParams, Model, PlausibilityParams
+from endostate.params import EndoscopeParams, FilterParams, Model, PlausibilityParams, ScopePrior
 from endostate.physics import trig
 from endostate.physics.mechanics import (SELF_CONSISTENT_RELAXATION, equilibrium_arms_mm,
                                          equilibrium_jacobian,
@@ -236,8 +236,8 @@ __all__ = [
     "I_EPS_G", "I_BETA", "I_C", "HEALTH_TIME_GAP", "HEALTH_FCELL_MISSING", "HEALTH_EMPTY_WINDOW",
     "HEALTH_PARTIAL_WINDOW", "HEALTH_LVDT_BRIDGED", "HEALTH_FCELL_REFUSED",
     "HEALTH_CAMERA_REFUSED", "MAX_FILTER_BYTES", "EndoscopeModelParams", "StepInputs", "StateSpace",
-    "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "state_names",
-    "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
+    "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "filter_scope_prior",
+    "state_names", "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
     "camera_h", "camera_R", "pose_discrepancy", "discrepancy_share", "DISCREPANCY_ONSET_FRAC", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments", "output_sigma_params",
     "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "linearized_fcell", "implausible_fcell", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
@@ -457,14 +457,21 @@ def model_params(model: Model, spindle_rpm: float | None = None) -> EndoscopeMod
     """Parameters of the endoscope model from a loaded Model.
 
     spindle_rpm: spindle speed for the load-cell boxcar (default
-    model.removal.spindle_rpm); must be positive.
+    model.removal.spindle_rpm); must be positive. scope: the file's [scope], or
+    for a file without one the [filter] priors' block (:func:`filter_scope_prior`),
+    so calibrated and uncalibrated files share one compiled filter.
     """
     rpm = float(model.removal.spindle_rpm) if spindle_rpm is None else float(spindle_rpm)
     if not np.isfinite(rpm) or rpm <= 0:
         raise EndostateInputError("--spindle-rpm", f"expected a positive speed in rpm, got {rpm}")
+    scope = model.scope
+    if scope is None:
+        # the [filter] priors' block, so that a calibrated and an uncalibrated file
+        # give one pytree and one compiled program (the same prior numbers)
+        scope = filter_scope_prior(model.filter, int(model.endoscope.n_links))
     return EndoscopeModelParams(endoscope=model.endoscope, filter=model.filter,
                                 window_s=jnp.asarray(60.0 / rpm),
-                                plausibility=model.plausibility, scope=model.scope)
+                                plausibility=model.plausibility, scope=scope)
 
 
 def state_names(n_links: int) -> tuple[str, ...]:
@@ -499,17 +506,23 @@ def initial_belief(params: EndoscopeModelParams) -> tuple[Array, Array]:
     head = jnp.stack([f.initial_force_sd_n, f.initial_slack_sd_mm, f.creep_sd_mm_per_n_s,
                       f.intrinsic_slope_rel_sd, f.force_gain_rel_sd,
                       f.knob_force_sd_n_per_mm]) ** 2
+    # a calibrated scope (the model file's [scope]): its (c, d) posterior; else the
+    # [filter] priors
+    scope = filter_scope_prior(f, n_links) if params.scope is None else params.scope
+    mean = mean.at[N_EXTRA:].set(scope.mean)
+    cov = jnp.zeros((n, n)).at[:N_EXTRA, :N_EXTRA].set(jnp.diag(head))
+    return mean, cov.at[N_EXTRA:, N_EXTRA:].set(scope.cov)
+
+
+def filter_scope_prior(f: FilterParams, n_links: int) -> ScopePrior:
+    """The [filter] priors of (c_1..c_N, d_x, d_y) as a ScopePrior (mean (N + 2,),
+    cov (N + 2, N + 2)): the compliances' common and per-joint log sds, the pose
+    discrepancy's sd (mm) per axis; what a scope nobody calibrated starts from."""
     cc = (f.stiffness_common_log_sd ** 2 * jnp.ones((n_links, n_links))
           + f.stiffness_joint_log_sd ** 2 * jnp.eye(n_links))
-    ip = _i_pose(n_links)
-    cov = jnp.zeros((n, n))
-    cov = cov.at[:N_EXTRA, :N_EXTRA].set(jnp.diag(head)).at[N_EXTRA:ip, N_EXTRA:ip].set(cc)
-    cov = cov.at[ip:, ip:].set(f.pose_discrepancy_sd_mm ** 2 * jnp.eye(N_POSE))
-    if params.scope is not None:
-        # a calibrated scope (the model file's [scope]): its (c, d) posterior
-        mean = mean.at[N_EXTRA:].set(params.scope.mean)
-        cov = cov.at[N_EXTRA:, N_EXTRA:].set(params.scope.cov)
-    return mean, cov
+    cov = jnp.zeros((n_links + N_POSE,) * 2).at[:n_links, :n_links].set(cc)
+    cov = cov.at[n_links:, n_links:].set(f.pose_discrepancy_sd_mm ** 2 * jnp.eye(N_POSE))
+    return ScopePrior(mean=jnp.zeros(n_links + N_POSE), cov=cov)
 
 
 def sigma_point_params(params: EndoscopeModelParams) -> U.SigmaPointParams:
