@@ -956,6 +956,11 @@ def test_the_load_cells_curve_is_inverted_before_the_filter(model):
     prep = E.prepare_inputs(sim.log._replace(fcell_n=fc), E.model_params(steep), "log")
     assert prep.fcell_refused == 3
     assert np.all(prep.flags[rows] & E.HEALTH_FCELL_REFUSED)
+    # too many such readings stop the log with one line that names the turning point
+    fc[:] = 30.0
+    with pytest.raises(EndostateInputError, match="above the curve's turning point 25 N") as err:
+        E.prepare_inputs(sim.log._replace(fcell_n=fc), E.model_params(steep), "log")
+    assert "\n" not in str(err.value)
 
 
 def test_the_load_cells_innovations_see_a_force_that_wanders_beyond_its_walk(model):

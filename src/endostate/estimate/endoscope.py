@@ -177,7 +177,8 @@ the windows are built:
   bridged sample still uses the LVDT's noise only: its stated sds leave out
   the bridge's interpolation error (zero while the knob is locked, where
   delta is constant).
-* F_cell outside the load-cell range, or implying a tip force
+* F_cell outside the load-cell range, beyond its curve's turning point
+  (``loadcell_quadratic_per_n`` q: 1 + 4 q F_cell <= 0), or implying a tip force
   (F_cell - a1 delta - a0) / G below ``fcell_min_tip_force_n`` (a contact
   cannot pull: a load cell reading 0 N): left out like NaN, flagged
   HEALTH_FCELL_REFUSED.
@@ -922,8 +923,9 @@ def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
              float(e.force_gain))
     bad_fc = implausible_fcell(fc, lin, d, gains, curve, p)
     _refuse_share(where, "fcell_n", bad_fc, int(finite.sum()),
-                  f"outside the load-cell range [{p.fcell_min_n:g}, {p.fcell_max_n:g}] N or "
-                  f"implying a tip force below {p.fcell_min_tip_force_n:g} N", p.max_refused_share)
+                  f"outside the load-cell range [{p.fcell_min_n:g}, {p.fcell_max_n:g}] N"
+                  f"{_turning_point_text(curve, p)} or implying a tip force below "
+                  f"{p.fcell_min_tip_force_n:g} N", p.max_refused_share)
     fc = np.where(bad_fc | bad_d, np.nan, lin)
     flags[bad_fc] |= HEALTH_FCELL_REFUSED
     lo = np.array([p.camera_x_min_mm, p.camera_y_min_mm, p.camera_theta_min_deg])
@@ -936,6 +938,17 @@ def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
     cam = np.where((bad_cam | bad_d)[:, None], np.nan, cam)
     flags[bad_cam] |= HEALTH_CAMERA_REFUSED
     return d, fc, cam, flags, (int(bad_d.sum()), int(bad_fc.sum()), int(bad_cam.sum()))
+
+
+def _turning_point_text(q_per_n: float, p: PlausibilityParams) -> str:
+    """", beyond the curve's turning point R N" where the load cell's curve
+    r = T + q T^2 turns (r = -1 / (4 q)) inside the plausible range; else ""."""
+    if q_per_n == 0.0:
+        return ""
+    r = -1.0 / (4.0 * q_per_n)
+    if not p.fcell_min_n < r < p.fcell_max_n:
+        return ""
+    return f", {'above' if q_per_n < 0 else 'below'} the curve's turning point {r:.6g} N"
 
 
 def linearized_fcell(fcell_n: np.ndarray, q_per_n: float) -> np.ndarray:
