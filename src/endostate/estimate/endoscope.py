@@ -941,8 +941,9 @@ def _screen(t: np.ndarray, d: np.ndarray, fc: np.ndarray, cam: np.ndarray,
 
 
 def _turning_point_text(q_per_n: float, p: PlausibilityParams) -> str:
-    """", beyond the curve's turning point R N" where the load cell's curve
-    r = T + q T^2 turns (r = -1 / (4 q)) inside the plausible range; else ""."""
+    """The refusal line's ", above (q < 0) or below (q > 0) the curve's turning point
+    R N" where the load cell's curve r = T + q T^2 turns (R = -1 / (4 q)) inside
+    the plausible range; else the empty string."""
     if q_per_n == 0.0:
         return ""
     r = -1.0 / (4.0 * q_per_n)
