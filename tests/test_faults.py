@@ -203,7 +203,8 @@ def test_fault_is_flagged_and_the_filter_recovers(name):
         covered_c += np.sum(np.abs(ec) <= 2 * sc[:, j])
         covered_f += np.sum(np.abs(ef) <= 2 * sf[:, j])
     # coverage pooled over the five outputs (module doc)
-    cov_c, cov_f = covered_c / (len(OUTPUTS) * keep.sum()), covered_f / (len(OUTPUTS) * keep.sum())
+    samples = len(OUTPUTS) * keep.sum()
+    cov_c, cov_f = covered_c / samples, covered_f / samples
     assert abs(cov_f - cov_c) <= COVERAGE_TOL, (name, cov_f, cov_c)
 
 

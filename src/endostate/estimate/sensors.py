@@ -751,14 +751,13 @@ def calibration_prior(model: Model) -> ScopePrior:
     added, c_i += g v_i, g ~ N(0, calibration_stiffness_grade_log_sd^2), v_i = 1 -
     2 (i + 1/2) / N (module doc, "Pose calibration"). (N + 2,) mean, (N + 2, N + 2)
     covariance."""
-    params = E.model_params(model._replace(scope=None))
-    mean, cov = (np.asarray(a) for a in E.initial_belief(params))
     n = model.endoscope.n_links
+    base = E.filter_scope_prior(model.filter, n)
     v = np.zeros(n + E.N_POSE)
     v[:n] = 1.0 - 2.0 * (np.arange(n) + 0.5) / n
     g = float(model.filter.calibration_stiffness_grade_log_sd)
-    return ScopePrior(mean=mean[E.N_EXTRA:],
-                      cov=cov[E.N_EXTRA:, E.N_EXTRA:] + g * g * np.outer(v, v))
+    return ScopePrior(mean=np.asarray(base.mean),
+                      cov=np.asarray(base.cov) + g * g * np.outer(v, v))
 
 
 def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray], model: Model,
