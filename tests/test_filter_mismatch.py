@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from endostate.params import load_model
-from endostate.sim.world import MISMATCHES, WorldConfig
+from endostate.sim.world import MISMATCHES, WorldConfig, with_mismatch
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "filter_mismatch.py"
 _spec = importlib.util.spec_from_file_location("filter_mismatch", _PATH)
@@ -20,6 +20,7 @@ fm = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(fm)
 
 SEED = 100
+CAMERA_SEED = 102
 
 
 @pytest.fixture(scope="module")
@@ -49,3 +50,22 @@ def test_calibrated_study_rows(model):
     # the calibrated gains cut this world's force error (G 3-5 % off) several-fold
     for p, c in zip(plain, cal):
         assert c["rmse_force_n"] < 0.5 * p["rmse_force_n"]
+
+
+def test_calibrated_runs_take_the_bench_cameras_calibration(model):
+    # camera_calibration world 102: the camera reads the tip 0.7 mm off (offset (0.60,
+    # -0.36) mm, 0.19 deg about the base, +0.2 % scale). The session's pose calibration
+    # measures that calibration and the runs carry it (the scope prior 4 longer), so the
+    # tip with the camera is well inside the camera's own error and inside 2 of its
+    # stated sds (this 3.5 s run, 70 outputs: tip 0.36 mm, x and y 0.99); on the code
+    # before (no [scope]: the bench read the camera's error as the mechanics'), tip
+    # 0.99 mm, x and y 0.10 and 0.06.
+    config = with_mismatch(WorldConfig(duration_scale=0.1), "camera_calibration")
+    m, scoped = fm.calibrated_model(CAMERA_SEED, model, config)
+    n = model.endoscope.n_links
+    assert scoped and m.scope.mean.shape == (n + 6,)
+    rows = fm.study_worlds([("camera_calibration", config)], [CAMERA_SEED], model, 50,
+                           "ukf_filtered", calibrate=True, log=lambda *a, **k: None)
+    on = rows[0]
+    assert on["camera"] and on["rmse_pos_mm"] < 0.45, on
+    assert on["cov_tip_x_mm"] >= 0.9 and on["cov_tip_y_mm"] >= 0.9, on

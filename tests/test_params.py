@@ -181,21 +181,33 @@ def test_uniform_psi_columns_sum_to_one():
         uniform_psi(1)
 
 
-def _scope_text(n: int, corr=None, **change) -> str:
-    """A [scope] section for n links (a valid one unless changed)."""
+def _scope_text(n: int, corr=None, camera: bool = False, **change) -> str:
+    """A [scope] section for n links (a valid one unless changed); camera: with the
+    bench camera's calibration keys (and the (n + 6)^2 correlation)."""
+    m = n + 2 + (4 if camera else 0)
     rng = np.random.default_rng(0)
-    a = rng.normal(size=(n + 2, n + 2))
-    cov = a @ a.T + (n + 2) * np.eye(n + 2)
+    a = rng.normal(size=(m, m))
+    cov = a @ a.T + m * np.eye(m)
     sd = np.sqrt(np.diag(cov))
     r = cov / np.outer(sd, sd)
     np.fill_diagonal(r, 1.0)
     values = {"stiffness_log_mean": list(rng.normal(0, 0.05, n)),
               "stiffness_log_sd": list(0.01 * sd[:n]), "pose_discrepancy_mean_mm": [0.1, -0.05],
-              "pose_discrepancy_sds_mm": list(0.02 * sd[n:]),
+              "pose_discrepancy_sds_mm": list(0.02 * sd[n:n + 2]),
               "correlation": list(r.ravel()) if corr is None else corr}
-    values.update(change)
     units = {"pose_discrepancy_mean_mm": "mm", "pose_discrepancy_sds_mm": "mm"}
-    lines = ["", "[scope]"] + [f'{k} = {{ value = {[float(x) for x in v]}, unit = '
+    if camera:
+        values.update(camera_offset_mm=[0.3, -0.2], camera_rotation_deg=0.2,
+                      camera_scale_error=0.004, camera_offset_sds_mm=[0.08, 0.1],
+                      camera_rotation_sd_deg=0.2, camera_scale_error_sd=0.0015)
+        units.update(camera_offset_mm="mm", camera_offset_sds_mm="mm",
+                     camera_rotation_deg="deg", camera_rotation_sd_deg="deg")
+    values.update(change)
+
+    def text(v):
+        return [float(x) for x in v] if isinstance(v, list) else float(v)
+
+    lines = ["", "[scope]"] + [f'{k} = {{ value = {text(v)}, unit = '
                                f'"{units.get(k, "1")}", source = "test" }}'
                                for k, v in values.items() if v is not None]
     return "\n".join(lines) + "\n"
@@ -221,6 +233,16 @@ def test_scope_section_sets_the_filters_compliance_and_discrepancy_prior(tmp_pat
     np.testing.assert_array_equal(P0[:N_EXTRA], np.hstack([B0[:N_EXTRA, :N_EXTRA],
                                                            np.zeros((N_EXTRA, n + 2))]))
     assert base.scope is None
+    # with the bench camera's calibration: (c, d, k), k after d, the state 4 longer
+    path.write_text(default_model_path().read_text() + _scope_text(n, camera=True))
+    m = load_model(path)
+    assert m.scope.mean.shape == (n + 6,)
+    np.testing.assert_allclose(np.asarray(m.scope.mean[n + 2:]), [0.3, -0.2, 0.2, 0.004])
+    np.testing.assert_allclose(np.sqrt(np.diag(np.asarray(m.scope.cov)))[n + 2:],
+                               [0.08, 0.1, 0.2, 0.0015])
+    m0, P0 = (np.asarray(a) for a in initial_belief(model_params(m)))
+    assert m0.shape == (N_EXTRA + n + 6,)
+    np.testing.assert_allclose(P0[N_EXTRA:, N_EXTRA:], np.asarray(m.scope.cov))
 
 
 @pytest.mark.parametrize("change, message", [
@@ -232,8 +254,13 @@ def test_scope_section_sets_the_filters_compliance_and_discrepancy_prior(tmp_pat
     ({"correlation": list(np.ones(144))}, "expected a positive definite matrix"),
     ({"stiffness_log_sd": [0.0] * 10}, "expected a value in (0, 1]"),
     ({"pose_discrepancy_mean_mm": None}, "missing key 'scope.pose_discrepancy_mean_mm'"),
+    ({"camera": True, "camera_scale_error": None}, "missing key 'scope.camera_scale_error'"),
+    ({"camera": True, "correlation": list(np.eye(12).ravel())},
+     "scope.correlation': expected 256 numbers ((n_links + 6)^2: with the camera keys)"),
+    ({"camera": True, "camera_offset_mm": [0.1]}, "scope.camera_offset_mm': expected 2 numbers"),
+    ({"camera": True, "camera_rotation_deg": 45.0}, "scope.camera_rotation_deg"),
 ], ids=["mean-length", "sd-length", "corr-length", "asymmetric", "singular", "zero-sd",
-        "missing"])
+        "missing", "camera-partial", "camera-corr", "camera-offset", "camera-rotation"])
 def test_bad_scope_section_is_one_line(tmp_path, capsys, change, message):
     from endostate import cli
     path = tmp_path / "bad.toml"

@@ -31,6 +31,7 @@ pytestmark = pytest.mark.xdist_group("sensors")
 LEVEL = 1e-3
 SHORT = CalibrationSessionConfig(presses=4)   # 30.8 s
 SEED = 1                                       # world: a1 -4.0 %, G -4.7 % off the model
+CAMERA_SEED = 102             # camera_calibration: offset (0.60, -0.36) mm, 0.19 deg, +0.2 %
 REPLACED = {("endoscope", k) for k, _ in S.PARAMETERS} | {
     ("filter", "intrinsic_slope_rel_sd"), ("filter", "force_gain_rel_sd"),
     ("filter", "loadcell_quadratic_per_n")}
@@ -270,6 +271,8 @@ def test_pose_calibration_covers_the_scopes_true_stiffness(session_dir, world, m
     pose = res.pose
     assert pose.prior is not None and pose.reason == "" and pose.loaded_fixes >= S.MIN_LOADED_FIXES
     assert 0.8 < pose.nis_per_dof[0] < 1.2 and pose.refused_share[0] < 0.05
+    # an exact camera: its calibration is not written (chi-square under the quantile)
+    assert not pose.camera and pose.camera_chi2 < stats.chi2.ppf(S.CAMERA_CALIBRATION_LEVEL, 4)
     m = load_model(res.out)
     np.testing.assert_allclose(np.asarray(m.scope.mean), pose.prior.mean, rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(m.scope.cov), pose.prior.cov, rtol=1e-9, atol=1e-15)
@@ -458,3 +461,59 @@ def test_calibration_takes_the_benchs_walk_where_it_is_larger(session_dir, model
     assert float(load_model(plain.out).filter.force_walk_rel_per_sqrt_s) == base
     assert "not above it: kept" in tomllib.loads(plain.text)["filter"][
         "force_walk_rel_per_sqrt_s"]["source"]
+
+
+def test_camera_frame_reads_as_the_worlds_miscalibrated_camera():
+    # the filter's camera model and the world's camera agree on what an offset, a
+    # rotation about the base and a scale error do to a tip pose (position and angle)
+    from endostate.estimate.endoscope import camera_frame
+    from endostate.sim.world import MismatchTruth, _seen_by_camera
+    rng = np.random.default_rng(0)
+    tip = np.column_stack([rng.uniform(-60, 60, 20), rng.uniform(20, 80, 20),
+                           rng.uniform(-2, 2, 20)])                  # x mm, y mm, theta rad
+    mt = MismatchTruth(names=("camera_calibration",), stiffness_profile=np.ones(10),
+                       camera_scale=1.004, camera_rotation_deg=-0.7,
+                       camera_offset_mm=np.array([0.3, -0.2]), force_lever_mm=0.0)
+    seen = _seen_by_camera(tip, mt)
+    k = np.array([0.3, -0.2, -0.7, 0.004])
+    pose = np.column_stack([tip[:, :2], np.rad2deg(tip[:, 2])])
+    ours = np.stack([np.asarray(camera_frame(p, k)) for p in pose])
+    np.testing.assert_allclose(ours, seen, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(np.stack([np.asarray(camera_frame(p, np.zeros(4)))
+                                            for p in pose]), pose)
+
+
+def test_pose_calibration_measures_the_bench_camera(model, tmp_path):
+    # camera_calibration world: the bench camera is off (offset, rotation, scale). The
+    # pose calibration carries its calibration k as states: k is written (its chi-square
+    # against an exact camera far past the 0.99 quantile), the world's true k lies inside
+    # k's 99.9 % ellipsoid (4 dof) and the true (c, d = 0) inside theirs (N + 2 dof);
+    # the written file reads back as the (c, d, k) prior. The exact camera of the
+    # session_dir world is not written (test above: chi-square under the quantile).
+    config = with_mismatch(WorldConfig(), "camera_calibration")
+    world = draw_world(CAMERA_SEED, model, 1, config)
+    mt = world.mismatch
+    k_true = np.r_[mt.camera_offset_mm, mt.camera_rotation_deg, mt.camera_scale - 1.0]
+    sess = simulate_calibration_sessions(tmp_path / "s", seed=CAMERA_SEED, model_path=model,
+                                         session=SHORT, config=config)
+    res = S.calibrate_sensors([Path(sess.outdir) / sess.logs[0]], REFERENCE_COLUMN,
+                              out=tmp_path / "cam.toml")
+    pose = res.pose
+    assert pose.prior is not None and pose.camera, pose.format()
+    assert pose.camera_chi2 > 3 * stats.chi2.ppf(S.CAMERA_CALIBRATION_LEVEL, 4)
+    n = model.endoscope.n_links
+    mean, cov = np.asarray(pose.prior.mean), np.asarray(pose.prior.cov)
+    assert mean.shape == (n + 6,)
+    e = mean[n + 2:] - k_true
+    assert e @ np.linalg.solve(cov[n + 2:, n + 2:], e) < stats.chi2.ppf(1 - LEVEL, 4)
+    c_true = -np.log(np.asarray(world.endoscope.stiffness_nmm_per_rad)
+                     / np.asarray(model.endoscope.stiffness_nmm_per_rad))
+    e = mean[:n + 2] - np.r_[c_true, 0.0, 0.0]
+    assert e @ np.linalg.solve(cov[:n + 2, :n + 2], e) < stats.chi2.ppf(1 - LEVEL, n + 2)
+    m = load_model(res.out)
+    np.testing.assert_allclose(np.asarray(m.scope.mean), mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(m.scope.cov), cov, rtol=1e-9, atol=1e-15)
+    doc = tomllib.loads(res.out.read_text())["scope"]
+    assert doc["camera_rotation_deg"]["unit"] == "deg" and "chi-square" in doc[
+        "camera_offset_mm"]["source"]
+    assert "camera offset" in pose.format()

@@ -12,7 +12,8 @@ the key and the range.
 An optional ``[scope]`` section (:data:`SCOPE_SCHEMA`, written by ``endostate
 calibrate-sensors`` from camera fixes) holds one scope's calibrated prior of the
 filter's joint log compliances and pose discrepancy (:class:`ScopePrior`); it
-replaces the ``[filter]`` priors of those states.
+replaces the ``[filter]`` priors of those states. It may hold the bench camera's
+calibration too (:data:`SCOPE_CAMERA_SCHEMA`, all of its keys or none).
 
 The parameter groups come back as ``NamedTuple`` pytrees of JAX arrays, ready
 for ``jit``/``vmap``/``grad``; only shapes carry static information (the number
@@ -100,6 +101,10 @@ class FilterParams(NamedTuple):
     the tip position's model error per axis, reached at forces well above
     pose_discrepancy_force_n). camera_latency_sd_s: sd of the camera's unknown
     delay, its fixes' error while the knob turns (estimate/endoscope.py).
+    calibration_camera_offset_sd_mm, calibration_camera_rotation_sd_deg,
+    calibration_camera_scale_sd: the pose calibration's prior of the camera's
+    own calibration error (offset per axis, rotation about the base, scale), in
+    the pose calibration only (estimate/sensors.py).
     """
 
     lvdt_sd_mm: Any
@@ -133,6 +138,9 @@ class FilterParams(NamedTuple):
     loadcell_gate_prob: Any
     loadcell_gate_reopen_windows: Any
     camera_latency_sd_s: Any
+    calibration_camera_offset_sd_mm: Any
+    calibration_camera_rotation_sd_deg: Any
+    calibration_camera_scale_sd: Any
 
 
 class PlausibilityParams(NamedTuple):
@@ -190,7 +198,13 @@ class ScopePrior(NamedTuple):
     """One scope's calibrated prior of the filter's (c_1..c_N, d_x, d_y): the
     joint log compliances (1) and the pose discrepancy (mm) of
     estimate/endoscope.py, from a calibration session with camera fixes
-    (estimate/sensors.py). mean: (N + 2,); cov: (N + 2, N + 2)."""
+    (estimate/sensors.py). mean: (N + 2,); cov: (N + 2, N + 2).
+
+    With the bench camera's calibration (the section's camera keys), the
+    camera's k = (offset_x_mm, offset_y_mm, rotation_deg, scale_error) follow d
+    (estimate/endoscope.py, camera_frame): mean (N + 6,), cov (N + 6, N + 6), the
+    filter carrying k as constants of its state.
+    """
 
     mean: Any
     cov: Any
@@ -288,6 +302,9 @@ SCHEMA: dict[str, dict[str, tuple[str, str, Any]]] = {
         "pose_discrepancy_sd_mm": ("float", "mm", _b(0, 20, POS)),
         "pose_discrepancy_force_n": ("float", "N", _b(0, 10, POS)),
         "camera_latency_sd_s": ("float", "s", _b(0, 1)),
+        "calibration_camera_offset_sd_mm": ("float", "mm", _b(0, 10, POS)),
+        "calibration_camera_rotation_sd_deg": ("float", "deg", _b(0, 10, POS)),
+        "calibration_camera_scale_sd": ("float", "1", _b(0, 0.2, POS)),
     },
     "removal": {
         "spindle_rpm": ("float", "rpm", _b(60, 1e6)),
@@ -326,6 +343,18 @@ SCOPE_SCHEMA: dict[str, tuple[str, str, Any]] = {
     "pose_discrepancy_mean_mm": ("floats", "mm", _b(-20, 20)),
     "pose_discrepancy_sds_mm": ("floats", "mm", _b(0, 20, POS)),
     "correlation": ("floats", "1", _b(-1, 1)),
+}
+#: The [scope] section's optional camera calibration (all of these keys or none;
+#: without them the camera is taken as exact): the camera's offset (x, y), rotation
+#: about the base and scale error, and their sds; with them the section's
+#: correlation is the (N + 6)^2 one of (c, d, k).
+SCOPE_CAMERA_SCHEMA: dict[str, tuple[str, str, Any]] = {
+    "camera_offset_mm": ("floats", "mm", _b(-20, 20)),
+    "camera_rotation_deg": ("float", "deg", _b(-10, 10)),
+    "camera_scale_error": ("float", "1", _b(-0.2, 0.2)),
+    "camera_offset_sds_mm": ("floats", "mm", _b(0, 20, POS)),
+    "camera_rotation_sd_deg": ("float", "deg", _b(0, 10, POS)),
+    "camera_scale_error_sd": ("float", "1", _b(0, 0.2, POS)),
 }
 _SECTIONS_ALLOWED = {"meta", "scope"} | set(SCHEMA)
 
@@ -466,33 +495,50 @@ _CORRELATION_TOL = 1e-9
 _CORRELATION_MIN_EIGENVALUE = 1e-10
 
 
+def _correlation(where: str, key: str, values: Any, n: int) -> np.ndarray:
+    """The (n, n) correlation matrix of a [scope] key's n^2 numbers (row by row):
+    one line for one that is not symmetric, unit-diagonal and positive definite."""
+    corr = np.asarray(values, float).reshape(n, n)
+    if not (np.allclose(corr, corr.T, rtol=0, atol=_CORRELATION_TOL)
+            and np.allclose(np.diag(corr), 1.0, rtol=0, atol=_CORRELATION_TOL)):
+        raise EndostateInputError(where, f"key 'scope.{key}': expected a symmetric matrix "
+                                         f"with ones on its diagonal")
+    corr = 0.5 * (corr + corr.T)
+    if not np.linalg.eigvalsh(corr)[0] > _CORRELATION_MIN_EIGENVALUE:
+        raise EndostateInputError(where, f"key 'scope.{key}': expected a positive definite "
+                                         f"matrix (smallest eigenvalue above "
+                                         f"{_CORRELATION_MIN_EIGENVALUE:g})")
+    return corr
+
+
 def scope_prior(where: str, v: dict, n_links: int) -> ScopePrior:
     """The ScopePrior of a checked [scope] section (values v) for n_links joints;
     one line (EndostateInputError) for wrong lengths or a correlation that is
-    not symmetric, unit-diagonal and positive definite."""
-    n = n_links + 2
-    for key, size in (("stiffness_log_mean", n_links), ("stiffness_log_sd", n_links),
-                      ("pose_discrepancy_mean_mm", 2), ("pose_discrepancy_sds_mm", 2),
-                      ("correlation", n * n)):
+    not symmetric, unit-diagonal and positive definite. With the camera keys
+    (:data:`SCOPE_CAMERA_SCHEMA`) the prior is of (c, d, k), else of (c, d)."""
+    camera = "camera_offset_mm" in v
+    n = n_links + 2 + (4 if camera else 0)
+    sizes = [("stiffness_log_mean", n_links), ("stiffness_log_sd", n_links),
+             ("pose_discrepancy_mean_mm", 2), ("pose_discrepancy_sds_mm", 2),
+             ("correlation", n * n)]
+    if camera:
+        sizes += [("camera_offset_mm", 2), ("camera_offset_sds_mm", 2)]
+    for key, size in sizes:
         if len(v[key]) != size:
-            what = "(n_links + 2)^2" if key == "correlation" else (
-                "n_links" if size == n_links else "x, y")
+            what = ("(n_links + 6)^2: with the camera keys" if camera else "(n_links + 2)^2"
+                    ) if key == "correlation" else ("n_links" if size == n_links else "x, y")
             raise EndostateInputError(where, f"key 'scope.{key}': expected {size} numbers "
                                              f"({what}), got {len(v[key])}")
-    corr = np.asarray(v["correlation"], float).reshape(n, n)
-    if not (np.allclose(corr, corr.T, rtol=0, atol=_CORRELATION_TOL)
-            and np.allclose(np.diag(corr), 1.0, rtol=0, atol=_CORRELATION_TOL)):
-        raise EndostateInputError(where, "key 'scope.correlation': expected a symmetric matrix "
-                                         "with ones on its diagonal")
-    corr = 0.5 * (corr + corr.T)
-    if not np.linalg.eigvalsh(corr)[0] > _CORRELATION_MIN_EIGENVALUE:
-        raise EndostateInputError(where, f"key 'scope.correlation': expected a positive definite "
-                                         f"matrix (smallest eigenvalue above "
-                                         f"{_CORRELATION_MIN_EIGENVALUE:g})")
+    corr = _correlation(where, "correlation", v["correlation"], n)
     sd = np.concatenate([np.asarray(v["stiffness_log_sd"], float),
                          np.asarray(v["pose_discrepancy_sds_mm"], float)])
     mean = np.concatenate([np.asarray(v["stiffness_log_mean"], float),
                            np.asarray(v["pose_discrepancy_mean_mm"], float)])
+    if camera:
+        mean = np.r_[mean, np.asarray(v["camera_offset_mm"], float), v["camera_rotation_deg"],
+                     v["camera_scale_error"]]
+        sd = np.r_[sd, np.asarray(v["camera_offset_sds_mm"], float), v["camera_rotation_sd_deg"],
+                   v["camera_scale_error_sd"]]
     return ScopePrior(mean=jnp.asarray(mean), cov=jnp.asarray(sd[:, None] * corr * sd[None, :]))
 
 
@@ -546,7 +592,11 @@ def _model(doc: dict, raw: bytes, path: Path) -> Model:
     _check_cross(where, n, f, values["plausibility"])
     scope = None
     if "scope" in doc:
-        scope = scope_prior(where, _section_values(where, doc, "scope", SCOPE_SCHEMA), n)
+        spec = SCOPE_SCHEMA
+        if isinstance(doc["scope"], dict) and any(key in doc["scope"]
+                                                  for key in SCOPE_CAMERA_SCHEMA):
+            spec = SCOPE_SCHEMA | SCOPE_CAMERA_SCHEMA
+        scope = scope_prior(where, _section_values(where, doc, "scope", spec), n)
 
     endoscope = EndoscopeParams(
         link_length_mm=jnp.asarray(float(e["link_length_mm"])),

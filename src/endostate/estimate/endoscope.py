@@ -1,9 +1,10 @@
 """The endoscope state-space model on the generic UKF core (DESIGN 3, 4, 6).
 
-State (n = N + 8 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
+State (n = N + 8 numbers, N = n_links; N + 12 with a camera calibration k),
+instead of DESIGN 4's (q_1..q_N, F, b)::
 
     x = (scaled_force_n, slack_mm, creep_mm_per_n_s, eps_a1, eps_g,
-         knob_force_n_per_mm, c_1..c_N, pose_dx_mm, pose_dy_mm)
+         knob_force_n_per_mm, c_1..c_N, pose_dx_mm, pose_dy_mm[, k])
 
 * scaled_force_n f = (1 + eps_g) F: the tip force as the load cell sees it
   through the model's gain G (the load cell reads a1 (1 + eps_a1) delta + a0
@@ -41,6 +42,17 @@ State (n = N + 8 numbers, N = n_links), instead of DESIGN 4's (q_1..q_N, F, b)::
 * A calibrated scope (the model file's ``[scope]``, params.ScopePrior: the
   (c, d) posterior of a calibration session with camera fixes,
   estimate/sensors.py) replaces the two priors above by its joint Gaussian.
+* camera_offset_x_mm, camera_offset_y_mm, camera_rotation_deg,
+  camera_scale_error (k, ``N_CAMERA``): the camera's own calibration, only
+  where the scope prior holds it (a ``[scope]`` whose bench saw a camera error,
+  and the pose calibration's filter itself): constants after d, the fix the
+  camera reads being :func:`camera_frame` of the tip pose. A run cannot tell
+  a constant camera error from the tip pose (the scope holds one pose for
+  30 s); the bench can, from its free fixes at a dozen bends (the free shape
+  is geometry: c does not move it, d by 6.5 % of its size). Carried as states,
+  k's bench posterior and its correlation with d reach the tip's sd with the
+  camera on; without the camera k does not matter and (c, d) keep the bench's
+  marginal.
 
 Model discrepancy: what a real scope does beyond this mechanics (joint
 friction, a stiffness profile the c prior does not hold; benchmarks/
@@ -51,8 +63,9 @@ position keeps the camera's accuracy; eps_g keeps its prior, so the force sd
 stays that of the gain prior), and without a camera d's prior widens the
 stated position sd. It is (nearly) zero with no force (the free shape is geometry:
 the cable fixes the bend) and has no angle part (the cable fixes the tip
-angle whatever the shape). A constant camera calibration error is left out:
-it cannot be told from the tip pose in these logs (see docs/decisions.md).
+angle whatever the shape). A constant camera calibration error is not the
+run's to learn: it cannot be told from the tip pose in a run's log; the bench's
+pose calibration measures it (k below; docs/decisions.md).
 
 The joint angles are not states: q = forced_joints(theta, F, K exp(-c),
 self_consistent=True), theta = (delta - b) / R_ring, the equilibrium of DESIGN
@@ -239,7 +252,7 @@ __all__ = [
     "HEALTH_CAMERA_REFUSED", "MAX_FILTER_BYTES", "EndoscopeModelParams", "StepInputs", "StateSpace",
     "PreparedLog", "EndoscopeMoments", "EndoscopeEstimate", "model_params", "filter_scope_prior",
     "state_names", "output_names", "initial_belief", "process_f", "process_Q", "process_moments", "loadcell_h", "loadcell_R", "loadcell_moments",
-    "camera_h", "camera_R", "pose_discrepancy", "discrepancy_share", "DISCREPANCY_ONSET_FRAC", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments", "output_sigma_params",
+    "camera_h", "camera_R", "camera_frame", "N_CAMERA", "pose_discrepancy", "discrepancy_share", "DISCREPANCY_ONSET_FRAC", "N_POSE", "joints_rad", "force_n", "force_walk_rate", "state_space", "prepare_inputs", "output_moments", "output_sigma_params",
     "estimate_core", "scan_inputs", "moments_over_time", "screen_log", "linearized_fcell", "implausible_fcell", "knob_half_window", "knob_step_var_frac", "knob_rate_noise_mm_per_s", "knob_walk_share", "smoothed_delta_mm", "smoothed_delta_var_frac", "smoothed_delta_var_table", "knob_rate_mm_per_s", "filter_arrays", "filter_batch", "BATCHINGS", "check_stride",
 ]
 
@@ -272,6 +285,10 @@ OUTPUT_SPREAD_SQ = 3.0
 I_FORCE, I_SLACK, I_CREEP, I_EPS_A1, I_EPS_G, I_BETA, I_C = 0, 1, 2, 3, 4, 5, 6
 N_EXTRA = 6
 N_POSE = 2
+#: The camera's calibration k = (offset_x_mm, offset_y_mm, rotation_deg, scale_error):
+#: constant states after d where the scope prior holds them (the pose calibration's
+#: filter, estimate/sensors.py, and a [scope] with the bench camera's calibration)
+N_CAMERA = 4
 
 # this module's health bits (above the core's 1..64)
 HEALTH_TIME_GAP = 1 << 8        # dt > GAP_FACTOR median dt before this sample
@@ -498,10 +515,12 @@ def _i_pose(n_links: int) -> int:
 
 
 def initial_belief(params: EndoscopeModelParams) -> tuple[Array, Array]:
-    """Prior mean (n,) and covariance (n, n) at the first sample (module doc)."""
+    """Prior mean (n,) and covariance (n, n) at the first sample (module doc); n =
+    N_EXTRA + the scope prior's size (N + N_POSE, or N + N_POSE + N_CAMERA where it
+    holds the camera's calibration k)."""
     f = params.filter
     n_links = _n_links(params)
-    n = N_EXTRA + n_links + N_POSE
+    n = N_EXTRA + (n_links + N_POSE if params.scope is None else params.scope.mean.shape[-1])
     mean = (jnp.zeros(n).at[I_CREEP].set(f.creep_mean_mm_per_n_s)
             .at[I_BETA].set(f.knob_force_mean_n_per_mm))
     head = jnp.stack([f.initial_force_sd_n, f.initial_slack_sd_mm, f.creep_sd_mm_per_n_s,
@@ -752,16 +771,41 @@ def pose_discrepancy(force_n: Array, d_mm: Array, params: EndoscopeModelParams) 
     return jnp.concatenate([a * d_mm, jnp.zeros(1, d_mm.dtype)])
 
 
+def camera_frame(pose: Array, k: Array) -> Array:
+    """A tip pose (3,) (x_mm, y_mm about the base, theta_deg) as a camera of
+    calibration k (4,) = (offset_x_mm, offset_y_mm, rotation_deg, scale_error)
+    reads it: (1 + k_3) R(k_2) (x, y) + (k_0, k_1), theta + k_2, R(a) the rotation
+    that turns the tip's heading by a. k = 0: the pose itself."""
+    a = jnp.deg2rad(k[2])
+    ca, sa = jnp.cos(a), jnp.sin(a)
+    s = 1.0 + k[3]
+    x, y = pose[0], pose[1]
+    return jnp.stack([s * (x * ca + y * sa) + k[0], s * (y * ca - x * sa) + k[1],
+                      pose[2] + k[2]])
+
+
+def _camera_k(x: Array, params: EndoscopeModelParams) -> Array:
+    """The camera's calibration k (4,): the states after d where the state carries
+    them (a [scope] with the bench camera's calibration, and the pose calibration's
+    own filter; static shapes, no branch on data), else zeros (an exact camera)."""
+    i = _i_pose(_n_links(params)) + N_POSE
+    if x.shape[-1] >= i + N_CAMERA:
+        return x[i:i + N_CAMERA]
+    return jnp.zeros(N_CAMERA, x.dtype)
+
+
 def _camera_h_delta(x: Array, delta_mm: Array, params: EndoscopeModelParams) -> Array:
     n_links = _n_links(params)
     ip = _i_pose(n_links)
     q = joints_rad(force_n(x), x[I_SLACK], x[I_C:ip], delta_mm, params)
-    return _poses(q, params) + pose_discrepancy(force_n(x), x[ip:ip + N_POSE], params)
+    pose = _poses(q, params) + pose_discrepancy(force_n(x), x[ip:ip + N_POSE], params)
+    return camera_frame(pose, _camera_k(x, params))
 
 
 def camera_h(x: Array, u: StepInputs, params: EndoscopeModelParams) -> Array:
     """Camera fix (3,): tip_x_mm, tip_y_mm, tip_theta_deg of the self-consistent chain,
-    plus the pose discrepancy (module doc)."""
+    plus the pose discrepancy, as the camera of the scope's calibration reads it
+    (:func:`camera_frame`; module doc)."""
     return _camera_h_delta(x, u.delta_mm, params)
 
 

@@ -51,6 +51,19 @@ bench's poses inform them weakly, and states them far too sure (docs/decisions.m
 scope's prior in the written file (``[scope]``, params.ScopePrior), so a run
 without a camera starts from what the bench's camera saw of this scope
 instead of the wide priors a scope of unknown stiffness and mechanics needs.
+The bench camera's own calibration k (offset, rotation about the base, scale
+error: estimate/endoscope.py, camera_frame) is in the chain's state too, prior
+calibration_camera_*: without it a camera error is read as the scope's pose
+discrepancy, which then biases every run without a camera. The free fixes at
+the session's bends give k (the free shape is geometry), the loaded ones (c, d).
+k is written, and the runs then carry it as constants of their state, only
+where its chi-square against an exact camera passes the
+``CAMERA_CALIBRATION_LEVEL`` quantile (:func:`camera_test`); else the camera is
+taken as exact and the written (c, d) is the posterior given k = 0, as the
+filter without k would have found it: with an exact camera the bench's k is
+off 0 by its sd (about 0.1 mm of offset and 0.2 deg of rotation on a 12-press
+session), and carried into the runs it would add that to every camera-on tip
+error (docs/decisions.md, "The bench camera's calibration").
 It is written only where the mechanics model holds on the logs: each log's
 applied fixes have a mean NIS per element of at most
 ``MAX_POSE_NIS_PER_DOF`` and the gate refused at most
@@ -120,12 +133,13 @@ from pathlib import Path
 from typing import Any, NamedTuple, Optional, Sequence
 
 import numpy as np
+from scipy.stats import chi2
 
 from endostate.errors import EndostateInputError
 from endostate.estimate import endoscope as E
 from endostate.io import SensorLog, atomic_path, numeric_column, read_log, read_table
-from endostate.params import (SCHEMA, SCOPE_SCHEMA, Model, ScopePrior, default_model_path,
-                              load_model, model_from_text)
+from endostate.params import (SCHEMA, SCOPE_CAMERA_SCHEMA, SCOPE_SCHEMA, Model, ScopePrior,
+                              default_model_path, load_model, model_from_text)
 
 __all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE_RANGE_N",
            "MIN_DELTA_RANGE_MM", "MAX_RESIDUAL_RATIO", "MAX_GAIN_OFFSET", "MAX_FIT_REL_SD",
@@ -134,7 +148,7 @@ __all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE
            "SensorCalibration", "window_means", "fit_cable_tension", "calibrate_sensors",
            "calibrated_model_text", "read_calibration_log", "MIN_LOADED_FIXES",
            "MAX_POSE_NIS_PER_DOF", "MAX_REFUSED_FIX_SHARE", "PoseCalibration",
-           "fit_scope_prior", "scope_model_text", "misfit_rel_sd", "ForceWalkFit",
+           "fit_scope_prior", "camera_test", "CAMERA_CALIBRATION_LEVEL", "scope_model_text", "misfit_rel_sd", "ForceWalkFit",
            "fit_force_walk", "FORCE_WALK_LAG_S", "HOLD_CLIP_SDS", "HOLD_MARGIN_S",
            "MIN_HOLD_S"]
 
@@ -177,6 +191,10 @@ MAX_POSE_NIS_PER_DOF = 1.2
 #: calibration (simulated sessions: 2-2.5 %, the world's 2 % gross outliers;
 #: joint friction 25-40 %).
 MAX_REFUSED_FIX_SHARE = 0.1
+#: The bench camera's calibration k is written (and the runs carry it as states)
+#: only where its chi-square against an exact camera (4 dof) passes this quantile:
+#: an exact camera's session writes it 1 % of the time (module doc, "Pose calibration").
+CAMERA_CALIBRATION_LEVEL = 0.99
 #: The load cell's curve q is fitted (and written) only where it is this many sds off 0.
 MIN_CURVE_Z = 3.0
 #: Gauss-Newton steps of the curve's fit at most.
@@ -256,15 +274,20 @@ class ForceWalkFit(NamedTuple):
 
 class PoseCalibration(NamedTuple):
     """What :func:`fit_scope_prior` found. prior: the scope's ScopePrior of
-    (c_1..c_N, d_x, d_y), or None where it is not to be written (reason says
-    why); nis_per_dof, refused_share: (L,) per log with camera fixes (NaN
-    where a log has none); loaded_fixes: camera fixes under load, all logs."""
+    (c_1..c_N, d_x, d_y), with the camera's calibration k after them where the
+    bench saw one (:func:`camera_test`), or None where it is not to be written
+    (reason says why); nis_per_dof, refused_share: (L,) per log with camera fixes
+    (NaN where a log has none); loaded_fixes: camera fixes under load, all logs;
+    camera_chi2: k's chi-square against an exact camera (4 dof); camera: whether
+    prior holds k."""
 
     prior: Optional[ScopePrior]
     reason: str
     nis_per_dof: tuple
     refused_share: tuple
     loaded_fixes: int
+    camera_chi2: float = float("nan")
+    camera: bool = False
 
     def format(self) -> str:
         """One line: what was calibrated, or why not."""
@@ -273,13 +296,20 @@ class PoseCalibration(NamedTuple):
         if self.prior is None:
             return f"pose calibration not written: {self.reason}"
         mean, cov = np.asarray(self.prior.mean), np.asarray(self.prior.cov)
-        n = mean.shape[0] - 2
+        n = mean.shape[0] - E.N_POSE - (E.N_CAMERA if self.camera else 0)
         sd = np.sqrt(np.diag(cov))
         common = float(np.sqrt(np.mean(cov[:n, :n])))      # sd of the mean log compliance
-        return (f"pose calibration: {self.loaded_fixes} camera fixes under load ({checks}); "
+        text = (f"pose calibration: {self.loaded_fixes} camera fixes under load ({checks}); "
                 f"mean log compliance {np.mean(mean[:n]):+.3f} +- {common:.3f}, pose "
                 f"discrepancy ({mean[n]:+.3f}, {mean[n + 1]:+.3f}) +- ({sd[n]:.3f}, "
                 f"{sd[n + 1]:.3f}) mm")
+        i = n + E.N_POSE
+        if not self.camera:
+            return text + f"; camera taken as exact (chi-square {self.camera_chi2:.1f}, 4 dof)"
+        return (text + f"; camera offset ({mean[i]:+.3f}, {mean[i + 1]:+.3f}) +- "
+                f"({sd[i]:.3f}, {sd[i + 1]:.3f}) mm, rotation {mean[i + 2]:+.3f} +- "
+                f"{sd[i + 2]:.3f} deg, scale error {mean[i + 3]:+.4f} +- {sd[i + 3]:.4f} "
+                f"(chi-square {self.camera_chi2:.1f}, 4 dof)")
 
 
 class SensorCalibration(NamedTuple):
@@ -739,25 +769,53 @@ def calibrated_model_text(base_text: str, fit: TensionFit, source: str,
 
 
 def _posterior_block(est: E.EndoscopeEstimate) -> ScopePrior:
-    """The (c, d) block of the filter's state posterior at the log's last sample."""
+    """The (c, d, k) block of the filter's state posterior at the log's last sample
+    (:func:`calibration_prior`'s layout)."""
     mean = np.asarray(est.filtered.state_mean[-1])[E.N_EXTRA:]
     cov = np.asarray(est.filtered.state_cov[-1])[E.N_EXTRA:, E.N_EXTRA:]
     return ScopePrior(mean=mean, cov=0.5 * (cov + cov.T))
 
 
 def calibration_prior(model: Model) -> ScopePrior:
-    """The pose calibration's starting prior of (c, d): the model's [filter]
+    """The pose calibration's starting prior of (c, d, k): the model's [filter]
     priors (its [scope] ignored) with a base-to-tip grade of the log compliances
     added, c_i += g v_i, g ~ N(0, calibration_stiffness_grade_log_sd^2), v_i = 1 -
-    2 (i + 1/2) / N (module doc, "Pose calibration"). (N + 2,) mean, (N + 2, N + 2)
-    covariance."""
+    2 (i + 1/2) / N, and the camera's calibration k (offset x, y mm, rotation deg,
+    scale error) as states with the calibration_camera_* sds, independent (module
+    doc, "Pose calibration"). (N + 6,) mean, (N + 6, N + 6) covariance; camera
+    constants zero (k is all in the states)."""
     n = model.endoscope.n_links
-    base = E.filter_scope_prior(model.filter, n)
-    v = np.zeros(n + E.N_POSE)
+    f = model.filter
+    base = E.filter_scope_prior(f, n)
+    m = n + E.N_POSE
+    v = np.zeros(m)
     v[:n] = 1.0 - 2.0 * (np.arange(n) + 0.5) / n
-    g = float(model.filter.calibration_stiffness_grade_log_sd)
-    return ScopePrior(mean=np.asarray(base.mean),
-                      cov=np.asarray(base.cov) + g * g * np.outer(v, v))
+    g = float(f.calibration_stiffness_grade_log_sd)
+    ksd = np.array([float(f.calibration_camera_offset_sd_mm)] * 2
+                   + [float(f.calibration_camera_rotation_sd_deg),
+                      float(f.calibration_camera_scale_sd)])
+    cov = np.zeros((m + E.N_CAMERA,) * 2)
+    cov[:m, :m] = np.asarray(base.cov) + g * g * np.outer(v, v)
+    cov[m:, m:] = np.diag(ksd ** 2)
+    return ScopePrior(mean=np.zeros(m + E.N_CAMERA), cov=cov)
+
+
+def camera_test(prior: ScopePrior) -> tuple[ScopePrior, float, bool]:
+    """The pose calibration's posterior of (c, d, k) as the scope's prior, and the
+    chi-square statistic of k against an exact camera (k = 0, 4 dof), and whether
+    the prior holds k. Where the statistic
+    lies below the ``CAMERA_CALIBRATION_LEVEL`` quantile, the bench saw no camera
+    error: (c, d) given k = 0 (the Gaussian's conditional, as if the filter had
+    held the camera exact); else (c, d, k) as it is (module doc, "Pose calibration")."""
+    m = prior.mean.shape[0] - E.N_CAMERA
+    mean, cov = np.asarray(prior.mean, float), np.asarray(prior.cov, float)
+    k, Pkk, Pck = mean[m:], cov[m:, m:], cov[:m, m:]
+    stat = float(k @ np.linalg.solve(Pkk, k))
+    if stat > float(chi2.ppf(CAMERA_CALIBRATION_LEVEL, E.N_CAMERA)):
+        return ScopePrior(mean=mean, cov=cov), stat, True
+    gain = np.linalg.solve(Pkk, Pck.T).T
+    cd = cov[:m, :m] - gain @ Pck.T
+    return ScopePrior(mean=mean[:m] - gain @ k, cov=0.5 * (cd + cd.T)), stat, False
 
 
 def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray], model: Model,
@@ -807,7 +865,8 @@ def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray],
     if loaded < MIN_LOADED_FIXES:
         return PoseCalibration(None, f"{loaded} camera fixes under load (expected at least "
                                      f"{MIN_LOADED_FIXES})", tuple(nis), tuple(refused), loaded)
-    return PoseCalibration(prior, "", tuple(nis), tuple(refused), loaded)
+    scope, stat, camera = camera_test(prior)
+    return PoseCalibration(scope, "", tuple(nis), tuple(refused), loaded, stat, camera)
 
 
 def scope_model_text(text: str, pose: Optional[PoseCalibration], source: str) -> str:
@@ -820,7 +879,8 @@ def scope_model_text(text: str, pose: Optional[PoseCalibration], source: str) ->
     doc.pop("scope", None)
     if written:
         mean, cov = np.asarray(pose.prior.mean, float), np.asarray(pose.prior.cov, float)
-        n = mean.shape[0] - 2
+        n = mean.shape[0] - E.N_POSE - (E.N_CAMERA if pose.camera else 0)
+        i = n + E.N_POSE
         sd = np.sqrt(np.diag(cov))
         corr = np.clip(cov / np.outer(sd, sd), -1.0, 1.0)
         np.fill_diagonal(corr, 1.0)
@@ -829,11 +889,25 @@ def scope_model_text(text: str, pose: Optional[PoseCalibration], source: str) ->
         what = (f"pose calibration: the endoscope filter's posterior after the calibration "
                 f"logs with the camera ({pose.loaded_fixes} fixes under load; {checks})")
         values = {"stiffness_log_mean": mean[:n], "stiffness_log_sd": sd[:n],
-                  "pose_discrepancy_mean_mm": mean[n:], "pose_discrepancy_sds_mm": sd[n:],
+                  "pose_discrepancy_mean_mm": mean[n:i], "pose_discrepancy_sds_mm": sd[n:i],
                   "correlation": corr.ravel()}
         doc["scope"] = {key: {"value": [float(v) for v in values[key]],
                               "unit": SCOPE_SCHEMA[key][1], "source": f"{what}; {source}"}
                         for key in SCOPE_SCHEMA}
+        if pose.camera:
+            cam = {"camera_offset_mm": [float(mean[i]), float(mean[i + 1])],
+                   "camera_rotation_deg": float(mean[i + 2]),
+                   "camera_scale_error": float(mean[i + 3]),
+                   "camera_offset_sds_mm": [float(sd[i]), float(sd[i + 1])],
+                   "camera_rotation_sd_deg": float(sd[i + 2]),
+                   "camera_scale_error_sd": float(sd[i + 3])}
+            how = (f"the bench camera's calibration (offset, rotation about the base, scale "
+                   f"error; chi-square {pose.camera_chi2:.1f} against an exact camera, 4 dof), "
+                   f"fitted with the compliances and the discrepancy from the same fixes, the "
+                   f"correlation being that of all of them")
+            doc["scope"].update({key: {"value": cam[key], "unit": SCOPE_CAMERA_SCHEMA[key][1],
+                                       "source": f"{how}; {what}; {source}"}
+                                 for key in SCOPE_CAMERA_SCHEMA})
         filt = doc.get("filter", {})
         for key in ("stiffness_common_log_sd", "stiffness_joint_log_sd",
                     "pose_discrepancy_sd_mm"):
