@@ -486,7 +486,8 @@ def test_camera_frame_reads_as_the_worlds_miscalibrated_camera():
 def test_pose_calibration_measures_the_bench_camera(model, tmp_path):
     # camera_calibration world: the bench camera is off (offset, rotation, scale). The
     # pose calibration carries its calibration k as states: k is written (its chi-square
-    # against an exact camera far past the 0.99 quantile), the world's true k lies inside
+    # against an exact camera far past the CAMERA_CALIBRATION_LEVEL quantile), the
+    # world's true k lies inside
     # k's 99.9 % ellipsoid (4 dof) and the true (c, d = 0) inside theirs (N + 2 dof);
     # the written file reads back as the (c, d, k) prior. The exact camera of the
     # session_dir world is not written (test above: chi-square under the quantile).
@@ -517,3 +518,14 @@ def test_pose_calibration_measures_the_bench_camera(model, tmp_path):
     assert doc["camera_rotation_deg"]["unit"] == "deg" and "chi-square" in doc[
         "camera_offset_mm"]["source"]
     assert "camera offset" in pose.format()
+    # a run with the file carries k as states (named in the NetCDF)
+    from endostate.estimate.run import estimate_dataset
+    log, _ = S.read_calibration_log(Path(sess.outdir) / sess.logs[0], REFERENCE_COLUMN)
+    est = filter_arrays(log, m, full_cov=True, output_stride=1000)
+    ds = estimate_dataset(est, m, smoothed=False)
+    assert list(ds["state"].values[-5:]) == ["pose_dy_mm", "camera_offset_x_mm",
+                                             "camera_offset_y_mm", "camera_rotation_deg",
+                                             "camera_scale_error"]
+    # k is constant (no process noise): the log can only narrow it
+    sd_k = np.sqrt(np.diagonal(ds["state_cov"].values, axis1=1, axis2=2)[:, -4:])
+    assert np.all(sd_k[-1] <= np.sqrt(np.diag(cov[n + 2:, n + 2:])) * (1 + 1e-9))

@@ -492,11 +492,13 @@ def model_params(model: Model, spindle_rpm: float | None = None) -> EndoscopeMod
                                 plausibility=model.plausibility, scope=scope)
 
 
-def state_names(n_links: int) -> tuple[str, ...]:
-    """Names of the state elements, in order."""
+def state_names(n_links: int, camera: bool = False) -> tuple[str, ...]:
+    """Names of the state elements, in order; camera: with the camera's calibration k."""
     return ("scaled_force_n", "slack_mm", "creep_mm_per_n_s", "eps_a1", "eps_g",
             "knob_force_n_per_mm") + tuple(
-        f"c{i + 1}" for i in range(n_links)) + ("pose_dx_mm", "pose_dy_mm")
+        f"c{i + 1}" for i in range(n_links)) + ("pose_dx_mm", "pose_dy_mm") + (
+        ("camera_offset_x_mm", "camera_offset_y_mm", "camera_rotation_deg",
+         "camera_scale_error") if camera else ())
 
 
 def output_names(n_links: int) -> tuple[str, ...]:

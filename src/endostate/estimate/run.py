@@ -194,6 +194,8 @@ def estimate_dataset(estimate, model: Model, smoothed: bool):
         raise ValueError("the estimate has no full covariances: filter with full_cov=True")
     q = list(output_names(estimate.n_links))
     st = list(state_names(estimate.n_links))
+    if m.state_mean.shape[-1] > len(st):         # a [scope] with the camera's calibration
+        st = list(state_names(estimate.n_links, camera=True))
     idx = estimate.output_index
     t = estimate.t_s[idx]
     ds = xr.Dataset(

@@ -63,7 +63,8 @@ taken as exact and the written (c, d) is the posterior given k = 0, as the
 filter without k would have found it: with an exact camera the bench's k is
 off 0 by its sd (about 0.1 mm of offset and 0.2 deg of rotation on a 12-press
 session), and carried into the runs it would add that to every camera-on tip
-error (docs/decisions.md, "The bench camera's calibration").
+error (0.2 deg is 0.2-0.25 mm at the tip, 60-74 mm from the base; docs/decisions.md,
+"The bench camera's calibration").
 It is written only where the mechanics model holds on the logs: each log's
 applied fixes have a mean NIS per element of at most
 ``MAX_POSE_NIS_PER_DOF`` and the gate refused at most
@@ -192,9 +193,11 @@ MAX_POSE_NIS_PER_DOF = 1.2
 #: joint friction 25-40 %).
 MAX_REFUSED_FIX_SHARE = 0.1
 #: The bench camera's calibration k is written (and the runs carry it as states)
-#: only where its chi-square against an exact camera (4 dof) passes this quantile:
-#: an exact camera's session writes it 1 % of the time (module doc, "Pose calibration").
-CAMERA_CALIBRATION_LEVEL = 0.99
+#: only where its chi-square against an exact camera (4 dof) passes this quantile
+#: (23.5). Exact cameras' sessions read a tail heavier than the nominal (worlds
+#: 110-149: mean 4.6, 3 of 40 past the 0.99 quantile 13.3; docs/decisions.md, "The
+#: bench camera's calibration"); the camera_calibration world's, 459-2300.
+CAMERA_CALIBRATION_LEVEL = 0.9999
 #: The load cell's curve q is fitted (and written) only where it is this many sds off 0.
 MIN_CURVE_Z = 3.0
 #: Gauss-Newton steps of the curve's fit at most.
