@@ -45,8 +45,8 @@ instead of DESIGN 4's (q_1..q_N, F, b)::
 * camera_offset_x_mm, camera_offset_y_mm, camera_rotation_deg,
   camera_scale_error (k, ``N_CAMERA``): the camera's own calibration, only
   where the scope prior holds it (a ``[scope]`` whose bench saw a camera error,
-  and the pose calibration's filter itself): constants after d, the fix the
-  camera reads being :func:`camera_frame` of the tip pose. A run cannot tell
+  and the pose calibration's filter itself): constant states after d, the fix
+  the camera reads being :func:`camera_frame` of the tip pose. A run cannot tell
   a constant camera error from the tip pose (the scope holds one pose for
   30 s); the bench can, from its free fixes at a dozen bends (the free shape
   is geometry: c does not move it, d by 6.5 % of its size). Carried as states,
@@ -516,13 +516,19 @@ def _i_pose(n_links: int) -> int:
     return N_EXTRA + n_links
 
 
+def _n_state(params: EndoscopeModelParams) -> int:
+    """The state's size: N_EXTRA + the scope prior's (N + N_POSE, or N + N_POSE +
+    N_CAMERA where it holds the camera's calibration k)."""
+    scope = params.scope
+    return N_EXTRA + (_n_links(params) + N_POSE if scope is None else scope.mean.shape[-1])
+
+
 def initial_belief(params: EndoscopeModelParams) -> tuple[Array, Array]:
-    """Prior mean (n,) and covariance (n, n) at the first sample (module doc); n =
-    N_EXTRA + the scope prior's size (N + N_POSE, or N + N_POSE + N_CAMERA where it
-    holds the camera's calibration k)."""
+    """Prior mean (n,) and covariance (n, n) at the first sample (module doc); n
+    from the scope prior (:func:`_n_state`)."""
     f = params.filter
     n_links = _n_links(params)
-    n = N_EXTRA + (n_links + N_POSE if params.scope is None else params.scope.mean.shape[-1])
+    n = _n_state(params)
     mean = (jnp.zeros(n).at[I_CREEP].set(f.creep_mean_mm_per_n_s)
             .at[I_BETA].set(f.knob_force_mean_n_per_mm))
     head = jnp.stack([f.initial_force_sd_n, f.initial_slack_sd_mm, f.creep_sd_mm_per_n_s,
@@ -895,8 +901,10 @@ def _check_log(log: SensorLog, where: str) -> tuple[np.ndarray, ...]:
     return t, d, fc, cam
 
 
-def _check_size(n_samples: int, n_links: int, where: str) -> None:
-    n = n_links + N_EXTRA + N_POSE
+def _check_size(n_samples: int, n_links: int, where: str, n: int | None = None) -> None:
+    """One line where a log's covariances would pass MAX_FILTER_BYTES; n: the
+    state's size (default N + N_EXTRA + N_POSE)."""
+    n = n_links + N_EXTRA + N_POSE if n is None else n
     need = float(n_samples) * n * n * 8 * COV_ARRAYS
     if need > MAX_FILTER_BYTES:
         raise EndostateInputError(
@@ -1133,7 +1141,7 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     """
     t, delta, fcell, cam = _check_log(log, where)
     n = t.shape[0]
-    _check_size(n, _n_links(params), where)
+    _check_size(n, _n_links(params), where, _n_state(params))
     dts = np.diff(t)
     d = float(np.median(dts))
     win = float(params.window_s)
