@@ -51,14 +51,20 @@ def mismatch_cases(scenarios, duration_scale: float = 1.0) -> list:
             for name in scenarios]
 
 
+def calibration_of(seed: int, model: Model, config: WorldConfig, tmp: Path):
+    """What ``endostate calibrate-sensors`` finds (sensors.SensorCalibration) on the
+    calibration session of world ``seed`` (config's mismatch); files under tmp."""
+    sess = simulate_calibration_sessions(Path(tmp) / "session", seed=seed,
+                                         model_path=model, config=config)
+    return calibrate_sensors([Path(sess.outdir) / sess.logs[0]], REFERENCE_COLUMN,
+                             model_path=model.path, out=Path(tmp) / "scope.toml")
+
+
 def calibrated_model(seed: int, model: Model, config: WorldConfig) -> tuple[Model, bool]:
     """The model file ``endostate calibrate-sensors`` writes from the calibration
     session of world ``seed`` (config's mismatch), and whether it has a [scope]."""
     with tempfile.TemporaryDirectory() as tmp:
-        sess = simulate_calibration_sessions(Path(tmp) / "session", seed=seed,
-                                             model_path=model, config=config)
-        res = calibrate_sensors([Path(sess.outdir) / sess.logs[0]], REFERENCE_COLUMN,
-                                model_path=model.path, out=Path(tmp) / "scope.toml")
+        res = calibration_of(seed, model, config, Path(tmp))
         return load_model(res.out), res.pose is not None and res.pose.prior is not None
 
 

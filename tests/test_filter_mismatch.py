@@ -1,7 +1,8 @@
 """benchmarks/filter_mismatch.py, small: the calibrated study (--calibrate) filters each
 world's runs with the model file calibrate-sensors writes from that world's session.
 
-The script is imported from its path (it is not part of the package).
+The scripts are imported from their paths (they are not part of the package); also
+benchmarks/camera_check.py's per-world chi-square.
 """
 
 from __future__ import annotations
@@ -10,14 +11,23 @@ import importlib.util
 from pathlib import Path
 
 import pytest
+from scipy.stats import chi2
 
+from endostate.estimate.sensors import CAMERA_CALIBRATION_LEVEL
 from endostate.params import load_model
 from endostate.sim.world import MISMATCHES, WorldConfig, with_mismatch
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "filter_mismatch.py"
-_spec = importlib.util.spec_from_file_location("filter_mismatch", _PATH)
-fm = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(fm)
+
+def _script(name: str):
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+fm = _script("filter_mismatch")
+camera_check = _script("camera_check")
 
 SEED = 100
 CAMERA_SEED = 102
@@ -64,6 +74,8 @@ def test_calibrated_runs_take_the_bench_cameras_calibration(model):
     m, scoped = fm.calibrated_model(CAMERA_SEED, model, config)
     n = model.endoscope.n_links
     assert scoped and m.scope.mean.shape == (n + 6,)
+    (seed, stat, written, _), = camera_check.camera_chi2([CAMERA_SEED], config, model)
+    assert written and stat > chi2.ppf(CAMERA_CALIBRATION_LEVEL, 4), stat
     rows = fm.study_worlds([("camera_calibration", config)], [CAMERA_SEED], model, 50,
                            "ukf_filtered", calibrate=True, log=lambda *a, **k: None)
     on = rows[0]

@@ -149,7 +149,8 @@ __all__ = ["MIN_WINDOW_COVERAGE", "HAC_BANDWIDTH_S", "MIN_SESSION_S", "MIN_FORCE
            "SensorCalibration", "window_means", "fit_cable_tension", "calibrate_sensors",
            "calibrated_model_text", "read_calibration_log", "MIN_LOADED_FIXES",
            "MAX_POSE_NIS_PER_DOF", "MAX_REFUSED_FIX_SHARE", "PoseCalibration",
-           "fit_scope_prior", "camera_test", "CAMERA_CALIBRATION_LEVEL", "scope_model_text", "misfit_rel_sd", "ForceWalkFit",
+           "fit_scope_prior", "camera_test", "CAMERA_CALIBRATION_LEVEL", "scope_model_text",
+           "misfit_rel_sd", "ForceWalkFit",
            "fit_force_walk", "FORCE_WALK_LAG_S", "HOLD_CLIP_SDS", "HOLD_MARGIN_S",
            "MIN_HOLD_S"]
 
@@ -196,7 +197,8 @@ MAX_REFUSED_FIX_SHARE = 0.1
 #: only where its chi-square against an exact camera (4 dof) passes this quantile
 #: (23.5). Exact cameras' sessions read a tail heavier than the nominal (worlds
 #: 110-149: mean 4.6, 3 of 40 past the 0.99 quantile 13.3; docs/decisions.md, "The
-#: bench camera's calibration"); the camera_calibration world's, 459-2300.
+#: bench camera's calibration"); the camera_calibration world's (worlds 100-199)
+#: 25.7-2433 but one, 5.9 (a camera error the bench cannot see).
 CAMERA_CALIBRATION_LEVEL = 0.9999
 #: The load cell's curve q is fitted (and written) only where it is this many sds off 0.
 MIN_CURVE_Z = 3.0
