@@ -29,9 +29,16 @@ from endostate.sim.world import WorldConfig, with_mismatch  # noqa: E402
 from filter_mismatch import calibration_of  # noqa: E402
 
 
-def camera_chi2(seeds, config: WorldConfig, model) -> list[tuple[int, float, bool, str]]:
+def _line(row) -> str:
+    seed, stat, written, reason = row
+    return f"{seed} chi2 {stat:.1f} {'written' if written else 'exact'} {reason}".rstrip()
+
+
+def camera_chi2(seeds, config: WorldConfig, model,
+                log=lambda line: None) -> list[tuple[int, float, bool, str]]:
     """[(seed, chi-square, k written, reason)] per world of config; chi-square NaN
-    where no pose calibration was made (reason says why)."""
+    where no pose calibration was made (reason says why). log: called with each
+    world's line as it is done."""
     rows = []
     for seed in seeds:
         with tempfile.TemporaryDirectory() as tmp:
@@ -40,6 +47,7 @@ def camera_chi2(seeds, config: WorldConfig, model) -> list[tuple[int, float, boo
             rows.append((seed, float("nan"), False, "no pose calibration"))
         else:
             rows.append((seed, float(pose.camera_chi2), bool(pose.camera), pose.reason))
+        log(_line(rows[-1]))
     return rows
 
 
@@ -52,10 +60,7 @@ def main(argv=None) -> int:
     print("$ python camera_check.py " + " ".join(shlex.quote(a) for a in
                                                  (argv if argv is not None else sys.argv[1:])))
     rows = camera_chi2(args.seeds, with_mismatch(WorldConfig(), args.scenario),
-                       load_model(args.model))
-    for seed, stat, written, reason in rows:
-        print(f"{seed} chi2 {stat:.1f} {'written' if written else 'exact'} {reason}".rstrip(),
-              flush=True)
+                       load_model(args.model), log=lambda line: print(line, flush=True))
     stats = np.array([r[1] for r in rows])
     past = int(sum(r[2] for r in rows))
     print(f"{args.scenario}: {past} of {len(rows)} worlds past the {CAMERA_CALIBRATION_LEVEL} "

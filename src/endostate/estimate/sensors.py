@@ -198,7 +198,7 @@ MAX_REFUSED_FIX_SHARE = 0.1
 #: (23.5). Exact cameras' sessions read a tail heavier than the nominal (worlds
 #: 110-149: mean 4.6, 3 of 40 past the 0.99 quantile 13.3; docs/decisions.md, "The
 #: bench camera's calibration"); the camera_calibration world's (worlds 100-199)
-#: 25.7-2433 but one, 5.9 (a camera error the bench cannot see).
+#: 25.7-5560 but one, 5.9 (a camera error the bench cannot see).
 CAMERA_CALIBRATION_LEVEL = 0.9999
 #: The load cell's curve q is fitted (and written) only where it is this many sds off 0.
 MIN_CURVE_Z = 3.0
