@@ -472,21 +472,29 @@ def test_coupon_weights_leave_out_draws_that_remove_nothing():
     np.testing.assert_array_equal(coupon_weights(2.0, np.zeros(3), np.full(3, 0.2)), 0.0)
 
 
-def test_monitor_takes_a_calibrated_scopes_prior(model, sim, files, whole, tmp_path):
-    """A model file with a [scope] (a calibrated scope's (c, d) prior): the monitor's
-    final state is the batch filter's with that file (1e-9), not the shipped file's."""
+@pytest.mark.parametrize("camera", [False, True])
+def test_monitor_takes_a_calibrated_scopes_prior(model, sim, files, whole, tmp_path, camera):
+    """A model file with a [scope] (a calibrated scope's (c, d) prior; camera: with
+    the bench camera's calibration k, the state 4 longer): the monitor's final state
+    is the batch filter's with that file (1e-9), not the shipped file's."""
     import tomllib
 
     from endostate.estimate.sensors import PoseCalibration, scope_model_text
-    from endostate.params import SCOPE_SCHEMA, ScopePrior, default_model_path, load_model
+    from endostate.params import (SCOPE_CAMERA_SCHEMA, SCOPE_SCHEMA, ScopePrior,
+                                  default_model_path, load_model)
     _, P0 = E.initial_belief(E.model_params(model))
     n = model.endoscope.n_links
     cov = 0.25 * np.asarray(P0)[E.N_EXTRA:, E.N_EXTRA:]
     mean = np.concatenate([np.full(n, 0.05), [0.2, -0.1]])
-    pose = PoseCalibration(ScopePrior(mean, cov), "", (1.0,), (0.02,), 500)
+    if camera:     # offset (0.3, -0.2) mm, 0.2 deg, +0.3 % scale, sds (0.1, 0.1, 0.2, 0.002)
+        mean = np.concatenate([mean, [0.3, -0.2, 0.2, 0.003]])
+        cov = np.block([[cov, np.zeros((n + 2, 4))],
+                        [np.zeros((4, n + 2)), np.diag([0.1, 0.1, 0.2, 0.002]) ** 2]])
+    pose = PoseCalibration(ScopePrior(mean, cov), "", (1.0,), (0.02,), 500, 100.0, camera)
     path = tmp_path / "scoped.toml"
     path.write_text(scope_model_text(default_model_path().read_text(), pose, "test"))
-    assert set(tomllib.loads(path.read_text())["scope"]) == set(SCOPE_SCHEMA)
+    assert set(tomllib.loads(path.read_text())["scope"]) == set(SCOPE_SCHEMA) | (
+        set(SCOPE_CAMERA_SCHEMA) if camera else set())
     scoped = load_model(path)
     idata = posterior_dataset(chains=2, draws=100)
     cfg = ModelConfig(**json.loads(idata.posterior.attrs["config"]))._replace(
@@ -499,10 +507,12 @@ def test_monitor_takes_a_calibrated_scopes_prior(model, sim, files, whole, tmp_p
     params = E.model_params(scoped)
     m0, P0 = E.initial_belief(params)
     np.testing.assert_allclose(np.asarray(m0[E.N_EXTRA:]), mean, rtol=0, atol=1e-12)
+    assert np.asarray(mon.state.mean).shape == (E.N_EXTRA + mean.shape[0],)
     out = U.ukf_filter(E.PROCESS, E.state_space(params).measurements, m0, P0,
                        E.prepare_inputs(sim.log, params).inputs, params,
                        E.sigma_point_params(params), store_predicted=False)
     np.testing.assert_allclose(np.asarray(mon.state.mean), np.asarray(out.filtered_means[-1]),
                                rtol=1e-9, atol=1e-12)
-    assert not np.allclose(np.asarray(mon.state.mean), np.asarray(whole[0].state.mean),
+    shipped = np.asarray(whole[0].state.mean)
+    assert not np.allclose(np.asarray(mon.state.mean)[:shipped.shape[0]], shipped,
                            rtol=0, atol=1e-6)
