@@ -71,9 +71,7 @@ def test_calibrated_runs_take_the_bench_cameras_calibration(model):
     # before (no [scope]: the bench read the camera's error as the mechanics'), tip
     # 0.99 mm, x and y 0.10 and 0.06.
     config = with_mismatch(WorldConfig(duration_scale=0.1), "camera_calibration")
-    m, scoped = fm.calibrated_model(CAMERA_SEED, model, config)
-    n = model.endoscope.n_links
-    assert scoped and m.scope.mean.shape == (n + 6,)
+    # the bench wrote the camera's calibration (k: the scope prior's shape, tests/test_sensors.py)
     (seed, stat, written, _), = camera_check.camera_chi2([CAMERA_SEED], config, model)
     assert written and stat > chi2.ppf(CAMERA_CALIBRATION_LEVEL, 4), stat
     rows = fm.study_worlds([("camera_calibration", config)], [CAMERA_SEED], model, 50,
