@@ -488,9 +488,11 @@ def test_monitor_takes_a_calibrated_scopes_prior(model, sim, files, whole, tmp_p
     mean = np.concatenate([np.full(n, 0.05), [0.2, -0.1]])
     if camera:     # offset (0.3, -0.2) mm, 0.2 deg, +0.3 % scale, sds (0.1, 0.1, 0.2, 0.002)
         mean = np.concatenate([mean, [0.3, -0.2, 0.2, 0.003]])
-        cov = np.block([[cov, np.zeros((n + 2, 4))],
-                        [np.zeros((4, n + 2)), np.diag([0.1, 0.1, 0.2, 0.002]) ** 2]])
-    pose = PoseCalibration(ScopePrior(mean, cov), "", (1.0,), (0.02,), 500, 100.0, camera)
+        m = n + E.N_POSE
+        cov = np.block([[cov, np.zeros((m, E.N_CAMERA))],
+                        [np.zeros((E.N_CAMERA, m)), np.diag([0.1, 0.1, 0.2, 0.002]) ** 2]])
+    pose = PoseCalibration(ScopePrior(mean, cov), "", (1.0,), (0.02,), 500,
+                           camera_chi2=100.0, camera=camera)
     path = tmp_path / "scoped.toml"
     path.write_text(scope_model_text(default_model_path().read_text(), pose, "test"))
     assert set(tomllib.loads(path.read_text())["scope"]) == set(SCOPE_SCHEMA) | (

@@ -901,10 +901,9 @@ def _check_log(log: SensorLog, where: str) -> tuple[np.ndarray, ...]:
     return t, d, fc, cam
 
 
-def _check_size(n_samples: int, n_links: int, where: str, n: int | None = None) -> None:
+def _check_size(n_samples: int, n_links: int, n: int, where: str) -> None:
     """One line where a log's covariances would pass MAX_FILTER_BYTES; n: the
-    state's size (default N + N_EXTRA + N_POSE)."""
-    n = n_links + N_EXTRA + N_POSE if n is None else n
+    state's size (:func:`_n_state`)."""
     need = float(n_samples) * n * n * 8 * COV_ARRAYS
     if need > MAX_FILTER_BYTES:
         raise EndostateInputError(
@@ -1141,7 +1140,7 @@ def prepare_inputs(log: SensorLog, params: EndoscopeModelParams,
     """
     t, delta, fcell, cam = _check_log(log, where)
     n = t.shape[0]
-    _check_size(n, _n_links(params), where, _n_state(params))
+    _check_size(n, _n_links(params), _n_state(params), where)
     dts = np.diff(t)
     d = float(np.median(dts))
     win = float(params.window_s)
