@@ -26,7 +26,7 @@ import endostate  # noqa: F401,E402  (float64)
 from endostate.estimate.sensors import CAMERA_CALIBRATION_LEVEL  # noqa: E402
 from endostate.params import load_model  # noqa: E402
 from endostate.sim.world import WorldConfig, with_mismatch  # noqa: E402
-from filter_mismatch import calibration_of  # noqa: E402
+from endostate.validation.bench import calibrate_world  # noqa: E402
 
 
 def _line(row) -> str:
@@ -42,7 +42,7 @@ def camera_chi2(seeds, config: WorldConfig, model,
     rows = []
     for seed in seeds:
         with tempfile.TemporaryDirectory() as tmp:
-            pose = calibration_of(seed, model, config, Path(tmp)).pose
+            pose = calibrate_world(seed, model, config, tmp).pose
         if pose is None:
             rows.append((seed, float("nan"), False, "no pose calibration"))
         else:

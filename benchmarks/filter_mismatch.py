@@ -27,7 +27,6 @@ import argparse
 import json
 import shlex
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -36,10 +35,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import endostate  # noqa: F401,E402  (float64)
-from endostate.estimate.sensors import calibrate_sensors  # noqa: E402
-from endostate.params import Model, load_model  # noqa: E402
-from endostate.sim.world import (MISMATCHES, REFERENCE_COLUMN, WorldConfig,  # noqa: E402
-                                 simulate_calibration_sessions, with_mismatch)
+from endostate.params import load_model  # noqa: E402
+from endostate.sim.world import MISMATCHES, WorldConfig, with_mismatch  # noqa: E402
+from endostate.validation.bench import calibrated_world_model, has_scope  # noqa: E402
 from filter_accuracy import QUANTITIES, _merge, campaign_runs, evaluate, nees_band  # noqa: E402
 
 TARGET = (0.90, 0.98)
@@ -51,28 +49,12 @@ def mismatch_cases(scenarios, duration_scale: float = 1.0) -> list:
             for name in scenarios]
 
 
-def calibration_of(seed: int, model: Model, config: WorldConfig, tmp: Path):
-    """What ``endostate calibrate-sensors`` finds (sensors.SensorCalibration) on the
-    calibration session of world ``seed`` (config's mismatch); files under tmp."""
-    sess = simulate_calibration_sessions(Path(tmp) / "session", seed=seed,
-                                         model_path=model, config=config)
-    return calibrate_sensors([Path(sess.outdir) / sess.logs[0]], REFERENCE_COLUMN,
-                             model_path=model.path, out=Path(tmp) / "scope.toml")
-
-
-def calibrated_model(seed: int, model: Model, config: WorldConfig) -> tuple[Model, bool]:
-    """The model file ``endostate calibrate-sensors`` writes from the calibration
-    session of world ``seed`` (config's mismatch), and whether it has a [scope]."""
-    with tempfile.TemporaryDirectory() as tmp:
-        res = calibration_of(seed, model, config, Path(tmp))
-        return load_model(res.out), res.pose is not None and res.pose.prior is not None
-
-
 def study_worlds(cases, seeds, model, stride, method, log=print,
                  calibrate: bool = False) -> list[dict]:
     """Rows (one per case and camera setting) for cases [(name, WorldConfig)]: coverage,
     NEES/5 with its band, RMSE, and whether the row is in target. calibrate: filter
-    each world's runs with its calibrated model file (:func:`calibrated_model`)."""
+    each world's runs with its calibrated model file
+    (:func:`endostate.validation.bench.calibrated_world_model`)."""
     rows = []
     for name, config in cases:
         merged = {True: None, False: None}
@@ -82,8 +64,8 @@ def study_worlds(cases, seeds, model, stride, method, log=print,
             sims = campaign_runs(seed, 1, 1, model, config)
             used = model
             if calibrate:
-                used, has_scope = calibrated_model(seed, model, config)
-                scoped += has_scope
+                used, cal = calibrated_world_model(seed, model, config)
+                scoped += has_scope(cal)
                 walked += float(used.filter.force_walk_rel_per_sqrt_s) != float(
                     model.filter.force_walk_rel_per_sqrt_s)
             for camera in (True, False):

@@ -1,5 +1,7 @@
 """benchmarks/filter_mismatch.py, small: the calibrated study (--calibrate) filters each
-world's runs with the model file calibrate-sensors writes from that world's session.
+world's runs with the model file calibrate-sensors writes from that world's session
+(endostate.validation.bench); so does the coverage study's --calibrate, tested here too,
+where the session's pose calibration is already compiled.
 
 The scripts are imported from their paths (they are not part of the package); also
 benchmarks/camera_check.py's per-world chi-square.
@@ -13,9 +15,11 @@ from pathlib import Path
 import pytest
 from scipy.stats import chi2
 
+import endostate.validation.coverage as cov
 from endostate.estimate.sensors import CAMERA_CALIBRATION_LEVEL
 from endostate.params import load_model
 from endostate.sim.world import MISMATCHES, WorldConfig, with_mismatch
+from endostate.validation.bench import calibrated_world_model, has_scope
 
 
 def _script(name: str):
@@ -39,14 +43,14 @@ def model():
 
 
 def test_calibrated_model_is_the_worlds_scope(model):
-    m, scoped = fm.calibrated_model(SEED, model, WorldConfig())
-    assert scoped and m.scope is not None and m.name.endswith("_calibrated")
+    m, cal = calibrated_world_model(SEED, model, WorldConfig())
+    assert has_scope(cal) and m.scope is not None and m.name.endswith("_calibrated")
     # the world's gains, not the model file's (this world's G is 3-5 % off)
     assert abs(float(m.endoscope.force_gain) / float(model.endoscope.force_gain) - 1) > 0.01
     # joint friction: the session's fixes disagree with the chain, no [scope]
     config = WorldConfig()._replace(**MISMATCHES["joint_friction"].fields)
-    m, scoped = fm.calibrated_model(SEED, model, config)
-    assert not scoped and m.scope is None
+    m, cal = calibrated_world_model(SEED, model, config)
+    assert not has_scope(cal) and m.scope is None
 
 
 def test_calibrated_study_rows(model):
@@ -79,3 +83,19 @@ def test_calibrated_runs_take_the_bench_cameras_calibration(model):
     on = rows[0]
     assert on["camera"] and on["rmse_pos_mm"] < 0.45, on
     assert on["cov_tip_x_mm"] >= 0.9 and on["cov_tip_y_mm"] >= 0.9, on
+
+
+def test_coverage_replication_takes_its_worlds_calibration():
+    # endostate coverage --calibrate: the replication's run is filtered with the model
+    # file its own world's session gives (the same world: the session's calibrated
+    # gains cut this run's force error, the paper estimator's here (no filter to
+    # compile): 0.222 -> 0.144 N; its tip angle reads the LVDT alone and does not move)
+    config = cov.FilterCheckConfig(duration_scale=0.1, method="paper")
+    plain = cov.filter_replication(3, 3, config)
+    cal = cov.filter_replication(3, 3, config._replace(calibrate=True))
+    assert plain["scope"] is None and plain["model"] == "pentax_es3801"
+    assert cal["scope"] is True and cal["model"] == "pentax_es3801_calibrated"
+    assert cal["samples"] == plain["samples"] and cal["config"]["calibrate"]
+    pq, cq = plain["quantities"], cal["quantities"]
+    assert cq["force_n"]["rmse"] < 0.8 * pq["force_n"]["rmse"], (pq, cq)
+    assert cq["tip_theta_deg"]["rmse"] == pytest.approx(pq["tip_theta_deg"]["rmse"])

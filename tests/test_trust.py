@@ -249,7 +249,9 @@ def test_output_paths_are_checked_before_any_work(base, tmp_path, capsys, monkey
             (["filter", root / "logs" / "r01.parquet", "--out", a_dir, "--method", "paper"],
              "is a folder"),
             (["demo", "--out", a_file, "--quick", "--quiet"], "not a folder"),
-            (["coverage", "--out", a_file, "--reps", "1", "--quiet"], "not a folder")]:
+            (["coverage", "--out", a_file, "--reps", "1", "--quiet"], "not a folder"),
+            (["coverage", "--batches", "--calibrate", "--out", tmp_path / "c", "--quiet"],
+             "--calibrate")]:
         rc, _, err = run_cli(argv, capsys)
         assert_one_line_error(rc, err, fragment)
     if os.geteuid() != 0:  # root writes anywhere

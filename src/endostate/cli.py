@@ -34,7 +34,7 @@ from endostate.report import build_report
 from endostate.report.monitor_section import monitor_report
 from endostate.sim.world import simulate_calibration_sessions, simulate_campaign
 from endostate.validation.batches import BatchSBCConfig, run_batch_coverage
-from endostate.validation.coverage import run_coverage
+from endostate.validation.coverage import FilterCheckConfig, run_coverage
 
 
 def _cmd_simulate(args: argparse.Namespace) -> None:
@@ -108,6 +108,9 @@ def _cmd_features(args: argparse.Namespace) -> None:
 
 
 def _cmd_coverage(args: argparse.Namespace) -> None:
+    if args.batches and args.calibrate:
+        raise EndostateInputError("--calibrate", "applies to the filter replications, not to "
+                                                 "--batches")
     if args.batches:
         config = BatchSBCConfig(runs_per_batch=args.batch_runs, chains=args.chains,
                                 warmup=args.warmup, draws=args.draws, truth=args.truth)
@@ -118,7 +121,8 @@ def _cmd_coverage(args: argparse.Namespace) -> None:
         return
     result = run_coverage(reps=args.reps, filter_reps=args.filter_reps, out=args.out,
                           scheduler=args.scheduler, seed=args.seed, progress=not args.quiet,
-                          n_workers=args.workers)
+                          n_workers=args.workers,
+                          filter_config=FilterCheckConfig(calibrate=args.calibrate))
     print(result.text)
 
 
@@ -304,6 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--filter-reps", type=int, default=200,
                    help="filter replications, full simulated logs, half with camera fixes "
                         "(default 200; 0 to skip)")
+    v.add_argument("--calibrate", action="store_true",
+                   help="filter each filter replication's run with the model file its "
+                        "world's calibration session gives (calibrate-sensors), as a user "
+                        "calibrates a scope before its runs")
     v.add_argument("--scheduler", default=None,
                    help="address of an existing Dask scheduler (default: a local cluster)")
     v.add_argument("--batches", action="store_true",

@@ -96,6 +96,7 @@ from endostate.sim import features as sim_features
 from endostate.sim.features import simulate_features
 from endostate.sim.world import (RemovalTruth, WorldConfig, draw_removal_truth, draw_world,
                                  simulate_run, truth_frame)
+from endostate.validation.bench import calibrated_world_model, has_scope
 from endostate.validation.levels import FILTER_2SD_BAND, FILTER_QUANTITIES, LEVELS
 from endostate.validation.page import write_coverage_page
 
@@ -126,7 +127,10 @@ class FilterCheckConfig(NamedTuple):
     NEES samples per run (at uniformly drawn times), camera: "alternate"
     (even replications with fixes, odd without), "on" or "off";
     output_stride: outputs (and the samples the statistics pool) at every
-    output_stride-th sample, as in benchmarks/filter_accuracy.py."""
+    output_stride-th sample, as in benchmarks/filter_accuracy.py; calibrate:
+    filter each run with the model file its world's calibration session gives
+    (:func:`endostate.validation.bench.calibrated_world_model`), as a user
+    calibrates a scope before its runs."""
 
     duration_scale: float = 0.3
     method: str = "ukf"
@@ -134,6 +138,7 @@ class FilterCheckConfig(NamedTuple):
     nees_per_run: int = 1
     camera: str = "alternate"
     output_stride: int = 10
+    calibrate: bool = False
 
 
 class CoverageResult(NamedTuple):
@@ -385,6 +390,10 @@ def filter_replication(index: int, seed: int, config: FilterCheckConfig = Filter
     wc = WorldConfig(duration_scale=config.duration_scale)
     world = draw_world(int(s_world), model, 1, wc)
     sim = simulate_run(np.random.default_rng(int(s_run)), world, 0, wc)
+    scope = None
+    if config.calibrate:  # the same world: draw_world(s_world, model, 1, wc)
+        model, cal = calibrated_world_model(int(s_world), model, wc)
+        scope = has_scope(cal)
     log = sim.log
     if not camera:
         nan = np.full(log.n_samples, np.nan)
@@ -411,7 +420,8 @@ def filter_replication(index: int, seed: int, config: FilterCheckConfig = Filter
     summary = {k: (v if isinstance(v, (int, float, str, bool)) else str(v))
                for k, v in result.summary.items()}
     return {"index": int(index), "seed": int(seed), "config": config._asdict(),
-            "camera": camera, "samples": int(log.n_samples), "quantities": quantities,
+            "camera": camera, "model": model.name, "scope": scope, "samples": int(log.n_samples),
+            "quantities": quantities,
             "filter_summary": summary, "seconds": time.perf_counter() - t0}
 
 

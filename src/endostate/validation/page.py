@@ -29,7 +29,8 @@ class CoverageData(NamedTuple):
     :func:`endostate.validation.coverage.summarize` (possibly empty);
     diagnostics: one row of sampler diagnostics over the replications (empty
     dict: none); sbc_recs: the removal-model replications' records (ranks,
-    held-out PITs); reps, filter_reps: how many of each came back; failures:
+    held-out PITs); reps, filter_reps: how many of each came back;
+    filter_scoped: filter replications whose calibration wrote a pose [scope]; failures:
     one line a failed replication; sbc, filter_config: the study's settings;
     levels_nominal: the nominal levels; filter_band: the 2-sd target band.
     """
@@ -42,6 +43,7 @@ class CoverageData(NamedTuple):
     sbc_recs: list
     reps: int
     filter_reps: int
+    filter_scoped: int
     failures: tuple[str, ...]
     sbc: object
     filter_config: object
@@ -69,7 +71,9 @@ def coverage_data(tables: dict, sbc_recs: list[dict], flt_recs: list[dict], sbc,
     return CoverageData(levels=tables["levels"], parameters=tables["parameters"],
                         ranks=tables["ranks"], filter=tables["filter"],
                         diagnostics=dict(tables["diagnostics"] or {}), sbc_recs=list(sbc_recs),
-                        reps=len(sbc_recs), filter_reps=len(flt_recs), failures=tuple(failures),
+                        reps=len(sbc_recs), filter_reps=len(flt_recs),
+                        filter_scoped=sum(bool(r.get("scope")) for r in flt_recs),
+                        failures=tuple(failures),
                         sbc=sbc, filter_config=filter_config, seed=seed, seconds=seconds,
                         levels_nominal=tuple(levels), filter_band=tuple(filter_band))
 
@@ -137,7 +141,8 @@ def filter_section(d: CoverageData) -> Section | None:
         "figure": Figure(fg.filter_coverage_figure(d.filter, d.filter_band), "filter coverage"),
         "table": Table(d.filter), "duration_scale": fc.duration_scale, "method": fc.method,
         "smoothed": bool(fc.smooth and fc.method != "paper"), "nees_per_run": fc.nees_per_run,
-        "band": d.filter_band})
+        "band": d.filter_band, "calibrated": bool(fc.calibrate),
+        "runs": d.filter_reps, "scoped": d.filter_scoped})
 
 
 def diagnostics_section(d: CoverageData) -> Section | None:
