@@ -55,7 +55,8 @@ def _cmd_calibrate_sensors(args: argparse.Namespace) -> None:
     extra = {} if args.reference_sd_n is None else {"reference_sd_n": args.reference_sd_n}
     result = calibrate_sensors(args.logs, args.reference_column, model_path=args.model,
                                out=args.out, spindle_rpm=args.spindle_rpm,
-                               pose=not args.gains_only, **extra)
+                               pose=not args.gains_only, camera_targets=args.camera_target,
+                               **extra)
     print(result.format())
 
 
@@ -228,7 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration-session", action="store_true",
                    help="write a sensor-calibration session of the seed's scope instead of a "
                         "campaign: presses at several bends and forces against a reference "
-                        "column ref_force_n, on the scope --mismatch names; --runs and "
+                        "column ref_force_n, on the scope --mismatch names, and the camera's "
+                        "fixes of a target of known pose (targets/); --runs and "
                         "--batches are not used "
                         "(endostate.sim.world.simulate_calibration_sessions)")
 
@@ -250,6 +252,11 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--gains-only", action="store_true",
                    help="fit a1, a0, G only: no pose calibration ([scope]: the joint "
                         "compliances and pose discrepancy from the logs' camera fixes)")
+    k.add_argument("--camera-target", type=Path, nargs="+", default=[], metavar="TARGET",
+                   help="logs of the bench camera fixing a target of known pose (columns "
+                        "t_s, cam_*, target_x_mm, target_y_mm, target_theta_deg): the "
+                        "camera's offset, rotation and scale, fitted first "
+                        "(endostate.estimate.camera_target)")
 
     f = _command(sub, "filter", _cmd_filter,
                  "estimate pose, force and slack over a log (endostate.estimate.run.filter_file)",

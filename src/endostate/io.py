@@ -40,6 +40,8 @@ from endostate.errors import EndostateInputError
 
 LOG_REQUIRED = ("t_s", "delta_mm", "fcell_n")
 LOG_CAMERA = ("cam_x_mm", "cam_y_mm", "cam_theta_deg")
+#: A camera target log's known target pose (estimate/camera_target.py), beside t_s and LOG_CAMERA.
+TARGET_POSE = ("target_x_mm", "target_y_mm", "target_theta_deg")
 
 RUNS_COLUMNS = ("run_id", "batch", "log", "spindle_rpm", "tool_diameter_mm",
                 "grind_start_s", "grind_end_s", "mass_before_g", "mass_after_g")

@@ -55,7 +55,10 @@ The bench camera's own calibration k (offset, rotation about the base, scale
 error: estimate/endoscope.py, camera_frame) is in the chain's state too, prior
 calibration_camera_*: without it a camera error is read as the scope's pose
 discrepancy, which then biases every run without a camera. The free fixes at
-the session's bends give k (the free shape is geometry), the loaded ones (c, d).
+the session's bends give k (the free shape is geometry), the loaded ones (c, d);
+where the bench also fixed a target of known pose (``--camera-target``,
+estimate/camera_target.py), that fit is k's prior instead of the
+calibration_camera_* sds, and k is measured apart from the scope's shape.
 k is written, and the runs then carry it as constants of their state, only
 where its chi-square against an exact camera passes the
 ``CAMERA_CALIBRATION_LEVEL`` quantile (:func:`camera_test`); else the camera is
@@ -138,6 +141,8 @@ from scipy.stats import chi2
 
 from endostate.errors import EndostateInputError
 from endostate.estimate import endoscope as E
+from endostate.estimate.camera_target import (CameraTargetFit, fit_camera_target,
+                                              read_camera_target)
 from endostate.io import SensorLog, atomic_path, numeric_column, read_log, read_table
 from endostate.params import (SCHEMA, SCOPE_CAMERA_SCHEMA, SCOPE_SCHEMA, Model, ScopePrior,
                               default_model_path, load_model, model_from_text)
@@ -284,7 +289,8 @@ class PoseCalibration(NamedTuple):
     (reason says why); nis_per_dof, refused_share: (L,) per log with camera fixes
     (NaN where a log has none); loaded_fixes: camera fixes under load, all logs;
     camera_chi2: k's chi-square against an exact camera (4 dof); camera: whether
-    prior holds k."""
+    prior holds k; target: the camera target's fit that was k's prior (None: the
+    calibration_camera_* sds)."""
 
     prior: Optional[ScopePrior]
     reason: str
@@ -293,6 +299,7 @@ class PoseCalibration(NamedTuple):
     loaded_fixes: int
     camera_chi2: float = float("nan")
     camera: bool = False
+    target: Optional[CameraTargetFit] = None
 
     def format(self) -> str:
         """One line: what was calibrated, or why not."""
@@ -320,7 +327,8 @@ class PoseCalibration(NamedTuple):
 class SensorCalibration(NamedTuple):
     """What :func:`calibrate_sensors` did: the fit, the base model's a1, a0, G
     (3,), the logs and their sha256, the model file written and its text, and
-    the pose calibration (None where not asked)."""
+    the pose calibration (None where not asked), the force walk, and the camera
+    target's fit (None without camera_targets)."""
 
     fit: TensionFit
     base: np.ndarray
@@ -331,6 +339,7 @@ class SensorCalibration(NamedTuple):
     text: str
     pose: Optional[PoseCalibration] = None
     walk: Optional[ForceWalkFit] = None
+    camera_target: Optional[CameraTargetFit] = None
 
     def format(self) -> str:
         """Fitted values with sds, a line each, the residual check, the pose
@@ -352,6 +361,8 @@ class SensorCalibration(NamedTuple):
                          f"over {w.hold_s:.1f} s of holds" if w.found else
                          f"force walk: not fitted ({w.hold_s:.1f} s of holds, expected at "
                          f"least {MIN_HOLD_S:g} s)")
+        if self.camera_target is not None:
+            lines.append(self.camera_target.format())
         if self.pose is not None:
             lines.append(self.pose.format())
         lines.append(f"model file: {self.out}")
@@ -781,14 +792,15 @@ def _posterior_block(est: E.EndoscopeEstimate) -> ScopePrior:
     return ScopePrior(mean=mean, cov=0.5 * (cov + cov.T))
 
 
-def calibration_prior(model: Model) -> ScopePrior:
+def calibration_prior(model: Model, camera: Optional[CameraTargetFit] = None) -> ScopePrior:
     """The pose calibration's starting prior of (c, d, k): the model's [filter]
     priors (its [scope] ignored) with a base-to-tip grade of the log compliances
     added, c_i += g v_i, g ~ N(0, calibration_stiffness_grade_log_sd^2), v_i = 1 -
     2 (i + 1/2) / N, and the camera's calibration k (offset x, y mm, rotation deg,
     scale error) as states with the calibration_camera_* sds, independent (module
-    doc, "Pose calibration"). (N + 6,) mean, (N + 6, N + 6) covariance; camera
-    constants zero (k is all in the states)."""
+    doc, "Pose calibration"), or, where the bench saw a target of known pose
+    (camera: estimate/camera_target.py), that fit's mean and covariance.
+    (N + 6,) mean, (N + 6, N + 6) covariance."""
     n = model.endoscope.n_links
     f = model.filter
     base = E.filter_scope_prior(f, n)
@@ -801,8 +813,13 @@ def calibration_prior(model: Model) -> ScopePrior:
                       float(f.calibration_camera_scale_sd)])
     cov = np.zeros((m + E.N_CAMERA,) * 2)
     cov[:m, :m] = np.asarray(base.cov) + g * g * np.outer(v, v)
-    cov[m:, m:] = np.diag(ksd ** 2)
-    return ScopePrior(mean=np.zeros(m + E.N_CAMERA), cov=cov)
+    mean = np.zeros(m + E.N_CAMERA)
+    if camera is None:
+        cov[m:, m:] = np.diag(ksd ** 2)
+    else:
+        mean[m:] = np.asarray(camera.mean, float)
+        cov[m:, m:] = np.asarray(camera.cov, float)
+    return ScopePrior(mean=mean, cov=cov)
 
 
 def camera_test(prior: ScopePrior) -> tuple[ScopePrior, float, bool]:
@@ -824,13 +841,16 @@ def camera_test(prior: ScopePrior) -> tuple[ScopePrior, float, bool]:
 
 
 def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray], model: Model,
-                    names: Sequence[str], spindle_rpm: float | None = None) -> PoseCalibration:
+                    names: Sequence[str], spindle_rpm: float | None = None,
+                    camera: Optional[CameraTargetFit] = None) -> PoseCalibration:
     """The scope's prior of (c, d) from calibration logs with camera fixes
     (module doc, "Pose calibration"). logs: (L,) SensorLogs; references: (L,)
     the reference tip force (T,) N of each; model: the gains-calibrated model
     (its own [scope] is ignored: the chain starts from :func:`calibration_prior`);
-    names: (L,) for messages. Logs without camera fixes are skipped."""
-    prior = calibration_prior(model)
+    names: (L,) for messages; camera: the camera's calibration from a target of
+    known pose, k's prior (else the calibration_camera_* sds). Logs without
+    camera fixes are skipped."""
+    prior = calibration_prior(model, camera)
     nis, refused, loaded, seen_camera = [], [], 0, False
     for log, ref, name in zip(logs, references, names):
         cam = np.isfinite(log.cam_x_mm) & np.isfinite(log.cam_y_mm)
@@ -870,8 +890,8 @@ def fit_scope_prior(logs: Sequence[SensorLog], references: Sequence[np.ndarray],
     if loaded < MIN_LOADED_FIXES:
         return PoseCalibration(None, f"{loaded} camera fixes under load (expected at least "
                                      f"{MIN_LOADED_FIXES})", tuple(nis), tuple(refused), loaded)
-    scope, stat, camera = camera_test(prior)
-    return PoseCalibration(scope, "", tuple(nis), tuple(refused), loaded, stat, camera)
+    scope, stat, held = camera_test(prior)
+    return PoseCalibration(scope, "", tuple(nis), tuple(refused), loaded, stat, held, camera)
 
 
 def scope_model_text(text: str, pose: Optional[PoseCalibration], source: str) -> str:
@@ -906,10 +926,13 @@ def scope_model_text(text: str, pose: Optional[PoseCalibration], source: str) ->
                    "camera_offset_sds_mm": [float(sd[i]), float(sd[i + 1])],
                    "camera_rotation_sd_deg": float(sd[i + 2]),
                    "camera_scale_error_sd": float(sd[i + 3])}
+            seen = ("" if pose.target is None else
+                    f", from a prior fitted to {pose.target.kept} fixes of a target of known "
+                    f"pose")
             how = (f"the bench camera's calibration (offset, rotation about the base, scale "
                    f"error; chi-square {pose.camera_chi2:.1f} against an exact camera, 4 dof), "
-                   f"fitted with the compliances and the discrepancy from the same fixes, the "
-                   f"correlation being that of all of them")
+                   f"fitted with the compliances and the discrepancy from the same fixes{seen}, "
+                   f"the correlation being that of all of them")
             doc["scope"].update({key: {"value": cam[key], "unit": SCOPE_CAMERA_SCHEMA[key][1],
                                        "source": f"{how}; {what}; {source}"}
                                  for key in SCOPE_CAMERA_SCHEMA})
@@ -934,11 +957,14 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
                       model_path: str | Path | None = None, out: str | Path | None = None,
                       spindle_rpm: float | None = None,
                       reference_sd_n: float = DEFAULT_REFERENCE_SD_N,
-                      command: str | None = None, pose: bool = True) -> SensorCalibration:
+                      command: str | None = None, pose: bool = True,
+                      camera_targets: Sequence[str | Path] = ()) -> SensorCalibration:
     """Fit a1, a0, G from calibration logs and write a scope-specific model file
     (``endostate calibrate-sensors``), with the pose calibration's ``[scope]``
     where the logs' camera fixes allow it (module doc; pose=False: gains only,
-    ``--gains-only``).
+    ``--gains-only``). camera_targets: logs of the camera fixing a target of known
+    pose (``--camera-target``, estimate/camera_target.py), fitted together as the
+    pose calibration's prior of the camera's calibration.
 
     log_paths: sensor logs (DESIGN 7) with a reference tip-force column
     ``reference_column`` (N). model_path: base model file (default: the
@@ -977,6 +1003,12 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
         logs.append(log)
         refs.append(ref)
     names = [str(p) for p in paths]
+    target_paths = [Path(p) for p in camera_targets]
+    target = None
+    if target_paths:
+        read = [read_camera_target(p) for p in target_paths]
+        target = fit_camera_target([r[0] for r in read], [r[1] for r in read], model,
+                                   where=", ".join(map(str, target_paths)))
     for w, name in zip(wins, names):
         # a log that identifies the fit on its own is checked on its own first,
         # so the log that disagrees is the one named
@@ -1006,12 +1038,15 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
             parts += ["--reference-sd-n", str(reference_sd_n)]
         if not pose:
             parts += ["--gains-only"]
+        if target_paths:
+            parts += ["--camera-target", *map(str, target_paths)]
         parts += ["--out", str(out)]
         command = shlex.join(parts)
     logs_desc = "; ".join(f"{p.name} sha256 {h}" for p, h in zip(paths, hashes))
+    targets_desc = "".join(f"; camera target {p.name} sha256 {_sha256(p)}" for p in target_paths)
     source = (f"fitted to {len(paths)} calibration log(s) against reference column "
-              f"'{reference_column}' ({logs_desc}); base model {base_path.name} sha256 "
-              f"{model.fingerprint}; command: {command}")
+              f"'{reference_column}' ({logs_desc}{targets_desc}); base model {base_path.name} "
+              f"sha256 {model.fingerprint}; command: {command}")
     walk = fit_force_walk(wins, window_s, float(f.force_walk_n_per_sqrt_s))
     text = calibrated_model_text(base_path.read_text(encoding="utf-8"), fit, source,
                                  misfit_rel=misfit_rel_sd(fit, wins),
@@ -1019,7 +1054,7 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
     found = None
     if pose:
         gains = model_from_text(text, out)
-        found = fit_scope_prior(logs, refs, gains, names, spindle_rpm=rpm)
+        found = fit_scope_prior(logs, refs, gains, names, spindle_rpm=rpm, camera=target)
     # a [scope] of the base is dropped either way: a new session calibrates afresh
     text = scope_model_text(text, found, source)
     with atomic_path(out) as tmp:
@@ -1031,4 +1066,4 @@ def calibrate_sensors(log_paths: Sequence[str | Path], reference_column: str,
                                            f"({exc.what})") from None
     return SensorCalibration(fit=fit, base=base, logs=tuple(str(p) for p in paths),
                              sha256=tuple(hashes), reference_column=reference_column, out=out,
-                             text=text, pose=found, walk=walk)
+                             text=text, pose=found, walk=walk, camera_target=target)

@@ -65,7 +65,8 @@ import pandas as pd
 from scipy.signal import lfilter
 
 from endostate.errors import EndostateInputError, whole_number
-from endostate.io import (SensorLog, log_frame, staged_folder, write_campaign_runs, write_log,
+from endostate.io import (LOG_CAMERA, TARGET_POSE, SensorLog, log_frame, staged_folder,
+                          write_campaign_runs, write_log,
                           write_table, write_text)
 from endostate.parallel import check_threads, thread_map
 from endostate.params import EndoscopeParams, Model, load_model
@@ -1170,6 +1171,57 @@ def simulate_calibration_session(seed: Any, world: World,
                               spindle_rpm=float(rpm), max_residual_rad=float(residual))
 
 
+class CameraTargetConfig(NamedTuple):
+    """A camera check on the bench: a target (a fiducial on a jig) held at known
+    poses in the scope's base frame, ``hold_s`` at each, in turn, the camera
+    fixing it at its rate with its noise, dropouts and gross outliers and through
+    the world's camera calibration error (``world.mismatch``). poses: (x mm,
+    y mm, theta deg) each; assumed: a jig of five poses, four in the working
+    volume of the session's tips (free tips at 90-150 deg lie at x 56-62 mm,
+    y 10-48 mm) and one nearer the base, so that scale and offset separate
+    (offset sds 0.09 / 0.06 mm with it, 0.12 / 0.07 with a fifth pose at 40 mm
+    from the base; worlds 100-119). The jig's poses are taken as exact. The
+    default lasts 10 s."""
+
+    poses: tuple = ((55.0, 50.0, 90.0), (60.0, 35.0, 110.0), (62.0, 20.0, 130.0),
+                    (60.0, 8.0, 150.0), (25.0, 20.0, 60.0))
+    hold_s: float = 2.0
+
+    def check(self) -> "CameraTargetConfig":
+        """Raise EndostateInputError for a target check that cannot be run."""
+        poses = np.asarray(self.poses, float)
+        if poses.ndim != 2 or poses.shape[1] != 3 or not np.all(np.isfinite(poses)):
+            raise EndostateInputError("CameraTargetConfig", "poses: expected (x mm, y mm, "
+                                                            "theta deg) triples")
+        if not (np.isfinite(self.hold_s) and self.hold_s > 0):
+            raise EndostateInputError("CameraTargetConfig", "hold_s must be positive")
+        return self
+
+
+def simulate_camera_target(seed: Any, world: World,
+                           target: CameraTargetConfig = CameraTargetConfig(),
+                           config: WorldConfig = WorldConfig()) -> pd.DataFrame:
+    """The camera's fixes of a bench target at known poses (:class:`CameraTargetConfig`;
+    estimate/camera_target.py reads and fits it). Columns: t_s, cam_x_mm,
+    cam_y_mm, cam_theta_deg (NaN where no fix), target_x_mm, target_y_mm,
+    target_theta_deg (the pose held at that sample). The camera is the
+    world's: config's rate, noise, dropouts and outliers, world.mismatch's
+    calibration error and latency. seed: int, SeedSequence or Generator."""
+    target.check()
+    rng = _rng(seed)
+    poses = np.asarray(target.poses, float)
+    fs = config.sample_rate_hz
+    per = int(round(target.hold_s * fs))
+    held = np.repeat(poses, per, axis=0)
+    t = np.arange(held.shape[0]) / fs
+    truth = np.column_stack([held[:, 0], held[:, 1], np.deg2rad(held[:, 2])])
+    cam, _, _ = _camera(rng, t, truth, config, world.mismatch)
+    cols = {"t_s": t}
+    cols.update({c: cam[:, i] for i, c in enumerate(LOG_CAMERA)})
+    cols.update({c: held[:, i] for i, c in enumerate(TARGET_POSE)})
+    return pd.DataFrame(cols)
+
+
 class CalibrationSessionSummary(NamedTuple):
     """What :func:`simulate_calibration_sessions` wrote."""
 
@@ -1180,6 +1232,7 @@ class CalibrationSessionSummary(NamedTuple):
     reference_column: str
     logs: tuple
     seconds: float
+    targets: tuple = ()
 
 
 def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed: int = 0,
@@ -1188,7 +1241,9 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
                                   session: CalibrationSessionConfig = CalibrationSessionConfig(),
                                   config: WorldConfig = WorldConfig(),
                                   log_format: str = "parquet",
-                                  mismatch=()) -> CalibrationSessionSummary:
+                                  mismatch=(),
+                                  target: CameraTargetConfig = CameraTargetConfig()
+                                  ) -> CalibrationSessionSummary:
     """Write sensor-calibration sessions of the world of ``seed``
     (``endostate simulate OUTDIR --calibration-session [--mismatch NAME]``).
 
@@ -1198,7 +1253,10 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
     (3, i). mismatch: scenario names as for :func:`simulate_campaign`. Files: ``logs/calNN.parquet`` (the
     DESIGN 7 columns and ``ref_force_n``), ``truth/calNN.parquet`` (as a
     campaign's truth), ``truth/endoscope.json`` (the true scope: a1, a0, G, K)
-    and ``calibration_session.json`` (seed, model, protocol, presses). outdir:
+    and ``calibration_session.json`` (seed, model, protocol, presses); with the
+    camera also ``targets/calNN.parquet``, the camera's fixes of a target of
+    known pose (:func:`simulate_camera_target`, ``target``; stream (5, i)).
+    outdir:
     a new or empty folder, or an earlier session folder (files replaced
     atomically).
     """
@@ -1221,7 +1279,8 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
     model = model_path if isinstance(model_path, Model) else load_model(model_path)
     world = draw_world(seed, model, 1, config)
     width = max(2, len(str(n_sessions)))
-    logs, presses = [], []
+    target.check()
+    logs, presses, targets = [], [], []
     for i in range(int(n_sessions)):
         sim = simulate_calibration_session(np.random.default_rng(_child(seed, 3, i)), world,
                                            session, config)
@@ -1232,6 +1291,11 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
         write_table(frame, outdir / rel)
         write_table(truth_frame(sim), outdir / "truth" / f"{name}.{log_format}")
         logs.append(rel)
+        if camera:
+            rel_t = f"targets/{name}.{log_format}"
+            write_table(simulate_camera_target(np.random.default_rng(_child(seed, 5, i)), world,
+                                               target, config), outdir / rel_t)
+            targets.append(rel_t)
         presses.append({"log": rel, "bend_deg": sim.press_bend_deg.tolist(),
                         "force_n": sim.press_force_n.tolist(),
                         "spindle_rpm_true": sim.spindle_rpm,
@@ -1247,9 +1311,12 @@ def simulate_calibration_sessions(outdir: str | Path, n_sessions: int = 1, seed:
             "reference_note": "dynamometer at the tip: white noise of reference_sd_n, gain exact "
                               "(assumed)",
             "duration_s": session.duration_s, "session": session._asdict(), "logs": logs,
-            "presses": presses}
+            "presses": presses, "targets": targets,
+            "target": {"poses": [list(p) for p in target.poses], "hold_s": target.hold_s,
+                       "note": "the camera fixing a target on a jig at known poses (assumed "
+                               "exact), through the scope's camera"}}
     write_text(json.dumps(meta, indent=2) + "\n", outdir / "calibration_session.json")
     return CalibrationSessionSummary(outdir=str(outdir), sessions=int(n_sessions), seed=int(seed),
                                      duration_s=float(session.duration_s),
                                      reference_column=REFERENCE_COLUMN, logs=tuple(logs),
-                                     seconds=time.perf_counter() - start)
+                                     seconds=time.perf_counter() - start, targets=tuple(targets))
