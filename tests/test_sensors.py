@@ -18,11 +18,13 @@ from scipy import stats
 from endostate import cli
 from endostate.errors import EndostateInputError
 from endostate.estimate import sensors as S
+from endostate.estimate.camera_target import fit_camera_target
 from endostate.estimate.endoscope import filter_arrays
 from endostate.params import SCHEMA, default_model_path, load_model
 from endostate.sim.world import (MISMATCHES, REFERENCE_COLUMN, CalibrationSessionConfig,
-                                 WorldConfig, draw_world, simulate_calibration_session,
-                                 simulate_calibration_sessions, simulate_run, with_mismatch)
+                                 CameraTargetConfig, WorldConfig, draw_world,
+                                 simulate_calibration_session, simulate_calibration_sessions,
+                                 simulate_camera_target, simulate_run, with_mismatch)
 
 # one worker runs this module: its module-scoped fixtures are built once, not once
 # a worker (pyproject: --dist loadgroup)
@@ -529,3 +531,103 @@ def test_pose_calibration_measures_the_bench_camera(model, tmp_path):
     # k is constant (no process noise): the log can only narrow it
     sd_k = np.sqrt(np.diagonal(ds["state_cov"].values, axis1=1, axis2=2)[:, -4:])
     assert np.all(sd_k[-1] <= np.sqrt(np.diag(cov[n + 2:, n + 2:])) * (1 + 1e-9))
+
+
+# --- the bench camera's target (estimate/camera_target.py) ---------------------------
+
+TARGET_WORLD = 107   # camera_calibration: offset (0.115, 0.284) mm, 0.363 deg, -0.4 % scale
+
+
+def _target_fixes(seed, model, target=None):
+    """(fixes, poses, true k) of the camera_calibration world seed's target log."""
+    config = with_mismatch(WorldConfig(), "camera_calibration")
+    world = draw_world(seed, model, 1, config)
+    df = simulate_camera_target(np.random.default_rng(seed), world,
+                                CameraTargetConfig() if target is None else target, config)
+    cam = df[["cam_x_mm", "cam_y_mm", "cam_theta_deg"]].to_numpy()
+    pose = df[["target_x_mm", "target_y_mm", "target_theta_deg"]].to_numpy()
+    ok = np.all(np.isfinite(cam), axis=1)
+    mt = world.mismatch
+    return cam[ok], pose[ok], np.r_[mt.camera_offset_mm, mt.camera_rotation_deg,
+                                    mt.camera_scale - 1.0]
+
+
+def test_camera_target_fit_covers_the_worlds_camera(model):
+    # 20 miscalibrated cameras, 10 s of the default jig each: the sum of the fits'
+    # z^2 against the true k is chi-square with 80 dof if each stated covariance is
+    # right; it must lie inside that distribution's central 1 - LEVEL. The gate
+    # refuses the gross outliers (DESIGN 6: 2 % of fixes, 5-20 mm off, well past the
+    # gate's 2 mm): the refused share lies within 1-3.5 % (2 % +- 3 binomial sds at
+    # about 5,000 fixes, plus the gate's 0.1 % of good fixes).
+    z2, kept, refused = 0.0, 0, 0
+    for seed in range(100, 120):
+        cam, pose, k_true = _target_fixes(seed, model)
+        fit = fit_camera_target([cam], [pose], model)
+        e = fit.mean - k_true
+        z2 += float(e @ np.linalg.solve(fit.cov, e))
+        kept, refused = kept + fit.kept, refused + fit.refused
+    lo, hi = stats.chi2.ppf([LEVEL / 2, 1 - LEVEL / 2], 80)
+    assert lo < z2 < hi, z2
+    assert 0.01 < refused / (kept + refused) < 0.035, (kept, refused)
+
+
+def _target_log(tmp_path, cam, pose, name="t.csv"):
+    df = pd.DataFrame(np.column_stack([np.arange(cam.shape[0]) / 30.0, cam, pose]),
+                      columns=["t_s", "cam_x_mm", "cam_y_mm", "cam_theta_deg", "target_x_mm",
+                               "target_y_mm", "target_theta_deg"])
+    df.to_csv(tmp_path / name, index=False)
+    return tmp_path / name
+
+
+def test_bad_camera_targets_stop_with_one_line(session_dir, model, tmp_path, capsys):
+    cam, pose, _ = _target_fixes(TARGET_WORLD, model)
+    r = np.hypot(pose[:, 0], pose[:, 1])[:, None]
+    distorted = cam.copy()
+    distorted[:, :2] += 0.1 * (r - 50.0) ** 2 / r * pose[:, :2] / 50.0   # a radial bow, 1.2 mm
+    one_pose = CameraTargetConfig(poses=((60.0, 35.0, 110.0),), hold_s=10.0)
+    c1, p1, _ = _target_fixes(TARGET_WORLD, model, one_pose)
+    cases = [(_target_log(tmp_path, cam, pose).read_text().replace("target_x_mm", "tx"),
+              "no column(s) target_x_mm"),
+             (_target_log(tmp_path, cam[:20], pose[:20]).read_text(), "20 target fixes"),
+             (_target_log(tmp_path, c1, p1).read_text(), "do not pin the camera down"),
+             (_target_log(tmp_path, distorted, pose).read_text(), "disagree with a camera")]
+    log = session_dir / "logs" / "cal01.parquet"
+    for text, words in cases:
+        path = tmp_path / "target.csv"
+        path.write_text(text)
+        out = tmp_path / "m.toml"
+        rc = cli.main(["calibrate-sensors", str(log), "--reference-column", REFERENCE_COLUMN,
+                       "--camera-target", str(path), "--out", str(out)])
+        err = capsys.readouterr().err
+        assert rc == 2 and not out.exists(), (words, err)
+        assert len(err.strip().splitlines()) == 1 and words in err and str(path) in err, err
+
+
+def test_camera_target_lets_the_bench_see_a_camera_its_bends_do_not(model, tmp_path):
+    # World 107's camera error reads, on the session's free bends, as slack and pose
+    # discrepancy: without the target its chi-square stays under the 0.9999 quantile
+    # (10.5 on this short session) and the camera is taken as exact. With the session's
+    # target log the camera's k is measured apart from the scope's shape: written,
+    # the true k inside its 99.9 % ellipsoid, the rotation's sd 0.03 deg (0.21 from
+    # the bends alone, docs/decisions.md), and the file's source names the target.
+    config = with_mismatch(WorldConfig(), "camera_calibration")
+    sess = simulate_calibration_sessions(tmp_path / "s", seed=TARGET_WORLD, model_path=model,
+                                         session=SHORT, config=config)
+    assert sess.targets == ("targets/cal01.parquet",)
+    log = Path(sess.outdir) / sess.logs[0]
+    target = Path(sess.outdir) / sess.targets[0]
+    *_, k_true = _target_fixes(TARGET_WORLD, model)
+    level = stats.chi2.ppf(S.CAMERA_CALIBRATION_LEVEL, 4)
+    alone = S.calibrate_sensors([log], REFERENCE_COLUMN, out=tmp_path / "a.toml").pose
+    assert alone.prior is not None and not alone.camera and alone.camera_chi2 < level
+    res = S.calibrate_sensors([log], REFERENCE_COLUMN, out=tmp_path / "t.toml",
+                              camera_targets=[target])
+    pose, n = res.pose, model.endoscope.n_links
+    assert pose.camera and pose.target is not None and pose.camera_chi2 > 3 * level
+    mean, cov = np.asarray(pose.prior.mean), np.asarray(pose.prior.cov)
+    e = mean[n + 2:] - k_true
+    assert e @ np.linalg.solve(cov[n + 2:, n + 2:], e) < stats.chi2.ppf(1 - LEVEL, 4)
+    assert np.sqrt(cov[n + 4, n + 4]) < 0.05
+    source = tomllib.loads(res.out.read_text())["scope"]["camera_offset_mm"]["source"]
+    assert "target of known pose" in source and S._sha256(target) in source
+    assert "camera target:" in res.format()

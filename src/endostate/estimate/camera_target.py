@@ -27,8 +27,10 @@ target's known pose at that sample, base frame; the jig taken as exact).
 Checks (one line each): a missing column; fewer than ``MIN_TARGET_FIXES``
 kept fixes; poses that do not pin k down (any of its sds past
 ``MAX_TARGET_SD``: hold the target at more distinct poses); fixes that a
-similarity transform does not explain (kept fixes' mean NIS per element past
-``MAX_TARGET_NIS_PER_DOF``: lens distortion, a wrong jig pose).
+similarity transform does not explain: the kept fixes' mean NIS per element
+past ``MAX_TARGET_NIS_PER_DOF`` (a camera far noisier than stated), or their
+means at each pose off the fit past the ``MISFIT_LEVEL`` quantile of their
+chi-square (:func:`pose_misfit`: lens distortion, a wrong jig pose).
 """
 
 from __future__ import annotations
@@ -56,7 +58,26 @@ MAX_TARGET_SD = (0.15, 0.15, 0.1, 0.003)
 #: Largest mean NIS per element of the kept fixes: past it the camera's error is
 #: not a similarity transform (or a jig pose is wrong).
 MAX_TARGET_NIS_PER_DOF = 3.0
+#: Level of the misfit test on the fixes' means at each pose (:func:`pose_misfit`).
+MISFIT_LEVEL = 0.9999
 _ITERATIONS = 8
+
+
+def pose_misfit(residuals: np.ndarray, poses: np.ndarray, w: np.ndarray,
+                scale: float = 1.0) -> tuple[float, int]:
+    """Chi-square of the fit's mean residual at each distinct target pose, and its
+    degrees of freedom (3 a pose less the 4 of k; 0 or less: no test). residuals,
+    poses: (M, 3); w: (3,) inverse variances of one fix; scale: the fixes' noise
+    variance relative to w's (>= 1 where they scatter more than stated). A camera
+    whose error is a similarity leaves each pose's mean residual at its noise;
+    lens distortion or a wrong pose shows there, where single fixes' scatter hides
+    it."""
+    _, group = np.unique(poses, axis=0, return_inverse=True)
+    group = group.ravel()
+    n = np.bincount(group).astype(float)
+    sums = np.stack([np.bincount(group, residuals[:, i], n.size) for i in range(3)], axis=1)
+    stat = float(np.sum((sums / n[:, None]) ** 2 * n[:, None] * w) / scale)
+    return stat, 3 * n.size - N_CAMERA
 
 
 class CameraTargetFit(NamedTuple):
@@ -125,7 +146,8 @@ def fit_camera_target(fixes: Sequence[np.ndarray], poses: Sequence[np.ndarray], 
         if keep.sum() < MIN_TARGET_FIXES:
             break
         A = np.einsum("mik,i,mil->kl", J[keep], w, J[keep])
-        step = np.linalg.solve(A, np.einsum("mik,i,mi->k", J[keep], w, r[keep]))
+        step = np.linalg.lstsq(A, np.einsum("mik,i,mi->k", J[keep], w, r[keep]),
+                               rcond=None)[0]   # minimum norm where the poses leave k free
         k = k + step
         if np.all(np.abs(step) < 1e-10 * (1.0 + np.abs(k))):
             break
@@ -143,10 +165,22 @@ def fit_camera_target(fixes: Sequence[np.ndarray], poses: Sequence[np.ndarray], 
                                          f"{per_dof:.2f}, expected at most "
                                          f"{MAX_TARGET_NIS_PER_DOF:g}: lens distortion, a "
                                          f"wrong target pose, ...)")
+    misfit, dof = pose_misfit(r[keep], pose[keep], w, max(1.0, per_dof))
+    if dof > 0 and misfit > chi2.ppf(MISFIT_LEVEL, dof):
+        raise EndostateInputError(where, f"the target fixes disagree with a camera offset, "
+                                         f"rotation and scale (their means at the "
+                                         f"{(dof + N_CAMERA) // 3} poses: chi-square "
+                                         f"{misfit:.1f} on {dof} dof, past its {MISFIT_LEVEL:g} "
+                                         f"quantile {chi2.ppf(MISFIT_LEVEL, dof):.1f}: lens "
+                                         f"distortion, a wrong target pose, ...)")
     A = np.einsum("mik,i,mil->kl", J[keep], w, J[keep])
-    cov = np.linalg.inv(A) * max(1.0, per_dof)
-    cov = 0.5 * (cov + cov.T)
-    ksd = np.sqrt(np.diag(cov))
+    eig = np.linalg.eigvalsh(A)
+    if eig[0] > 1e-12 * eig[-1]:
+        cov = np.linalg.inv(A) * max(1.0, per_dof)
+        cov = 0.5 * (cov + cov.T)
+        ksd = np.sqrt(np.diag(cov))
+    else:                      # one pose: three readings for four unknowns
+        cov, ksd = np.full((N_CAMERA, N_CAMERA), np.inf), np.full(N_CAMERA, np.inf)
     if not np.all(ksd <= np.asarray(MAX_TARGET_SD)):
         names = ("offset x", "offset y", "rotation", "scale error")
         worst = ", ".join(f"{n} sd {s:.3g}" for n, s, m in zip(names, ksd, MAX_TARGET_SD)
