@@ -14,11 +14,13 @@ dof). Outputs at every --stride-th sample (the filter uses every sample).
 its runs: the calibration session ``endostate simulate --calibration-session
 --seed S --mismatch NAME`` would write (86 s of presses against a reference,
 with the camera) goes through ``endostate calibrate-sensors`` (gains and,
-where the camera fixes allow, the pose calibration's [scope]), and the runs
-are filtered with that model file. The worlds and runs are the same.
+where the camera fixes allow, the pose calibration's [scope]; with the
+session's camera target log unless --no-camera-target), and the runs are
+filtered with that model file. The worlds and runs are the same.
 
     python benchmarks/filter_mismatch.py [--seeds 100 ... 109] [--scenarios none all ...]
                                          [--stride 10] [--duration-scale 1.0] [--calibrate]
+                                         [--no-camera-target]
 """
 
 from __future__ import annotations
@@ -50,11 +52,12 @@ def mismatch_cases(scenarios, duration_scale: float = 1.0) -> list:
 
 
 def study_worlds(cases, seeds, model, stride, method, log=print,
-                 calibrate: bool = False) -> list[dict]:
+                 calibrate: bool = False, camera_target: bool = True) -> list[dict]:
     """Rows (one per case and camera setting) for cases [(name, WorldConfig)]: coverage,
     NEES/5 with its band, RMSE, and whether the row is in target. calibrate: filter
     each world's runs with its calibrated model file
-    (:func:`endostate.validation.bench.calibrated_world_model`)."""
+    (:func:`endostate.validation.bench.calibrated_world_model`; camera_target: with the
+    session's camera target log)."""
     rows = []
     for name, config in cases:
         merged = {True: None, False: None}
@@ -64,7 +67,7 @@ def study_worlds(cases, seeds, model, stride, method, log=print,
             sims = campaign_runs(seed, 1, 1, model, config)
             used = model
             if calibrate:
-                used, cal = calibrated_world_model(seed, model, config)
+                used, cal = calibrated_world_model(seed, model, config, camera_target)
                 scoped += has_scope(cal)
                 walked += float(used.filter.force_walk_rel_per_sqrt_s) != float(
                     model.filter.force_walk_rel_per_sqrt_s)
@@ -120,6 +123,9 @@ def study_parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the rows to this file")
     p.add_argument("--calibrate", action="store_true",
                    help="calibrate each world's scope from its calibration session first")
+    p.add_argument("--no-camera-target", action="store_true",
+                   help="--calibrate without the session's camera target log (the bench "
+                        "camera from the session's own fixes only)")
     return p
 
 
@@ -147,7 +153,7 @@ def print_study(cases, args, model, first_column: str = "scenario") -> list[dict
     print(HEADER.replace("| scenario |", f"| {first_column} |"))
     print("|" + "---|" * (HEADER.count("|") - 1))
     rows = study_worlds(cases, args.seeds, model, args.stride, args.method,
-                        calibrate=args.calibrate)
+                        calibrate=args.calibrate, camera_target=not args.no_camera_target)
     print(f"{time.perf_counter() - t0:.0f} s in all; {sum(r['ok'] for r in rows)} of "
           f"{len(rows)} cells in target")
     if args.json:
