@@ -71,9 +71,10 @@ def test_calibrated_runs_take_the_bench_cameras_calibration(model):
     # -0.36) mm, 0.19 deg about the base, +0.2 % scale). The session's pose calibration
     # measures that calibration and the runs carry it (the scope prior 4 longer), so the
     # tip with the camera is well inside the camera's own error and inside 2 of its
-    # stated sds (this 3.5 s run, 70 outputs: tip 0.36 mm, x and y 0.99); on the code
-    # before (no [scope]: the bench read the camera's error as the mechanics'), tip
-    # 0.99 mm, x and y 0.10 and 0.06.
+    # stated sds (this 3.5 s run, 70 outputs: tip 0.35 mm, x and y 0.97 and 0.99 with
+    # the session's camera target log; 0.36 mm, 0.99 and 0.99 without); on the code
+    # before the bench camera's calibration (no [scope]: the bench read the camera's
+    # error as the mechanics'), tip 0.99 mm, x and y 0.10 and 0.06.
     config = with_mismatch(WorldConfig(duration_scale=0.1), "camera_calibration")
     # the bench wrote the camera's calibration (k: the scope prior's shape, tests/test_sensors.py)
     (seed, stat, written, _), = camera_check.camera_chi2([CAMERA_SEED], config, model)
