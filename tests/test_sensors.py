@@ -581,6 +581,12 @@ def _target_log(tmp_path, cam, pose, name="t.csv"):
 
 def test_bad_camera_targets_stop_with_one_line(session_dir, model, tmp_path, capsys):
     cam, pose, _ = _target_fixes(TARGET_WORLD, model)
+    # a spike far outside the workspace is left out, as the filter leaves it
+    spiked = cam.copy()
+    spiked[5] = 1e12
+    fit, clean = (fit_camera_target([c], [pose], model) for c in (spiked, cam))
+    assert fit.kept + fit.refused == clean.kept + clean.refused - 1
+    assert np.all(np.isfinite(fit.mean)) and np.allclose(fit.mean, clean.mean, atol=0.05)
     r = np.hypot(pose[:, 0], pose[:, 1])[:, None]
     distorted = cam.copy()
     distorted[:, :2] += 0.1 * (r - 50.0) ** 2 / r * pose[:, :2] / 50.0   # a radial bow, 1.2 mm
@@ -590,7 +596,9 @@ def test_bad_camera_targets_stop_with_one_line(session_dir, model, tmp_path, cap
               "no column(s) target_x_mm"),
              (_target_log(tmp_path, cam[:20], pose[:20]).read_text(), "20 target fixes"),
              (_target_log(tmp_path, c1, p1).read_text(), "do not pin the camera down"),
-             (_target_log(tmp_path, distorted, pose).read_text(), "disagree with a camera")]
+             (_target_log(tmp_path, distorted, pose).read_text(), "disagree with a camera"),
+             (_target_log(tmp_path, cam, pose * np.r_[1e3, 1e3, 1]).read_text(),   # in um
+              "outside the camera workspace")]
     log = session_dir / "logs" / "cal01.parquet"
     for text, words in cases:
         path = tmp_path / "target.csv"

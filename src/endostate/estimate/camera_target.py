@@ -24,7 +24,9 @@ Target log (CSV or Parquet, one row a sample): ``t_s``, ``cam_x_mm``,
 ``cam_y_mm``, ``cam_theta_deg`` (the camera's fixes of the target, NaN where
 none) and ``target_x_mm``, ``target_y_mm``, ``target_theta_deg`` (the
 target's known pose at that sample, base frame; the jig taken as exact).
-Checks (one line each): a missing column; fewer than ``MIN_TARGET_FIXES``
+Checks (one line each): a missing column; a target pose outside the camera
+workspace (fixes outside it are left out, as the filter leaves them); fewer
+than ``MIN_TARGET_FIXES``
 kept fixes; poses that do not pin k down (any of its sds past
 ``MAX_TARGET_SD``: hold the target at more distinct poses); fixes that a
 similarity transform does not explain: the kept fixes' mean NIS per element
@@ -129,9 +131,20 @@ def fit_camera_target(fixes: Sequence[np.ndarray], poses: Sequence[np.ndarray], 
                       where: str = "camera target") -> CameraTargetFit:
     """k from target fixes (module doc). fixes, poses: per log, (M_i, 3) each
     (x mm, y mm, theta deg); model: its camera sds and gate level. Raises
-    EndostateInputError (one line, naming ``where``)."""
+    EndostateInputError (one line, naming ``where``). A fix outside the model
+    file's camera workspace ([plausibility]) is left out as missing; a target
+    pose outside it is an error (a wrong jig pose or unit)."""
     cam = np.concatenate([np.asarray(f, float).reshape(-1, 3) for f in fixes])
     pose = np.concatenate([np.asarray(p, float).reshape(-1, 3) for p in poses])
+    pl = model.plausibility
+    lo = np.array([pl.camera_x_min_mm, pl.camera_y_min_mm, pl.camera_theta_min_deg], float)
+    hi = np.array([pl.camera_x_max_mm, pl.camera_y_max_mm, pl.camera_theta_max_deg], float)
+    if np.any((pose < lo) | (pose > hi)):
+        raise EndostateInputError(where, f"a target pose outside the camera workspace "
+                                         f"(x, y, theta within {lo.tolist()} .. {hi.tolist()}, "
+                                         f"the model file's [plausibility])")
+    inside = np.all((cam >= lo) & (cam <= hi), axis=1)   # else treated as missing
+    cam, pose = cam[inside], pose[inside]
     if cam.shape[0] < MIN_TARGET_FIXES:
         raise EndostateInputError(where, f"{cam.shape[0]} target fixes (expected at least "
                                          f"{MIN_TARGET_FIXES})")
