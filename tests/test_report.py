@@ -13,6 +13,7 @@ from __future__ import annotations
 import base64
 import io
 import os
+import re
 import subprocess
 import sys
 from html.parser import HTMLParser
@@ -553,8 +554,16 @@ def test_coverage_section_filter(coverage_page):
     _, _, d, sections, p = coverage_page
     check_tables(sections["filter"], p.sections["filter"])
     text = _text(p.sections["filter"]["text"])
-    assert "(duration scale 0.1) filtered with method 'ukf' (smoothed):" in text
+    assert ("(duration scale 0.1) filtered with method 'ukf' (smoothed), with the shipped "
+            "model file (a scope nobody calibrated):") in text
     assert "(target 0.90-0.98)" in text
+    # endostate coverage --calibrate: the page says which file each run had
+    from endostate.report.page import render_section
+    from endostate.validation.page import filter_section
+    cal = d._replace(filter_config=d.filter_config._replace(calibrate=True), filter_scoped=3)
+    text = _text(re.sub("<[^>]+>", " ", render_section(filter_section(cal))))
+    assert ("each with the model file its world's calibration session gives "
+            "(calibrate-sensors; 3 of 4 with a pose [scope]):") in text
 
 
 def test_coverage_section_diagnostics(coverage_page):
