@@ -255,8 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--camera-target", type=Path, nargs="+", default=[], metavar="TARGET",
                    help="logs of the bench camera fixing a target of known pose (columns "
                         "t_s, cam_*, target_x_mm, target_y_mm, target_theta_deg): the "
-                        "camera's offset, rotation and scale, fitted first; give it after the LOGs "
-                        "(endostate.estimate.camera_target)")
+                        "camera's offset, rotation and scale, fitted first; give it after "
+                        "the LOGs (endostate.estimate.camera_target)")
 
     f = _command(sub, "filter", _cmd_filter,
                  "estimate pose, force and slack over a log (endostate.estimate.run.filter_file)",

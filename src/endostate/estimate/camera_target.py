@@ -1,4 +1,4 @@
-"""The bench camera's calibration from a target of known pose (``calibrate-sensors --camera-target``).
+"""The bench camera's calibration from a target of known pose (``--camera-target``).
 
 A bench can check its camera against geometry the scope does not share: a
 target (a fiducial on a jig) held at known poses in the scope's base frame.
