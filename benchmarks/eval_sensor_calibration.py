@@ -3,10 +3,11 @@
 Per world (seed s: the scope ``endostate simulate --seed s`` draws):
 
 1. a calibration session (``endostate simulate --calibration-session --seed
-   s``: stream (3, 0), 12 presses, 86 s, reference column ref_force_n) is
-   written to a temporary folder and fitted with
+   s``: stream (3, 0), 12 presses, 86 s, reference column ref_force_n, and the
+   camera's target log) is written to a temporary folder and fitted with
    :func:`endostate.estimate.sensors.calibrate_sensors` (the file path the
-   CLI takes), giving a calibrated model file;
+   CLI takes; :func:`endostate.validation.bench.calibrated_world_model`, with
+   the target unless --no-camera-target), giving a calibrated model file;
 2. later grinding runs of the same world (the runs of ``endostate simulate
    --seed s``: streams (2, i), full length) are filtered three times: with
    the default model file, with the calibrated one, and with an "oracle"
@@ -24,7 +25,7 @@ the mean of z^2 (1 if the stated sds are right).
 
     python benchmarks/eval_sensor_calibration.py [--worlds 10] [--runs 2] [--gain-worlds 100]
                                                  [--stride 10] [--duration-scale 1.0]
-                                                 [--force-walk-rel X]
+                                                 [--force-walk-rel X] [--no-camera-target]
 """
 
 from __future__ import annotations
@@ -32,9 +33,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -42,10 +41,10 @@ from scipy import stats
 
 import endostate  # noqa: F401  (float64)
 from endostate.estimate import endoscope as E
-from endostate.estimate.sensors import PRIOR_REL_SD_FLOOR, calibrate_sensors
+from endostate.estimate.sensors import PRIOR_REL_SD_FLOOR
 from endostate.params import load_model
-from endostate.sim.world import (WorldConfig, draw_world, simulate_calibration_sessions,
-                             simulate_run)
+from endostate.sim.world import WorldConfig, draw_world, simulate_run
+from endostate.validation.bench import calibrated_world_model
 
 MODELS = ("default", "calibrated", "oracle")
 
@@ -66,15 +65,6 @@ def oracle_model(model, world):
     return model._replace(endoscope=endo, filter=filt)
 
 
-def calibrate_world(seed: int, model, folder: Path):
-    """Write world seed's session, calibrate it; (calibrated Model, fit)."""
-    out = folder / f"w{seed}"
-    simulate_calibration_sessions(out, seed=seed, model_path=model)
-    res = calibrate_sensors([out / "logs" / "cal01.parquet"], "ref_force_n",
-                            out=out / "calibrated.toml")
-    return load_model(res.out), res.fit
-
-
 def without_camera(log):
     nan = np.full(log.n_samples, np.nan)
     return log._replace(cam_x_mm=nan, cam_y_mm=nan, cam_theta_deg=nan)
@@ -91,6 +81,8 @@ def main(argv=None) -> int:
     ap.add_argument("--force-walk-rel", type=float, default=None,
                     help="sensitivity: force_walk_rel_per_sqrt_s of all three filters (default: "
                          "the model file's)")
+    ap.add_argument("--no-camera-target", action="store_true",
+                    help="calibrate without the session's camera target log")
     args = ap.parse_args(argv)
     print("$ python benchmarks/eval_sensor_calibration.py " + shlex.join(sys.argv[1:]
                                                                            if argv is None
@@ -105,50 +97,50 @@ def main(argv=None) -> int:
     per_world = {cam: {m: [] for m in MODELS} for cam in (True, False)}
     z_all, gain_err = [], []
     t_filter = 0.0
-    with tempfile.TemporaryDirectory() as tmp:
-        folder = Path(tmp)
-        for w in range(args.worlds + args.gain_worlds):
-            world = draw_world(w, model, 1, config)
-            calibrated, fit = calibrate_world(w, model, folder)
-            truth = true_gains(world)
-            z_all.append((fit.mean - truth) / fit.sd)
-            gain_err.append(np.abs(truth / base - 1))
-            if w >= args.worlds:
-                continue
-            models = {"default": model, "calibrated": calibrated,
-                      "oracle": oracle_model(model, world)}
-            if args.force_walk_rel is not None:
-                walk = jnp.asarray(args.force_walk_rel)
-                models = {k: v._replace(filter=v.filter._replace(force_walk_rel_per_sqrt_s=walk))
-                          for k, v in models.items()}
-            world_t = {cam: {m: np.zeros(5) for m in MODELS} for cam in (True, False)}
-            for i in range(args.runs):
-                sim = simulate_run(np.random.default_rng(np.random.SeedSequence(w, spawn_key=(2, i))),
-                                   world, 0, config)
-                for cam in (True, False):
-                    log = sim.log if cam else without_camera(sim.log)
-                    for name, mdl in models.items():
-                        t0 = time.perf_counter()
-                        est = E.filter_arrays(log, mdl, output_stride=args.stride)
-                        t_filter += time.perf_counter() - t0
-                        idx = est.output_index
-                        f = np.asarray(est.filtered.mean[:, 0])
-                        sd = np.asarray(est.filtered.sd[:, 0])
-                        ft = sim.truth.force_n[idx]
-                        err = f - ft
-                        row = np.array([np.sum(err ** 2), np.sum(ft ** 2),
-                                        np.sum(np.abs(err) < 2 * sd), err.shape[0],
-                                        np.sum(sd ** 2)])
-                        tallies[cam][name] += row
-                        world_t[cam][name] += row
+    for w in range(args.worlds + args.gain_worlds):
+        world = draw_world(w, model, 1, config)
+        calibrated, cal = calibrated_world_model(w, model, WorldConfig(),
+                                                 not args.no_camera_target)
+        fit = cal.fit
+        truth = true_gains(world)
+        z_all.append((fit.mean - truth) / fit.sd)
+        gain_err.append(np.abs(truth / base - 1))
+        if w >= args.worlds:
+            continue
+        models = {"default": model, "calibrated": calibrated,
+                  "oracle": oracle_model(model, world)}
+        if args.force_walk_rel is not None:
+            walk = jnp.asarray(args.force_walk_rel)
+            models = {k: v._replace(filter=v.filter._replace(force_walk_rel_per_sqrt_s=walk))
+                      for k, v in models.items()}
+        world_t = {cam: {m: np.zeros(5) for m in MODELS} for cam in (True, False)}
+        for i in range(args.runs):
+            sim = simulate_run(np.random.default_rng(np.random.SeedSequence(w, spawn_key=(2, i))),
+                               world, 0, config)
             for cam in (True, False):
-                for name in MODELS:
-                    t = world_t[cam][name]
-                    per_world[cam][name].append(100 * np.sqrt(t[0] / t[1]))
-            print(f"world {w}: gain errors a1 {100 * (truth[0] / base[0] - 1):+.2f} %, "
-                  f"G {100 * (truth[2] / base[2] - 1):+.2f} %; force RMSE % (camera on) "
-                  + ", ".join(f"{m} {per_world[True][m][-1]:.2f}" for m in MODELS)
-                  + f"; {time.perf_counter() - start:.0f} s", flush=True)
+                log = sim.log if cam else without_camera(sim.log)
+                for name, mdl in models.items():
+                    t0 = time.perf_counter()
+                    est = E.filter_arrays(log, mdl, output_stride=args.stride)
+                    t_filter += time.perf_counter() - t0
+                    idx = est.output_index
+                    f = np.asarray(est.filtered.mean[:, 0])
+                    sd = np.asarray(est.filtered.sd[:, 0])
+                    ft = sim.truth.force_n[idx]
+                    err = f - ft
+                    row = np.array([np.sum(err ** 2), np.sum(ft ** 2),
+                                    np.sum(np.abs(err) < 2 * sd), err.shape[0],
+                                    np.sum(sd ** 2)])
+                    tallies[cam][name] += row
+                    world_t[cam][name] += row
+        for cam in (True, False):
+            for name in MODELS:
+                t = world_t[cam][name]
+                per_world[cam][name].append(100 * np.sqrt(t[0] / t[1]))
+        print(f"world {w}: gain errors a1 {100 * (truth[0] / base[0] - 1):+.2f} %, "
+              f"G {100 * (truth[2] / base[2] - 1):+.2f} %; force RMSE % (camera on) "
+              + ", ".join(f"{m} {per_world[True][m][-1]:.2f}" for m in MODELS)
+              + f"; {time.perf_counter() - start:.0f} s", flush=True)
 
     print(f"\n{args.worlds} worlds x {args.runs} runs (duration scale {args.duration_scale}), "
           f"outputs every {args.stride} samples; filter {t_filter:.0f} s, all "
