@@ -48,6 +48,12 @@ def true_gains(world):
                      float(e.force_gain)])
 
 
+def camera_k(world) -> np.ndarray:
+    """The world's true camera calibration k (offset x, y mm, rotation deg, scale error)."""
+    mt = world.mismatch
+    return np.r_[mt.camera_offset_mm, mt.camera_rotation_deg, mt.camera_scale - 1.0]
+
+
 def inside_ellipsoid(fit, truth) -> bool:
     d = fit.mean - truth
     return float(d @ np.linalg.solve(fit.cov, d)) < stats.chi2.ppf(1 - LEVEL, 3)
@@ -495,8 +501,7 @@ def test_pose_calibration_measures_the_bench_camera(model, tmp_path):
     # session_dir world is not written (test above: chi-square under the quantile).
     config = with_mismatch(WorldConfig(), "camera_calibration")
     world = draw_world(CAMERA_SEED, model, 1, config)
-    mt = world.mismatch
-    k_true = np.r_[mt.camera_offset_mm, mt.camera_rotation_deg, mt.camera_scale - 1.0]
+    k_true = camera_k(world)
     sess = simulate_calibration_sessions(tmp_path / "s", seed=CAMERA_SEED, model_path=model,
                                          session=SHORT, config=config)
     res = S.calibrate_sensors([Path(sess.outdir) / sess.logs[0]], REFERENCE_COLUMN,
@@ -547,9 +552,7 @@ def _target_fixes(seed, model, target=None):
     cam = df[["cam_x_mm", "cam_y_mm", "cam_theta_deg"]].to_numpy()
     pose = df[["target_x_mm", "target_y_mm", "target_theta_deg"]].to_numpy()
     ok = np.all(np.isfinite(cam), axis=1)
-    mt = world.mismatch
-    return cam[ok], pose[ok], np.r_[mt.camera_offset_mm, mt.camera_rotation_deg,
-                                    mt.camera_scale - 1.0]
+    return cam[ok], pose[ok], camera_k(world)
 
 
 def test_camera_target_fit_covers_the_worlds_camera(model):
@@ -624,7 +627,7 @@ def test_camera_target_lets_the_bench_see_a_camera_its_bends_do_not(model, tmp_p
     assert sess.targets == ("targets/cal01.parquet",)
     log = Path(sess.outdir) / sess.logs[0]
     target = Path(sess.outdir) / sess.targets[0]
-    *_, k_true = _target_fixes(TARGET_WORLD, model)
+    k_true = camera_k(draw_world(TARGET_WORLD, model, 1, config))
     level = stats.chi2.ppf(S.CAMERA_CALIBRATION_LEVEL, 4)
     alone = S.calibrate_sensors([log], REFERENCE_COLUMN, out=tmp_path / "a.toml").pose
     assert alone.prior is not None and not alone.camera and alone.camera_chi2 < level

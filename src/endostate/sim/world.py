@@ -66,8 +66,7 @@ from scipy.signal import lfilter
 
 from endostate.errors import EndostateInputError, whole_number
 from endostate.io import (LOG_CAMERA, TARGET_POSE, SensorLog, log_frame, staged_folder,
-                          write_campaign_runs, write_log,
-                          write_table, write_text)
+                          write_campaign_runs, write_log, write_table, write_text)
 from endostate.parallel import check_threads, thread_map
 from endostate.params import EndoscopeParams, Model, load_model
 from endostate.physics import removal as rm
